@@ -1,0 +1,209 @@
+"""Image input and output through OpenImageIO, with colour and alpha handled on purpose.
+
+Inside dyntex-cl every image is float32 RGBA, **premultiplied, linear light**.
+
+Reading: OpenImageIO premultiplies PNG/TIFF/PSD pixels on read unless
+``oiio:UnassociatedAlpha`` is set. We always set it, so that we get the
+values stored in the file, and then do the conversion ourselves in the
+right order: decode sRGB on the *straight* colour, then premultiply in
+linear light. Files that store associated alpha (EXR, associated TIFF) are
+un-premultiplied first only when they are sRGB-encoded.
+
+Writing: 8-bit and 16-bit integer formats get straight sRGB-encoded colour
+and ``oiio:UnassociatedAlpha = 1`` (so OpenImageIO does not divide by alpha
+again); float formats (EXR) get premultiplied linear values.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+FLOAT_FORMATS = {".exr", ".hdr", ".pfm"}
+
+
+def srgb_to_linear(c):
+    """IEC 61966-2-1 decoding, float64 or float32 arrays in [0, 1]."""
+    c = np.asarray(c)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(c):
+    """IEC 61966-2-1 encoding."""
+    c = np.clip(np.asarray(c), 0.0, None)
+    return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
+
+
+def _oiio():
+    import OpenImageIO as oiio
+
+    return oiio
+
+
+def _open(path: Path, subimage: str | None):
+    """Open ``path`` (at ``subimage``: an index, or a layer name) with unassociated alpha kept."""
+    oiio = _oiio()
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"image file not found: {path}")
+    if path.is_dir():
+        raise InputError(f"is a folder, expected an image file: {path}")
+    if not os.access(path, os.R_OK):
+        raise InputError(f"image file is not readable: {path}")
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    inp = oiio.ImageInput.open(str(path), config)
+    if inp is None:
+        raise InputError(f"cannot read image {path}: {oiio.geterror() or 'unknown format'}")
+    if subimage is not None:
+        index = None
+        if subimage.isdigit():
+            index = int(subimage)
+        else:
+            k = 0
+            while inp.seek_subimage(k, 0):
+                name = inp.spec().get_string_attribute("oiio:subimagename") or inp.spec().get_string_attribute("name")
+                if name == subimage:
+                    index = k
+                    break
+                k += 1
+        if index is None or not inp.seek_subimage(index, 0):
+            count = 0
+            while inp.seek_subimage(count, 0):
+                count += 1
+            inp.close()
+            raise InputError(f"image {path} has no subimage '{subimage}' (it has {count}: 0 to {count - 1})")
+    return inp
+
+
+def probe(path: Path, subimage: str | None = None):
+    """(width, height, channels) of an image, reading its header only."""
+    inp = _open(path, subimage)
+    spec = inp.spec()
+    inp.close()
+    if spec.width <= 0 or spec.height <= 0:
+        raise InputError(f"image {path} is {spec.width}x{spec.height}; expected at least 1x1 pixels")
+    return spec.width, spec.height, spec.nchannels
+
+
+def _is_srgb(spec, is_float: bool) -> bool:
+    cs = (spec.get_string_attribute("oiio:ColorSpace") or "").lower()
+    if "srgb" in cs or cs in ("rec709", "g22_rec709", "gamma22"):
+        return True
+    if "lin" in cs or "scene_linear" in cs or "acescg" in cs:
+        return False
+    return not is_float  # 8/16-bit files are sRGB unless they say otherwise
+
+
+def read_image(path, subimage: str | None = None) -> np.ndarray:
+    """Read an image as float32 (H, W, 4) premultiplied linear RGBA.
+
+    Grey, grey+alpha and RGB inputs are expanded; missing alpha means opaque.
+    """
+    oiio = _oiio()
+    path = Path(path)
+    inp = _open(path, subimage)
+    spec = inp.spec()
+    if spec.width <= 0 or spec.height <= 0:
+        inp.close()
+        raise InputError(f"image {path} is {spec.width}x{spec.height}; expected at least 1x1 pixels")
+    is_float = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
+    associated = not bool(spec.get_int_attribute("oiio:UnassociatedAlpha", 0))
+    pix = inp.read_image(subimage=inp.current_subimage(), miplevel=0, chbegin=0, chend=spec.nchannels,
+                         format=oiio.FLOAT)
+    inp.close()
+    if pix is None:
+        raise InputError(f"cannot read the pixels of {path}: {oiio.geterror()}")
+    pix = np.asarray(pix, dtype=np.float64).reshape(spec.height, spec.width, spec.nchannels)
+    nch = spec.nchannels
+    alpha_ch = spec.alpha_channel
+    if alpha_ch < 0 and nch in (2, 4):
+        alpha_ch = nch - 1
+    colour = [c for c in range(nch) if c != alpha_ch][:3]
+    rgb = pix[..., colour]
+    if rgb.shape[-1] == 1:
+        rgb = np.repeat(rgb, 3, axis=-1)
+    elif rgb.shape[-1] == 2:
+        rgb = np.concatenate([rgb, np.zeros_like(rgb[..., :1])], axis=-1)
+    alpha = pix[..., alpha_ch] if alpha_ch >= 0 else np.ones(pix.shape[:2])
+    alpha = np.clip(alpha, 0.0, 1.0)
+    srgb = _is_srgb(spec, is_float)
+    if srgb:
+        if associated and alpha_ch >= 0:
+            # sRGB-encoded associated alpha (rare): un-premultiply before decoding.
+            safe = np.where(alpha > 0, alpha, 1.0)[..., None]
+            rgb = np.where(alpha[..., None] > 0, rgb / safe, 0.0)
+        rgb = srgb_to_linear(np.clip(rgb, 0.0, 1.0))
+        rgb = rgb * alpha[..., None]
+    elif not associated and alpha_ch >= 0:
+        rgb = rgb * alpha[..., None]
+    out = np.empty((spec.height, spec.width, 4), np.float32)
+    out[..., :3] = rgb
+    out[..., 3] = alpha
+    return out
+
+
+def format_of(path) -> str:
+    return Path(path).suffix.lower()
+
+
+def encode_for_file(rgba_premul: np.ndarray, path) -> tuple:
+    """Turn premultiplied linear float RGBA into what ``path``'s format stores.
+
+    Returns ``(array, unassociated)``: float32 premultiplied linear for float formats,
+    uint8 straight sRGB otherwise. This is the host reference of the device resolve
+    stage and is used where no device resolve is available.
+    """
+    ext = format_of(path)
+    if ext in FLOAT_FORMATS:
+        return np.ascontiguousarray(rgba_premul, dtype=np.float32), False
+    a = np.clip(rgba_premul[..., 3:4].astype(np.float64), 0.0, 1.0)
+    rgb = np.where(a > 0, rgba_premul[..., :3] / np.where(a > 0, a, 1.0), 0.0)
+    out = np.empty(rgba_premul.shape, np.uint8)
+    out[..., :3] = np.round(np.clip(linear_to_srgb(np.clip(rgb, 0, 1)), 0, 1) * 255.0)
+    out[..., 3:] = np.round(a * 255.0)
+    return out, True
+
+
+def write_image(path, pixels: np.ndarray, *, unassociated: bool, options: dict | None = None) -> None:
+    """Write ``pixels`` (H, W, C) to ``path`` exactly as given (no conversions by OpenImageIO)."""
+    oiio = _oiio()
+    path = Path(path)
+    pixels = np.ascontiguousarray(pixels)
+    h, w, c = pixels.shape
+    if pixels.dtype == np.uint8:
+        fmt = oiio.UINT8
+    elif pixels.dtype == np.uint16:
+        fmt = oiio.UINT16
+    elif pixels.dtype == np.float16:
+        fmt = oiio.HALF
+    else:
+        fmt = oiio.FLOAT
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    if c == 4:
+        spec.alpha_channel = 3
+    if unassociated:
+        spec.attribute("oiio:UnassociatedAlpha", 1)
+        spec.attribute("oiio:ColorSpace", "srgb_rec709_scene")
+    else:
+        spec.attribute("oiio:ColorSpace", "lin_rec709_scene")
+    for k, v in (options or {}).items():
+        spec.attribute(k, v)
+    out = oiio.ImageOutput.create(str(path))
+    if out is None:
+        raise InputError(f"cannot write {path}: no image format for '{path.suffix}' ({oiio.geterror()})")
+    # The extension picks the format, but a temporary name (frame.exr.tmp) must not
+    # change the format, so open by the real format name.
+    if not out.open(str(path), spec):
+        err = out.geterror()
+        raise OSError(f"cannot write {path}: {err}")
+    ok = out.write_image(pixels)
+    if not ok:
+        err = out.geterror()
+        out.close()
+        raise OSError(f"cannot write {path}: {err}")
+    out.close()

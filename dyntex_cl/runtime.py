@@ -1,0 +1,228 @@
+"""The OpenCL runtime: one place that owns the context, the queue and the programs.
+
+Device choice, in order: the ``--device`` option, the ``PYOPENCL_CTX``
+variable, the first GPU, the first CPU. Programs are built from the ``.cl``
+files shipped in ``dyntex_cl/kernels`` (the top-level ``kernels/`` folder of a
+checkout) with ``-I`` on that folder so that they can include ``common.h``,
+memoized per runtime (one runtime per context) and per set of ``-D``
+constants; kernels are fetched once and kept.
+
+Examples
+--------
+>>> rt = Runtime.get()                                   # doctest: +SKIP
+>>> knl = rt.kernel("oscillator.cl", "integrate")        # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DeviceError, InputError
+
+_NO_PLATFORM_HELP = (
+    "no OpenCL platform found. Install a driver for your GPU, or the portable CPU "
+    "implementation PoCL: pip install 'dyntex-cl[pocl]' (or, on Debian/Ubuntu, "
+    "apt-get install pocl-opencl-icd)."
+)
+
+
+def kernel_dir() -> Path:
+    """The folder holding the ``.cl`` sources, in an installed copy or a checkout."""
+    try:
+        path = Path(str(resources.files("dyntex_cl.kernels")))
+        if (path / "common.h").is_file():
+            return path
+    except ModuleNotFoundError:
+        pass
+    path = Path(__file__).resolve().parent.parent / "kernels"
+    if (path / "common.h").is_file():
+        return path
+    raise DeviceError("cannot find the OpenCL kernel sources (dyntex_cl/kernels); reinstall dyntex-cl")
+
+
+def _platforms():
+    import pyopencl as cl
+
+    try:
+        platforms = cl.get_platforms()
+    except cl.LogicError as exc:  # clGetPlatformIDs fails with -1001 when no ICD is installed
+        raise DeviceError(_NO_PLATFORM_HELP) from exc
+    if not platforms:
+        raise DeviceError(_NO_PLATFORM_HELP)
+    return platforms
+
+
+def list_devices():
+    """Every (platform index, device index, platform, device) the ICD loader sees."""
+    out = []
+    for ip, platform in enumerate(_platforms()):
+        try:
+            devices = platform.get_devices()
+        except Exception as exc:  # a broken platform must not hide the others
+            raise DeviceError(f"OpenCL platform '{platform.name}' failed to list its devices: {exc}") from exc
+        for idev, device in enumerate(devices):
+            out.append((ip, idev, platform, device))
+    return out
+
+
+def _select_device(spec: str | None):
+    """Pick a device: ``spec`` ("P:D", "P", or a name substring), PYOPENCL_CTX, GPU, CPU."""
+    import pyopencl as cl
+
+    entries = list_devices()
+    if not entries:
+        raise DeviceError(_NO_PLATFORM_HELP)
+    source = "--device"
+    if spec is None and os.environ.get("PYOPENCL_CTX"):
+        spec, source = os.environ["PYOPENCL_CTX"], "PYOPENCL_CTX"
+    if spec is not None:
+        spec = spec.strip()
+        parts = spec.split(":")
+        if all(p.isdigit() for p in parts if p) and 1 <= len(parts) <= 2 and parts[0]:
+            ip = int(parts[0])
+            idev = int(parts[1]) if len(parts) == 2 and parts[1] else 0
+            for e in entries:
+                if e[0] == ip and e[1] == idev:
+                    return e
+            raise InputError(
+                f"{source}: no OpenCL device '{spec}'; run 'dyntex devices' to list them "
+                "(give 'PLATFORM:DEVICE' indices or part of a device name)"
+            )
+        for e in entries:
+            if spec.lower() in e[3].name.lower() or spec.lower() in e[2].name.lower():
+                return e
+        raise InputError(
+            f"{source}: no OpenCL device matches '{spec}'; run 'dyntex devices' to list them"
+        )
+    for kind in (cl.device_type.GPU, cl.device_type.CPU):
+        for e in entries:
+            if e[3].type & kind:
+                return e
+    return entries[0]
+
+
+@dataclass(frozen=True)
+class Tunables:
+    """Per-device compile-time constants (passed to every build as ``-D``)."""
+
+    vec_width: int  # lanes of the oscillator's explicit vector type
+    tile_log2: int  # rasterizer tile side, log2 pixels
+
+    def defines(self) -> dict:
+        return {"DT_VEC_WIDTH": self.vec_width, "DT_TILE_LOG2": self.tile_log2}
+
+
+def tunables_for(device) -> Tunables:
+    import pyopencl as cl
+
+    if device.type & cl.device_type.CPU:
+        # Explicit vectors: PoCL's own vectoriser leaves the oscillator
+        # recurrence scalar (STYLE.md habit 2). Use the native float width.
+        width = int(device.preferred_vector_width_float or 4)
+        width = max(w for w in (1, 2, 4, 8, 16) if w <= max(width, 1))
+        return Tunables(vec_width=width, tile_log2=4)
+    return Tunables(vec_width=1, tile_log2=4)
+
+
+class Runtime:
+    """Context, queue, tunables and memoized programs of one OpenCL device."""
+
+    _default: "Runtime | None" = None
+    _lock = threading.Lock()
+
+    def __init__(self, device_spec: str | None = None):
+        import pyopencl as cl
+
+        self.platform_index, self.device_index, self.platform, self.device = _select_device(device_spec)
+        self.ctx = cl.Context([self.device])
+        self.queue = cl.CommandQueue(self.ctx)
+        self.tunables = tunables_for(self.device)
+        self.is_cpu = bool(self.device.type & cl.device_type.CPU)
+        self._programs: dict = {}
+        self._kernels: dict = {}
+        self._build_lock = threading.Lock()
+
+    @classmethod
+    def get(cls, device_spec: str | None = None) -> "Runtime":
+        """The process-wide runtime for ``device_spec`` (created on first use)."""
+        with cls._lock:
+            rt = cls._default
+            if rt is None or (device_spec is not None and rt._spec != device_spec):
+                rt = cls(device_spec)
+                rt._spec = device_spec
+                cls._default = rt
+            return rt
+
+    _spec: str | None = None
+
+    @property
+    def description(self) -> str:
+        return f"{self.device.name.strip()} [{self.platform.name.strip()}, {self.platform_index}:{self.device_index}]"
+
+    def program(self, filename: str, **extra_defines):
+        """Build ``kernels/filename`` (memoized per set of defines); raise with the log on failure."""
+        import pyopencl as cl
+
+        defines = dict(self.tunables.defines())
+        defines.update(extra_defines)
+        key = (filename, tuple(sorted(defines.items())))
+        with self._build_lock:
+            prg = self._programs.get(key)
+            if prg is not None:
+                return prg
+            kdir = kernel_dir()
+            path = kdir / filename
+            if not path.is_file():
+                raise DeviceError(f"kernel source {path} is missing; reinstall dyntex-cl")
+            source = path.read_text()
+            options = [f"-I{kdir}", "-cl-std=CL1.2"]
+            options += [f"-D{k}={int(v) if isinstance(v, (bool, np.bool_)) else v}" for k, v in sorted(defines.items())]
+            try:
+                prg = cl.Program(self.ctx, source).build(options=options)
+            except cl.RuntimeError as exc:
+                raise DeviceError(f"building {filename} for {self.description} failed:\n{exc}") from exc
+            self._programs[key] = prg
+            return prg
+
+    def kernel(self, filename: str, name: str, **extra_defines):
+        """The kernel ``name`` of ``filename``, fetched once per program and kept."""
+        import pyopencl as cl
+
+        prg = self.program(filename, **extra_defines)
+        key = (id(prg), name)
+        knl = self._kernels.get(key)
+        if knl is None:
+            knl = cl.Kernel(prg, name)
+            self._kernels[key] = knl
+        return knl
+
+    def memory_bytes(self) -> int:
+        return int(self.device.global_mem_size)
+
+
+def describe_devices(device_spec: str | None = None) -> str:
+    """The text of ``dyntex devices``: every platform and device, the chosen one marked."""
+    import pyopencl as cl
+
+    entries = list_devices()
+    chosen = _select_device(device_spec)
+    lines = []
+    last_platform = None
+    for ip, idev, platform, device in entries:
+        if ip != last_platform:
+            lines.append(f"platform {ip}: {platform.name.strip()} ({platform.version.strip()})")
+            last_platform = ip
+        kind = "GPU" if device.type & cl.device_type.GPU else "CPU" if device.type & cl.device_type.CPU else "other"
+        mark = "*" if (ip, idev) == (chosen[0], chosen[1]) else " "
+        lines.append(
+            f" {mark} {ip}:{idev}  {device.name.strip()}  [{kind}, {device.max_compute_units} compute units, "
+            f"{device.global_mem_size / 2**30:.1f} GiB, {device.version.strip()}]"
+        )
+    lines.append("* = the device dyntex uses (choose with --device P:D or PYOPENCL_CTX)")
+    return "\n".join(lines)
