@@ -1,0 +1,206 @@
+"""The ``dyntex`` command line (CONTRACT.md, "Commands"). It only wires stages together.
+
+Exit status: 0 done; 2 bad input (scene, paths, options) with a message naming
+the file, the key and what is wrong, and nothing written; 1 any other failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from ._version import __version__
+from .errors import DyntexError, InputError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but bad options raise InputError (exit 2, one clear line)."""
+
+    def error(self, message):
+        raise InputError(f"{self.prog}: {message} (see '{self.prog} --help')")
+
+
+def _size(text: str):
+    try:
+        w, h = text.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise InputError(f"--size: got '{text}'; expected WIDTHxHEIGHT, e.g. 1280x720") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="dyntex", description="Physically based, seamlessly looping 2D plant animation on OpenCL.")
+    p.add_argument("--version", action="version", version=f"dyntex-cl {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    def device_opt(sp):
+        sp.add_argument("--device", help="OpenCL device: 'PLATFORM:DEVICE' indices or part of its name "
+                        "(default: PYOPENCL_CTX, else the first GPU, else the first CPU)")
+
+    r = sub.add_parser("render", help="render frames of the loop (no SCENE: the built-in demo)")
+    r.add_argument("scene", nargs="?", help="scene.toml (or a folder holding one); default: the built-in demo")
+    r.add_argument("-o", "--output", default="dyntex_out/frame.####.png",
+                   help="output pattern with the frame number as '####', '%%04d' or '$F4'; the extension "
+                   "picks the format (exr, png, tif, jpg) [default: %(default)s]")
+    r.add_argument("--frames", help="frames to render: 'A-B', 'A', 'A,B,C', 'A-BxS' (default: one loop, 0-(F-1))")
+    r.add_argument("--skip-existing", action="store_true", help="leave frames whose files exist; render the rest")
+    r.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    r.add_argument("--report", metavar="FILE", help="write a JSON run report")
+    r.add_argument("--batch", type=int, default=0, help="frames per device launch (default: from memory)")
+    r.add_argument("--workers", type=int, default=0, help="encoder threads (default: min(4, cores))")
+    r.add_argument("--exr-compression", default="zip", help="EXR compression (zip, piz, dwaa, none...) [zip]")
+    r.add_argument("--exr-float", action="store_true", help="write 32-bit float EXR (default: half)")
+    r.add_argument("--png-level", type=int, default=6, help="PNG compression level 0-9 [6]")
+    r.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1-100 [95]")
+    r.add_argument("--tiff-compression", default="zip", help="TIFF compression (zip, lzw, none...) [zip]")
+    r.add_argument("--dask", metavar="ADDRESS", help="send frame chunks to the Dask scheduler at ADDRESS "
+                   "(e.g. tcp://10.0.0.5:8786); workers write the frames")
+    r.add_argument("--chunk", type=int, default=24, help="frames per Dask task [24]")
+    device_opt(r)
+
+    s = sub.add_parser("simulate", help="write the motion cache (.npz) of a scene")
+    s.add_argument("scene")
+    s.add_argument("-o", "--output", required=True, help="MOTION.npz")
+    s.add_argument("--frames", help="frames (default: one loop)")
+    s.add_argument("--with-mesh", action="store_true", help="also export each layer's mesh and its vertices per frame")
+    s.add_argument("--quiet", action="store_true")
+    device_opt(s)
+
+    d = sub.add_parser("demo", help="write a procedural demo scene (layer images + scene.toml) to DIR")
+    d.add_argument("dir")
+    d.add_argument("--skeletons", type=int, default=None, help="number of skeletons, 10 to 20000 [120]")
+    d.add_argument("--size", type=_size, default=(1280, 720), help="WIDTHxHEIGHT [1280x720]")
+    d.add_argument("--seed", type=int, default=1)
+
+    c = sub.add_parser("check", help="validate a scene and print what it holds")
+    c.add_argument("scene")
+
+    v = sub.add_parser("devices", help="list OpenCL platforms and devices and which one is used")
+    device_opt(v)
+    return p
+
+
+# --------------------------------------------------------------------------
+
+def _demo_scene_path(quiet: bool) -> Path:
+    """The built-in demo (1280x720), generated once into the user's cache folder."""
+    from . import demo
+
+    root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dyntex-cl"
+    folder = root / f"demo-{__version__}-1280x720-n{demo.DEMO_DEFAULT_SKELETONS}-s1"
+    scene = folder / "scene.toml"
+    if scene.is_file():
+        return scene
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = root / f".{folder.name}.partial-{os.getpid()}"
+    if not quiet:
+        print(f"writing the built-in demo scene to {folder}", flush=True)
+    demo.write_demo(tmp, skeletons=demo.DEMO_DEFAULT_SKELETONS, size=(1280, 720), seed=1)
+    try:
+        os.replace(tmp, folder)
+    except OSError:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)  # another process made it first
+    return scene
+
+
+def cmd_check(args) -> int:
+    from .scene import depth_order, load_scene
+    from .render import estimate_device_memory
+
+    scene = load_scene(args.scene)
+    F = scene.loop_frames
+    print(f"scene     {scene.path}")
+    print(f"frame     {scene.width}x{scene.height} px, {scene.fps:g} fps")
+    print(f"loop      {scene.period_s:g} s = {F} frames (0-{F - 1}); frame F shows frame 0")
+    bg = scene.background
+    print(f"background {bg if isinstance(bg, Path) else 'linear RGBA premultiplied ' + str(tuple(round(c, 4) for c in bg))}")
+    w = scene.wind
+    print(f"wind      speed {w.speed_px_s:g} px/s towards {w.direction_deg:g} deg, turbulence {w.turbulence:g}, "
+          f"gusts {w.gust_size_px:g} px, strength {w.strength:g}")
+    print(f"layers    {len(scene.layers)}")
+    for i, layer in enumerate(scene.layers):
+        sub = f"#{layer.subimage}" if layer.subimage is not None else ""
+        print(f"  [{i}] {layer.name}: {layer.image.name}{sub} {layer.width}x{layer.height} at "
+              f"({layer.offset[0]:g}, {layer.offset[1]:g}), {len(layer.skeletons)} skeletons")
+    sk = scene.skeletons
+    levels = depth_order(scene)
+    print(f"skeletons {len(sk)} ({sum(s.modes for s in sk)} modes; {len(levels)} level(s) of parents)")
+    if sk:
+        fr = [s.freq_hz for s in sk]
+        print(f"  frequency {min(fr):g}-{max(fr):g} Hz, amplitude {min(s.amplitude_px for s in sk):g}-"
+              f"{max(s.amplitude_px for s in sk):g} px, damping time {min(s.damping_time_s for s in sk):g}-"
+              f"{max(s.damping_time_s for s in sk):g} s")
+    est = estimate_device_memory(scene)
+    print(f"device memory (estimate) {est / 2**20:.0f} MiB")
+    print("valid")
+    return 0
+
+
+def cmd_devices(args) -> int:
+    from .runtime import describe_devices
+
+    print(describe_devices(args.device))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from . import demo
+
+    n = args.skeletons if args.skeletons is not None else demo.DEMO_DEFAULT_SKELETONS
+    out = Path(args.dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    t0 = time.perf_counter()
+    scene = demo.write_demo(out, skeletons=n, size=args.size, seed=args.seed)
+    print(f"wrote {scene} ({n} skeletons, {args.size[0]}x{args.size[1]}) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_render(args) -> int:
+    from .render import render_command
+
+    scene_path = args.scene if args.scene is not None else _demo_scene_path(args.quiet)
+    return render_command(scene_path, args)
+
+
+def cmd_simulate(args) -> int:
+    from .render import simulate_command
+
+    return simulate_command(args)
+
+
+COMMANDS = {"render": cmd_render, "simulate": cmd_simulate, "demo": cmd_demo, "check": cmd_check,
+            "devices": cmd_devices}
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if not args.command:
+            parser.print_help()
+            return 2
+        return COMMANDS[args.command](args) or 0
+    except InputError as exc:
+        print(f"dyntex: error: {exc}", file=sys.stderr)
+        return 2
+    except DyntexError as exc:
+        print(f"dyntex: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("dyntex: interrupted", file=sys.stderr)
+        return 130
+    except Exception:  # an internal failure: show where, exit 1
+        traceback.print_exc()
+        print("dyntex: internal error (exit 1); please report it with the traceback above", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

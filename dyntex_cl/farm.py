@@ -1,0 +1,95 @@
+"""Past one machine: frame chunks on a Dask distributed cluster (``dyntex render --dask ADDRESS``).
+
+Each worker process renders whole chunks and writes their frames itself (a
+shared file system is assumed, as on any render farm), through the same safe
+writer as a local render, so the frames are identical to a local render's on
+the same kind of device. Each worker process owns one OpenCL context, created
+on its first chunk and kept; Dask's worker processes are spawned, never forked
+after a context exists (OpenCL drivers do not survive a fork).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DyntexError, InputError
+
+_worker_lock = threading.Lock()
+_worker_cache: dict = {}
+
+
+def _renderer_for(scene_path: str, device: str | None):
+    """The worker process's Renderer for a scene (built once per scene file version)."""
+    from .render import Renderer
+    from .runtime import Runtime
+    from .scene import load_scene
+
+    key = (scene_path, os.stat(scene_path).st_mtime_ns, device)
+    with _worker_lock:
+        r = _worker_cache.get(key)
+        if r is None:
+            scene = load_scene(scene_path)
+            r = Renderer(Runtime.get(device), scene)
+            _worker_cache.clear()
+            _worker_cache[key] = r
+        return r
+
+
+def render_chunk(scene_path: str, frames: list, paths: list, encoding: str, unassociated: bool,
+                 options: dict, half: bool, device: str | None, batch: int) -> list:
+    """Render ``frames`` into ``paths`` on this worker; return the paths written."""
+    from .output import write_frame_file
+
+    renderer = _renderer_for(scene_path, device)
+    written = []
+    with _worker_lock:  # one chunk at a time per process: the context and its queue are shared
+        step = renderer.batch_size(batch)
+        for i in range(0, len(frames), step):
+            sub = frames[i:i + step]
+            for path, img in zip(paths[i:i + step], renderer.render(np.asarray(sub, np.int64), encoding)):
+                if half:
+                    img = img.astype(np.float16)
+                write_frame_file(Path(path), img, unassociated=unassociated, options=options)
+                written.append(path)
+    return written
+
+
+def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociated: bool, options: dict,
+                   half: bool, device: str | None, batch: int, chunk: int, progress, stop) -> list:
+    """Send ``todo`` [(frame, path)] to the cluster at ``address`` in chunks; return paths written."""
+    try:
+        from distributed import Client, as_completed
+    except ImportError as exc:
+        raise InputError("--dask needs the 'distributed' package: pip install 'dyntex-cl[dask]'") from exc
+    try:
+        client = Client(address, timeout="20s") if isinstance(address, str) else Client(address)
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"--dask: cannot connect to the Dask scheduler at '{address}': {exc}") from exc
+    written = []
+    try:
+        futures = []
+        for i in range(0, len(todo), chunk):
+            part = todo[i:i + chunk]
+            futures.append(client.submit(
+                render_chunk, str(scene.path), [f for f, _ in part], [str(p) for _, p in part], encoding,
+                unassociated, options, half, device, batch, pure=False, retries=1))
+        for fut in as_completed(futures):
+            if stop.stopped:
+                for other in futures:
+                    other.cancel()
+                break
+            try:
+                paths = fut.result()
+            except Exception as exc:
+                raise DyntexError(f"a Dask worker failed to render a chunk: {exc}") from exc
+            for p in paths:
+                progress.saved(p)
+            written.extend(paths)
+    finally:
+        if isinstance(address, str):
+            client.close()
+    return written

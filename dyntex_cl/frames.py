@@ -1,0 +1,92 @@
+"""Frame ranges and output file patterns (CONTRACT.md, "Commands").
+
+Ranges use fileseq's grammar: ``A-B`` (inclusive), ``A``, comma lists, ``A-BxS``
+(every S-th), and fileseq's other forms (``A-ByS``, ``A-B:S``). Numbers are absolute
+frame numbers; frame ``n`` shows time ``(n mod F) / fps``.
+
+Patterns hold the frame number as a run of ``#`` (one digit each:
+``frame.####.exr`` -> ``frame.0012.exr``), printf style (``%04d``, ``%d``) or
+Houdini style (``$F4``, ``$F``).
+
+Examples
+--------
+>>> parse_frames("0-4x2,10", loop_frames=240)
+array([ 0,  2,  4, 10])
+>>> expand_pattern("out/f.####.png", 12)
+'out/f.0012.png'
+>>> expand_pattern("out/f.%03d.png", 7)
+'out/f.007.png'
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from .errors import InputError
+
+_TOKEN = re.compile(r"(#+)|%(0?)(\d*)d|\$F(\d*)")
+
+VIDEO_FORMATS = (".mp4", ".webm", ".gif", ".mov", ".mkv")
+
+
+def parse_frames(spec: str | None, loop_frames: int, *, option: str = "--frames") -> np.ndarray:
+    """Frame numbers of ``spec`` in the order given, duplicates removed.
+
+    ``None`` means one whole loop, ``0-(F-1)``.
+    """
+    if spec is None:
+        return np.arange(loop_frames, dtype=np.int64)
+    import fileseq
+
+    text = str(spec).strip().replace(" ", "")
+    if not text:
+        raise InputError(f"{option}: empty frame range; expected e.g. '0-99', '5', '0-9,20', '0-98x2'")
+    try:
+        fs = fileseq.FrameSet(text)
+    except (fileseq.ParseException, ValueError) as exc:
+        raise InputError(f"{option}: cannot parse frame range '{spec}'; expected e.g. '0-99', '5', "
+                         f"'0-9,20', '0-98x2' ({str(exc).splitlines()[0]})") from exc
+    frames = [int(f) for f in fs]
+    if not frames:
+        raise InputError(f"{option}: frame range '{spec}' holds no frames")
+    if any(float(f) != int(f) for f in fs):
+        raise InputError(f"{option}: frame range '{spec}' has fractional frames; expected whole frame numbers")
+    if any(f < 0 for f in frames):
+        raise InputError(f"{option}: frame range '{spec}' has negative frames; expected frame numbers >= 0")
+    seen = set()
+    out = []
+    for f in frames:
+        if f not in seen:
+            seen.add(f)
+            out.append(f)
+    return np.asarray(out, dtype=np.int64)
+
+
+def has_frame_token(pattern: str) -> bool:
+    return _TOKEN.search(str(pattern)) is not None
+
+
+def expand_pattern(pattern: str, frame: int) -> str:
+    """The file name of ``frame`` under ``pattern`` (all frame tokens replaced)."""
+    def repl(m):
+        if m.group(1):                                # '####': one digit per '#'
+            return f"{frame:0{len(m.group(1))}d}"
+        if m.group(0).startswith("%"):                # printf: '%04d' zero-padded, '%4d' space-padded
+            zero, width = m.group(2), m.group(3)
+            return f"{frame:{'0' if zero else ''}{width}d}" if width else f"{frame:d}"
+        width = m.group(4)                            # Houdini: '$F4' zero-padded to 4
+        return f"{frame:0{width}d}" if width else f"{frame:d}"
+
+    return _TOKEN.sub(repl, str(pattern))
+
+
+def check_pattern(pattern: str, frames: np.ndarray, *, option: str = "-o") -> None:
+    """Refuse a pattern that would write several frames to one file."""
+    low = str(pattern).lower()
+    if low.endswith(VIDEO_FORMATS):
+        return
+    if len(frames) > 1 and not has_frame_token(pattern):
+        raise InputError(f"{option}: '{pattern}' has no frame number but {len(frames)} frames are to be "
+                         "written; put the frame number in it as '####', '%04d' or '$F4'")

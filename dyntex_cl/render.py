@@ -1,0 +1,248 @@
+"""The render pipeline: scene -> rig -> dynamics -> pose -> skin -> raster -> files.
+
+:class:`Renderer` holds every stage for one scene on one device and renders
+batches of frames; :func:`render_command` and :func:`simulate_command` are the
+``dyntex render`` and ``dyntex simulate`` commands built on it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._version import __version__
+from .errors import DyntexError, InputError
+from .frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
+from .images import FLOAT_FORMATS, read_image
+from .output import (FrameWriter, Interrupt, Progress, check_output_path, format_options)
+from .rig import build_rig
+from .scene import Scene, load_scene
+
+FRAME_BYTES_PER_PIXEL = 16 + 16 + 4   # float4 accumulation, float4/half4 resolve, uint8 output
+
+
+def estimate_device_memory(scene: Scene, batch_frames: int = 8) -> int:
+    """A rough upper estimate of the device memory a render of ``scene`` needs, in bytes."""
+    texels = sum(layer.width * layer.height for layer in scene.layers)
+    textures = 8 * texels                                     # half4 per texel (alpha box is smaller)
+    vertices = sum(max(layer.width * layer.height // 64, 4) for layer in scene.layers)  # ~8 px grid
+    mesh = vertices * (8 * batch_frames + 48) + 2 * vertices * 12
+    frames = batch_frames * scene.width * scene.height * FRAME_BYTES_PER_PIXEL
+    S = len(scene.skeletons)
+    P = sum(len(s.points) for s in scene.skeletons)
+    motion = S * 4 * 2 * 4 * (scene.loop_frames // 64 + 2) + batch_frames * (P * 8 + S * 20)
+    return int(textures + mesh + frames + motion)
+
+
+def scene_hash(scene: Scene) -> str:
+    """SHA-256 of the scene file and every image it names (for run reports)."""
+    h = hashlib.sha256(scene.path.read_bytes())
+    for layer in scene.layers:
+        h.update(Path(layer.image).read_bytes())
+    return h.hexdigest()
+
+
+class Renderer:
+    """Every stage of one scene on one device; renders batches of frames.
+
+    Parameters
+    ----------
+    runtime : dyntex_cl.runtime.Runtime
+    scene : Scene
+    """
+
+    def __init__(self, runtime, scene: Scene):
+        from .dynamics import Motion
+        from .mesh import build_meshes
+        from .raster import Rasterizer
+        from .skin import Skinner
+
+        self.runtime = runtime
+        self.scene = scene
+        self.timings: dict = {}
+        t0 = time.perf_counter()
+        self.rig = build_rig(scene)
+        self.textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+        t1 = time.perf_counter()
+        self.motion = Motion(runtime, scene, self.rig)
+        t2 = time.perf_counter()
+        self.meshes = build_meshes(scene, self.rig, self.textures)
+        self.skinner = Skinner(runtime, self.rig, self.meshes)
+        self.raster = Rasterizer(runtime, scene, self.textures, self.meshes)
+        t3 = time.perf_counter()
+        self.timings = {"load_s": t1 - t0, "plan_dynamics_s": t2 - t1, "build_meshes_s": t3 - t2,
+                        "dynamics_s": 0.0, "skin_s": 0.0, "raster_s": 0.0}
+
+    def render(self, frames, encoding: str = "float") -> list:
+        """Render absolute ``frames``; return one array per frame.
+
+        ``encoding``: ``"float"`` (float32 premultiplied linear RGBA, for EXR) or
+        ``"srgb8"`` (uint8 straight sRGB RGBA, for 8-bit formats).
+        """
+        frames = np.asarray(frames, dtype=np.int64)
+        t0 = time.perf_counter()
+        points_dev, n = self.motion.points_dev(frames)
+        t1 = time.perf_counter()
+        vertices_dev = self.skinner.vertices_dev(points_dev, n)
+        t2 = time.perf_counter()
+        out = self.raster.render(vertices_dev, n, encoding)
+        t3 = time.perf_counter()
+        self.timings["dynamics_s"] += t1 - t0
+        self.timings["skin_s"] += t2 - t1
+        self.timings["raster_s"] += t3 - t2
+        return out
+
+    def batch_size(self, requested: int = 0) -> int:
+        if requested > 0:
+            return requested
+        per_frame = self.scene.width * self.scene.height * FRAME_BYTES_PER_PIXEL
+        budget = min(self.runtime.memory_bytes() // 8, 512 * 2**20)
+        return int(max(1, min(16, budget // max(per_frame, 1))))
+
+
+def _encoding_for(path: str) -> str:
+    return "float" if Path(path).suffix.lower() in FLOAT_FORMATS else "srgb8"
+
+
+def render_command(scene_path, args) -> int:
+    """``dyntex render``: validate everything, then render, write and report."""
+    from .runtime import Runtime
+
+    scene = load_scene(scene_path)
+    F = scene.loop_frames
+    frames = parse_frames(args.frames, F)
+    pattern = str(args.output)
+    if pattern.lower().endswith(VIDEO_FORMATS):
+        from .video import render_video
+
+        return render_video(scene, args)
+    check_pattern(pattern, frames)
+    if not 0 <= args.png_level <= 9:
+        raise InputError(f"--png-level: got {args.png_level}; expected 0 to 9")
+    if not 1 <= args.jpeg_quality <= 100:
+        raise InputError(f"--jpeg-quality: got {args.jpeg_quality}; expected 1 to 100")
+    if args.batch < 0 or args.workers < 0:
+        raise InputError("--batch and --workers: expected numbers >= 0")
+    check_output_path(pattern)
+    if args.report:
+        check_output_path(str(Path(args.report).with_suffix(".exr")), option="--report")
+    paths = [Path(expand_pattern(pattern, int(f))) for f in frames]
+    for path in {p.parent for p in paths}:
+        path.mkdir(parents=True, exist_ok=True)
+    todo = [(int(f), p) for f, p in zip(frames, paths) if not (args.skip_existing and p.exists())]
+    skipped = len(frames) - len(todo)
+
+    progress = Progress(len(todo), quiet=args.quiet)
+    t_start = time.perf_counter()
+    ext = Path(pattern).suffix.lower()
+    encoding = _encoding_for(pattern)
+    options = format_options(ext, exr_compression=args.exr_compression, png_level=args.png_level,
+                             jpeg_quality=args.jpeg_quality, tiff_compression=args.tiff_compression)
+    half = ext == ".exr" and not args.exr_float
+    unassociated = encoding == "srgb8"
+    if skipped and not args.quiet:
+        progress.message(f"skipping {skipped} existing frame(s)")
+    interrupted = None
+    dask_address = getattr(args, "dask", None)
+    if dask_address:
+        from .farm import render_on_dask
+
+        if args.chunk < 1:
+            raise InputError(f"--chunk: got {args.chunk}; expected at least 1 frame per task")
+        t_render = time.perf_counter()
+        with Interrupt() as stop:
+            written = render_on_dask(dask_address, scene, todo, encoding=encoding, unassociated=unassociated,
+                                     options=options, half=half, device=args.device, batch=args.batch,
+                                     chunk=args.chunk, progress=progress, stop=stop)
+            interrupted = stop.signum
+        device_text, timings, workers, batch = f"Dask cluster {dask_address}", {}, 0, args.batch
+        encode_s = 0.0
+    else:
+        rt = Runtime.get(args.device)
+        renderer = Renderer(rt, scene)
+        writer = FrameWriter(workers=args.workers or None, progress=progress)
+        batch = renderer.batch_size(args.batch)
+        t_render = time.perf_counter()
+        with Interrupt() as stop:
+            try:
+                for i in range(0, len(todo), batch):
+                    if stop.stopped:
+                        break
+                    chunk = todo[i:i + batch]
+                    images = renderer.render([f for f, _ in chunk], encoding)
+                    for (f, path), img in zip(chunk, images):
+                        if half:
+                            img = img.astype(np.float16)
+                        writer.submit(path, img, unassociated=unassociated, options=options)
+            finally:
+                writer.close()
+            interrupted = stop.signum
+        written = writer.written
+        device_text, timings, workers = rt.description, renderer.timings, writer.workers
+        encode_s = writer.encode_seconds
+    elapsed = time.perf_counter() - t_render
+    done = len(written)
+    if interrupted is not None:
+        progress.message(f"stopped by signal {interrupted} after {done} of {len(todo)} frames; "
+                         "rerun with --skip-existing to resume")
+    elif not args.quiet:
+        progress.message(f"rendered {done} frames in {elapsed:.2f} s: {done / max(elapsed, 1e-9):.1f} frames/s "
+                         f"end to end on {device_text}")
+    if args.report:
+        report = {
+            "dyntex_cl": __version__, "python": sys.version.split()[0], "platform": platform.platform(),
+            "device": device_text, "scene": str(scene.path), "scene_sha256": scene_hash(scene),
+            "frames_requested": len(frames), "frames_written": done, "frames_skipped": skipped,
+            "interrupted_by_signal": interrupted, "seconds_total": time.perf_counter() - t_start,
+            "seconds_render_and_write": elapsed, "seconds_encoding_threads": encode_s,
+            "frames_per_second": done / max(elapsed, 1e-9), "stages": timings,
+            "output": pattern, "batch_frames": batch, "encoder_workers": workers,
+        }
+        _write_json_atomic(Path(args.report), report)
+    if interrupted is not None:
+        return 128 + int(interrupted)
+    return 0
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def simulate_command(args) -> int:
+    """``dyntex simulate``: write the motion cache of CONTRACT.md."""
+    from .dynamics import Motion
+    from .motion_cache import write_motion_cache
+    from .runtime import Runtime
+
+    scene = load_scene(args.scene)
+    frames = parse_frames(args.frames, scene.loop_frames)
+    out = Path(args.output)
+    if out.suffix.lower() != ".npz":
+        raise InputError(f"-o: '{out}' should end in .npz (the motion cache is a NumPy .npz file)")
+    check_output_path(str(out.with_suffix(".exr")))
+    rt = Runtime.get(args.device)
+    rig = build_rig(scene)
+    t0 = time.perf_counter()
+    motion = Motion(rt, scene, rig)
+    extra = None
+    if args.with_mesh:
+        from .mesh import build_meshes, mesh_arrays
+        from .skin import Skinner
+
+        textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+        meshes = build_meshes(scene, rig, textures)
+        skinner = Skinner(rt, rig, meshes)
+        extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(*motion.points_dev(chunk)))  # noqa: E731
+    write_motion_cache(out, scene, rig, motion, frames, extra_arrays=extra)
+    if not args.quiet:
+        print(f"wrote {out}: {len(frames)} frames, {rig.count} skeletons in {time.perf_counter() - t0:.2f} s")
+    return 0

@@ -1,0 +1,59 @@
+# Open Job Description template: render a dyntex-cl loop in chunks of frames.
+#
+#   openjd run farm/openjd/dyntex-render.yaml \
+#     -p SceneFile=$PWD/scene.toml -p OutputPattern=$PWD/out/frame.####.exr -p Frames=0-239 -p ChunkSize=24
+#
+# Each task renders one contiguous chunk of frames with --skip-existing, so a requeued or
+# interrupted task resumes where it stopped; frames appear only when complete.
+specificationVersion: jobtemplate-2023-09
+extensions:
+  - TASK_CHUNKING
+name: "dyntex-cl render"
+parameterDefinitions:
+  - name: SceneFile
+    type: PATH
+    objectType: FILE
+    dataFlow: IN
+    description: The scene.toml to render.
+  - name: OutputPattern
+    type: PATH
+    dataFlow: OUT
+    description: Output pattern with the frame number as '####' (e.g. /shots/s01/frame.####.exr).
+  - name: Frames
+    type: STRING
+    default: "0-239"
+    description: Frames to render, e.g. 0-239 (one loop of 8 s at 30 fps).
+  - name: ChunkSize
+    type: INT
+    default: 24
+    minValue: 1
+    description: Frames per task.
+  - name: DyntexCommand
+    type: STRING
+    default: dyntex
+    description: The dyntex executable (a full path if it is not on PATH).
+steps:
+  - name: Render
+    parameterSpace:
+      taskParameterDefinitions:
+        - name: Frame
+          type: CHUNK[INT]
+          range: "{{Param.Frames}}"
+          chunks:
+            defaultTaskCount: "{{Param.ChunkSize}}"
+            rangeConstraint: CONTIGUOUS
+    script:
+      actions:
+        onRun:
+          command: "{{Param.DyntexCommand}}"
+          args:
+            - render
+            - "{{Param.SceneFile}}"
+            - -o
+            - "{{Param.OutputPattern}}"
+            - --frames
+            - "{{Task.Param.Frame}}"
+            - --skip-existing
+          cancelation:
+            mode: NOTIFY_THEN_TERMINATE
+            notifyPeriodInSeconds: 30
