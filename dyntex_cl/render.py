@@ -111,8 +111,11 @@ def _encoding_for(path: str) -> str:
     return "float" if Path(path).suffix.lower() in FLOAT_FORMATS else "srgb8"
 
 
-def render_command(scene_path, args) -> int:
-    """``dyntex render``: validate everything, then render, write and report."""
+def render_command(scene_path, args, renderer: "Renderer | None" = None) -> int:
+    """``dyntex render``: validate everything, then render, write and report.
+
+    ``renderer`` reuses stages already built for the same scene (benchmarks, tests).
+    """
     from .runtime import Runtime
 
     scene = load_scene(scene_path)
@@ -165,8 +168,8 @@ def render_command(scene_path, args) -> int:
         device_text, timings, workers, batch = f"Dask cluster {dask_address}", {}, 0, args.batch
         encode_s = 0.0
     else:
-        rt = Runtime.get(args.device)
-        renderer = Renderer(rt, scene)
+        rt = renderer.runtime if renderer is not None else Runtime.get(args.device)
+        renderer = renderer or Renderer(rt, scene)
         writer = FrameWriter(workers=args.workers or None, progress=progress)
         batch = renderer.batch_size(args.batch)
         t_render = time.perf_counter()
