@@ -18,13 +18,15 @@ import numpy as np
 from .errors import DyntexError, InputError
 from .output import Interrupt, Progress
 
-CODECS = {
-    ".mp4": ["-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "18", "-preset", "medium"],
-    ".mov": ["-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "18"],
-    ".mkv": ["-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "18"],
-    ".webm": ["-c:v", "libvpx-vp9", "-pix_fmt", "yuv420p", "-b:v", "0", "-crf", "30", "-row-mt", "1"],
-    ".gif": ["-filter_complex", "[0:v]split[a][b];[a]palettegen=stats_mode=full[p];[b][p]paletteuse=dither=sierra2_4a",
-             "-loop", "0"],
+CODECS = {  # extension -> (ffmpeg encoder, its options)
+    ".mp4": ("libx264", ["-pix_fmt", "yuv420p", "-crf", "18", "-preset", "medium"]),
+    ".mov": ("libx264", ["-pix_fmt", "yuv420p", "-crf", "18"]),
+    ".mkv": ("libx264", ["-pix_fmt", "yuv420p", "-crf", "18"]),
+    ".webm": ("libvpx-vp9", ["-pix_fmt", "yuv420p", "-b:v", "0", "-crf", "30", "-row-mt", "1"]),
+    # One palette for the whole loop (stats over every frame), so colours do not flicker at the seam.
+    ".gif": ("gif", ["-filter_complex",
+                     "[0:v]split[a][b];[a]palettegen=stats_mode=full[p];[b][p]paletteuse=dither=sierra2_4a",
+                     "-loop", "0"]),
 }
 
 
@@ -61,9 +63,9 @@ def render_video(scene, args) -> int:
     renderer = Renderer(rt, scene)
     tmp = out.with_name(f".{out.stem}.partial-{os.getpid()}{out.suffix}")
     progress = Progress(F, quiet=args.quiet)
-    cmd_codec = CODECS[ext]
+    codec, params = CODECS[ext]
     writer = imageio_ffmpeg.write_frames(
-        str(tmp), (W, H), fps=scene.fps, codec=None, pix_fmt_in="rgb24", output_params=cmd_codec,
+        str(tmp), (W, H), fps=scene.fps, codec=codec, pix_fmt_in="rgb24", output_params=params,
         macro_block_size=1, quality=None, ffmpeg_log_level="error")
     writer.send(None)
     batch = renderer.batch_size(getattr(args, "batch", 0))
@@ -89,6 +91,11 @@ def render_video(scene, args) -> int:
             if interrupted is None:
                 raise DyntexError(f"encoding {out} failed: {exc}") from exc
         finally:
+            if ok and (not tmp.exists() or tmp.stat().st_size == 0):
+                ok = False
+                if tmp.exists():
+                    tmp.unlink()
+                raise DyntexError(f"encoding {out} failed: ffmpeg wrote nothing")
             if ok:
                 os.replace(tmp, out)
             elif tmp.exists():
