@@ -170,6 +170,8 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None) -> int:
     else:
         rt = renderer.runtime if renderer is not None else Runtime.get(args.device)
         renderer = renderer or Renderer(rt, scene)
+        for note in renderer.motion.notes:
+            progress.message(f"note: {note}")
         writer = FrameWriter(workers=args.workers or None, progress=progress)
         batch = renderer.batch_size(args.batch)
         t_render = time.perf_counter()
@@ -236,6 +238,9 @@ def simulate_command(args) -> int:
     rig = build_rig(scene)
     t0 = time.perf_counter()
     motion = Motion(rt, scene, rig)
+    if not args.quiet:
+        for note in motion.notes:
+            print(f"note: {note}")
     extra = None
     if args.with_mesh:
         from .mesh import build_meshes, mesh_arrays

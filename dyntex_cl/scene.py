@@ -103,6 +103,14 @@ def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _finite(v) -> bool:
+    """A finite float, or an int that fits one: tomllib's integers have no size limit,
+    and ``math.isfinite`` raises OverflowError on an int past the float range."""
+    if isinstance(v, int):
+        return abs(v) <= sys.float_info.max      # int-float comparison is exact, never overflows
+    return math.isfinite(v)
+
+
 def _fmt(v) -> str:
     r = repr(v)
     return r if len(r) <= 60 else r[:57] + "..."
@@ -127,7 +135,7 @@ def _number(ctx, table, key, name, default=None, *, positive=False, nonneg=False
             ctx.fail(where, f"got {_fmt(v)}; expected an integer")
     elif not _is_number(v):
         ctx.fail(where, f"got {_fmt(v)}; expected a number")
-    if not math.isfinite(v):
+    if not _finite(v):
         ctx.fail(where, f"got {_fmt(v)}; expected a finite number")
     if positive and not v > 0:
         ctx.fail(where, f"got {_fmt(v)}; expected a number > 0")
@@ -155,7 +163,7 @@ def _string(ctx, table, key, name, default=None, *, nonempty=False):
 def _point(ctx, v, where):
     if not isinstance(v, list) or len(v) != 2 or not all(_is_number(c) for c in v):
         ctx.fail(where, f"got {_fmt(v)}; expected a point [x, y] of two numbers")
-    if not all(math.isfinite(c) for c in v):
+    if not all(_finite(c) for c in v):
         ctx.fail(where, f"got {_fmt(v)}; expected finite coordinates")
     return (float(v[0]), float(v[1]))
 
@@ -203,6 +211,12 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         ctx.fail("", f"TOML syntax error: {exc}")
+    except RecursionError:
+        # tomllib parses nested arrays and inline tables recursively
+        ctx.fail("", "TOML syntax error: arrays or inline tables nested too deeply")
+    except ValueError as exc:
+        # tomllib lets int() raise a plain ValueError for integers of more than 4300 digits
+        ctx.fail("", f"TOML value error: {exc}")
     _check_keys(ctx, doc, "", _TOP_KEYS)
 
     sc = _table(ctx, doc, "scene")
@@ -216,6 +230,9 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
             ctx.fail(f"scene.{name}", f"got {v}; expected at most {MAX_SIZE_PX} pixels")
     fps = float(_number(ctx, sc, "scene", "fps", positive=True))
     period = float(_number(ctx, sc, "scene", "period", positive=True))
+    if not math.isfinite(period * fps):
+        ctx.fail("scene.period", f"got {period:g} s at {fps:g} fps, which is more frames than can be counted; "
+                 "expected a finite period * fps")
     if round(period * fps) < 1:
         ctx.fail("scene.period", f"got {period:g} s at {fps:g} fps, which is less than one frame; "
                  "expected period * fps >= 1")
@@ -232,7 +249,7 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
             probe_image(ctx, "scene.background", bpath, sub) if check_images else None
             background = bpath if sub is None else Path(f"{bpath}#{sub}")
         elif isinstance(bg, list) and len(bg) in (3, 4) and all(_is_number(c) for c in bg):
-            if not all(math.isfinite(c) and c >= 0 for c in bg):
+            if not all(_finite(c) and c >= 0 for c in bg):
                 ctx.fail("scene.background", f"got {_fmt(bg)}; expected finite values >= 0")
             if len(bg) == 4 and bg[3] > 1:
                 ctx.fail("scene.background", f"got alpha {bg[3]:g}; expected alpha in [0, 1]")
