@@ -90,8 +90,12 @@ def _demo_scene_path(quiet: bool) -> Path:
     """The built-in demo (1280x720), generated once into the user's cache folder."""
     from . import demo
 
+    import hashlib
+
     root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dyntex-cl"
-    folder = root / f"demo-{__version__}-1280x720-n{demo.DEMO_DEFAULT_SKELETONS}-s1"
+    # Keyed by the painter's source too, so a changed demo is never served stale from the cache.
+    src = hashlib.sha256(Path(demo.__file__).read_bytes()).hexdigest()[:12]
+    folder = root / f"demo-{__version__}-{src}-1280x720-n{demo.DEMO_DEFAULT_SKELETONS}-s1"
     scene = folder / "scene.toml"
     if scene.is_file():
         return scene
