@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dask", metavar="ADDRESS", help="send frame chunks to the Dask scheduler at ADDRESS "
                    "(e.g. tcp://10.0.0.5:8786); workers write the frames")
     r.add_argument("--chunk", type=int, default=24, help="frames per Dask task [24]")
+    r.add_argument("--overlay", action="store_true", help="draw the rig over each frame: mesh edges, deformed "
+                   "skeletons (coloured by depth) and roots, to check a rig at a glance")
     device_opt(r)
 
     s = sub.add_parser("simulate", help="write the motion cache (.npz) of a scene")
@@ -75,6 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--skeletons", type=int, default=None, help="number of skeletons, 10 to 20000 [120]")
     d.add_argument("--size", type=_size, default=(1280, 720), help="WIDTHxHEIGHT [1280x720]")
     d.add_argument("--seed", type=int, default=1)
+
+    k = sub.add_parser("skeletonize", help="write a scene with every skeleton spelled out (those found with "
+                       "skeletons = \"auto\" or read from an SVG rig), for the artist to edit")
+    k.add_argument("scene")
+    k.add_argument("-o", "--output", help="scene file to write [default: SCENE's folder/<name>.rig.toml]")
+    k.add_argument("--svg", metavar="RIG.svg", help="also write the skeletons as an SVG rig (one group per layer)")
+    k.add_argument("--force", action="store_true", help="overwrite existing output files")
 
     c = sub.add_parser("check", help="validate a scene and print what it holds")
     c.add_argument("scene")
@@ -170,7 +179,42 @@ def cmd_render(args) -> int:
     from .render import render_command
 
     scene_path = args.scene if args.scene is not None else _demo_scene_path(args.quiet)
+    if args.overlay:
+        # issue 6: the same render, with the rig drawn over each frame on the host
+        from .frames import VIDEO_FORMATS
+        from .overlay import OverlayRenderer
+        from .render import Renderer
+        from .runtime import Runtime
+        from .scene import load_scene
+
+        if args.dask:
+            raise InputError("--overlay: renders on this machine only; drop --dask")
+        if str(args.output).lower().endswith(VIDEO_FORMATS):
+            raise InputError("--overlay: writes image sequences (frame.####.png), not loop files")
+        scene = load_scene(scene_path)
+        return render_command(scene_path, args, OverlayRenderer(Renderer(Runtime.get(args.device), scene)))
     return render_command(scene_path, args)
+
+
+def cmd_skeletonize(args) -> int:
+    from .scene import load_scene
+    from .skeletonize import svg_layers, write_scene
+    from .svgrig import write_svg_rig
+
+    scene = load_scene(args.scene)
+    out = Path(args.output) if args.output else scene.path.with_name(f"{scene.path.stem}.rig.toml")
+    targets = [out] + ([Path(args.svg)] if args.svg else [])
+    for path in targets:
+        if path.exists() and not args.force:
+            raise InputError(f"{path}: exists; pass --force to overwrite it")
+        if not path.parent.is_dir():
+            raise InputError(f"{path}: the folder {path.parent} does not exist")
+    write_scene(scene, out)
+    if args.svg:
+        write_svg_rig(args.svg, (scene.width, scene.height), svg_layers(scene))
+    per_layer = ", ".join(f"{layer.name} {len(layer.skeletons)}" for layer in scene.layers)
+    print(f"wrote {out}: {len(scene.skeletons)} skeletons ({per_layer})" + (f"; and {args.svg}" if args.svg else ""))
+    return 0
 
 
 def cmd_simulate(args) -> int:
@@ -180,7 +224,7 @@ def cmd_simulate(args) -> int:
 
 
 COMMANDS = {"render": cmd_render, "simulate": cmd_simulate, "demo": cmd_demo, "check": cmd_check,
-            "devices": cmd_devices}
+            "devices": cmd_devices, "skeletonize": cmd_skeletonize}
 
 
 def main(argv=None) -> int:

@@ -82,6 +82,11 @@ def _open(path: Path, subimage: str | None):
 
 def probe(path: Path, subimage: str | None = None):
     """(width, height, channels) of an image, reading its header only."""
+    if Path(path).suffix.lower() == ".ora":
+        # OpenRaster is a zip of PNGs that OpenImageIO cannot open (issue 6)
+        from .artwork import probe_layer
+
+        return probe_layer(path, "0" if subimage is None else subimage)
     inp = _open(path, subimage)
     spec = inp.spec()
     inp.close()
@@ -103,10 +108,17 @@ def read_image(path, subimage: str | None = None) -> np.ndarray:
     """Read an image as float32 (H, W, 4) premultiplied linear RGBA.
 
     Grey, grey+alpha and RGB inputs are expanded; missing alpha means opaque.
+    A PSD layer or an OpenRaster (``.ora``) layer comes with its opacity
+    multiplied in (see :mod:`dyntex_cl.artwork`).
     """
     oiio = _oiio()
     path = Path(path)
+    if path.suffix.lower() == ".ora":
+        from .artwork import read_layer
+
+        return read_layer(path, subimage)
     inp = _open(path, subimage)
+    index = inp.current_subimage()
     spec = inp.spec()
     if spec.width <= 0 or spec.height <= 0:
         inp.close()
@@ -144,6 +156,11 @@ def read_image(path, subimage: str | None = None) -> np.ndarray:
     out = np.empty((spec.height, spec.width, 4), np.float32)
     out[..., :3] = rgb
     out[..., 3] = alpha
+    if path.suffix.lower() in (".psd", ".psb") and index > 0:
+        # OpenImageIO ignores a PSD layer's opacity; a layer should look as it does in Photoshop (issue 6)
+        from .artwork import layer_opacity
+
+        out *= np.float32(layer_opacity(path, index))
     return out
 
 

@@ -25,6 +25,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from .errors import InputError, did_you_mean
+from .skeletonize import RIG_DEFAULTS as _RIG_DEFAULTS
 
 MAX_MODES = 4          # cantilever modes tabulated in METHOD.md section 2
 MAX_SIZE_PX = 16384    # output frames larger than this are refused
@@ -64,6 +65,7 @@ class Layer:
     width: int               # image size, read from its header
     height: int
     key: str
+    canvas_offset: tuple = (0.0, 0.0)   # issue 6: position on its layered file's canvas (SVG rigs are drawn there)
 
 
 @dataclass(frozen=True)
@@ -200,7 +202,9 @@ _WIND_KEYS = {"speed": 0, "direction": 0, "turbulence": 0, "gust_size": 0, "stre
 _LAYER_KEYS = {"name": 0, "image": 0, "offset": 0, "skeletons": 0}
 _SKEL_KEYS = {"name": 0, "points": 0, "frequency": 0, "amplitude": 0, "damping_time": 0, "lean": 0,
               "modes": 0, "parent": 0, "base_excitation": 0}
-_TOP_KEYS = {"scene": 0, "wind": 0, "layers": 0}
+_TOP_KEYS = {"scene": 0, "wind": 0, "layers": 0, "rig": 0}
+# Issue 6: a layer table also takes the keys that say how its skeletons are made ("auto" or an SVG rig).
+_LAYER_KEYS.update({k: 0 for k in _RIG_DEFAULTS})
 
 
 def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
@@ -218,13 +222,21 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
         # tomllib lets int() raise a plain ValueError for integers of more than 4300 digits
         ctx.fail("", f"TOML value error: {exc}")
     _check_keys(ctx, doc, "", _TOP_KEYS)
+    # Issue 6: `layers = "art.ora"` takes every visible layer of a layered file; [rig] says how
+    # skeletons are made for layers without their own (README, "Layered files and found skeletons").
+    from . import artwork, skeletonize
+
+    rig_doc = _table(ctx, doc, "rig")
+    skeletonize.check_rig_table(ctx.fail, rig_doc)
+    rig = skeletonize.rig_defaults(ctx.fail, rig_doc, "rig")
+    layered = artwork.layer_tables(ctx.fail, doc["layers"], path) if isinstance(doc.get("layers"), str) else None
 
     sc = _table(ctx, doc, "scene")
     if "scene" not in doc:
         ctx.fail("scene", "missing; the table [scene] with width, height, fps and period is required")
     _check_keys(ctx, sc, "scene", _SCENE_KEYS)
-    width = _number(ctx, sc, "scene", "width", integer=True, positive=True)
-    height = _number(ctx, sc, "scene", "height", integer=True, positive=True)
+    width = _number(ctx, sc, "scene", "width", layered.canvas[0] if layered else None, integer=True, positive=True)
+    height = _number(ctx, sc, "scene", "height", layered.canvas[1] if layered else None, integer=True, positive=True)
     for name, v in (("width", width), ("height", height)):
         if v > MAX_SIZE_PX:
             ctx.fail(f"scene.{name}", f"got {v}; expected at most {MAX_SIZE_PX} pixels")
@@ -271,7 +283,7 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
 
     if "layers" not in doc:
         ctx.fail("layers", "missing; expected at least one [[layers]] table")
-    layers_doc = doc["layers"]
+    layers_doc = skeletonize.layer_docs(ctx.fail, layered, doc["layers"], rig_doc)
     if not isinstance(layers_doc, list) or not layers_doc:
         ctx.fail("layers", f"got {_fmt(layers_doc)}; expected a non-empty array of [[layers]] tables")
 
@@ -280,6 +292,8 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
     layer_names: dict = {}
     skel_names: dict = {}
     nyquist = fps / 2.0
+    svg_users = skeletonize.svg_users_of(layers_doc if isinstance(layers_doc, list) else [], rig_doc, path)
+    svg_cache: dict = {}
     for il, lt in enumerate(layers_doc):
         lkey = f"layers[{il}]"
         if not isinstance(lt, dict):
@@ -296,10 +310,13 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
             w, h, _ = probe_image(ctx, f"{lkey}.image", ipath, sub)
         else:
             w = h = 0
-        off = (0.0, 0.0)
+        # a layer of a layered file ("art.psd#Bamboo") lies where it lies on the file's canvas
+        canvas_off = artwork.canvas_offset(ctx.fail, f"{lkey}.image", ipath, sub)
+        off = canvas_off
         if "offset" in lt:
             off = _point(ctx, lt["offset"], f"{lkey}.offset")
-        sk_doc = lt.get("skeletons", [])
+        sk_doc = skeletonize.layer_skeletons(ctx.fail, lkey, lt, rig_doc, rig, path, ipath, sub, lname, canvas_off,
+                                             svg_users, fps, svg_cache)
         if not isinstance(sk_doc, list):
             ctx.fail(f"{lkey}.skeletons", f"got {_fmt(sk_doc)}; expected an array of [[layers.skeletons]] tables")
         layer_skels = []
@@ -339,7 +356,7 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
             layer_skels.append(sk)
             skeletons.append(sk)
         layers.append(Layer(name=lname, image=ipath, subimage=sub, offset=off, skeletons=tuple(layer_skels),
-                            width=int(w), height=int(h), key=lkey))
+                            width=int(w), height=int(h), key=lkey, canvas_offset=canvas_off))
 
     # Parents exist, are not the skeleton itself, and form no cycle.
     by_name = {s.name: s for s in skeletons}

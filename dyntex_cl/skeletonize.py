@@ -1,0 +1,666 @@
+"""Found skeletons: a tree of polylines per sprite, from the layer's alpha (issue 6).
+
+Segmented layers make automatic skeletons easy (the sketch says so): each
+sprite's medial axis is a good skeleton. A layer with ``skeletons = "auto"``
+gets them when the scene loads; ``dyntex skeletonize SCENE`` writes them into
+a scene file for the artist to edit.
+
+Method (:func:`find_skeletons`)
+-------------------------------
+1. Shape: texels with alpha >= ``alpha_threshold`` (for a scene layer: times
+   the layer's most opaque texel, so that layer opacity does not matter);
+   each 8-connected piece is one sprite.
+2. Medial axis: ``skimage.morphology.skeletonize`` (one pixel wide, same
+   connectivity as the shape) and the Euclidean distance transform (local
+   half-width ``r``). The skeleton pixels become a graph with m-adjacency
+   (a diagonal step only where no orthogonal path exists), so a staircase is a
+   chain and not a chain of triangles.
+3. Spurs: repeatedly, every end branch (end pixel to the first junction)
+   shorter than ``max(min_length, SPUR_WIDTHS * r_junction)`` is removed, all
+   of one round at once so that the two short arms of a fork go together.
+4. Root: the end pixel nearest to the ``root`` side of the image ("bottom": the
+   lowest; "top", "left", "right"). Shortest paths from the root make the
+   graph a tree (a hole in a sprite only cuts a loop open).
+5. Tree of polylines: from the root, follow the child whose subtree reaches
+   farthest; that path is the sprite's main skeleton. Every other child starts
+   a side branch that becomes a child skeleton of the branch it leaves,
+   recursively; side branches shorter than ``min_length`` are dropped. Near a
+   fork the medial axis bridges across it, so a child starts two fork
+   half-widths past the junction and is rooted where its start direction,
+   followed back, meets its parent's polyline (where the rig attaches it).
+6. Polylines: pixel centres ``(col + 0.5, row + 0.5)``, smoothed (3-point
+   average, ends kept), simplified (Ramer-Douglas-Peucker within
+   ``simplify`` px). Thinning stops about ``r`` short of the ends and bends
+   its last pixels towards a corner, so the last ``1.5 r`` of a root or a tip
+   is cut and the end extended along the direction before it to the shape's
+   boundary.
+
+Kinematic parameters (:func:`kinematics`)
+-----------------------------------------
+Per-layer defaults are those of a skeleton ``reference_length`` px long; a
+skeleton of length ``L`` gets::
+
+    frequency = min(frequency * (reference_length / L) ** length_exponent, 0.45 * fps)
+    amplitude = amplitude * L / reference_length,   lean = lean * L / reference_length
+
+so that longer blades sway slower and further (a cantilever's first frequency
+goes as ``t / L**2``; for blades of one shape, thickness ``t`` grows with
+``L``, hence the default exponent 1). The cap keeps a very short blade below
+the frame rate's limit (METHOD.md section 2). Damping time, modes and base
+excitation are taken as given.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError, did_you_mean
+from .svgrig import simplify_polyline
+
+SPUR_WIDTHS = 2.0          # an end branch shorter than this many half-widths at its junction is a spur
+MAX_FREQ_FRACTION = 0.45   # derived frequencies stay below this fraction of the frame rate (Nyquist is 0.5)
+ROOT_SIDES = ("bottom", "top", "left", "right")
+
+# Keys of [rig] and of a layer table that set how a layer's skeletons are made (README, "Layered files").
+RIG_DEFAULTS = {
+    "frequency": 1.0,           # Hz, first natural frequency of a skeleton reference_length long
+    "amplitude": 10.0,          # px, RMS tip sway of a skeleton reference_length long
+    "damping_time": 1.0,        # s
+    "lean": 0.0,                # px, mean tip displacement of a skeleton reference_length long
+    "modes": 3,
+    "base_excitation": 1.0,
+    "reference_length": 100.0,  # px
+    "length_exponent": 1.0,     # frequency ~ L ** -length_exponent
+    "root": "bottom",           # auto skeletons: the side of the image their roots face
+    "min_length": 8.0,          # px, auto skeletons: shorter branches are spurs
+    "simplify": 1.0,            # px, auto skeletons: polyline tolerance
+    "alpha_threshold": 0.5,     # auto skeletons: texels this opaque (relative to the layer's peak) make the shape
+}
+RIG_KEYS = {"skeletons": 0, **{k: 0 for k in RIG_DEFAULTS}, "layers": 0}
+_LAYER_OVERRIDE_KEYS = {"skeletons": 0, **{k: 0 for k in RIG_DEFAULTS}}
+
+
+@dataclass(frozen=True)
+class FoundSkeleton:
+    """One skeleton found in a layer.
+
+    Attributes
+    ----------
+    points : ndarray (N, 2) float64
+        Layer pixels, root first.
+    parent : int
+        Index in the list :func:`find_skeletons` returns, -1 for a sprite's main skeleton.
+    sprite : int
+        1-based label of the sprite (8-connected piece of the shape).
+    length_px : float
+        Arc length of ``points``.
+    width_px : float
+        Mean width of the shape along the branch (twice the mean distance to the boundary).
+    """
+
+    points: np.ndarray
+    parent: int
+    sprite: int
+    length_px: float
+    width_px: float
+
+
+# ---------------------------------------------------------------------------
+# the skeleton graph
+
+
+def _graph(skel: np.ndarray):
+    """Nodes (rows, cols) and m-adjacency edges (i, j, length) of a one-pixel-wide skeleton."""
+    rows, cols = np.nonzero(skel)
+    H, W = skel.shape
+    index = np.full((H + 2, W + 2), -1, np.int64)      # padded so that neighbours never wrap
+    index[rows + 1, cols + 1] = np.arange(len(rows))
+    on = index >= 0
+    ei, ej, ew = [], [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):   # each undirected edge once
+        nb = index[rows + 1 + dr, cols + 1 + dc]
+        ok = nb >= 0
+        if dr and dc:
+            # m-adjacency: skip a diagonal step when an orthogonal two-step path joins the pixels
+            ok &= ~(on[rows + 1 + dr, cols + 1] | on[rows + 1, cols + 1 + dc])
+        ei.append(np.nonzero(ok)[0])
+        ej.append(nb[ok])
+        ew.append(np.full(int(ok.sum()), math.sqrt(2.0) if dr and dc else 1.0))
+    return rows, cols, np.concatenate(ei), np.concatenate(ej), np.concatenate(ew)
+
+
+def _prune_spurs(n, ei, ej, ew, radius, min_length_px):
+    """Alive mask of the nodes after spur removal (method step 3)."""
+    nbrs = [dict() for _ in range(n)]
+    for a, b, w in zip(ei.tolist(), ej.tolist(), ew.tolist()):
+        nbrs[a][b] = w
+        nbrs[b][a] = w
+    alive = np.ones(n, bool)
+    while True:
+        remove = []
+        for e in range(n):
+            if not alive[e] or len(nbrs[e]) != 1:
+                continue
+            path, length, prev, cur = [e], 0.0, -1, e
+            while True:
+                nxt = [k for k in nbrs[cur] if k != prev]
+                if len(nbrs[cur]) > 2 or (cur != e and len(nbrs[cur]) == 1) or not nxt:
+                    break
+                length += nbrs[cur][nxt[0]]
+                prev, cur = cur, nxt[0]
+                path.append(cur)
+            if len(nbrs[cur]) <= 2:
+                continue                     # a bare chain with two ends: nothing to prune it from
+            if length < max(min_length_px, SPUR_WIDTHS * radius[cur]):
+                remove.extend(path[:-1])     # the junction itself stays
+        if not remove:
+            return alive
+        for v in set(remove):
+            alive[v] = False
+            for k in nbrs[v]:
+                nbrs[k].pop(v, None)
+            nbrs[v] = {}
+
+
+def _nearest_on(poly: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The point of polyline ``poly`` nearest to ``p``."""
+    a, d = poly[:-1], np.diff(poly, axis=0)
+    t = np.clip(np.einsum("ij,ij->i", p - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
+    q = a + t[:, None] * d
+    return q[int(np.argmin(np.hypot(*(q - p).T)))]
+
+
+def _root_on_parent(parent: np.ndarray, pts: np.ndarray, along_px: float, reach_px: float) -> np.ndarray:
+    """Where a child branch ``pts`` (past its fork) meets its parent's polyline.
+
+    The branch's start direction, over ``along_px``, is followed back to the
+    parent (the first crossing within ``reach_px``): that is where the branch
+    would meet the parent's axis. Where it does not cross (the branch leaves
+    the parent at a grazing angle), the nearest point of the parent.
+    """
+    from_start = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
+    ahead = pts[np.nonzero(from_start <= along_px)[0][-1]] if len(pts) > 1 else pts[0]
+    d = pts[0] - ahead                                  # pointing back towards the parent
+    n = math.hypot(*d)
+    if n > 0:
+        d = d / n
+        a, e = parent[:-1], np.diff(parent, axis=0)
+        # solve pts[0] + s d = a + t e for every parent segment
+        det = e[:, 0] * d[1] - e[:, 1] * d[0]
+        ok = np.abs(det) > 1e-12
+        rel = a - pts[0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_ = (e[:, 0] * rel[:, 1] - e[:, 1] * rel[:, 0]) / det
+            t_ = (d[0] * rel[:, 1] - d[1] * rel[:, 0]) / det
+        hit = ok & (s_ >= 0) & (s_ <= reach_px) & (t_ >= 0) & (t_ <= 1)
+        if hit.any():
+            return pts[0] + d * float(s_[hit].min())
+    return _nearest_on(parent, pts[0])
+
+
+def _smooth(pts: np.ndarray) -> np.ndarray:
+    if len(pts) < 3:
+        return pts
+    out = pts.copy()
+    out[1:-1] = (pts[:-2] + pts[1:-1] + pts[2:]) / 3.0
+    return out
+
+
+def _trim_end(pts: np.ndarray, trim_px: float, dir_px: float):
+    """Cut ``trim_px`` of arc length off the last end of a pixel chain; return it and its end direction.
+
+    Thinning bends the last half-width or so of an end towards a corner of the
+    shape (a hook), so that part is cut and the direction is measured over the
+    ``dir_px`` before the new end. At most a third of the chain goes.
+    """
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    from_end = np.r_[np.cumsum(seg[::-1])[::-1], 0.0]           # arc length from each point to the end
+    total = float(from_end[0])
+    cut = min(trim_px, total / 3.0)
+    kept = pts[from_end >= cut]
+    if len(kept) < 2:
+        kept = pts[[0, -1]]
+    rest = from_end[from_end >= cut] - from_end[from_end >= cut][-1]
+    back = kept[np.nonzero(rest >= min(dir_px, float(rest[0])))[0][-1]]
+    d = kept[-1] - back
+    n = math.hypot(*d)
+    return kept, (d / n if n > 0 else None)
+
+
+def _extend(pts: np.ndarray, at_start: bool, mask: np.ndarray, limit_px: float, d) -> np.ndarray:
+    """Prolong a polyline end along the unit direction ``d`` to the boundary of ``mask`` (method step 6)."""
+    if d is None or limit_px <= 0:
+        return pts
+    end = pts[0] if at_start else pts[-1]
+    H, W = mask.shape
+    step = 0.125
+    q = end + d * (step * np.arange(1, int(limit_px / step) + 1))[:, None]
+    r, c = np.floor(q[:, 1]).astype(np.int64), np.floor(q[:, 0]).astype(np.int64)
+    inb = (r >= 0) & (r < H) & (c >= 0) & (c < W)
+    ok = inb & mask[np.clip(r, 0, H - 1), np.clip(c, 0, W - 1)]
+    n_in = int(np.argmin(ok)) if not ok.all() else len(ok)     # samples inside before the first outside
+    if n_in == 0:
+        return pts
+    # the boundary lies between the last sample inside and the first one outside
+    best = np.clip(q[n_in - 1] + d * (step / 2), [0.0, 0.0], [float(W), float(H)])
+    return np.vstack([best[None], pts]) if at_start else np.vstack([pts, best[None]])
+
+
+def find_skeletons(alpha, *, root: str = "bottom", min_length: float = 8.0, simplify: float = 1.0,
+                   alpha_threshold: float = 0.5) -> list:
+    """Skeleton trees of every sprite of a layer (see the module docstring for the method).
+
+    Parameters
+    ----------
+    alpha : ndarray (H, W)
+        The layer's alpha, 0..1.
+    root : {"bottom", "top", "left", "right"}
+        The side of the image the roots face.
+    min_length : float
+        Pixels; shorter branches are spurs and shorter sprites get no skeleton.
+    simplify : float
+        Pixels; polylines stay within this distance of the smoothed medial axis.
+    alpha_threshold : float
+        Texels with at least this alpha make the shape.
+
+    Returns
+    -------
+    list of FoundSkeleton
+        Sprites in label order (row-major by their first texel), each main
+        skeleton followed by its side branches; parents come before children.
+
+    Examples
+    --------
+    >>> a = np.zeros((40, 9)); a[4:36, 3:6] = 1.0
+    >>> [s.points.round(1).tolist() for s in find_skeletons(a)]
+    [[[4.5, 35.9], [4.5, 3.9]]]
+    """
+    from scipy import ndimage
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+    from skimage.morphology import skeletonize
+
+    if root not in ROOT_SIDES:
+        raise ValueError(f"root must be one of {ROOT_SIDES}, got {root!r}")
+    alpha = np.asarray(alpha, np.float64)
+    mask = alpha >= alpha_threshold
+    labels, nsprites = ndimage.label(mask, structure=np.ones((3, 3), bool))
+    if nsprites == 0:
+        return []
+    skel = skeletonize(mask)
+    radius_img = ndimage.distance_transform_edt(mask)
+    rows, cols, ei, ej, ew = _graph(skel)
+    n = len(rows)
+    if n == 0:
+        return []
+    radius = radius_img[rows, cols]
+    alive = _prune_spurs(n, ei, ej, ew, radius, min_length)
+    keep = alive[ei] & alive[ej]
+    ei, ej, ew = ei[keep], ej[keep], ew[keep]
+    G = coo_matrix((np.r_[ew, ew], (np.r_[ei, ej], np.r_[ej, ei])), shape=(n, n)).tocsr()
+    degree = np.diff(G.indptr)
+    lab = labels[rows, cols]
+
+    # Root per sprite: the end pixel furthest towards the root side (or any pixel, for a loop).
+    key = {"bottom": rows, "top": -rows, "right": cols, "left": -cols}[root].astype(np.float64)
+    tie = -np.abs(cols - cols.mean()) if root in ("bottom", "top") else -np.abs(rows - rows.mean())
+    def last_per_sprite(cand):
+        # per sprite label, the candidate with the largest (key, tie)
+        order = cand[np.lexsort((tie[cand], key[cand], lab[cand]))]
+        last = np.r_[lab[order][1:] != lab[order][:-1], True]
+        return dict(zip(lab[order][last].tolist(), order[last].tolist()))
+
+    ends = last_per_sprite(np.nonzero(alive & (degree == 1))[0])
+    loops = last_per_sprite(np.nonzero(alive)[0])        # a sprite whose skeleton is a loop has no end
+    roots = [ends.get(s, loops[s]) for s in sorted(loops)]
+    if not roots:
+        return []
+    dist, pred, _ = dijkstra(G, directed=False, indices=roots, min_only=True, return_predecessors=True)
+
+    # far[v]: the longest root distance in v's subtree, and the child that reaches it
+    reached = np.nonzero(np.isfinite(dist) & alive)[0]
+    order = reached[np.argsort(-dist[reached], kind="stable")]
+    far = np.where(np.isfinite(dist), dist, -1.0)
+    best = np.full(n, -1, np.int64)
+    children = [[] for _ in range(n)]
+    for v in order.tolist():
+        p = int(pred[v])
+        if p >= 0:
+            children[p].append(v)
+            if best[p] < 0 or far[v] > far[p]:
+                far[p] = max(far[p], far[v])
+                best[p] = v
+
+    found = []
+    for r in roots:
+        stack = [(r, -1, None)]              # (first node, parent skeleton, junction node)
+        while stack:
+            start, parent, junction = stack.pop()
+            chain = [] if junction is None else [junction]
+            v = start
+            while v >= 0:
+                chain.append(v)
+                for c in children[v]:
+                    if c != best[v]:
+                        stack.append((c, len(found), v))
+                v = int(best[v])
+            chain = np.asarray(chain)
+            length = float(dist[chain[-1]] - dist[chain[0]])
+            if length < min_length:
+                # a short side branch, or a sprite too small for a skeleton; its own side
+                # branches (pushed above) are shorter still and are dropped in turn
+                stack = [t for t in stack if t[1] != len(found)]
+                continue
+            pts = np.c_[cols[chain] + 0.5, rows[chain] + 0.5].astype(np.float64)
+            half = float(np.median(radius[chain]))              # the branch's half-width
+            trim, along = 1.5 * half, max(2.0 * half, 3.0)
+            pts, d_tip = _trim_end(pts, trim, along)
+            d_root = None
+            if parent < 0:
+                rev, d_root = _trim_end(pts[::-1], trim, along)
+                pts = rev[::-1]
+            else:
+                # Around a fork the medial axis of the union is not that of either branch (it bridges
+                # across the fork): start the child past the fork, rooted on its parent's polyline.
+                fork = float(radius[chain[0]])
+                from_start = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
+                pts = pts[from_start >= min(2.0 * fork, from_start[-1] / 3.0)]
+                pts = np.vstack([_root_on_parent(found[parent].points, pts, along, 4.0 * fork + 3.0), pts])
+            pts = simplify_polyline(_smooth(pts), simplify)
+            pts = _extend(pts, False, mask, trim + half + 3.0, d_tip)
+            pts = _extend(pts, True, mask, trim + half + 3.0, d_root)
+            pts = simplify_polyline(pts, simplify)       # an extension in line with its segment adds no point
+            seg = np.hypot(*np.diff(pts, axis=0).T)
+            found.append(FoundSkeleton(points=pts, parent=parent, sprite=int(lab[r]), length_px=float(seg.sum()),
+                                       width_px=float(2.0 * radius[chain].mean())))
+    return found
+
+
+# ---------------------------------------------------------------------------
+# parameters
+
+
+def kinematics(length_px: float, defaults: dict, fps: float) -> dict:
+    """Scene skeleton keys for a skeleton ``length_px`` long, from per-layer ``defaults`` (module docstring)."""
+    ratio = max(length_px, 1e-9) / defaults["reference_length"]
+    freq = defaults["frequency"] * ratio ** (-defaults["length_exponent"])
+    return {
+        "frequency": float(min(freq, MAX_FREQ_FRACTION * fps)),
+        "amplitude": float(defaults["amplitude"] * ratio),
+        "damping_time": float(defaults["damping_time"]),
+        "lean": float(defaults["lean"] * ratio),
+        "modes": int(defaults["modes"]),
+        "base_excitation": float(defaults["base_excitation"]),
+    }
+
+
+def rig_defaults(fail, table: dict, key: str, base: dict | None = None) -> dict:
+    """Validate the rig keys of ``table`` (``[rig]`` or a layer table) over ``base``; return all of them.
+
+    ``fail(key, message)`` raises the scene's InputError.
+    """
+    out = dict(RIG_DEFAULTS if base is None else base)
+    for name in RIG_DEFAULTS:
+        if name not in table:
+            continue
+        v, where = table[name], f"{key}.{name}"
+        if name == "root":
+            if v not in ROOT_SIDES:
+                fail(where, f"got {v!r}; expected one of {', '.join(map(repr, ROOT_SIDES))}")
+        elif name == "modes":
+            if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 4:
+                fail(where, f"got {v!r}; expected an integer from 1 to 4")
+        else:
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                fail(where, f"got {v!r}; expected a finite number")
+            positive = name in ("frequency", "damping_time", "reference_length", "simplify")
+            if positive and not v > 0:
+                fail(where, f"got {v!r}; expected a number > 0")
+            if name in ("amplitude", "base_excitation", "length_exponent", "min_length") and v < 0:
+                fail(where, f"got {v!r}; expected a number >= 0")
+            if name == "alpha_threshold" and not 0 < v <= 1:
+                fail(where, f"got {v!r}; expected a number in (0, 1]")
+        out[name] = v
+    return out
+
+
+def skeleton_source(fail, v, where: str):
+    """Check a ``skeletons`` value: an array of tables, ``"auto"``, or an ``.svg`` path."""
+    if isinstance(v, str):
+        if v != "auto" and not v.lower().endswith(".svg"):
+            fail(where, f"got {v!r}; expected \"auto\", the path of an .svg rig, or [[layers.skeletons]] tables")
+    elif not isinstance(v, list):
+        fail(where, f"got {v!r}; expected an array of [[layers.skeletons]] tables, \"auto\" or \"rig.svg\"")
+    return v
+
+
+def auto_skeleton_tables(fail, where: str, alpha: np.ndarray, image_ref: str, layer_name: str,
+                         defaults: dict, fps: float) -> list:
+    """Skeleton tables (scene keys) found in a layer's alpha; an empty alpha is an input error."""
+    alpha = np.asarray(alpha, np.float64)
+    peak = float(alpha.max()) if alpha.size else 0.0
+    if not peak > 0:
+        fail(where, f"\"auto\": {image_ref} is fully transparent (its alpha is empty), so no skeleton can "
+             "be found; paint the layer's shapes on a transparent background (with an alpha channel)")
+    # relative to the most opaque texel, so that a layer's opacity does not change its shape
+    found = find_skeletons(alpha / peak, root=defaults["root"], min_length=defaults["min_length"],
+                           simplify=defaults["simplify"], alpha_threshold=defaults["alpha_threshold"])
+    if not found:
+        fail(where, f"\"auto\": found no skeleton of at least min_length = {defaults['min_length']:g} px in "
+             f"{image_ref}; lower min_length or draw the skeletons")
+    tables = []
+    for k, sk in enumerate(found):
+        t = {"name": f"{layer_name}-{k}", "points": [[float(x), float(y)] for x, y in sk.points],
+             **kinematics(sk.length_px, defaults, fps)}
+        if sk.parent >= 0:
+            t["parent"] = f"{layer_name}-{sk.parent}"
+        tables.append(t)
+    return tables
+
+
+def svg_skeleton_tables(rig, layer_name: str, users, canvas_offset, defaults: dict, fps: float) -> list:
+    """Skeleton tables of layer ``layer_name`` from an :class:`svgrig.SvgRig` (layer pixels)."""
+    from .svgrig import skeletons_for_layer
+
+    tables = []
+    off = np.asarray(canvas_offset, np.float64)
+    for sk in skeletons_for_layer(rig, layer_name, users):
+        pts = sk.points - off
+        length = float(np.hypot(*np.diff(pts, axis=0).T).sum())
+        t = {"name": sk.name, "points": [[float(x), float(y)] for x, y in pts], **kinematics(length, defaults, fps)}
+        t.update(sk.params)                  # data-* attributes win over the layer's defaults
+        tables.append(t)
+    return tables
+
+
+# ---------------------------------------------------------------------------
+# writing a scene back (dyntex skeletonize)
+
+
+def _toml_str(s: str) -> str:
+    out = ['"']
+    for ch in str(s):
+        if ch in '"\\':
+            out.append("\\" + ch)
+        elif ch == "\n":
+            out.append("\\n")
+        elif ch == "\t":
+            out.append("\\t")
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    out.append('"')
+    return "".join(out)
+
+
+def _toml_num(v) -> str:
+    if isinstance(v, bool):
+        raise TypeError("booleans are not numbers here")
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    r = repr(float(v))                        # shortest repr: reads back to the same float
+    return r if ("." in r or "e" in r or "inf" in r or "nan" in r) else r + ".0"
+
+
+def _rel(path, folder: Path) -> str:
+    import os
+
+    return Path(os.path.relpath(str(path), str(folder))).as_posix()
+
+
+def scene_toml(scene, out_path) -> str:
+    """The TOML text of ``scene`` with every skeleton written out (CONTRACT.md form).
+
+    Paths are made relative to the folder of ``out_path``. Reading the text
+    back with :func:`dyntex_cl.scene.parse_scene` at ``out_path`` gives the same
+    scene.
+    """
+    folder = Path(out_path).resolve().parent
+    lines = [f"# Written by 'dyntex skeletonize' from {scene.path.name}: edit freely.", "", "[scene]",
+             f"width = {scene.width}", f"height = {scene.height}", f"fps = {_toml_num(scene.fps)}",
+             f"period = {_toml_num(scene.period_s)}"]
+    bg = scene.background
+    if isinstance(bg, Path):
+        lines.append(f"background = {_toml_str(_rel(bg, folder))}")
+    else:
+        a = bg[3]
+        straight = [c / a if a > 0 else 0.0 for c in bg[:3]] + [a]
+        lines.append(f"background = [{', '.join(_toml_num(c) for c in straight)}]")
+    lines += [f"seed = {scene.seed}", "", "[wind]"]
+    w = scene.wind
+    for key, v in (("speed", w.speed_px_s), ("direction", w.direction_deg), ("turbulence", w.turbulence),
+                   ("gust_size", w.gust_size_px), ("strength", w.strength)):
+        lines.append(f"{key} = {_toml_num(v)}")
+    for layer in scene.layers:
+        ref = _rel(layer.image, folder) + (f"#{layer.subimage}" if layer.subimage is not None else "")
+        lines += ["", "[[layers]]", f"name = {_toml_str(layer.name)}", f"image = {_toml_str(ref)}",
+                  f"offset = [{_toml_num(layer.offset[0])}, {_toml_num(layer.offset[1])}]"]
+        for s in layer.skeletons:
+            pts = ", ".join(f"[{_toml_num(x)}, {_toml_num(y)}]" for x, y in s.points)
+            lines += ["", "[[layers.skeletons]]", f"name = {_toml_str(s.name)}", f"points = [{pts}]",
+                      f"frequency = {_toml_num(s.freq_hz)}", f"amplitude = {_toml_num(s.amplitude_px)}",
+                      f"damping_time = {_toml_num(s.damping_time_s)}", f"lean = {_toml_num(s.lean_px)}",
+                      f"modes = {s.modes}", f"parent = {_toml_str(s.parent)}",
+                      f"base_excitation = {_toml_num(s.base_excitation)}"]
+    return "\n".join(lines) + "\n"
+
+
+def write_scene(scene, out_path) -> None:
+    """Write :func:`scene_toml` to ``out_path`` (a temporary name, then renamed)."""
+    out_path = Path(out_path)
+    tmp = out_path.with_name(f".{out_path.name}.partial")
+    tmp.write_text(scene_toml(scene, out_path), encoding="utf-8")
+    tmp.replace(out_path)
+
+
+def svg_layers(scene) -> list:
+    """(layer name, skeleton dicts in canvas pixels) per layer, for :func:`svgrig.write_svg_rig`."""
+    out = []
+    for layer in scene.layers:
+        off = np.asarray(getattr(layer, "canvas_offset", (0.0, 0.0)), np.float64)
+        skels = []
+        for s in layer.skeletons:
+            skels.append({"name": s.name, "points": np.asarray(s.points, np.float64) + off,
+                          "frequency": s.freq_hz, "amplitude": s.amplitude_px, "damping_time": s.damping_time_s,
+                          "lean": s.lean_px, "modes": s.modes, "base_excitation": s.base_excitation,
+                          "parent": s.parent})
+        out.append((layer.name, skels))
+    return out
+
+
+# ---------------------------------------------------------------------------
+# scene hooks (scene.py calls these; ``fail(key, message)`` raises its InputError)
+
+
+def check_rig_table(fail, table: dict) -> None:
+    """Fail on unknown keys of ``[rig]``, or a ``skeletons`` that is not ``"auto"`` or an SVG path."""
+    for k in table:
+        if k not in RIG_KEYS:
+            fail(f"rig.{k}", f"unknown key{did_you_mean(k, RIG_KEYS)}; expected one of: {', '.join(RIG_KEYS)}")
+    if "skeletons" in table and not isinstance(table["skeletons"], str) and table["skeletons"] != []:
+        fail("rig.skeletons", f"got {table['skeletons']!r}; expected \"auto\", the path of an .svg rig, or [] "
+             "for none")
+    if isinstance(table.get("skeletons"), str):
+        skeleton_source(fail, table["skeletons"], "rig.skeletons")
+    per_layer = table.get("layers", {})
+    if not isinstance(per_layer, dict) or not all(isinstance(v, dict) for v in per_layer.values()):
+        fail("rig.layers", f"got {per_layer!r}; expected tables [rig.layers.NAME] of per-layer keys")
+    for name, t in per_layer.items():
+        for k in t:
+            if k not in _LAYER_OVERRIDE_KEYS:
+                fail(f"rig.layers.{name}.{k}", f"unknown key{did_you_mean(k, _LAYER_OVERRIDE_KEYS)}; expected "
+                     f"one of: {', '.join(_LAYER_OVERRIDE_KEYS)}")
+
+
+def layer_docs(fail, layered, layers_value, rig_doc: dict):
+    """The scene's layer tables: a layered file's, with ``[rig.layers.NAME]`` merged in, or the scene's own."""
+    per_layer = rig_doc.get("layers", {})
+    if layered is None:
+        if per_layer:
+            fail("rig.layers", "applies to layers = \"FILE\" only; with [[layers]] tables, give the keys on "
+                 "each layer's table")
+        return layers_value
+    names = [t["name"] for t in layered.tables]
+    for name in per_layer:
+        if name not in names:
+            fail(f"rig.layers.{name}", f"'{name}' is not a visible layer of {layers_value}"
+                 f"{did_you_mean(name, names)}; it has: {', '.join(map(repr, names))}")
+    return [{**t, **per_layer.get(t["name"], {})} for t in layered.tables]
+
+
+def svg_users_of(layers_doc, rig_doc: dict, scene_path: Path) -> dict:
+    """Resolved SVG path -> names of the layers whose skeletons come from it."""
+    users: dict = {}
+    for il, lt in enumerate(layers_doc):
+        if not isinstance(lt, dict):
+            continue
+        src = lt.get("skeletons", rig_doc.get("skeletons"))
+        if isinstance(src, str) and src.lower().endswith(".svg"):
+            users.setdefault((Path(scene_path).parent / src).resolve(), []).append(lt.get("name", f"layer{il}"))
+    return users
+
+
+def layer_skeletons(fail, lkey: str, table: dict, rig_doc: dict, rig: dict, scene_path: Path, image_path: Path,
+                    subimage, layer_name: str, canvas_offset, svg_users: dict, fps: float, svg_cache: dict):
+    """A layer's skeleton tables: its own array, or found (``"auto"``) or read from an SVG rig.
+
+    The layer's ``skeletons`` key wins over ``[rig]``'s. Tables are returned
+    unvalidated: the scene validates them as if the artist had typed them.
+    """
+    from .svgrig import read_svg_rig
+
+    own = "skeletons" in table
+    src = table["skeletons"] if own else rig_doc.get("skeletons", [])
+    where = f"{lkey}.skeletons" if own else "rig.skeletons"
+    if not isinstance(src, str):
+        for k in RIG_DEFAULTS:
+            if k in table:
+                fail(f"{lkey}.{k}", "sets how skeletons are made, which applies only with skeletons = \"auto\" "
+                     "or an .svg rig; give it on each [[layers.skeletons]] table instead")
+        return src
+    skeleton_source(fail, src, where)
+    defaults = rig_defaults(fail, table, lkey, base=rig)
+    if src == "auto":
+        from .images import read_image
+
+        try:
+            rgba = read_image(image_path, subimage)
+        except InputError as exc:
+            fail(f"{lkey}.image", str(exc))
+        ref = image_path.name + (f"#{subimage}" if subimage is not None else "")
+        return auto_skeleton_tables(fail, where, rgba[..., 3], ref, layer_name, defaults, fps)
+    svg_path = (Path(scene_path).parent / src).resolve()
+    try:
+        if svg_path not in svg_cache:
+            svg_cache[svg_path] = read_svg_rig(svg_path)
+        return svg_skeleton_tables(svg_cache[svg_path], layer_name, svg_users.get(svg_path, [layer_name]),
+                                   canvas_offset, defaults, fps)
+    except InputError as exc:
+        fail(where, str(exc))
+
+
