@@ -183,16 +183,12 @@ def cmd_render(args) -> int:
         # issue 6: the same render, with the rig drawn over each frame on the host
         from .frames import VIDEO_FORMATS
         from .overlay import OverlayRenderer
-        from .render import Renderer
-        from .runtime import Runtime
-        from .scene import load_scene
 
         if args.dask:
             raise InputError("--overlay: renders on this machine only; drop --dask")
         if str(args.output).lower().endswith(VIDEO_FORMATS):
             raise InputError("--overlay: writes image sequences (frame.####.png), not loop files")
-        scene = load_scene(scene_path)
-        return render_command(scene_path, args, OverlayRenderer(Renderer(Runtime.get(args.device), scene)))
+        return render_command(scene_path, args, wrap=OverlayRenderer)
     return render_command(scene_path, args)
 
 

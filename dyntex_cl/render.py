@@ -111,14 +111,15 @@ def _encoding_for(path: str) -> str:
     return "float" if Path(path).suffix.lower() in FLOAT_FORMATS else "srgb8"
 
 
-def render_command(scene_path, args, renderer: "Renderer | None" = None) -> int:
+def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap=None) -> int:
     """``dyntex render``: validate everything, then render, write and report.
 
-    ``renderer`` reuses stages already built for the same scene (benchmarks, tests).
+    ``renderer`` reuses stages already built for the same scene (benchmarks, tests);
+    ``wrap`` (e.g. the rig overlay) wraps the renderer built here, after every check passed.
     """
     from .runtime import Runtime
 
-    scene = load_scene(scene_path)
+    scene = renderer.scene if renderer is not None else load_scene(scene_path)
     F = scene.loop_frames
     frames = parse_frames(args.frames, F)
     pattern = str(args.output)
@@ -170,6 +171,8 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None) -> int:
     else:
         rt = renderer.runtime if renderer is not None else Runtime.get(args.device)
         renderer = renderer or Renderer(rt, scene)
+        if wrap is not None:
+            renderer = wrap(renderer)
         for note in renderer.motion.notes:
             progress.message(f"note: {note}")
         writer = FrameWriter(workers=args.workers or None, progress=progress)
