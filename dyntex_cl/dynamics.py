@@ -11,12 +11,16 @@ frames before them:
 3. **Periodic state** (device, ``periodic.cl``): ``x0 = (I - Phi_T)^-1 x(T)``
    (or the sketch's truncated sum of shifted responses, eq. 3).
 4. **Pass 2** (device): from ``x0`` over one period, storing the state every
-   ``checkpoint_frames`` frames and per-block sums of the tip deflection and
-   its square at the frames, whose float64 totals give each skeleton's gain:
-   the system is linear, so one
-   unit-gain solution rescaled makes the RMS tip sway about the mean equal
-   ``amplitude * strength`` and the mean tip deflection ``lean * strength``
-   exactly, without iterating.
+   ``checkpoint_frames`` frames and per-block sums, at the frames, of the
+   linearised 2-D displacement of the *posed* tip, ``d = sum_r q_r e_r``
+   (``mechanics.tip_vectors``: the pose turns each segment about its own
+   direction, so on a curved skeleton ``e_r`` is not ``V_r(1) n``), of its
+   two components and of ``|d|^2``. Their float64 totals give each
+   skeleton's gain: the system is linear, so one unit-gain solution rescaled
+   makes the RMS of the posed tip about its mean ``amplitude * strength``, and
+   a static offset ``qbar_r ~ beta_r / w_r^2`` puts the mean tip
+   ``lean * strength`` along the wind, exactly to first order in ``q / L``,
+   without iterating.
 5. **Serving** a frame: from the checkpoint at or before it, always that one,
    so that a frame's value never depends on which other frames are asked for.
 
@@ -25,9 +29,10 @@ child's force adds ``-base_excitation * a``, the acceleration of its root on
 its parent projected on its normal, which the parent's already-planned
 solution produces block by block (``oscillator.cl``, ``base_excitation``).
 A child is planned as two unit systems, wind and base, integrated alike; its
-gain solves ``Var(g y_w + y_b) = A^2`` exactly (a quadratic in ``g``), with
-``Cov(y_w, y_b)`` from a third run of ``y_w + y_b`` by polarisation, and its
-final checkpoints are ``g ck_w + ck_b``.
+gain solves ``Var(g y_w + y_b) = A^2`` exactly (a quadratic in ``g``; ``y`` the
+2-D tip displacement in the child's own frame, ``Var`` summed over its two
+components), with ``Cov(y_w, y_b)`` from a third run of ``alpha y_w + y_b`` by
+polarisation, and its final checkpoints are ``g ck_w + ck_b``.
 
 Memory is ``O(S R F / K)`` for the checkpoints and ``O(chunk)`` for everything
 else: passes and requests stream through blocks of frames.
@@ -65,8 +70,15 @@ RESONANT_ZETA = 1.0 / math.sqrt(2.0)
 SETTLE_DECAY_TIMES = 20.0
 # Device memory for the streamed per-block buffers of a pass or a request.
 STREAM_BYTES = 32 << 20
-NCOEF = 14
+NCOEF = 15
 NPAR = 4
+NMOM = 3         # moments per block and lane: sums of d_x, d_y, |d|^2 (oscillator.cl)
+# Below this |cos| between the wind and the static tip deflection, meeting
+# ``lean`` along the wind would take a static deflection over 1 / LEAN_MIN_COS
+# times the lean, far outside the linear range the calibration is exact in,
+# and its direction flips with a small change of shape: such a skeleton (one
+# lying nearly along the wind) keeps the lean along its own deflection instead.
+LEAN_MIN_COS = 0.2
 F_WRITE_CKPT, F_WRITE_MOMENTS, F_RECORD_MODAL, F_WRITE_STATE = 1, 2, 4, 8
 
 
@@ -178,9 +190,15 @@ class Motion:
         Seconds per planning phase: ``setup``, ``build``, ``pass1``,
         ``periodic``, ``pass2``, ``gains``, ``total``.
     notes : list of str
-        Skeletons whose amplitude could not be met, and why.
+        Skeletons whose amplitude or lean could not be met as asked, and why,
+        each naming the skeleton.
     gain : ndarray (S,)
         Wind gain of each skeleton (normalised drag to modal force).
+    qbar : ndarray (S, R)
+        Static modal offsets (px) that set the lean.
+    tip_vec : ndarray (S, R, 2)
+        ``e_r``: the posed tip's linearised displacement per unit ``q_r``
+        (``mechanics.tip_vectors``), the readout the gains calibrate.
     substeps, checkpoint_frames, loop_frames, r_max : int
     """
 
@@ -222,7 +240,8 @@ class Motion:
         r = np.arange(self.r_max)
         self.kept = r[None, :] < rig.modes[:, None]
         self.beta = np.where(self.kept, mechanics.participation(r)[None, :], 0.0)
-        self.tip = np.where(self.kept, mechanics.tip_value(r)[None, :], 0.0)
+        # e_r, the posed tip's linearised displacement per unit q_r (S, R, 2), 0 past a skeleton's modes
+        self.tip_vec = np.where(self.kept[..., None], mechanics.tip_vectors(rig, self.r_max), 0.0)
         self.wind_tab_dev = self._ro(self.windfield.device_table())
         self._dummy = cl.Buffer(runtime.ctx, self._mf.READ_WRITE, 64)
         self.gain = np.zeros(rig.count)
@@ -318,11 +337,13 @@ class Motion:
         omega = lanes(np.where(self.kept[skel], self.omega[skel], 0.0)).T      # (R, s_pad)
         zeta = lanes(self.zeta[skel]).T
         beta = lanes(self.beta[skel]).T
-        tip = lanes(self.tip[skel]).T
+        tip_x = lanes(self.tip_vec[skel, :, 0]).T
+        tip_y = lanes(self.tip_vec[skel, :, 1]).T
         disc = mechanics.discretise(omega.ravel(), zeta.ravel(), beta.ravel(), self.step_s)
         rows = [disc.P[:, 0, 0], disc.P[:, 0, 1], disc.P[:, 1, 0], disc.P[:, 1, 1],
                 disc.g0[:, 0], disc.g0[:, 1], disc.g1[:, 0], disc.g1[:, 1],
-                disc.m[:, 0], disc.m[:, 1], disc.ma[:, 0], disc.ma[:, 1], disc.beta, tip.ravel()]
+                disc.m[:, 0], disc.m[:, 1], disc.ma[:, 0], disc.ma[:, 1], disc.beta,
+                tip_x.ravel(), tip_y.ravel()]
         coef = np.stack(rows).astype(np.float32)                               # (NCOEF, R * s_pad)
         lv.coef_np = coef
         lv.coef_dev = self._ro(coef)
@@ -550,8 +571,9 @@ class Motion:
         self.timings["periodic"] += time.perf_counter() - t0
 
         # ---- pass 2: from x0 over the period; checkpoints, and per-block moments of the
-        # tip deflection at the frames, summed in float64 on the host. The wind
-        # system goes first: its variance sets the weight alpha of the sum system.
+        # posed tip's linearised displacement at the frames, summed in float64 on the
+        # host. The wind system goes first: its variance sets the weight alpha of the
+        # sum system.
         t0 = time.perf_counter()
         ck = {sys: self._rw(self.n_blocks * state_bytes) for sys in systems}
         sums = {}
@@ -561,7 +583,7 @@ class Motion:
         lv.y_period_end.update(ends)
         if lv.has_base:
             amp = rig.amplitude_px[lv.skel] * self.scene.wind.strength
-            var_w = sums["w"][1] / F - (sums["w"][0] / F) ** 2
+            var_w = sums["w"][2] / F - ((sums["w"][:2] / F) ** 2).sum(0)
             # alpha: the wind gain the skeleton would get alone, which brings the
             # two parts of s to the size of the sway; the polarisation then
             # loses no more than float rounding. 1 where that is undefined.
@@ -586,12 +608,7 @@ class Motion:
         g, mean_dyn = self._gains(lv, sums)
         skel = lv.skel
         self.gain[skel] = g
-        # lean: the static response to a mean load, q_r ~ beta_r / w_r^2, scaled so that
-        # the mean tip deflection (dynamic part included) is lean * strength downwind
-        target = rig.lean_px[skel] * self.scene.wind.strength * np.where(self.windfield.along[skel] < 0, -1.0, 1.0)
-        shape = np.where(self.kept[skel], self.beta[skel] / np.where(self.kept[skel], self.omega[skel], 1.0) ** 2, 0.0)
-        tip_static = (shape * self.tip[skel]).sum(1)
-        qbar = shape * ((target - mean_dyn) / tip_static)[:, None]
+        qbar = self._lean(lv, mean_dyn)
         self.qbar[skel] = qbar
         if lv.has_base:
             lv.final_drive = self._drive(lv, g, -lv.bex, 1.0, qbar)
@@ -606,48 +623,60 @@ class Motion:
         """Integrate systems ``runs`` of a level over the period from ``x0``, block group by group.
 
         Writes the checkpoints of the systems in ``ck``; returns per system the
-        float64 sums over the frames of the tip deflection and of its square,
-        (2, count), and the state reached at the end of the period.
+        float64 sums over the frames of the posed tip's linearised displacement
+        ``d`` (its x and y components) and of ``|d|^2``, (NMOM, count), and the
+        state reached at the end of the period.
         """
         import pyopencl as cl
 
         K, queue = self.checkpoint_frames, self.rt.queue
         state_bytes = 2 * self.r_max * lv.s_pad * 4
-        sums = {sys: np.zeros((2, lv.count)) for sys in runs}
+        sums = {sys: np.zeros((NMOM, lv.count)) for sys in runs}
         cur, nxt = {}, {}
         for sys in runs:                     # ping-pong buffers of their own: x0 stays as it is
             cur[sys], nxt[sys] = self._rw(state_bytes), self._rw(state_bytes)
             cl.enqueue_copy(queue, cur[sys], x0[sys])
         based = [sys for sys in runs if sys != "w"]
-        for group in self._block_groups(0, per_block + 2 * lv.s_pad * 4 * len(runs)):
+        for group in self._block_groups(0, per_block + NMOM * lv.s_pad * 4 * len(runs)):
             n_int = [self._block_frames(b) for b in group]
             base = self._stream(group, n_int, lv.depth) if based else None
             for sys in runs:
-                mom_dev = self._rw(len(group) * 2 * lv.s_pad * 4, np.nan)
+                mom_dev = self._rw(len(group) * NMOM * lv.s_pad * 4, np.nan)
                 self._run(lv, has_base=sys in based, record_accel=False,
                           jobs=[(group[0] * K, sum(n_int), -1, 0)],
                           flags=F_WRITE_STATE | F_WRITE_MOMENTS | (F_WRITE_CKPT if sys in ck else 0),
                           drive=drives[sys], state_in=cur[sys], state_out=nxt[sys], ckpt=ck.get(sys),
                           base=base if sys in based else None, moments=mom_dev)
                 cur[sys], nxt[sys] = nxt[sys], cur[sys]
-                host = np.empty((len(group), 2, lv.s_pad), np.float32)
+                host = np.empty((len(group), NMOM, lv.s_pad), np.float32)
                 cl.enqueue_copy(queue, host, mom_dev)
                 sums[sys] += host[:, :, :lv.count].astype(np.float64).sum(0)
         return sums, cur
 
     def _gains(self, lv, sums):
-        """Wind gain per skeleton so that the RMS tip sway about the mean is amplitude * strength.
+        """Wind gain per skeleton so that the RMS posed-tip sway about the mean is amplitude * strength.
 
         ``sums[sys]`` holds, per skeleton, the float64 sums over the F frames of
-        the unit-gain tip deflection and of its square.
+        the unit-gain linearised tip displacement ``d`` (x, y) and of ``|d|^2``.
+        The sway is the RMS of the 2-D tip point about its mean,
+        ``sqrt(mean |d - mean d|^2) = sqrt(Var d_x + Var d_y)``, what a reader of
+        the motion cache's ``points`` measures; every variance below is that sum
+        of the two components' variances, and so is linear algebra's
+        ``Var(g w + b) = g^2 Var w + 2 g Cov(w, b) + Var b``.
+
+        Returns
+        -------
+        g : ndarray (count,)
+        mean_dyn : ndarray (count, 2)
+            Mean over the frames of the dynamic tip displacement at gain ``g`` (px).
         """
         rig, F = self.rig, float(self.loop_frames)
         names = [rig.names[s] for s in lv.skel]
         amp = rig.amplitude_px[lv.skel] * self.scene.wind.strength
 
         def mean_var(sys):
-            m = sums[sys][0] / F
-            return m, np.maximum(sums[sys][1] / F - m * m, 0.0)
+            m = sums[sys][:2].T / F                                        # (count, 2)
+            return m, np.maximum(sums[sys][2] / F - (m * m).sum(1), 0.0)
 
         mw, vw = mean_var("w")
         g = np.zeros(lv.count)
@@ -658,7 +687,7 @@ class Motion:
                 self.notes.append(f"skeleton '{names[i]}': the wind exerts no fluctuating force on it "
                                   "(turbulence 0, a loop too short for a gust, or no cross-wind on a skeleton "
                                   "that lies along the wind), so it cannot sway; amplitude ignored")
-            return g, g * mw
+            return g, g[:, None] * mw
         mb, vb = mean_var("b")
         _, vs = mean_var("s")
         alpha = lv.alpha
@@ -680,7 +709,50 @@ class Motion:
                 rms = math.sqrt(max(g[i] ** 2 * vw[i] + 2 * g[i] * cwb[i] + vb[i], 0.0))
                 self.notes.append(f"skeleton '{names[i]}': its parent alone shakes it by more than its amplitude "
                                   f"({rms:.3g} px RMS with the least wind; amplitude {amp[i]:.3g} px)")
-        return g, g * mw + mb
+        return g, g[:, None] * mw + mb
+
+    def _lean(self, lv, mean_dyn):
+        """Static offsets ``qbar`` (count, R) that put the mean posed tip ``lean * strength`` along the wind.
+
+        ``qbar_r = k beta_r / w_r^2``, the shape of the static response to a
+        uniform mean load (eq. 2 with ``q'' = q' = 0``), moves the tip by
+        ``k E`` to first order, ``E = sum_r (beta_r / w_r^2) e_r``. ``k`` solves
+        ``(k E + mean_dyn) . d_wind = lean * strength``. Where ``|E . d_wind| <
+        LEAN_MIN_COS |E|`` (a skeleton lying nearly along the wind) the lean is
+        instead measured along ``E`` itself, on the side the mean drag pushes
+        (the sign of ``n . d_wind``), which for a straight skeleton is the
+        scalar tip deflection ``sum_r V_r(1) qbar_r`` of before; a note says so.
+        """
+        rig, skel = self.rig, lv.skel
+        kept = self.kept[skel]
+        target = rig.lean_px[skel] * self.scene.wind.strength
+        shape = np.where(kept, self.beta[skel] / np.where(kept, self.omega[skel], 1.0) ** 2, 0.0)   # (count, R)
+        E = np.einsum("sr,srk->sk", shape, self.tip_vec[skel])                                      # (count, 2)
+        E_len = np.hypot(E[:, 0], E[:, 1])
+        d_wind = self.windfield.direction
+        E_wind = E @ d_wind
+        k = np.zeros(lv.count)
+        along_wind = np.abs(E_wind) >= LEAN_MIN_COS * E_len
+        ok = along_wind & (E_len > 0)
+        k[ok] = (target[ok] - mean_dyn[ok] @ d_wind) / E_wind[ok]
+        side = np.where(self.windfield.along[skel] < 0, -1.0, 1.0)       # downwind side of the chord normal
+        for i in np.flatnonzero(~ok):
+            name = rig.names[skel[i]]
+            if E_len[i] == 0.0:
+                if target[i] != 0.0:
+                    self.notes.append(f"skeleton '{name}': its modes move its tip by nothing to first order "
+                                      f"(a polyline that closes on itself?), so it cannot lean; lean "
+                                      f"{target[i]:.3g} px ignored")
+                continue
+            u = side[i] * E[i] / E_len[i]
+            k[i] = side[i] * (target[i] - mean_dyn[i] @ u) / E_len[i]
+            if target[i] != 0.0:
+                cos = abs(E_wind[i]) / E_len[i]
+                self.notes.append(f"skeleton '{name}': it lies nearly along the wind (its tip deflects at "
+                                  f"{math.degrees(math.acos(min(cos, 1.0))):.0f} degrees to the wind), so its "
+                                  f"lean of {target[i]:.3g} px is set along its own deflection instead of "
+                                  "along the wind")
+        return shape * k[:, None]
 
     def _combine(self, lv, ck_w, ck_b, g):
         """Final checkpoints ``g ck_w + ck_b`` (host, float64, a few checkpoints at a time)."""

@@ -422,3 +422,56 @@ def segment_slopes(rig, r_max: int) -> np.ndarray:
     kept = np.arange(r_max)[None, :] < rig.modes[owner[k]][:, None]
     out[k] = np.where(kept, (v[k + 1] - v[k]) / seg[k][:, None], 0.0)
     return out
+
+
+def tip_vectors(rig, r_max: int) -> np.ndarray:
+    """Linearised 2-D displacement of each skeleton's posed tip per unit modal coordinate: (S, r_max, 2).
+
+    The pose (``kernels/pose.cl``, METHOD.md section 6) turns segment ``k`` by
+    ``atan(m_k)``, ``m_k = sum_r q_r slope_{k,r}`` (:func:`segment_slopes`),
+    and chains the segments from the root; to first order in ``q`` that moves
+    the tip by ``sum_k m_k perp(e_k)``, ``perp(x, y) = (-y, x)``, so::
+
+        d_tip = sum_r q_r e_r,     e_r = sum_k slope_{k,r} perp(e_k)
+
+    with ``e_k`` the rest segment vector (px). For a straight skeleton the
+    secant slopes telescope and ``e_r = V_r(1) n``; for a curved one each
+    segment turns about its own direction and ``e_r`` is neither ``V_r(1)``
+    long nor along the chord normal. This is what the gains of
+    ``dynamics.Motion`` calibrate (issue 3 follow-up). A child's ``e_r`` is
+    in its own frame, which its parent carries.
+
+    Parameters
+    ----------
+    rig : dyntex_cl.rig.Rig
+    r_max : int
+        Modes to tabulate; modes past a skeleton's count are 0.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 ``(S, r_max, 2)``, output-frame pixels per pixel of ``q_r``.
+
+    Examples
+    --------
+    A straight stem: ``e_r`` is ``V_r(1) = +-2`` times its normal (+x for a stem drawn upwards).
+
+    >>> from types import SimpleNamespace
+    >>> rig = SimpleNamespace(point_count=3, offsets=np.array([0, 3]), count=1, modes=np.array([2]),
+    ...                       rest_points=np.array([[0.0, 0.0], [0.0, -5.0], [0.0, -10.0]]),
+    ...                       length_px=np.array([10.0]))
+    >>> np.round(tip_vectors(rig, 2)[0], 9) + 0.0
+    array([[ 2.,  0.],
+           [-2.,  0.]])
+    """
+    out = np.zeros((rig.count, r_max, 2))
+    P = rig.point_count
+    if P < 2:
+        return out
+    slopes = segment_slopes(rig, r_max)                                  # (P, r_max), 0 on last points
+    seg = np.diff(rig.rest_points, axis=0)                               # (P-1, 2); across skeletons x 0
+    perp = np.stack([-seg[:, 1], seg[:, 0]], -1)
+    owner = np.repeat(np.arange(rig.count), np.diff(rig.offsets))[:-1]   # skeleton of each segment start
+    np.add.at(out, owner, slopes[:-1, :, None] * perp[:, None, :])
+    return out
+

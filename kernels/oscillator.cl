@@ -36,8 +36,10 @@
  *   state_in, state_out [2][R_MAX][s_pad]   y (px)
  *   ckpt      [n_ckpt][2][R_MAX][s_pad]     y at every CKPT_FRAMES-th frame
  *   base      [n_blk][KNODES][s_pad]        a_s at the nodes of each block (px/s^2)
- *   moments   [n_blk][2][s_pad]             per block: sum over its frames of the tip deflection
- *                                           t = out_gain sum_r tip_r q_r (px) and of t^2 (px^2)
+ *   moments   [n_blk][3][s_pad]             per block, sums over its frames of the linearised
+ *                                           posed-tip displacement d = out_gain sum_r e_r (m . y)
+ *                                           (px, 2-D, e_r from mechanics.tip_vectors): d_x, d_y
+ *                                           and |d|^2 = d_x^2 + d_y^2 (px^2)
  *   rec_off   [n_jobs + 1] int, rec_list [n][2] int: (frame within the job, output row), sorted
  *   modal     [rows][s_total][R_MAX]        q = out_gain m.y + qbar (px), lanes scattered by skel_index
  *   acc       [n_blk][KNODES][n_slots][R_MAX]  q'' (px/s^2) of the lanes with acc_slot >= 0
@@ -120,8 +122,9 @@
 #define C_A0 10
 #define C_A1 11
 #define C_BETA 12
-#define C_TIP 13  /* V_r(1): tip deflection per unit q_r */
-#define NCOEF 14
+#define C_EX 13   /* e_r: linearised posed-tip displacement per unit q_r (x, y), see moments */
+#define C_EY 14
+#define NCOEF 15
 
 /* par rows */
 #define P_WEIGHT 0
@@ -219,7 +222,9 @@ __kernel void integrate(const int s_pad, const int table_len, const float turb, 
     }
 #endif
 
-    floatV s1 = (floatV)(0.0f), s2 = (floatV)(0.0f), c1 = (floatV)(0.0f), c2 = (floatV)(0.0f);
+    /* moment sums of d_x, d_y, |d|^2 and their Kahan compensations */
+    floatV sx = (floatV)(0.0f), sy = (floatV)(0.0f), s2 = (floatV)(0.0f);
+    floatV cx = (floatV)(0.0f), cy = (floatV)(0.0f), c2 = (floatV)(0.0f);
     int rec = rec_off[job];
     const int rec_end = rec_off[job + 1];
     intV j = (intV)(0);
@@ -265,22 +270,32 @@ __kernel void integrate(const int s_pad, const int table_len, const float turb, 
             }
         }
         if ((flags & F_WRITE_MOMENTS) && fl < n_int) {
-            floatV t = (floatV)(0.0f);
-            for (int r = 0; r < R_MAX; ++r)
-                t += COEF(C_TIP, r) * (COEF(C_M0, r) * y0[r] + COEF(C_M1, r) * y1[r]);
-            t *= out_gain;
+            /* The 2-D posed tip, not the scalar V_r(1) q_r: a curved skeleton's
+             * segments turn about their own directions (mechanics.tip_vectors). */
+            floatV dx = (floatV)(0.0f), dy = (floatV)(0.0f);
+            for (int r = 0; r < R_MAX; ++r) {
+                const floatV qr = COEF(C_M0, r) * y0[r] + COEF(C_M1, r) * y1[r];
+                dx += COEF(C_EX, r) * qr;
+                dy += COEF(C_EY, r) * qr;
+            }
+            dx *= out_gain;
+            dy *= out_gain;
             /* Kahan-compensated: the host sums the blocks in float64, and the gains
              * must match the sway to float rounding (the amplitude is exact). */
-            const floatV a = t - c1, sa = s1 + a;
-            c1 = (sa - s1) - a;
-            s1 = sa;
-            const floatV b = t * t - c2, sb = s2 + b;
-            c2 = (sb - s2) - b;
-            s2 = sb;
+            const floatV ax = dx - cx, tx = sx + ax;
+            cx = (tx - sx) - ax;
+            sx = tx;
+            const floatV ay = dy - cy, ty = sy + ay;
+            cy = (ty - sy) - ay;
+            sy = ty;
+            const floatV a2 = (dx * dx + dy * dy) - c2, t2 = s2 + a2;
+            c2 = (t2 - s2) - a2;
+            s2 = t2;
             if (in_blk == CKPT_FRAMES - 1 || fl + 1 == n_int) {
-                STV(s1, moments + ((size_t)blk * 2) * s_pad + s0);
-                STV(s2, moments + ((size_t)blk * 2 + 1) * s_pad + s0);
-                s1 = s2 = c1 = c2 = (floatV)(0.0f);
+                STV(sx, moments + ((size_t)blk * 3) * s_pad + s0);
+                STV(sy, moments + ((size_t)blk * 3 + 1) * s_pad + s0);
+                STV(s2, moments + ((size_t)blk * 3 + 2) * s_pad + s0);
+                sx = sy = s2 = cx = cy = c2 = (floatV)(0.0f);
             }
         }
         if (fl == n_int)

@@ -202,3 +202,67 @@ modes = 1
     # small deflection: summing the secant slopes over a straight skeleton gives V_r(1) exactly
     tip = (got[rig.offsets[1]:rig.offsets[2] - 1, 0] * 90.0).sum()
     assert tip == pytest.approx(2.0, abs=1e-12)
+
+
+def test_tip_vectors_are_the_derivative_of_the_posed_tip():
+    """e_r = d(tip)/dq_r at q = 0 of the stretch-free pose (METHOD.md section 6), by central differences.
+
+    The reference pose is written out here in float64: each segment turned by
+    atan of its secant slope, chained from the root. Its tip is smooth in q,
+    so a central difference of step h has error ~ h^2 |d^3 tip / dq^3|, about
+    h^2 L max|slope|^3 ~ 1e-10 px here; the tolerance is 1e-8 px per px of q.
+    """
+    text = """
+[scene]
+width = 400
+height = 400
+fps = 30
+period = 2.0
+[[layers]]
+image = "a.png"
+[[layers.skeletons]]
+name = "arc"
+points = [[10, 390], [12.2, 350.6], [20.4, 312.0], [34.2, 275.4], [53.3, 241.0], [77.2, 210.0], [105.6, 183.0]]
+frequency = 1.0
+modes = 4
+[[layers.skeletons]]
+name = "straight"
+points = [[200, 390], [210, 300], [220, 210]]
+frequency = 1.0
+modes = 3
+"""
+    rig = build_rig(parse_scene(text, Path("/tmp/scene.toml"), check_images=False))
+    got = mechanics.tip_vectors(rig, 4)
+    assert got.shape == (2, 4, 2)
+    slopes = mechanics.segment_slopes(rig, 4)
+
+    def posed_tip(s, q):
+        o, e = rig.offsets[s], rig.offsets[s + 1]
+        rest = rig.rest_points[o:e]
+        tip = rest[0].copy()
+        for k in range(e - o - 1):
+            theta = np.arctan(slopes[o + k] @ q)
+            ex, ey = rest[k + 1] - rest[k]
+            tip += [np.cos(theta) * ex - np.sin(theta) * ey, np.sin(theta) * ex + np.cos(theta) * ey]
+        return tip
+
+    h = 1e-3
+    for s in range(rig.count):
+        for r in range(4):
+            dq = np.zeros(4)
+            dq[r] = h
+            fd = (posed_tip(s, dq) - posed_tip(s, -dq)) / (2 * h)
+            err = np.abs(got[s, r] - fd).max()
+            assert err < 1e-8, f"{rig.names[s]} mode {r}: e_r {got[s, r]} vs difference {fd}: error {err:.3g}"
+    # a straight skeleton: V_r(1) along its normal, 0 past its 3 modes
+    chord = rig.rest_points[rig.offsets[2] - 1] - rig.rest_points[rig.offsets[1]]
+    normal = np.array([-chord[1], chord[0]]) / np.hypot(*chord)
+    ref = mechanics.tip_value(np.arange(3))[:, None] * normal
+    assert np.abs(got[1, :3] - ref).max() < 1e-12 and not got[1, 3].any()
+    # the arc: its segments turn about their own directions, so e_r is not V_r(1) times the
+    # chord normal (what issue 3's scalar calibration assumed): 10% off for mode 1, more above
+    arc = rig.polyline(0)
+    chord = arc[-1] - arc[0]
+    normal = np.array([-chord[1], chord[0]]) / np.hypot(*chord)
+    off = np.hypot(*(got[0] - mechanics.tip_value(np.arange(4))[:, None] * normal).T)
+    assert off[0] > 0.15 and np.all(off[1:] > 0.5), f"|e_r - V_r(1) n| = {off}"

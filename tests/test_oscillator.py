@@ -34,7 +34,11 @@ def rt():
 
 
 class Bank:
-    """Oscillators (S skeletons x R modes) packed in the kernel's layout."""
+    """Oscillators (S skeletons x R modes) packed in the kernel's layout.
+
+    ``tip`` is (S, R, 2): the posed tip's displacement per unit ``q_r`` (the
+    C_EX, C_EY coefficient rows), which the moments read.
+    """
 
     def __init__(self, rt, omega, zeta, beta, tip, *, fps, substeps, ckpt_frames, vec, has_base=False,
                  record_accel=False, wind=None, slots=None, table_nodes=None):
@@ -46,11 +50,11 @@ class Bank:
         pad = lambda a: np.concatenate([a, np.zeros((self.s_pad - S,) + a.shape[1:])])  # noqa: E731
         self.disc = mechanics.discretise(pad(omega).T.ravel(), pad(zeta).T.ravel(), pad(beta).T.ravel(), self.h)
         d = self.disc
-        tipc = pad(tip).T.ravel()
+        tip = np.asarray(tip, np.float64)
+        tip_x, tip_y = pad(tip[..., 0]).T.ravel(), pad(tip[..., 1]).T.ravel()
         self.coef = np.stack([d.P[:, 0, 0], d.P[:, 0, 1], d.P[:, 1, 0], d.P[:, 1, 1], d.g0[:, 0], d.g0[:, 1],
                               d.g1[:, 0], d.g1[:, 1], d.m[:, 0], d.m[:, 1], d.ma[:, 0], d.ma[:, 1], d.beta,
-                              tipc]).astype(np.float32)
-        self.tip = tipc.reshape(R, self.s_pad)
+                              tip_x, tip_y]).astype(np.float32)
         self.wind = wind
         par = np.zeros((4, self.s_pad), np.float32)
         shift = np.zeros(self.s_pad, np.int32)
@@ -112,7 +116,7 @@ class Bank:
         state_in = np.zeros(st_bytes, np.float32) if state_in is None else state_in
         ckpt_dev = self.nan_buffer(n_ckpt * st_bytes) if ckpt is None else self.ro(ckpt)
         state_out = self.nan_buffer(st_bytes)
-        moments = self.nan_buffer(n_blocks * 2 * self.s_pad)
+        moments = self.nan_buffer(n_blocks * 3 * self.s_pad)
         modal = self.nan_buffer(n_rows * self.S * self.R)
         acc = self.nan_buffer(n_blocks * self.knodes * self.n_slots * self.R)
         base_dev = self.ro(np.zeros(1, np.float32) if base is None else np.asarray(base, np.float32))
@@ -128,7 +132,7 @@ class Bank:
         out = {}
         for name, buf, shape in (("state", state_out, (2, self.R, self.s_pad)),
                                  ("ckpt", ckpt_dev, (max(n_ckpt, 1), 2, self.R, self.s_pad) if n_ckpt else None),
-                                 ("moments", moments, (n_blocks, 2, self.s_pad)),
+                                 ("moments", moments, (n_blocks, 3, self.s_pad)),
                                  ("modal", modal, (n_rows, self.S, self.R)),
                                  ("acc", acc, (n_blocks, self.knodes, self.n_slots, self.R))):
             if shape is None:
@@ -187,7 +191,7 @@ def test_one_oscillator_against_its_analytic_solution(rt, zeta):
     """Free vibration plus a ramp force (exactly piecewise linear), under-, critically and over-damped."""
     fps, M, K = 30.0, 4, 16
     w, beta = 2 * np.pi * 1.3, 0.78
-    bank = Bank(rt, np.array([[w]]), np.array([[zeta]]), np.array([[beta]]), np.array([[2.0]]),
+    bank = Bank(rt, np.array([[w]]), np.array([[zeta]]), np.array([[beta]]), np.array([[[2.0, 0.0]]]),
                 fps=fps, substeps=M, ckpt_frames=K, vec=rt.tunables.vec_width, has_base=True,
                 table_nodes=6 * K * M)
     q0, v0, a, b = 3.0, -20.0, 50.0, -8.0
@@ -246,7 +250,9 @@ def random_modes(rng, S, R):
     zeta = 0.5 * c[:, None] * omega
     zeta[0, 0] = 1.0                                    # one critically damped oscillator too
     beta = np.tile(mechanics.participation(np.arange(R)), (S, 1))
-    tip = np.tile(mechanics.tip_value(np.arange(R)), (S, 1))
+    # 2-D tip vectors as a curved skeleton has them: V_r(1) long, turned off the normal
+    angle = rng.uniform(-0.6, 0.6, (S, R))
+    tip = mechanics.tip_value(np.arange(R))[None, :, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
     return omega, zeta, beta, tip
 
 
@@ -330,13 +336,17 @@ def test_checkpoint_restarts_are_bit_identical_and_moments_exact(rt):
     part = bank.run(jobs=jobs, flags=F_RECORD_MODAL, drive=drive, ckpt=cont["ckpt"].ravel(), n_ckpt=n_blocks,
                     records=recs, n_rows=want.size, n_blocks=len(blocks))
     assert np.array_equal(part["modal"], cont["modal"][want]), "restart from a checkpoint changed a frame"
-    # per-block moments of the tip deflection against float64 sums of the recorded frames
-    tipf = (cont["modal"].astype(np.float64) * tip[None, :, :]).sum(-1)            # (F, S)
+    # per-block moments of the posed tip's linear displacement d = sum_r e_r q_r (x, y) and of
+    # |d|^2, against float64 sums of the recorded frames
+    d = np.einsum("fsr,srk->fsk", cont["modal"].astype(np.float64), tip)            # (F, S, 2)
     for b in range(n_blocks):
-        t = tipf[b * K:(b + 1) * K]
-        for k, ref in enumerate((t.sum(0), (t ** 2).sum(0))):
+        t = d[b * K:(b + 1) * K]
+        dmax = np.abs(t).max()
+        for k, (ref, size) in enumerate(((t[..., 0].sum(0), dmax), (t[..., 1].sum(0), dmax),
+                                         ((t ** 2).sum((0, 2)), 2 * dmax ** 2))):
             got = cont["moments"][b, k, :S].astype(np.float64)
-            tol = 8 * EPS32 * np.abs(t).max() ** (k + 1) * len(t) + 1e-30
+            # per frame: R products and sums of size |d| (or |d|^2), then a Kahan sum
+            tol = 8 * EPS32 * (R + 2) * size * len(t) + 1e-30
             err = np.abs(got - ref).max()
             assert err < tol, f"block {b} moment {k}: error {err:.3g} / tol {tol:.3g}"
 

@@ -1,11 +1,26 @@
 """Physics read back from the motion cache alone (CONTRACT.md "Motion cache", METHOD.md sections 2-6).
 
 Each scene is planned, written with ``write_motion_cache`` and read back with
-``numpy.load``; everything measured below comes from the file. The tip
-deflection of a skeleton is ``sum_r V_r(1) q_r`` with ``V_r(1) = +2, -2, +2, -2``
-(METHOD.md section 2), from the ``modal`` array.
+``numpy.load``; everything measured below comes from the file.
+
+What ``amplitude`` and ``lean`` mean (issue 3 follow-up): the RMS about its
+mean of the 2-D posed tip point in ``points``, and the mean displacement of
+that point from its rest position along the wind direction. The planner makes
+both exact for the pose linearised in ``q``, ``d = sum_r q_r e_r`` with
+``e_r = sum_k slope_{k,r} perp(e_k)`` (each segment turned about its own
+direction); the tests below check that
+
+* from the points alone, with tolerances derived from the bending angles they
+  show (:func:`posed_tip`): the second-order terms the linearisation drops;
+* from the ``modal`` array and a float64 ``e_r`` computed here from the rest
+  polylines (:func:`linear_tip`), to float32 rounding.
+
+The scalar ``sum_r V_r(1) q_r`` (:func:`tip`, ``V_r(1) = +2, -2, +2, -2``) is
+still a linear readout of the sway, used where only its time course matters
+(spectra, decay, delays).
 """
 
+import functools
 import os
 import subprocess
 import sys
@@ -15,6 +30,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from scipy.optimize import brentq
+
 from dyntex_cl.dynamics import Motion, plan_memory_bytes
 from dyntex_cl.motion_cache import FrameArray, write_motion_cache
 from dyntex_cl.rig import build_rig
@@ -22,6 +39,7 @@ from dyntex_cl.runtime import Runtime
 from dyntex_cl.scene import parse_scene
 
 TIP = np.array([2.0, -2.0, 2.0, -2.0])
+EPS32 = 2.0 ** -24
 
 
 def scene_text(skeletons, *, period=8.0, fps=30, speed=400.0, direction=0.0, turbulence=0.35, gust=300.0,
@@ -62,7 +80,31 @@ def rt():
     return Runtime.get()
 
 
-def simulate(rt, tmp_path, text, frames=None, name="motion.npz", **motion_args):
+def arc(x, radius, n, side=1.0, y0=750.0):
+    """A quarter circle of n points from (x, y0) going up, curving towards +x (side 1) or -x (side -1)."""
+    phi = np.linspace(0.0, np.pi / 2, n)
+    return [[float(x + side * radius * (1 - np.cos(p))), float(y0 - radius * np.sin(p))] for p in phi]
+
+
+def s_curve(x, height, n, width=25.0, y0=750.0):
+    """An S of n points from (x, y0): a full sine period across, height up."""
+    s = np.linspace(0.0, 1.0, n)
+    return [[float(x + width * np.sin(2 * np.pi * si)), float(y0 - height * si)] for si in s]
+
+
+def straight(x, length, n, tilt_deg=0.0, y0=750.0):
+    """A straight stem of n points from (x, y0), tilted tilt_deg from upright towards +x."""
+    t = np.deg2rad(tilt_deg)
+    return [[float(x + length * si * np.sin(t)), float(y0 - length * si * np.cos(t))]
+            for si in np.linspace(0.0, 1.0, n)]
+
+
+def arc_length(points):
+    return float(np.hypot(*np.diff(np.asarray(points, np.float64), axis=0).T).sum())
+
+
+def simulate_with_notes(rt, tmp_path, text, frames=None, name="motion.npz", **motion_args):
+    """The motion cache of a scene, read back from its file, and the planner's notes."""
     sc = parse_scene(text, tmp_path / "scene.toml", check_images=False)
     rig = build_rig(sc)
     motion = Motion(rt, sc, rig, **motion_args)
@@ -70,7 +112,11 @@ def simulate(rt, tmp_path, text, frames=None, name="motion.npz", **motion_args):
     path = tmp_path / name
     write_motion_cache(path, sc, rig, motion, frames)
     with np.load(path) as z:
-        return {k: z[k] for k in z.files}
+        return {k: z[k] for k in z.files}, list(motion.notes)
+
+
+def simulate(rt, tmp_path, text, frames=None, name="motion.npz", **motion_args):
+    return simulate_with_notes(rt, tmp_path, text, frames, name, **motion_args)[0]
 
 
 def tip(cache):
@@ -78,13 +124,88 @@ def tip(cache):
     return (cache["modal"].astype(np.float64) * TIP[:R]).sum(-1)        # (F, S)
 
 
-def tip_points(cache, s):
-    """Tip displacement of skeleton s along its rest chord normal, from the points alone."""
+def wind_unit(direction_deg):
+    t = np.deg2rad(direction_deg)
+    return np.array([np.cos(t), np.sin(t)])
+
+
+def rms_about_mean(d):
+    """sqrt(mean_t |d(t) - mean_t d|^2) of a (F, 2) series: the sway of a 2-D point."""
+    return float(np.sqrt(((d - d.mean(0)) ** 2).sum(1).mean()))
+
+
+def posed_tip(cache, s, d_wind):
+    """RMS sway and mean along-wind displacement of skeleton s's posed tip, from the points alone.
+
+    Also returns bounds on the second-order terms the calibration neglects. The
+    pose turns each rest segment e_k by the angle theta_k the points show
+    (measured here against the rest segment) and chains them, so the tip moves
+    by d = sum_k (R(theta_k) - I) e_k exactly, while the calibrated linear
+    displacement is sum_k tan(theta_k) perp(e_k) (tan theta_k being the slope
+    the pose turned by). Per segment they differ by
+    l_k |(sin theta - tan theta, cos theta - 1)| ~ l_k theta^2 / 2, so the
+    difference r(t) is at most B(t) = the sum of those: second order,
+    B ~ L (A / L)^2. The RMS about the mean is a seminorm, so the posed RMS is
+    within sqrt(mean B^2) of the linear one; the mean along the wind is within
+    mean B of the linear one. Rounding: the points are float32, the tip built
+    from n segments, allowed (n + 2) ulp of the largest coordinate (1e-3 px
+    here, which also covers the float32 gains: 1e-6 of the sway).
+    Root skeletons only: a child's points also carry its parent's motion.
+    """
     o, e = cache["skeleton_offsets"][s], cache["skeleton_offsets"][s + 1]
+    rest = cache["rest_points"][o:e].astype(np.float64)
+    pts = cache["points"][:, o:e].astype(np.float64)
+    d = pts[:, -1] - rest[-1]
+    seg_rest = np.diff(rest, axis=0)                                      # (n, 2)
+    seg = np.diff(pts, axis=1)                                            # (F, n, 2)
+    theta = np.arctan2(seg_rest[:, 0] * seg[..., 1] - seg_rest[:, 1] * seg[..., 0], (seg_rest * seg).sum(-1))
+    length = np.hypot(*seg_rest.T)
+    bound = (length * np.hypot(np.sin(theta) - np.tan(theta), np.cos(theta) - 1.0)).sum(1)     # B(t), px
+    ulp = EPS32 * 2.0 * np.abs(rest).max()
+    return dict(rms=rms_about_mean(d), lean=float(d.mean(0) @ d_wind),
+                rms_bound=float(np.sqrt((bound ** 2).mean())), mean_bound=float(bound.mean()),
+                rounding=(e - o + 1) * ulp)
+
+
+@functools.lru_cache(maxsize=None)
+def cantilever_root(r):
+    """b_r of cos b cosh b = -1 (METHOD.md section 2), float64 by Brent's method."""
+    guess = (1.875104, 4.694091, 7.854757, 10.995541)[r]
+    return brentq(lambda b: np.cos(b) * np.cosh(b) + 1.0, guess - 0.01, guess + 0.01, xtol=1e-15)
+
+
+def mode_shape_ref(r, s):
+    """V_r(s) = cosh - cos - k (sinh - sin) of b_r s, written out (float64)."""
+    b = cantilever_root(r)
+    k = (np.cosh(b) + np.cos(b)) / (np.sinh(b) + np.sin(b))
+    x = b * np.asarray(s, np.float64)
+    return np.cosh(x) - np.cos(x) - k * (np.sinh(x) - np.sin(x))
+
+
+def tip_vectors_ref(cache):
+    """e_r (S, R, 2) of every skeleton from its rest polyline, by a plain loop over segments (float64)."""
+    off = cache["skeleton_offsets"]
     rest = cache["rest_points"].astype(np.float64)
-    chord = rest[e - 1] - rest[o]
-    n = np.array([-chord[1], chord[0]]) / np.hypot(*chord)
-    return (cache["points"][:, e - 1].astype(np.float64) - rest[e - 1]) @ n
+    S, R = len(off) - 1, cache["modal"].shape[2]
+    out = np.zeros((S, R, 2))
+    for s in range(S):
+        poly = rest[off[s]:off[s + 1]]
+        seg = np.diff(poly, axis=0)
+        length = np.hypot(*seg.T)
+        frac = np.concatenate([[0.0], np.cumsum(length)]) / length.sum()
+        for r in range(R):
+            for k in range(len(seg)):
+                slope = (mode_shape_ref(r, frac[k + 1]) - mode_shape_ref(r, frac[k])) / length[k]
+                out[s, r] += slope * np.array([-seg[k, 1], seg[k, 0]])
+    return out
+
+
+def linear_tip(cache):
+    """The linearised posed-tip displacement sum_r q_r e_r of every skeleton, (F, S, 2), from ``modal``.
+
+    Modes past a skeleton's count hold q = 0 in the cache, so every e_r may be summed.
+    """
+    return np.einsum("fsr,srk->fsk", cache["modal"].astype(np.float64), tip_vectors_ref(cache))
 
 
 # ---------------------------------------------------------------------------- contract
@@ -186,21 +307,24 @@ def resonant(rt, tmp_path_factory):
 
 
 def test_rms_sway_equals_amplitude(resonant):
-    t = tip(resonant)
-    rms = t.std(axis=0)
-    assert np.allclose(rms, 12.0, rtol=1e-5), f"RMS tip sway {rms} px, amplitude 12 px"
+    d = linear_tip(resonant)
+    rms = np.array([rms_about_mean(d[:, s]) for s in range(3)])
+    assert np.allclose(rms, 12.0, rtol=1e-5), f"RMS of the linearised tip {rms} px, amplitude 12 px"
     # from the polylines: the tip bends instead of growing, a second-order difference
     for s in range(3):
-        rms_p = tip_points(resonant, s).std()
-        assert rms_p == pytest.approx(12.0, rel=0.02), f"skeleton {s}: RMS of the tip point {rms_p:.4g} px"
+        st = posed_tip(resonant, s, wind_unit(0.0))
+        err, tol = abs(st["rms"] - 12.0), st["rms_bound"] + st["rounding"]
+        assert err <= tol, f"skeleton {s}: RMS of the tip point {st['rms']:.5g} px: error {err:.3g} / tol {tol:.3g}"
 
 
 def test_mean_tip_displacement_equals_lean(resonant):
-    mean = tip(resonant).mean(axis=0)
-    assert np.allclose(mean, [0.0, 4.0, 8.0], atol=1e-4), f"mean tip {mean} px, lean 0, 4, 8 px"
+    mean = linear_tip(resonant).mean(axis=0) @ wind_unit(0.0)
+    assert np.allclose(mean, [0.0, 4.0, 8.0], atol=1e-4), f"mean linearised tip along the wind {mean} px"
     # downwind (+x) in the points too
-    for s, lean in ((1, 4.0), (2, 8.0)):
-        assert tip_points(resonant, s).mean() == pytest.approx(lean, rel=0.03)
+    for s, lean in ((0, 0.0), (1, 4.0), (2, 8.0)):
+        st = posed_tip(resonant, s, wind_unit(0.0))
+        err, tol = abs(st["lean"] - lean), st["mean_bound"] + st["rounding"]
+        assert err <= tol, f"skeleton {s}: mean tip {st['lean']:.5g} px, lean {lean}: error {err:.3g} / tol {tol:.3g}"
 
 
 def test_turbulence_is_the_intensity_of_the_wind(resonant):
@@ -243,6 +367,94 @@ def test_autocorrelation_decays_with_the_damping_time(resonant):
     assert est[0] < est[1] < est[2], f"decay times {est} not ordered like 0.5 < 1 < 2 s"
 
 
+# ---------------------------------------------------------------------------- the posed tip of curved skeletons
+
+# amplitude / length and lean / length: small enough that the second-order terms the
+# calibration drops (~ L (A / L)^2) stay a few percent of what they are compared with
+SWAY_RATIO, LEAN_RATIO = 0.02, 0.025
+
+
+def curved_shapes(y0):
+    return {"straight": straight(100.0, 250.0, 9, y0=y0), "tilted": straight(300.0, 250.0, 3, 30.0, y0=y0),
+            "arc-down": arc(550.0, 160.0, 9, y0=y0), "arc-up": arc(1050.0, 160.0, 9, -1.0, y0=y0),
+            "s-curve": s_curve(1250.0, 260.0, 12, y0=y0)}
+
+
+@pytest.fixture(scope="module")
+def curved(rt, tmp_path_factory):
+    """Straight, tilted, quarter-circle (both ways) and S-shaped skeletons; without lean (y 750), with (y 380).
+
+    Plus "lying", a straight skeleton along the wind, whose lean cannot be along it.
+    """
+    skels = []
+    for i, (name, pts) in enumerate(curved_shapes(750.0).items()):
+        L = arc_length(pts)
+        skels.append(dict(name=f"sway-{name}", points=pts, frequency=0.8 + 0.3 * i, amplitude=SWAY_RATIO * L,
+                          damping_time=1.2, lean=0.0, modes=1 + i % 4))
+    for i, (name, pts) in enumerate(curved_shapes(380.0).items()):
+        L = arc_length(pts)
+        skels.append(dict(name=f"lean-{name}", points=pts, frequency=1.1 + 0.2 * i, amplitude=SWAY_RATIO * L,
+                          damping_time=0.9, lean=LEAN_RATIO * L, modes=4 - i % 4))
+    skels.append(dict(name="lying", points=[[1500.0, 100.0], [1600.0, 100.0], [1700.0, 100.0]], frequency=1.3,
+                      amplitude=2.0, damping_time=1.0, lean=3.0, modes=2))
+    cache, notes = simulate_with_notes(rt, tmp_path_factory.mktemp("curved"), scene_text(skels, period=20.0))
+    return cache, notes, skels
+
+
+def test_posed_tip_sway_equals_amplitude_on_curved_skeletons(curved):
+    cache, _, skels = curved
+    for s, sk in enumerate(skels):
+        st = posed_tip(cache, s, wind_unit(0.0))
+        amp = sk["amplitude"]
+        err, tol = abs(st["rms"] - amp), st["rms_bound"] + st["rounding"]
+        assert err <= tol, f"{sk['name']}: RMS of the posed tip {st['rms']:.5g} px, amplitude {amp:.4g} px: " \
+                           f"error {err:.3g} / tol {tol:.3g}"
+        if sk["lean"] == 0.0:
+            # tight enough to see the 7% shortfall of the scalar V_r(1) q_r calibration on a curve
+            assert tol < 0.03 * amp, f"{sk['name']}: tolerance {tol:.3g} px is {tol / amp:.1%} of the amplitude"
+
+
+def test_mean_posed_tip_along_the_wind_equals_lean_on_curved_skeletons(curved):
+    cache, _, skels = curved
+    for s, sk in enumerate(skels[:-1]):
+        st = posed_tip(cache, s, wind_unit(0.0))
+        err, tol = abs(st["lean"] - sk["lean"]), st["mean_bound"] + st["rounding"]
+        assert err <= tol, f"{sk['name']}: mean tip displacement along the wind {st['lean']:.5g} px, lean " \
+                           f"{sk['lean']:.4g} px: error {err:.3g} / tol {tol:.3g}"
+        if sk["lean"]:
+            # the scalar calibration was 13% short on the tilted stem, 46% on the arcs, 8% on the S
+            assert tol < 0.08 * sk["lean"], \
+                f"{sk['name']}: tolerance {tol:.3g} px is {tol / sk['lean']:.1%} of the lean"
+
+
+def test_linearised_tip_meets_amplitude_and_lean_to_rounding(curved):
+    """The calibrated quantity itself: sum_r q_r e_r from ``modal``, with e_r computed here."""
+    cache, _, skels = curved
+    d = linear_tip(cache)
+    for s, sk in enumerate(skels[:-1]):
+        rms, mean = rms_about_mean(d[:, s]), d[:, s].mean(0) @ wind_unit(0.0)
+        # float32 modal coordinates and moments: a few ulp of the sway per frame
+        tol = 1e-5 * (sk["amplitude"] + sk["lean"])
+        assert abs(rms - sk["amplitude"]) < tol and abs(mean - sk["lean"]) < tol, \
+            f"{sk['name']}: linearised RMS {rms:.7g} (amplitude {sk['amplitude']:.7g}), mean along the wind " \
+            f"{mean:.7g} (lean {sk['lean']:.7g}) / tol {tol:.3g} px"
+
+
+def test_a_skeleton_along_the_wind_leans_along_its_own_deflection_and_says_so(curved):
+    cache, notes, skels = curved
+    s = len(skels) - 1
+    d = linear_tip(cache)[:, s]
+    normal = np.array([0.0, 1.0])                     # chord (+x) turned by +90 degrees, image y down
+    mean = d.mean(0)
+    assert abs(mean @ normal - 3.0) < 1e-4 and abs(mean @ wind_unit(0.0)) < 1e-4, \
+        f"mean linearised tip {mean} px: lean 3 px along the normal, none along the wind"
+    st = posed_tip(cache, s, normal)
+    assert abs(st["lean"] - 3.0) <= st["mean_bound"] + st["rounding"]
+    assert rms_about_mean(d) == pytest.approx(2.0, rel=1e-5), "it still sways, driven by the cross-wind"
+    assert len(notes) == 1, notes
+    assert "'lying'" in notes[0] and "along the wind" in notes[0] and "3 px" in notes[0], notes[0]
+
+
 # ---------------------------------------------------------------------------- the wind crosses the image
 
 
@@ -268,7 +480,9 @@ def test_gust_delay_between_two_equal_skeletons(rt, tmp_path, direction, sign):
 def test_strength_scales_sway_and_lean_linearly(rt, tmp_path):
     skels = [stem("a", 200.0, amp=10.0, lean=3.0), stem("b", 700.0, f=1.7, amp=6.0, modes=2),
              dict(name="c", points=[[202.0, 600.0], [260.0, 560.0]], frequency=2.5, amplitude=3.0,
-                  damping_time=0.5, modes=2, parent="a")]
+                  damping_time=0.5, modes=2, parent="a"),
+             dict(name="arc", points=arc(1200.0, 150.0, 9), frequency=1.2, amplitude=4.0, damping_time=1.0,
+                  lean=5.0, modes=3)]
     caches = {s: simulate(rt, tmp_path, scene_text(skels, period=6.0, strength=s), name=f"m{s}.npz")
               for s in (0.0, 1.0, 2.0)}
     still = caches[0.0]
@@ -279,17 +493,23 @@ def test_strength_scales_sway_and_lean_linearly(rt, tmp_path):
     err = np.abs(two - 2 * one).max()
     tol = 1e-5 * np.abs(two).max()
     assert err < tol, f"strength 2 vs 2 x strength 1: {err:.3g} / tol {tol:.3g}"
-    t2 = tip(caches[2.0])
-    assert np.allclose(t2.std(0), [20.0, 12.0, 6.0], rtol=1e-5), t2.std(0)
-    assert t2[:, 0].mean() == pytest.approx(6.0, abs=1e-4)
+    d2 = linear_tip(caches[2.0])
+    rms = np.array([rms_about_mean(d2[:, s]) for s in range(4)])
+    assert np.allclose(rms, [20.0, 12.0, 6.0, 8.0], rtol=1e-5), f"RMS of the linearised tips {rms} px"
+    lean = d2.mean(0) @ wind_unit(0.0)
+    assert lean[0] == pytest.approx(6.0, abs=1e-4) and lean[3] == pytest.approx(10.0, abs=1e-4), lean
 
 
 def test_steady_wind_leans_without_swaying_and_says_so(rt, tmp_path):
     sc = parse_scene(scene_text([stem("calm", 300.0, lean=5.0)], period=4.0, turbulence=0.0),
                      tmp_path / "scene.toml", check_images=False)
     motion = Motion(rt, sc, build_rig(sc))
-    t = (motion.modal(np.arange(sc.loop_frames)).astype(np.float64) * TIP[:3]).sum(-1)[:, 0]
-    assert np.ptp(t) == 0.0 and t.mean() == pytest.approx(5.0, abs=1e-5)
+    modal = motion.modal(np.arange(sc.loop_frames)).astype(np.float64)
+    assert np.ptp(modal, axis=0).max() == 0.0, "no turbulence: a still pose"
+    e = tip_vectors_ref({"skeleton_offsets": motion.rig.offsets, "rest_points": motion.rig.rest_points,
+                         "modal": modal})
+    lean = modal[0, 0] @ e[0] @ wind_unit(0.0)
+    assert lean == pytest.approx(5.0, abs=1e-5), f"tip {lean} px along the wind, lean 5 px"
     assert len(motion.notes) == 1 and "'calm'" in motion.notes[0] and "cannot sway" in motion.notes[0]
 
 
@@ -320,8 +540,10 @@ def test_children_stay_attached_keep_lengths_and_sway(rt, tmp_path):
         seg_rest = np.hypot(*np.diff(rest[off[s]:off[s + 1]], axis=0).T)
         seg = np.hypot(*np.diff(pts[:, off[s]:off[s + 1]], axis=1).transpose(2, 0, 1))
         assert np.abs(seg - seg_rest).max() < 1e-3, f"{rig.names[s]}: a segment changed length"
-    # amplitudes hold for the total (wind + base) sway of the children
-    assert np.allclose(tip(c).std(0), [20.0, 8.0, 3.0], rtol=1e-4), tip(c).std(0)
+    # amplitudes hold for the total (wind + base) sway of the children, in their own frames
+    d = linear_tip(c)
+    rms = np.array([rms_about_mean(d[:, s]) for s in range(3)])
+    assert np.allclose(rms, [20.0, 8.0, 3.0], rtol=1e-4), f"RMS of the linearised tips {rms} px"
     # the base excitation reaches the children: the twig's sway carries the trunk's 0.5 Hz
     twig = tip(c)[:, 2] - tip(c)[:, 2].mean()
     freq = np.fft.rfftfreq(twig.size, 1 / 30.0)
