@@ -1,0 +1,567 @@
+"""Per-layer triangle meshes bound to the skeletons (METHOD.md section 7).
+
+Stage order (STYLE.md habit 7): scene -> rig -> dynamics -> pose -> **mesh/skin** -> raster -> output.
+This module plans on the host, once per scene; ``skin.py`` moves the vertices on the device.
+
+Mesh
+----
+A grid of square cells (``cell_px``) over each layer, aligned to texel corners,
+keeping the cells whose footprint dilated by ``margin_px`` touches a
+non-transparent texel; each kept cell is two triangles. A grid rather than
+strips along the skeletons because
+
+* it covers every non-transparent texel of any shape (leaves, flowers, ground
+  with no skeleton, a stem one pixel wide) whatever the skeletons look like;
+* its triangles never overlap at rest and their vertices lie on integer layer
+  pixels, so an undeformed triangle maps onto the texture exactly and a rest
+  render reproduces the layer composite;
+* with the margin, the mesh boundary lies at least ``margin_px`` texels beyond
+  every non-transparent texel, so triangle edges at the silhouette lie on
+  transparent texels and antialiasing comes from the texture.
+
+Diagonals alternate in a checkerboard so that a bend to the left and a bend
+to the right are approximated alike.
+
+Ownership and binding
+---------------------
+Sprites are the connected components (8-connected) of a layer's
+non-transparent texels. A skeleton belongs to the sprite that most of its
+polyline lies on (or nearest to). A vertex belongs to the sprite of its nearest
+non-transparent texel and is bound to the nearest one or two skeletons of that
+sprite; vertices of a sprite without skeletons stay still.
+
+Each binding is a point on a skeleton plus an offset in the skeleton's frame:
+segment ``j``, arc length ``along`` from the segment's start (rest pixels)
+and signed distance ``normal`` along the frame normal, solving
+``v = C(s) + normal * N(s)`` at rest. The frame ``T(s), N(s)`` is the
+segment's unit tangent, blended with the neighbouring segment's over a window
+of half-width ``JOINT_WINDOW * min(l_{j-1}, l_j)`` around each joint, so that
+the normal turns smoothly through a bent joint and the texture neither folds
+on the inner side nor tears on the outer side. Below the root (``s < 0``) the
+root segment's frame extends; for a skeleton without parent the displacement
+fades linearly to zero over ``min(ROOT_FADE_PX, l_0 / 2)`` below the root, so the
+ground stays still.
+Past the tip the tip tangent extends. Two skeletons of a sprite blend with
+weights that fall off smoothly with the difference of their distances, over
+``blend_px`` (see :func:`blend_weights`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+JOINT_WINDOW = 0.5        # half-window at a joint, as a fraction of the shorter adjacent segment (<= 0.5)
+ROOT_FADE_PX = 8.0        # root skeletons: displacement fades out this far below the root
+DEFAULT_CELL_PX = 8
+DEFAULT_MARGIN_PX = 2
+DEFAULT_BLEND_PX = 6.0
+_BRUTE_FORCE_SKELETONS = 32   # sprites with more skeletons find candidates with a k-d tree
+
+
+@dataclass(frozen=True)
+class LayerMesh:
+    """The triangle mesh of one layer and the skinning bindings of its vertices.
+
+    Attributes
+    ----------
+    layer_index : int
+    offset : tuple
+        The layer's offset (x, y) in the output frame.
+    triangles : ndarray (T, 3) int32
+        Vertex indices, positive orientation (y down), row-major cell order.
+    rest : ndarray (V, 2) float32
+        Rest positions in layer pixels (integers: texel corners).
+    sprite : ndarray (V,) int32
+        Sprite label of each vertex (1..; 0 only in an empty mesh).
+    skeleton : ndarray (V, 2) int32
+        Rig skeleton index of each binding, -1 for none.
+    segment : ndarray (V, 2) int32
+        Segment of that skeleton.
+    along_px : ndarray (V, 2) float32
+        Rest arc length from the segment's start (< 0 below the root, > length past the tip).
+    normal_px : ndarray (V, 2) float32
+        Signed offset along the frame normal ``N = (-T_y, T_x)``.
+    weight : ndarray (V, 2) float32
+        Blend weights; they sum to 1, or 0 for a vertex no skeleton owns.
+    cell_px, margin_px : int
+    """
+
+    layer_index: int
+    offset: tuple
+    triangles: np.ndarray
+    rest: np.ndarray
+    sprite: np.ndarray
+    skeleton: np.ndarray
+    segment: np.ndarray
+    along_px: np.ndarray
+    normal_px: np.ndarray
+    weight: np.ndarray
+    cell_px: int
+    margin_px: int
+
+    @property
+    def vertex_count(self) -> int:
+        return len(self.rest)
+
+    @property
+    def triangle_count(self) -> int:
+        return len(self.triangles)
+
+
+# ---------------------------------------------------------------------------
+# skeleton frames
+
+
+@dataclass(frozen=True)
+class SkeletonGeometry:
+    """Rest skeleton data the skinning frame needs, per point of the rig (output-frame pixels)."""
+
+    offsets: np.ndarray        # (S+1,) int64, as rig.offsets
+    points: np.ndarray         # (P, 2) float64 rest polylines
+    seg_len: np.ndarray        # (P,) rest length of the segment starting at each point (0 at a tip)
+    half_window: np.ndarray    # (P,) half-width of the joint window at each point (0 at root and tip)
+    cum: np.ndarray            # (P,) rest arc length of each point from its skeleton's root
+    length: np.ndarray         # (S,) arc length L
+    root_fade_px: np.ndarray   # (S,) fade width below the root; 0 for a skeleton with a parent
+
+
+def skeleton_geometry(rig) -> SkeletonGeometry:
+    """Segment lengths, joint windows and root fades of every skeleton of ``rig``.
+
+    Parameters
+    ----------
+    rig : dyntex_cl.rig.Rig
+
+    Returns
+    -------
+    SkeletonGeometry
+    """
+    offsets = np.asarray(rig.offsets, np.int64)
+    pts = np.asarray(rig.rest_points, np.float64).reshape(-1, 2)
+    P, S = len(pts), len(offsets) - 1
+    seg_len = np.zeros(P)
+    half = np.zeros(P)
+    cum = np.zeros(P)
+    length = np.zeros(S)
+    fade = np.zeros(S)
+    for k in range(S):
+        a, b = int(offsets[k]), int(offsets[k + 1])
+        ls = np.hypot(*np.diff(pts[a:b], axis=0).T)
+        seg_len[a:b - 1] = ls
+        cum[a + 1:b] = np.cumsum(ls)
+        length[k] = ls.sum()
+        half[a + 1:b - 1] = JOINT_WINDOW * np.minimum(ls[:-1], ls[1:])
+        fade[k] = min(ROOT_FADE_PX, 0.5 * ls[0]) if rig.parent[k] < 0 else 0.0
+    return SkeletonGeometry(offsets=offsets, points=pts, seg_len=seg_len, half_window=half, cum=cum,
+                            length=length, root_fade_px=fade)
+
+
+def _unit(v):
+    n = np.hypot(v[..., 0], v[..., 1])
+    return v / np.maximum(n, 1e-300)[..., None]
+
+
+def frame_at(geom: SkeletonGeometry, skel, seg, along, points=None):
+    """Curve point ``C`` and unit tangent ``T`` of the skinning frame, vectorized, float64.
+
+    Parameters
+    ----------
+    geom : SkeletonGeometry
+    skel, seg : int arrays (N,)
+        Skeleton and segment.
+    along : float array (N,)
+        Rest arc length from the segment's start.
+    points : ndarray (P, 2), optional
+        Polylines to evaluate (deformed); default the rest polylines.
+
+    Returns
+    -------
+    C, T : ndarray (N, 2)
+        The normal is ``N = (-T_y, T_x)``.
+    """
+    pts = geom.points if points is None else np.asarray(points, np.float64)
+    skel = np.asarray(skel, np.int64)
+    seg = np.asarray(seg, np.int64)
+    along = np.asarray(along, np.float64)
+    g = geom.offsets[skel] + seg
+    nseg = geom.offsets[skel + 1] - geom.offsets[skel] - 1
+    a, b = pts[g], pts[g + 1]
+    lrest = geom.seg_len[g]
+    C = a + (along / lrest)[:, None] * (b - a)
+    t = _unit(b - a)
+    T = t.copy()
+    h0, h1 = geom.half_window[g], geom.half_window[g + 1]
+    start = (seg > 0) & (along < h0)
+    if start.any():
+        gs = g[start]
+        tp = _unit(pts[gs] - pts[gs - 1])
+        beta = np.clip(0.5 + 0.5 * along[start] / h0[start], 0.0, 1.0)[:, None]
+        T[start] = _unit((1 - beta) * tp + beta * t[start])
+    end = ~start & (seg < nseg - 1) & (along > lrest - h1)
+    if end.any():
+        ge = g[end]
+        tn = _unit(pts[ge + 2] - pts[ge + 1])
+        beta = np.clip(0.5 * (along[end] - (lrest[end] - h1[end])) / h1[end], 0.0, 1.0)[:, None]
+        T[end] = _unit((1 - beta) * t[end] + beta * tn)
+    return C, T
+
+
+def invert_frames(geom: SkeletonGeometry, skel, v, iterations: int = 52):
+    """Binding coordinates of points ``v`` on skeletons ``skel``: ``v = C(s) + normal * N(s)``.
+
+    Solves ``(v - C(s)) . T(s) = 0`` for the arc length ``s`` by bisection on
+    ``[-|v - root| - 1, L + |v - tip| + 1]``, where the left end is positive and
+    the right end negative (the frame extends straight past both ends).
+
+    Parameters
+    ----------
+    geom : SkeletonGeometry
+    skel : int array (N,)
+    v : ndarray (N, 2)
+        Points in output-frame pixels (the rig's frame).
+
+    Returns
+    -------
+    seg : int64 (N,), along : float64 (N,), normal : float64 (N,)
+    """
+    skel = np.asarray(skel, np.int64)
+    v = np.asarray(v, np.float64).reshape(-1, 2)
+    if len(skel) == 0:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    first = geom.offsets[skel]
+    last = geom.offsets[skel + 1] - 1
+    L = geom.length[skel]
+    # Global search keys: skeleton k's points at base[k] + cum, ranges disjoint.
+    S = len(geom.length)
+    base = np.zeros(S)
+    base[1:] = np.cumsum(geom.length[:-1] + 1.0)
+    point_skel = np.repeat(np.arange(S), np.diff(geom.offsets))
+    keys = base[point_skel] + geom.cum
+
+    def locate(s):
+        q = base[skel] + np.clip(s, 0.0, L)
+        gidx = np.searchsorted(keys, q, side="right") - 1
+        seg = np.clip(gidx - first, 0, last - first - 1)
+        return seg, s - geom.cum[first + seg]
+
+    def residual(s):
+        seg, along = locate(s)
+        C, T = frame_at(geom, skel, seg, along)
+        return np.einsum("ij,ij->i", v - C, T)
+
+    lo = -np.hypot(*(v - geom.points[first]).T) - 1.0
+    hi = L + np.hypot(*(v - geom.points[last]).T) + 1.0
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        pos = residual(mid) > 0
+        lo = np.where(pos, mid, lo)
+        hi = np.where(pos, hi, mid)
+    s = 0.5 * (lo + hi)
+    seg, along = locate(s)
+    C, T = frame_at(geom, skel, seg, along)
+    normal = (v[:, 0] - C[:, 0]) * -T[:, 1] + (v[:, 1] - C[:, 1]) * T[:, 0]
+    return seg, along, normal
+
+
+# ---------------------------------------------------------------------------
+# ownership
+
+
+def polyline_distance(points, poly) -> np.ndarray:
+    """Euclidean distance from each of ``points`` (N, 2) to the polyline ``poly`` (n, 2)."""
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    poly = np.asarray(poly, np.float64).reshape(-1, 2)
+    best = np.full(len(points), np.inf)
+    for a, b in zip(poly[:-1], poly[1:]):
+        d = b - a
+        t = np.clip(((points - a) @ d) / max(d @ d, 1e-300), 0.0, 1.0)
+        q = a + t[:, None] * d
+        best = np.minimum(best, np.hypot(*(points - q).T))
+    return best
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def blend_weights(d1, d2, d3, blend_px: float):
+    """Weights of the nearest and second-nearest skeleton from the three nearest distances.
+
+    With ``d_ref = min(d1 + blend_px, d3)``, ``w_i = smoothstep((d_ref - d_i) / blend_px)``,
+    normalised. A weight reaches 0 exactly where the skeleton stops being among
+    the two nearest (``d2 = d3``) or falls ``blend_px`` behind the nearest, so
+    the weights are continuous in the vertex position: no tear where the
+    owner changes. Missing skeletons have distance ``inf``.
+
+    Returns
+    -------
+    w1, w2 : ndarray
+    """
+    d1, d2, d3 = (np.asarray(d, np.float64) for d in (d1, d2, d3))
+    d_ref = np.minimum(d1 + blend_px, d3)
+    w1 = _smoothstep((d_ref - d1) / blend_px)
+    w2 = np.where(np.isfinite(d2), _smoothstep((d_ref - d2) / blend_px), 0.0)
+    total = w1 + w2
+    none = total <= 0          # three skeletons exactly equidistant: give it to the first
+    w1 = np.where(none, 1.0, w1 / np.where(none, 1.0, total))
+    w2 = np.where(none, 0.0, w2 / np.where(none, 1.0, total))
+    return w1, w2
+
+
+def _three_nearest(points, polys):
+    """Indices (N, 3) into ``polys`` and exact distances (N, 3) of the three nearest polylines."""
+    N, S = len(points), len(polys)
+    if S <= _BRUTE_FORCE_SKELETONS:
+        cand = np.broadcast_to(np.arange(S), (N, S))
+    else:
+        # Candidates from densely resampled polylines (spacing <= 1 px); exact distances below.
+        from scipy.spatial import cKDTree
+
+        samples, owner = [], []
+        for k, poly in enumerate(polys):
+            dense = _resample(poly, 1.0)
+            samples.append(dense)
+            owner.append(np.full(len(dense), k))
+        samples, owner = np.concatenate(samples), np.concatenate(owner)
+        kq = min(len(samples), 64)
+        _, nn = cKDTree(samples).query(points, k=kq)
+        nn = nn.reshape(N, kq)
+        ids = owner[nn]
+        cand = np.full((N, 6), -1, np.int64)
+        for r in range(N):
+            u = list(dict.fromkeys(ids[r].tolist()))[:6]
+            cand[r, :len(u)] = u
+    dist = np.full(cand.shape, np.inf)
+    for k in np.unique(cand[cand >= 0]):
+        rows, cols = np.nonzero(cand == k)
+        dist[rows, cols] = polyline_distance(points[rows], polys[k])
+    order = np.argsort(dist, axis=1, kind="stable")[:, :3]
+    idx = np.take_along_axis(np.asarray(cand), order, axis=1)
+    d = np.take_along_axis(dist, order, axis=1)
+    if idx.shape[1] < 3:
+        pad = 3 - idx.shape[1]
+        idx = np.concatenate([idx, np.full((N, pad), -1)], axis=1)
+        d = np.concatenate([d, np.full((N, pad), np.inf)], axis=1)
+    idx = np.where(np.isfinite(d), idx, -1)
+    return idx, d
+
+
+def _resample(poly, spacing):
+    poly = np.asarray(poly, np.float64)
+    out = [poly[:1]]
+    for a, b in zip(poly[:-1], poly[1:]):
+        n = max(1, int(np.ceil(np.hypot(*(b - a)) / spacing)))
+        t = (np.arange(1, n + 1) / n)[:, None]
+        out.append(a + t * (b - a))
+    return np.concatenate(out)
+
+
+# ---------------------------------------------------------------------------
+# meshes
+
+
+def _empty_mesh(index, offset, cell_px, margin_px) -> LayerMesh:
+    z2i = np.zeros((0, 2), np.int32)
+    z2f = np.zeros((0, 2), np.float32)
+    return LayerMesh(layer_index=index, offset=tuple(offset), triangles=np.zeros((0, 3), np.int32), rest=z2f,
+                     sprite=np.zeros(0, np.int32), skeleton=z2i, segment=z2i, along_px=z2f, normal_px=z2f,
+                     weight=z2f, cell_px=cell_px, margin_px=margin_px)
+
+
+def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom: SkeletonGeometry | None, *,
+                     cell_px: int = DEFAULT_CELL_PX, margin_px: int = DEFAULT_MARGIN_PX,
+                     blend_px: float = DEFAULT_BLEND_PX) -> LayerMesh:
+    """Mesh and bindings of one layer.
+
+    Parameters
+    ----------
+    index : int
+        Layer index.
+    texture : ndarray (h, w, 4)
+        Premultiplied RGBA; a texel is non-transparent when any channel is non-zero.
+    offset : (x, y)
+        Layer offset in the output frame.
+    skeleton_ids : sequence of int
+        Rig indices of the skeletons drawn on this layer.
+    skeleton_points : sequence of ndarray (n, 2)
+        Their rest polylines in layer pixels.
+    geom : SkeletonGeometry or None
+        The rig's skeleton geometry (None when the layer has no skeletons).
+    cell_px, margin_px, blend_px :
+        Grid cell side, transparent margin and skeleton blend width, pixels.
+
+    Returns
+    -------
+    LayerMesh
+    """
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+    from skimage.measure import label
+
+    if cell_px < 1 or margin_px < 1:
+        raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
+    mask = np.any(np.asarray(texture) != 0, axis=-1)
+    if not mask.any():
+        return _empty_mesh(index, offset, cell_px, margin_px)
+    h, w = mask.shape
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    gx0, gy0 = int(cols[0]) - margin_px, int(rows[0]) - margin_px          # grid origin, layer px
+    ncx = -(-(int(cols[-1]) + 1 + margin_px - gx0) // cell_px)
+    ncy = -(-(int(rows[-1]) + 1 + margin_px - gy0) // cell_px)
+
+    # The grid extent plus a margin on every side, in texels; ex0, ey0 = its origin.
+    ex0, ey0 = gx0 - margin_px, gy0 - margin_px
+    ew, eh = ncx * cell_px + 2 * margin_px, ncy * cell_px + 2 * margin_px
+    ext = np.zeros((eh, ew), bool)
+    sx0, sy0 = max(ex0, 0), max(ey0, 0)
+    sx1, sy1 = min(ex0 + ew, w), min(ey0 + eh, h)
+    ext[sy0 - ey0:sy1 - ey0, sx0 - ex0:sx1 - ex0] = mask[sy0:sy1, sx0:sx1]
+
+    # Keep a cell when its footprint dilated by the margin touches a non-transparent texel.
+    dil = ndimage.binary_dilation(ext, structure=np.ones((2 * margin_px + 1,) * 2, bool))
+    cells = dil[margin_px:margin_px + ncy * cell_px, margin_px:margin_px + ncx * cell_px]
+    keep = cells.reshape(ncy, cell_px, ncx, cell_px).any(axis=(1, 3))
+
+    used = np.zeros((ncy + 1, ncx + 1), bool)
+    used[:-1, :-1] |= keep
+    used[:-1, 1:] |= keep
+    used[1:, :-1] |= keep
+    used[1:, 1:] |= keep
+    vid = np.full(used.shape, -1, np.int64)
+    vid[used] = np.arange(int(used.sum()))
+    cj, ci = np.nonzero(used)
+    rest = np.column_stack([gx0 + ci * cell_px, gy0 + cj * cell_px]).astype(np.float64)
+
+    kj, ki = np.nonzero(keep)
+    a, b = vid[kj, ki], vid[kj, ki + 1]
+    c, d = vid[kj + 1, ki + 1], vid[kj + 1, ki]
+    even = ((ki + kj) % 2 == 0)[:, None]
+    t1 = np.where(even, np.column_stack([a, b, c]), np.column_stack([a, b, d]))
+    t2 = np.where(even, np.column_stack([a, c, d]), np.column_stack([b, c, d]))
+    triangles = np.stack([t1, t2], axis=1).reshape(-1, 3).astype(np.int32)
+
+    # Sprites, and the sprite of each vertex: that of the non-transparent texel whose centre is nearest
+    # (a k-d tree over the texel centres: exact for vertices on texel corners, and for skeleton points).
+    labels = label(ext, connectivity=2)
+    ty, tx = np.nonzero(labels)
+    tree = cKDTree(np.column_stack([tx + ex0 + 0.5, ty + ey0 + 0.5]))
+    texel_sprite = labels[ty, tx].astype(np.int32)
+    sprite = texel_sprite[tree.query(rest)[1]]
+
+    # The sprite of each skeleton: the one most of its resampled polyline lies on (or nearest to).
+    skel_sprite = np.array([np.bincount(texel_sprite[tree.query(_resample(poly, 0.5))[1]]).argmax()
+                            for poly in skeleton_points], np.int64)
+
+    V = len(rest)
+    bskel = np.full((V, 2), -1, np.int64)
+    bweight = np.zeros((V, 2))
+    for sp in np.unique(sprite):
+        members = np.flatnonzero(skel_sprite == sp)
+        verts = np.flatnonzero(sprite == sp)
+        if members.size == 0:
+            continue                                  # a sprite without skeletons stays still
+        if members.size == 1:
+            bskel[verts, 0] = skeleton_ids[members[0]]
+            bweight[verts, 0] = 1.0
+            continue
+        idx, dist = _three_nearest(rest[verts], [skeleton_points[m] for m in members])
+        w1, w2 = blend_weights(dist[:, 0], dist[:, 1], dist[:, 2], blend_px)
+        ids = np.asarray(skeleton_ids)[members]
+        bskel[verts, 0] = ids[idx[:, 0]]
+        second = (idx[:, 1] >= 0) & (w2 > 0)
+        bskel[verts[second], 1] = ids[idx[second, 1]]
+        bweight[verts, 0] = w1
+        bweight[verts[second], 1] = w2[second]
+
+    seg = np.zeros((V, 2), np.int64)
+    along = np.zeros((V, 2))
+    normal = np.zeros((V, 2))
+    bound = bskel >= 0
+    if bound.any():
+        rows_b, cols_b = np.nonzero(bound)
+        v_out = rest[rows_b] + np.asarray(offset, np.float64)
+        sg, al, nm = invert_frames(geom, bskel[rows_b, cols_b], v_out)
+        seg[rows_b, cols_b], along[rows_b, cols_b], normal[rows_b, cols_b] = sg, al, nm
+
+    return LayerMesh(layer_index=index, offset=tuple(float(o) for o in offset), triangles=triangles,
+                     rest=rest.astype(np.float32), sprite=sprite, skeleton=bskel.astype(np.int32),
+                     segment=seg.astype(np.int32), along_px=along.astype(np.float32),
+                     normal_px=normal.astype(np.float32), weight=bweight.astype(np.float32),
+                     cell_px=int(cell_px), margin_px=int(margin_px))
+
+
+def build_meshes(scene, rig, textures, *, cell_px: int = DEFAULT_CELL_PX, margin_px: int = DEFAULT_MARGIN_PX,
+                 blend_px: float = DEFAULT_BLEND_PX) -> list:
+    """One :class:`LayerMesh` per layer of ``scene`` (empty for a fully transparent layer).
+
+    Parameters
+    ----------
+    scene : Scene
+    rig : dyntex_cl.rig.Rig
+        Built from ``scene`` (its skeleton indices are the bindings' indices).
+    textures : list of ndarray (h, w, 4)
+        Premultiplied linear RGBA per layer (``images.read_image``).
+    cell_px : int
+        Grid cell side in pixels (8 to 16 is reasonable).
+    margin_px : int
+        Transparent margin around non-transparent texels, at least 2 for edges on transparent texels
+        with room to spare.
+    blend_px : float
+        Distance difference over which two skeletons of a sprite blend.
+
+    Returns
+    -------
+    list of LayerMesh
+
+    Examples
+    --------
+    >>> meshes = build_meshes(scene, build_rig(scene), textures)   # doctest: +SKIP
+    >>> meshes[0].triangles.shape                                  # doctest: +SKIP
+    (5120, 3)
+    """
+    if len(textures) != len(scene.layers):
+        raise ValueError(f"got {len(textures)} textures for {len(scene.layers)} layers")
+    geom = skeleton_geometry(rig) if rig.count else None
+    out = []
+    for li, (layer, tex) in enumerate(zip(scene.layers, textures)):
+        ids = [k for k in range(rig.count) if int(rig.layer[k]) == li]
+        pts = [np.asarray(scene.skeletons[k].points, np.float64) for k in ids]
+        out.append(build_layer_mesh(li, tex, layer.offset, ids, pts, geom, cell_px=cell_px,
+                                    margin_px=margin_px, blend_px=blend_px))
+    return out
+
+
+def mesh_arrays(meshes, vertices_per_frame) -> dict:
+    """The ``--with-mesh`` arrays of the motion cache (CONTRACT.md).
+
+    Parameters
+    ----------
+    meshes : list of LayerMesh
+        One per layer, in layer order.
+    vertices_per_frame : ndarray (F, V, 2)
+        Deformed vertices of all layers, concatenated in layer order, output-frame
+        pixels (``skin.Skinner.vertices``).
+
+    Returns
+    -------
+    dict
+        ``mesh{i}_triangles`` (T, 3) int32, ``mesh{i}_rest`` (V_i, 2) float32 layer
+        pixels and ``mesh{i}_vertices`` (F, V_i, 2) float32 output-frame pixels.
+    """
+    verts = np.asarray(vertices_per_frame, np.float32)
+    total = sum(m.vertex_count for m in meshes)
+    if verts.ndim != 3 or verts.shape[1:] != (total, 2):
+        raise ValueError(f"vertices_per_frame has shape {verts.shape}; expected (F, {total}, 2)")
+    out = {}
+    start = 0
+    for i, m in enumerate(meshes):
+        V = m.vertex_count
+        out[f"mesh{i}_triangles"] = np.ascontiguousarray(m.triangles, np.int32)
+        out[f"mesh{i}_rest"] = np.ascontiguousarray(m.rest, np.float32)
+        out[f"mesh{i}_vertices"] = np.ascontiguousarray(verts[:, start:start + V])
+        start += V
+    return out

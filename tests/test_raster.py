@@ -1,0 +1,511 @@
+"""The rasterizer stages (raster_setup.cl, raster_bin.cl, raster_tile.cl, resolve.cl) against plain
+float64 NumPy references, and the invariants of METHOD.md section 7: watertight shared edges (a mesh
+that tiles the frame at alpha 0.5 gives exactly uniform alpha) and a rest pose that reproduces the
+still composite.
+
+Every device output a test reads is pre-filled with NaN (or a sentinel) so an unwritten element fails.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dyntex_cl.errors import InputError
+from dyntex_cl.images import encode_for_file, linear_to_srgb, write_image
+from dyntex_cl.mesh import LayerMesh, build_meshes
+from dyntex_cl.raster import (CODE_BUCKETS, Rasterizer, code_tables, composite_reference, encoding_for,
+                              support_box)
+from dyntex_cl.rig import build_rig
+from dyntex_cl.runtime import Runtime
+from dyntex_cl.scene import Layer, Scene, Wind
+
+cl = pytest.importorskip("pyopencl")
+
+HALF_REL = 2.0 ** -11          # relative rounding error of a half float (round to nearest)
+
+
+@pytest.fixture(scope="module")
+def rt():
+    return Runtime.get()
+
+
+# ---------------------------------------------------------------- helpers
+
+def make_scene(width, height, offsets, background=(0.0, 0.0, 0.0, 0.0)):
+    """A scene of layers at ``offsets`` without skeletons (images are passed to the stages directly)."""
+    layers = tuple(Layer(name=f"l{i}", image=Path(f"/nonexistent/l{i}.png"), subimage=None,
+                         offset=(float(o[0]), float(o[1])), skeletons=(), width=0, height=0, key=f"layers[{i}]")
+                   for i, o in enumerate(offsets))
+    return Scene(path=Path("/nonexistent/scene.toml"), width=width, height=height, fps=24.0, period_s=1.0,
+                 background=background, seed=1, wind=Wind(), layers=layers, skeletons=())
+
+
+def plain_mesh(index, rest, triangles) -> LayerMesh:
+    """A LayerMesh with the given geometry and no skeleton bindings."""
+    V = len(rest)
+    z2i = np.full((V, 2), -1, np.int32)
+    z2f = np.zeros((V, 2), np.float32)
+    return LayerMesh(layer_index=index, offset=(0.0, 0.0), triangles=np.asarray(triangles, np.int32).reshape(-1, 3),
+                     rest=np.asarray(rest, np.float32).reshape(-1, 2), sprite=np.ones(V, np.int32), skeleton=z2i,
+                     segment=np.zeros((V, 2), np.int32), along_px=z2f, normal_px=z2f, weight=z2f, cell_px=8,
+                     margin_px=2)
+
+
+def grid_mesh(x0, y0, nx, ny, step):
+    """Vertices (ny+1)*(nx+1) of a grid from (x0, y0) and two triangles per cell, alternating diagonals."""
+    gx, gy = np.meshgrid(np.arange(nx + 1) * step + x0, np.arange(ny + 1) * step + y0)
+    verts = np.column_stack([gx.ravel(), gy.ravel()]).astype(np.float64)
+    tris = []
+    for j in range(ny):
+        for i in range(nx):
+            a, b = j * (nx + 1) + i, j * (nx + 1) + i + 1
+            c, d = b + nx + 1, a + nx + 1
+            tris += [(a, b, c), (a, c, d)] if (i + j) % 2 == 0 else [(a, b, d), (b, c, d)]
+    return verts, np.array(tris, np.int32)
+
+
+def blob_texture(rng, h, w, n=3):
+    """Premultiplied linear RGBA: a few antialiased ellipses of smooth colour over transparency."""
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    tex = np.zeros((h, w, 4))
+    for _ in range(n):
+        cx, cy = rng.uniform(0.2, 0.8) * w, rng.uniform(0.2, 0.8) * h
+        rx, ry = rng.uniform(0.15, 0.4) * w, rng.uniform(0.15, 0.4) * h
+        d = np.sqrt(((xx - cx) / rx) ** 2 + ((yy - cy) / ry) ** 2)
+        cov = np.clip((1.0 - d) * min(rx, ry) + 0.5, 0.0, 1.0) * rng.uniform(0.6, 1.0)
+        colour = rng.uniform(0.05, 1.0, 3) * (1.0 + 0.3 * np.sin(xx[..., None] * 0.7 + yy[..., None] * 0.4))
+        src = np.concatenate([np.clip(colour, 0, 1) * cov[..., None], cov[..., None]], axis=-1)
+        tex = src + (1.0 - src[..., 3:4]) * tex
+    return tex.astype(np.float32)
+
+
+def as_half(textures):
+    return [np.asarray(t, np.float32).astype(np.float16).astype(np.float64) for t in textures]
+
+
+def upload(rt, array):
+    return cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                     hostbuf=np.ascontiguousarray(array, np.float32))
+
+
+def run_stages(ra, vertices_dev, nframes, encoding="float"):
+    """setup -> bin -> tile into a batch whose outputs are pre-filled with NaN / sentinels."""
+    batch = ra.new_batch(nframes)
+    q = ra.queue
+    for buf, nbytes in ((batch.frame, 16 * ra.width * ra.height * nframes),
+                        (batch.tri_map, 32 * max(ra.tri_count, 1) * nframes)):
+        cl.enqueue_fill_buffer(q, buf, np.float32(np.nan), 0, nbytes)
+    for buf, nbytes in ((batch.tri_edge, 32 * max(ra.tri_count, 1) * nframes),
+                        (batch.tri_c, 32 * max(ra.tri_count, 1) * nframes),
+                        (batch.tri_bbox, 16 * max(ra.tri_count, 1) * nframes)):
+        cl.enqueue_fill_buffer(q, buf, np.int32(-0x55555556), 0, nbytes)
+    ra.setup(batch, vertices_dev, 0, nframes)
+    ra.bin(batch, nframes)
+    ra.tile(batch, nframes, encoding)
+    return batch, ra.download(batch.frame, nframes, encoding)
+
+
+def bilinear(tex, u):
+    """float64 bilinear sample of ``tex`` (h, w, 4) at layer positions ``u`` (N, 2); zero outside."""
+    h, w = tex.shape[:2]
+    fx, fy = u[:, 0] - 0.5, u[:, 1] - 0.5
+    x0, y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+    wx, wy = (fx - x0)[:, None], (fy - y0)[:, None]
+
+    def tap(yy, xx):
+        ok = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
+        return np.where(ok[:, None], tex[np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)], 0.0)
+
+    return ((1 - wy) * ((1 - wx) * tap(y0, x0) + wx * tap(y0, x0 + 1))
+            + wy * ((1 - wx) * tap(y0 + 1, x0) + wx * tap(y0 + 1, x0 + 1)))
+
+
+def snap(v):
+    """The device's fixed-point snap (raster_setup.cl dt_snap), mirrored in float32."""
+    s = np.clip(np.nan_to_num(np.asarray(v, np.float32)) * np.float32(256), np.float32(-2 ** 23), np.float32(2 ** 23))
+    return np.trunc(s + np.where(s >= 0, np.float32(0.5), np.float32(-0.5)).astype(np.float32)).astype(np.int64)
+
+
+def reference_raster(width, height, background, layers):
+    """Plain float64 rasterizer: for each triangle in order (layer, then triangle), the pixel centres it
+    covers by exact integer edge functions with the top-left rule, the rest position by barycentric
+    interpolation, a bilinear sample and "over".
+
+    ``layers``: list of (texture float64 (h, w, 4), vertices (V, 2) output px, rest (V, 2) layer px, triangles).
+    """
+    out = np.broadcast_to(np.asarray(background, np.float64), (height, width, 4)).copy()
+    px = (np.arange(width) * 256 + 128)[None, :].astype(object)
+    py = (np.arange(height) * 256 + 128)[:, None].astype(object)
+    pcx, pcy = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    for tex, verts, rest, tris in layers:
+        q = snap(verts)
+        for tri in tris:
+            i0, i1, i2 = (int(i) for i in tri)
+            a = [(int(q[i, 0]), int(q[i, 1])) for i in (i0, i1, i2)]
+            area = (a[1][0] - a[0][0]) * (a[2][1] - a[0][1]) - (a[1][1] - a[0][1]) * (a[2][0] - a[0][0])
+            if area == 0:
+                continue
+            order = (i0, i1, i2) if area > 0 else (i0, i2, i1)
+            a = [(int(q[i, 0]), int(q[i, 1])) for i in order]
+            covered = np.ones((height, width), bool)
+            for e in range(3):
+                (ax, ay), (bx, by) = a[(e + 1) % 3], a[(e + 2) % 3]
+                dx, dy = bx - ax, by - ay
+                E = (dx * (py - ay) - dy * (px - ax)).astype(np.int64)
+                top_left = dy < 0 or (dy == 0 and dx > 0)
+                covered &= (E > 0) | ((E == 0) & top_left)
+            if not covered.any():
+                continue
+            P = np.asarray([verts[i] for i in order], np.float64)
+            R = np.asarray([rest[i] for i in order], np.float64)
+            pts = np.column_stack([pcx[covered], pcy[covered]])
+            T = np.array([P[1] - P[0], P[2] - P[0]]).T
+            lam = np.linalg.solve(T, (pts - P[0]).T).T
+            u = R[0] + lam[:, :1] * (R[1] - R[0]) + lam[:, 1:] * (R[2] - R[0])
+            src = bilinear(tex, u)
+            out[covered] = src + (1.0 - src[:, 3:4]) * out[covered]
+    return out
+
+
+# ---------------------------------------------------------------- watertight raster
+
+@pytest.mark.parametrize("item_px", [None, 1, 4])
+@pytest.mark.parametrize("kind", ["centres", "jitter-fixed-point", "jitter-float"])
+def test_mesh_tiling_the_frame_at_alpha_half_gives_exactly_uniform_alpha(rt, kind, item_px):
+    """Every pixel of a frame tiled by triangles is covered exactly once: a second cover would give
+    alpha 0.75, a hole 0. Vertices on pixel centres put edges through pixel centres (the fill rule
+    decides); jittered meshes test arbitrary shared edges. Three frames batched on one launch.
+    item_px 1 is the GPU configuration (a work item per pixel), run here on the CPU."""
+    W, H, step = 61, 47, 5
+    rng = np.random.default_rng({"centres": 1, "jitter-fixed-point": 2, "jitter-float": 3}[kind])
+    verts, tris = grid_mesh(-2.5, -2.5, 14, 11, step)            # covers [-2.5, 67.5] x [-2.5, 52.5]
+    frames = []
+    for f in range(3):
+        v = verts.copy()
+        inner = (np.abs(v[:, 0] - verts[:, 0].mean()) < 30) & (np.abs(v[:, 1] - verts[:, 1].mean()) < 24)
+        if kind == "jitter-fixed-point":
+            v[inner] += rng.integers(-200, 201, (inner.sum(), 2)) / 256.0
+        elif kind == "jitter-float":
+            v[inner] += rng.uniform(-0.8, 0.8, (inner.sum(), 2))
+        else:
+            v[inner] += rng.integers(-1, 2, (inner.sum(), 2))       # still on pixel centres
+        frames.append(v)
+    value = np.array([0.25, 0.1, 0.05, 0.5], np.float32)
+    tex = np.broadcast_to(value, (90, 100, 4)).copy()            # far larger than the sampled area
+    offset = (-20, -15)
+    scene = make_scene(W, H, [offset])
+    rest = verts - np.asarray(offset)                            # rest positions well inside the texture
+    ra = Rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)], item_px=item_px)
+    _, out = run_stages(ra, upload(rt, np.stack(frames)), 3)
+    expect = value.astype(np.float16).astype(np.float32)
+    bad = np.argwhere(np.any(out != expect, axis=-1))
+    assert bad.size == 0, f"{len(bad)} pixels not covered exactly once, first {bad[:5].tolist()}: " \
+                          f"{out[tuple(bad[0])].tolist() if len(bad) else ''}"
+
+
+@pytest.mark.parametrize("item_px", [None, 1])
+def test_deformed_layers_match_the_plain_reference_rasterizer(rt, item_px):
+    """Two layers of a deformed mesh (one layer partly outside the frame, folded triangles included)
+    against reference_raster. Coverage is exact integer arithmetic in both; the samples differ by
+    float32 rounding of the rest position, |du| < 1e-4 px, times the texture gradient (< 1 per px),
+    plus float32 compositing: tolerance 2e-4."""
+    W, H = 40, 33
+    rng = np.random.default_rng(7)
+    scene = make_scene(W, H, [(0, 0), (-6, 5)], background=(0.1, 0.2, 0.3, 1.0))
+    textures = [blob_texture(rng, 40, 44), blob_texture(rng, 36, 52)]
+    textures_h = as_half(textures)
+    layers = []
+    meshes = []
+    for li, off in enumerate([(0, 0), (-6, 5)]):
+        rest, tris = grid_mesh(0, 0, 7, 6, 6)
+        v = (rest + np.asarray(off) + rng.uniform(-1.6, 1.6, rest.shape)).astype(np.float32).astype(np.float64)
+        v[3] = v[4] + (0.3, 0.2)                       # a fold: triangles at vertex 3 flip or thin out
+        layers.append((textures_h[li], v, rest, tris))
+        meshes.append(plain_mesh(li, rest, tris))
+    ra = Rasterizer(rt, scene, textures, meshes, item_px=item_px)
+    verts = np.concatenate([lay[1] for lay in layers])[None]
+    batch, out = run_stages(ra, upload(rt, verts), 1)
+    ref = reference_raster(W, H, scene.background, layers)
+    err = np.abs(out[0] - ref).max()
+    assert err < 2e-4, f"max error {err:.3g} / tolerance 2e-4"
+
+
+def test_setup_records_match_numpy(rt):
+    """Edge functions (exact), pixel boxes (exact) and the inverse-affine map of setup_triangles."""
+    W, H = 30, 20
+    rng = np.random.default_rng(11)
+    rest, tris = grid_mesh(0, 0, 4, 3, 7)
+    v = rest + rng.uniform(-2, 2, rest.shape) + (-5, 2)
+    v[0] = (np.nan, 1.0)                                        # culled: touches a NaN vertex
+    scene = make_scene(W, H, [(0, 0)])
+    tex = np.ones((24, 30, 4), np.float32)                     # every triangle draws
+    ra = Rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)])
+    assert ra.tri_count == len(tris)
+    batch, _ = run_stages(ra, upload(rt, v[None]), 1)
+    T = ra.tri_count
+    edge = np.empty((T, 8), np.int32)
+    cc = np.empty((T, 4), np.int64)
+    mp = np.empty((T, 8), np.float32)
+    box = np.empty((T, 4), np.int32)
+    for host, dev in ((edge, batch.tri_edge), (cc, batch.tri_c), (mp, batch.tri_map), (box, batch.tri_bbox)):
+        cl.enqueue_copy(ra.queue, host, dev)
+    q = snap(v)
+    assert 0 < T <= len(tris)
+    for t, (i0, i1, i2) in enumerate(ra.triangles[:, :3]):     # the triangles that can draw, in order
+        if np.isnan(v[[i0, i1, i2]]).any():
+            assert box[t, 0] > box[t, 2], f"triangle {t} with a NaN vertex was not culled: {box[t]}"
+            continue
+        a = [tuple(int(c) for c in q[i]) for i in (i0, i1, i2)]
+        area = (a[1][0] - a[0][0]) * (a[2][1] - a[0][1]) - (a[1][1] - a[0][1]) * (a[2][0] - a[0][0])
+        if area == 0:
+            assert box[t, 0] > box[t, 2], f"degenerate triangle {t} was not culled"
+            continue
+        order = (i0, i1, i2) if area > 0 else (i0, i2, i1)
+        a = [tuple(int(c) for c in q[i]) for i in order]
+        for e in range(3):
+            (ax, ay), (bx, by) = a[(e + 1) % 3], a[(e + 2) % 3]
+            A, B = -(by - ay), bx - ax
+            bias = 0 if (by - ay < 0 or (by == ay and bx > ax)) else -1
+            assert (edge[t, e], edge[t, 3 + e]) == (A, B), f"triangle {t} edge {e}"
+            assert cc[t, e] == -(A * ax + B * ay) + bias, f"triangle {t} edge {e} constant"
+        xs = [c[0] for c in a]
+        ys = [c[1] for c in a]
+        expect_box = (max(-((128 - min(xs)) // 256), 0), max(-((128 - min(ys)) // 256), 0),
+                      min((max(xs) - 128) // 256, W - 1), min((max(ys) - 128) // 256, H - 1))
+        if expect_box[0] > expect_box[2] or expect_box[1] > expect_box[3]:
+            assert box[t, 0] > box[t, 2] or box[t, 1] > box[t, 3]
+            continue
+        assert tuple(box[t]) == expect_box, f"triangle {t}: box {box[t]} expected {expect_box}"
+        assert edge[t, 6] == 0
+        # The map sends each vertex onto its rest position: float32 rounding of positions ~30 px
+        # (ulp 2e-6) through M (entries ~1): tolerance 1e-4 px.
+        M = mp[t, :4].astype(np.float64).reshape(2, 2)
+        c = mp[t, 4:6].astype(np.float64)
+        for i in order:
+            err = np.abs(M @ v[i].astype(np.float32) + c - rest[i]).max()
+            tol = 1e-4
+            assert err < tol, f"triangle {t} vertex {i}: map error {err:.3g} / tolerance {tol:.3g}"
+
+
+def test_bins_hold_every_overlapping_triangle_sorted_and_overflow_is_retried(rt):
+    """After the tile stage each bin lists, ascending, exactly the triangles whose box touches the tile.
+    With bins far too small the host detects the overflow, re-sizes and bins again: same frame."""
+    W, H = 70, 50
+    rng = np.random.default_rng(5)
+    rest, tris = grid_mesh(0, 0, 9, 6, 8)
+    frames = np.stack([rest + rng.uniform(-3, 3, rest.shape) for _ in range(2)])
+    scene = make_scene(W, H, [(0, 0)], background=(0.0, 0.0, 0.0, 1.0))
+    tex = blob_texture(rng, 48, 72)
+    ra = Rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)])
+    batch, out_ok = run_stages(ra, upload(rt, frames), 2)
+    counts = np.empty((2, ra.tile_count), np.int32)
+    bins = np.empty((2, ra.bin_total), np.int32)
+    box = np.empty((2, ra.tri_count, 4), np.int32)
+    cl.enqueue_copy(ra.queue, counts, batch.bin_count)
+    cl.enqueue_copy(ra.queue, bins, batch.bins)
+    cl.enqueue_copy(ra.queue, box, batch.tri_bbox)
+    ts = ra.tile_size
+    for f in range(2):
+        for tile in range(ra.tile_count):
+            tx, ty = tile % ra.tiles_x, tile // ra.tiles_x
+            b = box[f]
+            hit = ((b[:, 0] <= b[:, 2]) & (b[:, 1] <= b[:, 3]) & (b[:, 0] // ts <= tx) & (b[:, 2] // ts >= tx)
+                   & (b[:, 1] // ts <= ty) & (b[:, 3] // ts >= ty))
+            got = bins[f, ra.bin_offset[tile]:ra.bin_offset[tile] + counts[f, tile]]
+            assert got.tolist() == np.flatnonzero(hit).tolist(), f"frame {f} tile {tile}"
+    ra.bin_capacity = np.ones(ra.tile_count, np.int64)           # force an overflow
+    ra._set_bin_offsets()
+    retries = ra.retries
+    _, out_retry = run_stages(ra, upload(rt, frames), 2)
+    assert ra.retries > retries, "a bin overflow went unnoticed"
+    np.testing.assert_array_equal(out_retry, out_ok)
+
+
+# ---------------------------------------------------------------- still composite
+
+def still_scene(rt, tmp_path=None, background=(0.2, 0.3, 0.5, 1.0)):
+    """Layers: blobs, one partly outside the frame, a fully transparent one, a 1x1 one."""
+    rng = np.random.default_rng(3)
+    offsets = [(0, 0), (-9, 20), (5, 5), (30, -30), (17, 11), (44, 3)]
+    textures = [blob_texture(rng, 40, 50), blob_texture(rng, 30, 36), np.zeros((12, 9, 4), np.float32),
+                blob_texture(rng, 50, 40), np.array([[[0.3, 0.2, 0.1, 0.6]]], np.float32),
+                blob_texture(rng, 20, 30)]
+    textures[5][..., :3] *= 3.0                       # premultiplied colour above 1 (HDR) is kept
+    return make_scene(56, 44, offsets, background=background), textures
+
+
+def test_rest_pose_reproduces_the_still_composite_float(rt):
+    """float output of a rest pose against composite_reference: with half-rounded textures only float32
+    compositing differs (tolerance 1e-5); against the exact textures the half storage adds at most
+    2^-11 relative per texel and layer (tolerance layers * 2 * 2^-11 * max value)."""
+    scene, textures = still_scene(rt)
+    rig = build_rig(scene)
+    meshes = build_meshes(scene, rig, textures)
+    ra = Rasterizer(rt, scene, textures, meshes)
+    _, out = run_stages(ra, upload(rt, ra.rest_vertices()[None]), 1)
+    ref_h = composite_reference(scene, as_half(textures))
+    err = np.abs(out[0] - ref_h).max()
+    assert err < 1e-5, f"max error vs half-rounded reference {err:.3g} / tolerance 1e-5"
+    ref = composite_reference(scene, textures)
+    tol = len(textures) * 2 * HALF_REL * max(float(np.abs(t).max()) for t in textures)
+    err = np.abs(out[0] - ref).max()
+    assert err < tol, f"max error vs exact reference {err:.3g} / tolerance {tol:.3g}"
+    bare = ra.render_bare()
+    err = np.abs(bare - ref_h).max()
+    assert err < 1e-5, f"composite_bare: max error {err:.3g} / tolerance 1e-5"
+
+
+def srgb8_mismatches_explained(dev, ref_float):
+    """8-bit codes equal encode_for_file's, except by one where the float64 value sits within float32
+    rounding of a decision threshold. Returns the unexplained mismatches."""
+    ref8, _ = encode_for_file(ref_float, "x.png")
+    diff = np.abs(dev.astype(np.int64) - ref8.astype(np.int64))
+    a = np.clip(ref_float[..., 3:4], 0, 1)
+    straight = np.where(a > 0, ref_float[..., :3] / np.where(a > 0, a, 1), 0)
+    pre = np.concatenate([np.clip(linear_to_srgb(np.clip(straight, 0, 1)), 0, 1) * 255, a * 255], axis=-1)
+    # float32 composite error ~5e-7, divided by alpha, times the steepest slope 255 * 12.92 of the code
+    near = np.abs(pre - np.floor(pre) - 0.5) < 2e-3 + 2e-3 / np.maximum(a, 1e-3)
+    return (diff > 1) | ((diff == 1) & ~near)
+
+
+def test_rest_pose_reproduces_the_still_composite_srgb8_and_half(rt):
+    scene, textures = still_scene(rt)
+    rig = build_rig(scene)
+    ra = Rasterizer(rt, scene, textures, build_meshes(scene, rig, textures))
+    vd = upload(rt, ra.rest_vertices()[None])
+    ref_h = composite_reference(scene, as_half(textures))
+    out8 = ra.render(vd, 1, "srgb8")
+    assert out8.dtype == np.uint8 and out8.shape == (1, 44, 56, 4)
+    bad = srgb8_mismatches_explained(out8[0], ref_h)
+    assert not bad.any(), f"{bad.sum()} unexplained 8-bit mismatches at {np.argwhere(bad)[:5].tolist()}"
+    outh = ra.render(vd, 1, "half")
+    assert outh.dtype == np.float16
+    err = np.abs(outh[0].astype(np.float64) - ref_h)
+    tol = HALF_REL * np.abs(ref_h) + 1e-5
+    assert np.all(err <= tol), f"half output: max error/tolerance {np.max(err / tol):.3g}"
+    bare8 = ra.render_bare("srgb8")
+    assert not srgb8_mismatches_explained(bare8, ref_h).any()
+
+
+def test_background_image_and_its_size_check(rt, tmp_path):
+    scene, textures = still_scene(rt)
+    rng = np.random.default_rng(9)
+    bg = (rng.uniform(0, 255, (44, 56, 4))).astype(np.uint8)
+    bg[..., 3] = 255
+    write_image(tmp_path / "bg.png", bg, unassociated=True)
+    scene_img = make_scene(56, 44, [lay.offset for lay in scene.layers], background=tmp_path / "bg.png")
+    rig = build_rig(scene_img)
+    meshes = build_meshes(scene_img, rig, textures)
+    ra = Rasterizer(rt, scene_img, textures, meshes)
+    _, out = run_stages(ra, upload(rt, ra.rest_vertices()[None]), 1)
+    ref = composite_reference(scene_img, as_half(textures))
+    err = np.abs(out[0] - ref).max()
+    assert err < 1e-5, f"max error {err:.3g} / tolerance 1e-5"
+    wrong = make_scene(57, 44, [lay.offset for lay in scene.layers], background=tmp_path / "bg.png")
+    with pytest.raises(InputError, match=r"bg.png is 56x44 pixels; expected the output size 57x44"):
+        Rasterizer(rt, wrong, textures, meshes)
+
+
+def test_fractional_offsets_and_batches(rt):
+    """A layer at a fractional offset samples between texels; float32 rounding of the rest position
+    (ulp of ~50 px) bounds the error by 1e-4 px times the texture gradient (< 1): tolerance 2e-4.
+    Several frames per launch and one frame per launch give the same frames."""
+    rng = np.random.default_rng(4)
+    scene = make_scene(40, 30, [(0.375, -0.25), (3.3, 2.7)], background=(0.0, 0.0, 0.0, 0.0))
+    textures = [blob_texture(rng, 32, 40), blob_texture(rng, 20, 24)]
+    meshes = build_meshes(scene, build_rig(scene), textures)
+    ra = Rasterizer(rt, scene, textures, meshes)
+    rest = ra.rest_vertices()
+    frames = np.stack([rest, rest + 0.5, rest + rng.uniform(-0.4, 0.4, rest.shape)])
+    out = ra.render(upload(rt, frames), 3, "float")
+    ref = composite_reference(scene, as_half(textures))
+    err = np.abs(out[0] - ref).max()
+    assert err < 2e-4, f"max error {err:.3g} / tolerance 2e-4"
+    one = Rasterizer(rt, scene, textures, meshes, batch_bytes=1)
+    assert one.batch_frames == 1
+    np.testing.assert_array_equal(one.render(upload(rt, frames), 3, "float"), out)
+
+
+# ---------------------------------------------------------------- resolve
+
+def test_resolve_srgb8_matches_encode_for_file(rt):
+    """resolve_srgb8 on awkward pixels: alpha 0, above 1 and negative, colour above alpha, values on the
+    decision thresholds and one float either side of them."""
+    rng = np.random.default_rng(2)
+    lut, thr = code_tables()
+    a = rng.uniform(0, 1, 4000)
+    a[:50] = 0.0
+    a[50:100] = 1.0
+    a[100:120] = 1.5
+    a[120:140] = -0.2
+    rgb = rng.uniform(-0.1, 1.2, (4000, 3)) * np.clip(a, 0, None)[:, None]
+    t = thr[1:256].astype(np.float32)
+    edge = np.concatenate([t, np.nextafter(t, np.float32(0)), np.nextafter(t, np.float32(2))])
+    edge_px = np.column_stack([edge, edge[::-1], edge, np.ones_like(edge)])
+    px = np.concatenate([np.column_stack([rgb, a]), edge_px]).astype(np.float32)
+    scene = make_scene(8, 8, [])
+    ra = Rasterizer(rt, scene, [], [])
+    src = upload(rt, px)
+    dst = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE, px.shape[0] * 4)
+    cl.enqueue_fill_buffer(rt.queue, dst, np.uint8(0xAB), 0, px.shape[0] * 4)
+    ra.encode(src, len(px), "srgb8", dst)
+    out = np.empty((len(px), 4), np.uint8)
+    cl.enqueue_copy(rt.queue, out, dst)
+    bad = srgb8_mismatches_explained(out[None], px.astype(np.float64)[None])[0]
+    assert not bad.any(), f"{bad.sum()} mismatches, first pixel {px[np.argwhere(bad)[0][0]].tolist()}"
+    # Pixels exactly on a threshold (alpha 1: no division) match exactly.
+    ref8, _ = encode_for_file(px[None], "x.png")
+    np.testing.assert_array_equal(out[-len(edge):], ref8[0, -len(edge):])
+    assert lut.shape == (2 * CODE_BUCKETS,)
+
+
+def test_resolve_half_rounds_to_nearest(rt):
+    px = np.random.default_rng(1).normal(0, 3, (999, 4)).astype(np.float32)
+    ra = Rasterizer(rt, make_scene(8, 8, []), [], [])
+    dst = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE, px.size * 2)
+    cl.enqueue_fill_buffer(rt.queue, dst, np.uint16(0x7e00), 0, px.size * 2)   # half NaN sentinel
+    ra.encode(upload(rt, px), len(px), "half", dst)
+    out = np.empty(px.shape, np.float16)
+    cl.enqueue_copy(rt.queue, out, dst)
+    np.testing.assert_array_equal(out, px.astype(np.float16))
+
+
+def test_empty_scene_renders_the_background(rt):
+    scene = make_scene(20, 17, [(0, 0)], background=(0.1, 0.2, 0.3, 0.5))
+    ra = Rasterizer(rt, scene, [np.zeros((4, 4, 4), np.float32)], [plain_mesh(0, np.zeros((0, 2)), [])])
+    out = ra.render(cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY, 16), 2, "float")
+    np.testing.assert_array_equal(out, np.broadcast_to(np.float32([0.1, 0.2, 0.3, 0.5]), out.shape))
+
+
+def test_support_windows_bound_the_texels_a_triangle_can_sample():
+    """support_windows gives the tight box of the non-zero texels in a triangle's footprint (its rest
+    box widened by the bilinear reach: one texel before, none after), or -1 when there are none.
+    That skipping the pixels outside it is exact is checked by the reference comparisons above
+    (test_deformed_layers_match_the_plain_reference_rasterizer draws every pixel of every triangle)."""
+    from dyntex_cl.raster import support_windows
+
+    tex = np.zeros((20, 20, 4), np.float32)
+    tex[10, 10, 3] = 1.0                                        # texel [10, 11) x [10, 11)
+    tex[12, 14, 0] = 0.5                                        # colour without alpha still counts
+    rest = np.array([[0, 0], [4, 0], [0, 4], [11, 11], [15, 11], [11, 15], [5, 5], [9, 5], [5, 9],
+                     [13, 13], [17, 13], [13, 17], [6, 6], [10, 6], [6, 10], [8, 8], [16, 8], [8, 16]], float)
+    tris = np.arange(18).reshape(6, 3)
+    boxes = support_windows(rest, tris, tex).tolist()
+    assert boxes == [[-1] * 4,                  # far away
+                     [10, 10, 14, 12],          # box from 11: taps from texel 10, both texels
+                     [-1] * 4,                  # box to 9: taps up to texel 9
+                     [14, 12, 14, 12],          # box from 13: taps from texel 12, the second texel only
+                     [10, 10, 10, 10],          # box to 10 reaches texel 10
+                     [10, 10, 14, 12]]
+
+
+def test_support_box_and_encoding_for():
+    tex = np.zeros((5, 7, 4), np.float32)
+    assert support_box(tex) is None
+    tex[1, 2, 0] = 0.1                     # premultiplied colour with zero alpha still counts
+    tex[3, 5, 3] = 1.0
+    assert support_box(tex) == (2, 1, 6, 4)
+    assert encoding_for("out/f.####.exr") == "float" and encoding_for("a.PNG") == "srgb8"
