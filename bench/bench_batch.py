@@ -52,12 +52,12 @@ def main():
 
         render_only("srgb8")  # warm-up: JIT builds, caches
         base8 = statistics.median(render_only("srgb8") for _ in range(args.repeats))
-        basef = statistics.median(render_only("float") for _ in range(args.repeats))
+        basef = statistics.median(render_only("half") for _ in range(args.repeats))
         print(f"device: {rt.description}; demo {args.skeletons} skeletons {w}x{h}; {args.frames} frames "
               f"per run, batch {batch}, median of {args.repeats}")
         print(f"{'case':34s} {'frames/s':>9s} {'vs render-only':>15s}")
         print(f"{'render only (8-bit)':34s} {base8:9.1f} {1.0:15.2f}")
-        print(f"{'render only (float)':34s} {basef:9.1f} {1.0:15.2f}")
+        print(f"{'render only (half, EXR)':34s} {basef:9.1f} {1.0:15.2f}")
         cases = [("EXR half, piz", "exr", dict(exr_compression="piz"), basef),
                  ("EXR half, zip", "exr", dict(exr_compression="zip"), basef),
                  ("PNG, level 6", "png", dict(png_level=6), base8),

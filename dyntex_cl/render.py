@@ -83,7 +83,7 @@ class Renderer:
     def render(self, frames, encoding: str = "float") -> list:
         """Render absolute ``frames``; return one array per frame.
 
-        ``encoding``: ``"float"`` (float32 premultiplied linear RGBA, for EXR) or
+        ``encoding``: ``"float"`` / ``"half"`` (float32 / float16 premultiplied linear RGBA, for EXR) or
         ``"srgb8"`` (uint8 straight sRGB RGBA, for 8-bit formats).
         """
         frames = np.asarray(frames, dtype=np.int64)
@@ -149,7 +149,9 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     encoding = _encoding_for(pattern)
     options = format_options(ext, exr_compression=args.exr_compression, png_level=args.png_level,
                              jpeg_quality=args.jpeg_quality, tiff_compression=args.tiff_compression)
-    half = ext == ".exr" and not args.exr_float
+    if ext == ".exr" and not args.exr_float:
+        encoding = "half"   # converted on the device: half the bytes to copy back and to compress
+    half = False
     unassociated = encoding == "srgb8"
     if skipped and not args.quiet:
         progress.message(f"skipping {skipped} existing frame(s)")
