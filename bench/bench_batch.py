@@ -60,8 +60,9 @@ def main():
         print(f"{'render only (half, EXR)':34s} {basef:9.1f} {1.0:15.2f}")
         cases = [("EXR half, piz", "exr", dict(exr_compression="piz"), basef),
                  ("EXR half, zip", "exr", dict(exr_compression="zip"), basef),
+                 ("PNG, level 3 (default)", "png", dict(png_level=3), base8),
                  ("PNG, level 6", "png", dict(png_level=6), base8),
-                 ("PNG, level 1", "png", dict(png_level=1), base8),
+                 ("TIFF, lzw (default)", "tif", dict(tiff_compression="lzw"), base8),
                  ("TIFF, zip", "tif", dict(tiff_compression="zip"), base8),
                  ("TIFF, none", "tif", dict(tiff_compression="none"), base8)]
         for name, ext, opt, base in cases:
@@ -70,8 +71,8 @@ def main():
                 out = tmp / f"out-{ext}-{r}"
                 ns = SimpleNamespace(frames=f"0-{args.frames - 1}", output=str(out / f"f.####.{ext}"),
                                      skip_existing=False, quiet=True, report=None, batch=0, workers=0,
-                                     exr_compression="zip", exr_float=False, png_level=6, jpeg_quality=95,
-                                     tiff_compression="zip", device=args.device, dask=None, chunk=24)
+                                     exr_compression="zip", exr_float=False, png_level=3, jpeg_quality=95,
+                                     tiff_compression="lzw", device=args.device, dask=None, chunk=24)
                 for k, v in opt.items():
                     setattr(ns, k, v)
                 t0 = time.perf_counter()

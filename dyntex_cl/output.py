@@ -67,7 +67,7 @@ def check_output_path(pattern: str, option: str = "-o") -> Path:
 
 
 def format_options(ext: str, *, exr_compression: str = "zip", exr_half: bool = True,
-                   png_level: int = 6, jpeg_quality: int = 95, tiff_compression: str = "zip") -> dict:
+                   png_level: int = 3, jpeg_quality: int = 95, tiff_compression: str = "lzw") -> dict:
     """OpenImageIO attributes for one output format."""
     ext = ext.lower()
     if ext == ".exr":
