@@ -126,7 +126,7 @@ def test_never_exit_0_after_a_failed_frame(tiny_scene, tmp_path):
     assert p.returncode == 1 and "frame" in p.stderr
 
 
-@pytest.mark.parametrize("ext", [".gif", ".mp4"])
+@pytest.mark.parametrize("ext", [".gif", ".mp4", ".webm"])
 def test_loop_file_holds_frames_0_to_F_minus_1(tiny_scene, tmp_path, ext):
     import imageio_ffmpeg
 

@@ -137,3 +137,20 @@ def test_simulate_with_mesh(tiny_scene, tmp_path):
             assert rest.dtype == np.float32 and rest.shape[1] == 2
             assert verts.dtype == np.float32 and verts.shape == (2, len(rest), 2)
             assert tri.min() >= 0 and tri.max() < len(rest)
+
+
+def test_kernels_ship_with_the_package():
+    """The .cl sources are found from an installed copy (package data), not only from a checkout."""
+    from pathlib import Path
+
+    import dyntex_cl
+    from dyntex_cl.runtime import kernel_dir
+
+    kdir = kernel_dir()
+    names = {p.name for p in kdir.iterdir()}
+    for needed in ("common.h", "oscillator.cl", "periodic.cl", "pose.cl", "skin.cl", "raster_setup.cl",
+                   "raster_bin.cl", "raster_tile.cl", "resolve.cl"):
+        assert needed in names, (needed, kdir)
+    pkg = Path(dyntex_cl.__file__).resolve().parent
+    if not (pkg.parent / "kernels" / "common.h").is_file():   # an installed copy: kernels inside the package
+        assert kdir.resolve() == (pkg / "kernels").resolve()
