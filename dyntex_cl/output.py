@@ -41,15 +41,18 @@ def stale_temps(final: Path) -> list:
     return glob.glob(str(final.with_name(f".{glob.escape(final.stem)}.partial-*{final.suffix}")))
 
 
-def check_output_path(pattern: str, option: str = "-o") -> Path:
-    """Refuse an output we cannot write before any rendering starts (exit 2)."""
+def check_output_path(pattern: str, option: str = "-o", *, create: bool = False) -> Path:
+    """Refuse an output we cannot write before any rendering starts (exit 2).
+
+    Nothing is created unless ``create``: the folder is made only once every input
+    has been checked, so that bad input leaves nothing behind.
+    """
     path = Path(pattern)
     ext = path.suffix.lower()
     if ext not in SUPPORTED_FORMATS:
         raise InputError(f"{option}: '{pattern}' has extension '{path.suffix}'; expected one of "
                          f"{', '.join(sorted(SUPPORTED_FORMATS))}")
     folder = path.parent if str(path.parent) else Path(".")
-    # Create what is missing, then prove we can write there.
     probe = folder
     while not probe.exists():
         probe = probe.parent
@@ -57,12 +60,13 @@ def check_output_path(pattern: str, option: str = "-o") -> Path:
         raise InputError(f"{option}: '{probe}' is a file, so the folder '{folder}' cannot be made")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise InputError(f"{option}: the folder '{probe}' is not writable")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"{option}: cannot create the output folder '{folder}': {exc}") from exc
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise InputError(f"{option}: the output folder '{folder}' is not writable")
+    if create:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"{option}: cannot create the output folder '{folder}': {exc}") from exc
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise InputError(f"{option}: the output folder '{folder}' is not writable")
     return folder
 
 

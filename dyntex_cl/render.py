@@ -138,8 +138,6 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     if args.report:
         check_output_path(str(Path(args.report).with_suffix(".exr")), option="--report")
     paths = [Path(expand_pattern(pattern, int(f))) for f in frames]
-    for path in {p.parent for p in paths}:
-        path.mkdir(parents=True, exist_ok=True)
     todo = [(int(f), p) for f, p in zip(frames, paths) if not (args.skip_existing and p.exists())]
     skipped = len(frames) - len(todo)
 
@@ -162,6 +160,7 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
 
         if args.chunk < 1:
             raise InputError(f"--chunk: got {args.chunk}; expected at least 1 frame per task")
+        _make_folders(paths)
         t_render = time.perf_counter()
         with Interrupt() as stop:
             written = render_on_dask(dask_address, scene, todo, encoding=encoding, unassociated=unassociated,
@@ -175,6 +174,7 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         renderer = renderer or Renderer(rt, scene)
         if wrap is not None:
             renderer = wrap(renderer)
+        _make_folders(paths)
         for note in renderer.motion.notes:
             progress.message(f"note: {note}")
         writer = FrameWriter(workers=args.workers or None, progress=progress)
@@ -221,7 +221,16 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     return 0
 
 
+def _make_folders(paths) -> None:
+    for folder in sorted({Path(p).parent for p in paths}):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"-o: cannot create the output folder '{folder}': {exc}") from exc
+
+
 def _write_json_atomic(path: Path, data: dict) -> None:
+    _make_folders([path])
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
     tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
     os.replace(tmp, path)
@@ -255,6 +264,7 @@ def simulate_command(args) -> int:
         meshes = build_meshes(scene, rig, textures)
         skinner = Skinner(rt, rig, meshes)
         extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(*motion.points_dev(chunk)))  # noqa: E731
+    _make_folders([out])
     write_motion_cache(out, scene, rig, motion, frames, extra_arrays=extra)
     if not args.quiet:
         print(f"wrote {out}: {len(frames)} frames, {rig.count} skeletons in {time.perf_counter() - t0:.2f} s")

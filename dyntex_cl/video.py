@@ -61,6 +61,7 @@ def render_video(scene, args) -> int:
         raise InputError(f"{scene.path}: scene.width x height = {W}x{H}; {ext} (yuv420p) needs even sizes")
     rt = Runtime.get(args.device)
     renderer = Renderer(rt, scene)
+    check_output_path(str(out.with_suffix(".png")), create=True)   # every input checked: make the folder
     tmp = out.with_name(f".{out.stem}.partial-{os.getpid()}{out.suffix}")
     progress = Progress(F, quiet=args.quiet)
     codec, params = CODECS[ext]

@@ -154,3 +154,16 @@ def test_kernels_ship_with_the_package():
     pkg = Path(dyntex_cl.__file__).resolve().parent
     if not (pkg.parent / "kernels" / "common.h").is_file():   # an installed copy: kernels inside the package
         assert kdir.resolve() == (pkg / "kernels").resolve()
+
+
+def test_bad_background_leaves_no_output_folder(tmp_path):
+    """An input error found while building the stages still leaves nothing written."""
+    scene = write_tiny_scene(tmp_path / "s")
+    from dyntex_cl.images import write_image
+
+    write_image(tmp_path / "s" / "bg.png", np.zeros((10, 10, 4), np.uint8), unassociated=True)
+    scene.write_text(scene.read_text().replace("background = [0.2, 0.3, 0.5, 1.0]", 'background = "bg.png"'))
+    out = tmp_path / "new" / "folder"
+    p = run_cli("render", scene, "-o", out / "f.####.png", "--frames", "0")
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert not (tmp_path / "new").exists()

@@ -71,6 +71,8 @@ def test_writer_pool_writes_every_frame_and_reports_failures(tmp_path, capsys):
 
 def test_check_output_path(tmp_path):
     assert check_output_path(str(tmp_path / "a" / "b" / "f.####.png")) == tmp_path / "a" / "b"
+    assert not (tmp_path / "a").exists()            # checking creates nothing
+    check_output_path(str(tmp_path / "a" / "b" / "f.####.png"), create=True)
     assert (tmp_path / "a" / "b").is_dir()
     with pytest.raises(InputError, match="extension"):
         check_output_path(str(tmp_path / "f.####.xyz"))
