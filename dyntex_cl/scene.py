@@ -19,10 +19,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+import tomllib
 
 from .errors import InputError, did_you_mean
 from .skeletonize import RIG_DEFAULTS as _RIG_DEFAULTS
