@@ -275,7 +275,7 @@ def main():
                       f"{tb / t8:9.1f} {diff:9.2e}")
             print(f"{'':28s} ({case.triangles} triangles, {case.skinner.vertex_count} vertices, "
                   f"{len(case.scene.layers)} layers, meshes built in {case.mesh_s:.1f} s, "
-                  f"{case.raster.texel_count * 8 / 2**20:.1f} MiB of textures)", flush=True)
+                  f"{case.raster.texture_bytes / 2**20:.1f} MiB of {case.raster.texture_precision} textures)", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -24,10 +24,12 @@ transparent are skipped, and triangles with no others left out of the
 drawing list: they would composite zero (:func:`support_windows`).
 
 Textures are stored compactly: each layer is cropped on the device to the box
-of its non-transparent texels plus a one-texel transparent border and kept as
-half floats (premultiplied linear), which costs a relative rounding error of
-at most 2^-11 per texel and halves the memory and bandwidth of float4 (the
-still-composite tests state that tolerance).
+of its non-transparent texels plus a one-texel transparent border, premultiplied
+linear, as float4 (exact: a still frame reproduces the float64 composite to
+float32 rounding) while the textures fit ``TEXTURE_FLOAT_BUDGET_BYTES`` and a
+quarter of the device, else as half floats, which halve memory and bandwidth
+for a relative rounding error of at most 2^-11 per texel (the still-composite
+tests check both, each with its tolerance).
 
 Examples
 --------
@@ -48,6 +50,7 @@ from .errors import InputError
 from .images import FLOAT_FORMATS, linear_to_srgb, read_image
 from .scene import split_image_ref
 
+TEXTURE_FLOAT_BUDGET_BYTES = 1 << 30   # float4 textures up to 1 GiB (and a quarter of the device)
 ENCODINGS = ("float", "half", "srgb8")
 TEX_BORDER = 1                   # kernels/raster.h DT_TEX_BORDER
 SUBPIXEL = 256                   # kernels/raster.h DT_SUBPIXEL
@@ -353,7 +356,7 @@ class Rasterizer:
     """
 
     def __init__(self, runtime, scene, textures, meshes, *, batch_bytes: int = DEFAULT_BATCH_BYTES,
-                 item_px: int | None = None):
+                 item_px: int | None = None, texture_precision: str = "auto"):
         import pyopencl as cl
 
         self.rt = runtime
@@ -420,11 +423,22 @@ class Rasterizer:
             self.tex_info[i] = (base, cx0, cy0, cw, ch, 0, 0, 0)
             base += cw * ch
         self.texel_count = base
-        self.tex_dev = cl.Buffer(self.ctx, mf.READ_WRITE, 8 * max(base, 1))
+        # float4 texels reproduce the input exactly; half4 halve the memory for huge scenes
+        # (relative rounding 2^-11). "auto": float while the textures fit the budget.
+        if texture_precision not in ("auto", "float", "half"):
+            raise ValueError(f"texture_precision must be 'auto', 'float' or 'half', not {texture_precision!r}")
+        if texture_precision == "auto":
+            budget = min(runtime.memory_bytes() // 4, TEXTURE_FLOAT_BUDGET_BYTES)
+            texture_precision = "float" if 16 * base <= budget else "half"
+        self.texture_precision = texture_precision
+        self._tex_defs = dict(DT_TEX_FLOAT=int(texture_precision == "float"))
+        texel_bytes = 16 if texture_precision == "float" else 8
+        self.texture_bytes = texel_bytes * base
+        self.tex_dev = cl.Buffer(self.ctx, mf.READ_WRITE, texel_bytes * max(base, 1))
         self.tex_info_dev = self._const_buffer(self.tex_info)
         self.layer_offset_dev = self._const_buffer(self.layer_offset.astype(np.float32).reshape(-1, 2)
                                                    if self.layer_count else np.zeros((1, 2), np.float32))
-        pack = runtime.kernel("raster_setup.cl", "pack_layer")
+        pack = runtime.kernel("raster_setup.cl", "pack_layer", **self._tex_defs)
         for i, (tex, crop) in enumerate(zip(textures, crops)):
             if crop is None:
                 continue
@@ -454,14 +468,14 @@ class Rasterizer:
             raise ValueError(f"item_px {item_px} must divide the tile side {self.tile_size}")
         self.item_w = self.item_h = int(item_px)
         self.items_per_tile = (self.tile_size // self.item_w) * (self.tile_size // self.item_h)
-        self.k_setup = runtime.kernel("raster_setup.cl", "setup_triangles")
-        self.k_bin = runtime.kernel("raster_bin.cl", "bin_triangles")
+        self.k_setup = runtime.kernel("raster_setup.cl", "setup_triangles", **self._tex_defs)
+        self.k_bin = runtime.kernel("raster_bin.cl", "bin_triangles", **self._tex_defs)
         self._tile_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
-                               DT_BG_IMAGE=int(self.bg_is_image))
+                               DT_BG_IMAGE=int(self.bg_is_image), **self._tex_defs)
         self._k_tile = {}                       # encoding -> raster_tiles, built on first use
         self.k_bare = runtime.kernel("raster_tile.cl", "composite_bare", DT_OUTPUT=0, **self._tile_defs)
-        self.k_srgb8 = runtime.kernel("resolve.cl", "resolve_srgb8")
-        self.k_half = runtime.kernel("resolve.cl", "resolve_half")
+        self.k_srgb8 = runtime.kernel("resolve.cl", "resolve_srgb8", **self._tex_defs)
+        self.k_half = runtime.kernel("resolve.cl", "resolve_half", **self._tex_defs)
         lut, thr = code_tables()
         self.code_lut_dev = self._const_buffer(lut)
         self.code_thr_dev = self._const_buffer(thr)

@@ -28,8 +28,10 @@
  *                    triangle may cover, clipped to the frame; x0 > x1 means
  *                    the triangle covers nothing (culled) and is not binned.
  *
- * Layer textures live in one packed buffer of half4 texels (premultiplied
- * linear RGBA); layer l is described by tex_info[l] = int8
+ * Layer textures live in one packed buffer of DT_TEX_T x 4 texels (premultiplied
+ * linear RGBA): float4 when DT_TEX_FLOAT is 1 (exact; the default while the
+ * textures fit the host's budget), half4 when 0 (half the memory, relative
+ * rounding error 2^-11); layer l is described by tex_info[l] = int8
  *   (base texel index, crop x0, crop y0, crop width, crop height, 0, 0, 0)
  * with the crop in layer pixels. Each crop is the layer's non-transparent
  * box plus a DT_TEX_BORDER-texel border of zeros, so clamping a bilinear tap
@@ -57,6 +59,19 @@
 #define DT_COORD_LIMIT ((float)(1 << DT_COORD_LIMIT_LOG2))
 
 #define DT_TEX_BORDER 1
+
+#ifndef DT_TEX_FLOAT
+#error "DT_TEX_FLOAT must be defined by the host (1: float4 texels, 0: half4 texels)"
+#endif
+#if DT_TEX_FLOAT
+#define DT_TEX_T float
+#define DT_TEX_LOAD(i, p) vload4((i), (p))
+#define DT_TEX_STORE(v, i, p) vstore4((v), (i), (p))
+#else
+#define DT_TEX_T half
+#define DT_TEX_LOAD(i, p) vload_half4((i), (p))
+#define DT_TEX_STORE(v, i, p) vstore_half4_rte((v), (i), (p))   /* round to nearest even, as NumPy */
+#endif
 
 /* The hot paths avoid calls: PoCL links its builtins (clamp, min, max) as
  * functions it does not inline, which costs about 15% in the tile raster. */
@@ -91,7 +106,7 @@ DT_INLINE float4 dt_over(float4 src, float4 dst) { return src + (1.0f - src.w) *
  * spares clamping each tap. floor() is written as truncation plus a
  * correction: PoCL's floor is a library call, several times slower here. The lerps are written out instead of mix(), whose precision OpenCL
  * leaves to the implementation. */
-DT_INLINE float4 dt_sample(__global const half *tex, int8 info, float2 u) {
+DT_INLINE float4 dt_sample(__global const DT_TEX_T *tex, int8 info, float2 u) {
     const int w = info.s3, h = info.s4;
     /* Texel-centre coordinates in the crop, clamped so int conversion cannot overflow. */
     const float fx = DT_CLAMP(u.x - (float)info.s1 - 0.5f, -1.0f, (float)w);
@@ -104,10 +119,10 @@ DT_INLINE float4 dt_sample(__global const half *tex, int8 info, float2 u) {
     const float wx = DT_CLAMP(fx - (float)x0, 0.0f, 1.0f);
     const float wy = DT_CLAMP(fy - (float)y0, 0.0f, 1.0f);
     const int i00 = info.s0 + y0 * w + x0;
-    const float4 t00 = vload_half4(i00, tex);
-    const float4 t10 = vload_half4(i00 + 1, tex);
-    const float4 t01 = vload_half4(i00 + w, tex);
-    const float4 t11 = vload_half4(i00 + w + 1, tex);
+    const float4 t00 = DT_TEX_LOAD(i00, tex);
+    const float4 t10 = DT_TEX_LOAD(i00 + 1, tex);
+    const float4 t01 = DT_TEX_LOAD(i00 + w, tex);
+    const float4 t11 = DT_TEX_LOAD(i00 + w + 1, tex);
     const float4 top = t00 + (t10 - t00) * wx;
     const float4 bottom = t01 + (t11 - t01) * wx;
     return top + (bottom - top) * wy;

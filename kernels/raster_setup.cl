@@ -1,7 +1,7 @@
 /* raster_setup.cl: first stage of the rasterizer (METHOD.md sections 7 and 8).
  *
  * pack_layer: copies the crop window of one layer image (float4 premultiplied
- *   linear RGBA, row-major H x W) into the packed half4 texture buffer that the
+ *   linear RGBA, row-major H x W) into the packed texture buffer (float4 or half4, raster.h DT_TEX_FLOAT) that the
  *   tile stage samples, zero outside the image (that gives the transparent
  *   border of raster.h). Half floats keep 11 significant bits: a relative
  *   rounding error of at most 2^-11, at half the memory of float4.
@@ -29,7 +29,7 @@
 
 __kernel void pack_layer(__global const float4 *image, const int image_w, const int image_h,
                          const int crop_x0, const int crop_y0, const int crop_w, const int crop_h,
-                         __global half *packed, const int base)
+                         __global DT_TEX_T *packed, const int base)
 {
     const int i = get_global_id(0), j = get_global_id(1);
     if (i >= crop_w || j >= crop_h)
@@ -37,7 +37,7 @@ __kernel void pack_layer(__global const float4 *image, const int image_w, const 
     const int sx = crop_x0 + i, sy = crop_y0 + j;
     const bool inside = sx >= 0 && sx < image_w && sy >= 0 && sy < image_h;
     const float4 v = inside ? image[sy * image_w + sx] : (float4)(0.0f);
-    vstore_half4_rte(v, base + j * crop_w + i, packed);   /* round to nearest even, as NumPy's float16 */
+    DT_TEX_STORE(v, base + j * crop_w + i, packed);
 }
 
 /* Top-left rule for the edge a -> b of a triangle with positive area (y down):

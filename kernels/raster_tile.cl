@@ -133,7 +133,7 @@ void raster_tiles(__global const int8 *tri_edge, __global const long4 *tri_c,
                   __global const float4 *tri_window, const int tri_count,
                   __global int *bins, __global const int *bin_offset, const int bin_total,
                   __global const int *bin_count, const int tiles_x, const int tile_count,
-                  __global const half *tex, __global const int8 *tex_info,
+                  __global const DT_TEX_T *tex, __global const int8 *tex_info,
                   const float4 bg_colour, __global const float4 *bg_image,
                   const int width, const int height, __global const uchar *code_lut,
                   __global const float *code_thr, __global DT_OUT_T *frames)
@@ -221,7 +221,7 @@ void raster_tiles(__global const int8 *tri_edge, __global const long4 *tri_c,
             DT_STORE(frames, frame0 + (size_t)y * width + x, acc[(y - ry0) * DT_RASTER_ITEM_W + (x - rx0)]);
 }
 
-__kernel void composite_bare(__global const half *tex, __global const int8 *tex_info,
+__kernel void composite_bare(__global const DT_TEX_T *tex, __global const int8 *tex_info,
                              __global const float2 *layer_offset, const int layer_count,
                              const float4 bg_colour, __global const float4 *bg_image,
                              const int width, const int height, __global float4 *frame)

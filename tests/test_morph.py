@@ -191,7 +191,7 @@ def test_awkward_layers(rt):
                        bend(rig, rng.uniform(-0.8, 0.8, rig.count))])
     out, arrays, _ = pipeline(rt, scene, textures, points)
     assert arrays["mesh0_triangles"].shape == (0, 3) and arrays["mesh0_vertices"].shape == (3, 0, 2)
-    ref = composite_reference(scene, [t.astype(np.float16).astype(np.float64) for t in textures])
+    ref = composite_reference(scene, [t.astype(np.float64) for t in textures])   # float4 textures: exact
     err = np.abs(out[0] - ref).max()
     assert err < 1e-5, f"rest frame: max error {err:.3g} / tolerance 1e-5"
     assert np.isfinite(out).all()

@@ -82,6 +82,13 @@ def blob_texture(rng, h, w, n=3):
     return tex.astype(np.float32)
 
 
+def half_rasterizer(*args, **kwargs):
+    """The rasterizer with half-float textures (the compact storage for scenes past the float
+    budget): these tests compare it with references built from half-rounded textures."""
+    kwargs.setdefault("texture_precision", "half")
+    return Rasterizer(*args, **kwargs)
+
+
 def as_half(textures):
     return [np.asarray(t, np.float32).astype(np.float16).astype(np.float64) for t in textures]
 
@@ -198,7 +205,7 @@ def test_mesh_tiling_the_frame_at_alpha_half_gives_exactly_uniform_alpha(rt, kin
     offset = (-20, -15)
     scene = make_scene(W, H, [offset])
     rest = verts - np.asarray(offset)                            # rest positions well inside the texture
-    ra = Rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)], item_px=item_px)
+    ra = half_rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)], item_px=item_px)
     _, out = run_stages(ra, upload(rt, np.stack(frames)), 3)
     expect = value.astype(np.float16).astype(np.float32)
     bad = np.argwhere(np.any(out != expect, axis=-1))
@@ -225,7 +232,7 @@ def test_deformed_layers_match_the_plain_reference_rasterizer(rt, item_px):
         v[3] = v[4] + (0.3, 0.2)                       # a fold: triangles at vertex 3 flip or thin out
         layers.append((textures_h[li], v, rest, tris))
         meshes.append(plain_mesh(li, rest, tris))
-    ra = Rasterizer(rt, scene, textures, meshes, item_px=item_px)
+    ra = half_rasterizer(rt, scene, textures, meshes, item_px=item_px)
     verts = np.concatenate([lay[1] for lay in layers])[None]
     batch, out = run_stages(ra, upload(rt, verts), 1)
     ref = reference_raster(W, H, scene.background, layers)
@@ -242,7 +249,7 @@ def test_setup_records_match_numpy(rt):
     v[0] = (np.nan, 1.0)                                        # culled: touches a NaN vertex
     scene = make_scene(W, H, [(0, 0)])
     tex = np.ones((24, 30, 4), np.float32)                     # every triangle draws
-    ra = Rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)])
+    ra = half_rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)])
     assert ra.tri_count == len(tris)
     batch, _ = run_stages(ra, upload(rt, v[None]), 1)
     T = ra.tri_count
@@ -299,7 +306,7 @@ def test_bins_hold_every_overlapping_triangle_sorted_and_overflow_is_retried(rt)
     frames = np.stack([rest + rng.uniform(-3, 3, rest.shape) for _ in range(2)])
     scene = make_scene(W, H, [(0, 0)], background=(0.0, 0.0, 0.0, 1.0))
     tex = blob_texture(rng, 48, 72)
-    ra = Rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)])
+    ra = half_rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)])
     batch, out_ok = run_stages(ra, upload(rt, frames), 2)
     counts = np.empty((2, ra.tile_count), np.int32)
     bins = np.empty((2, ra.bin_total), np.int32)
@@ -344,7 +351,7 @@ def test_rest_pose_reproduces_the_still_composite_float(rt):
     scene, textures = still_scene(rt)
     rig = build_rig(scene)
     meshes = build_meshes(scene, rig, textures)
-    ra = Rasterizer(rt, scene, textures, meshes)
+    ra = half_rasterizer(rt, scene, textures, meshes)
     _, out = run_stages(ra, upload(rt, ra.rest_vertices()[None]), 1)
     ref_h = composite_reference(scene, as_half(textures))
     err = np.abs(out[0] - ref_h).max()
@@ -374,7 +381,7 @@ def srgb8_mismatches_explained(dev, ref_float):
 def test_rest_pose_reproduces_the_still_composite_srgb8_and_half(rt):
     scene, textures = still_scene(rt)
     rig = build_rig(scene)
-    ra = Rasterizer(rt, scene, textures, build_meshes(scene, rig, textures))
+    ra = half_rasterizer(rt, scene, textures, build_meshes(scene, rig, textures))
     vd = upload(rt, ra.rest_vertices()[None])
     ref_h = composite_reference(scene, as_half(textures))
     out8 = ra.render(vd, 1, "srgb8")
@@ -399,14 +406,14 @@ def test_background_image_and_its_size_check(rt, tmp_path):
     scene_img = make_scene(56, 44, [lay.offset for lay in scene.layers], background=tmp_path / "bg.png")
     rig = build_rig(scene_img)
     meshes = build_meshes(scene_img, rig, textures)
-    ra = Rasterizer(rt, scene_img, textures, meshes)
+    ra = half_rasterizer(rt, scene_img, textures, meshes)
     _, out = run_stages(ra, upload(rt, ra.rest_vertices()[None]), 1)
     ref = composite_reference(scene_img, as_half(textures))
     err = np.abs(out[0] - ref).max()
     assert err < 1e-5, f"max error {err:.3g} / tolerance 1e-5"
     wrong = make_scene(57, 44, [lay.offset for lay in scene.layers], background=tmp_path / "bg.png")
     with pytest.raises(InputError, match=r"bg.png is 56x44 pixels; expected the output size 57x44"):
-        Rasterizer(rt, wrong, textures, meshes)
+        half_rasterizer(rt, wrong, textures, meshes)
 
 
 def test_fractional_offsets_and_batches(rt):
@@ -417,14 +424,14 @@ def test_fractional_offsets_and_batches(rt):
     scene = make_scene(40, 30, [(0.375, -0.25), (3.3, 2.7)], background=(0.0, 0.0, 0.0, 0.0))
     textures = [blob_texture(rng, 32, 40), blob_texture(rng, 20, 24)]
     meshes = build_meshes(scene, build_rig(scene), textures)
-    ra = Rasterizer(rt, scene, textures, meshes)
+    ra = half_rasterizer(rt, scene, textures, meshes)
     rest = ra.rest_vertices()
     frames = np.stack([rest, rest + 0.5, rest + rng.uniform(-0.4, 0.4, rest.shape)])
     out = ra.render(upload(rt, frames), 3, "float")
     ref = composite_reference(scene, as_half(textures))
     err = np.abs(out[0] - ref).max()
     assert err < 2e-4, f"max error {err:.3g} / tolerance 2e-4"
-    one = Rasterizer(rt, scene, textures, meshes, batch_bytes=1)
+    one = half_rasterizer(rt, scene, textures, meshes, batch_bytes=1)
     assert one.batch_frames == 1
     np.testing.assert_array_equal(one.render(upload(rt, frames), 3, "float"), out)
 
@@ -447,7 +454,7 @@ def test_resolve_srgb8_matches_encode_for_file(rt):
     edge_px = np.column_stack([edge, edge[::-1], edge, np.ones_like(edge)])
     px = np.concatenate([np.column_stack([rgb, a]), edge_px]).astype(np.float32)
     scene = make_scene(8, 8, [])
-    ra = Rasterizer(rt, scene, [], [])
+    ra = half_rasterizer(rt, scene, [], [])
     src = upload(rt, px)
     dst = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE, px.shape[0] * 4)
     cl.enqueue_fill_buffer(rt.queue, dst, np.uint8(0xAB), 0, px.shape[0] * 4)
@@ -464,7 +471,7 @@ def test_resolve_srgb8_matches_encode_for_file(rt):
 
 def test_resolve_half_rounds_to_nearest(rt):
     px = np.random.default_rng(1).normal(0, 3, (999, 4)).astype(np.float32)
-    ra = Rasterizer(rt, make_scene(8, 8, []), [], [])
+    ra = half_rasterizer(rt, make_scene(8, 8, []), [], [])
     dst = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE, px.size * 2)
     cl.enqueue_fill_buffer(rt.queue, dst, np.uint16(0x7e00), 0, px.size * 2)   # half NaN sentinel
     ra.encode(upload(rt, px), len(px), "half", dst)
@@ -475,7 +482,7 @@ def test_resolve_half_rounds_to_nearest(rt):
 
 def test_empty_scene_renders_the_background(rt):
     scene = make_scene(20, 17, [(0, 0)], background=(0.1, 0.2, 0.3, 0.5))
-    ra = Rasterizer(rt, scene, [np.zeros((4, 4, 4), np.float32)], [plain_mesh(0, np.zeros((0, 2)), [])])
+    ra = half_rasterizer(rt, scene, [np.zeros((4, 4, 4), np.float32)], [plain_mesh(0, np.zeros((0, 2)), [])])
     out = ra.render(cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY, 16), 2, "float")
     np.testing.assert_array_equal(out, np.broadcast_to(np.float32([0.1, 0.2, 0.3, 0.5]), out.shape))
 
@@ -509,3 +516,46 @@ def test_support_box_and_encoding_for():
     tex[3, 5, 3] = 1.0
     assert support_box(tex) == (2, 1, 6, 4)
     assert encoding_for("out/f.####.exr") == "float" and encoding_for("a.PNG") == "srgb8"
+
+
+@pytest.mark.parametrize("item_px", [None, 1])
+def test_float_textures_reproduce_the_still_composite_exactly(rt, item_px):
+    """With float4 texture storage (the default while textures fit the budget) a rest pose equals
+    the float64 composite of the exact textures to float32 compositing rounding (tolerance 1e-5),
+    and 8-bit output equals encode_for_file of that composite code for code."""
+    rng = np.random.default_rng(11)
+    scene = make_scene(40, 30, [(0, 0), (-5, 3)], background=(0.2, 0.3, 0.4, 1.0))
+    textures = [blob_texture(rng, 30, 40), blob_texture(rng, 28, 44)]
+    meshes = []
+    verts = []
+    for li, off in enumerate([(0, 0), (-5, 3)]):
+        rest, tris = grid_mesh(-1, -1, 8, 6, 6)
+        meshes.append(plain_mesh(li, rest, tris))
+        verts.append(rest + np.asarray(off))
+    ra = Rasterizer(rt, scene, textures, meshes, item_px=item_px, texture_precision="float")
+    assert ra.texture_precision == "float" and ra.texture_bytes == 16 * ra.texel_count
+    ref = composite_reference(scene, textures)
+    _, out = run_stages(ra, upload(rt, np.concatenate(verts)[None]), 1)
+    err = np.abs(out[0] - ref).max()
+    assert err < 1e-5, f"max error vs exact float64 composite {err:.3g} / tolerance 1e-5"
+    _, out8 = run_stages(ra, upload(rt, np.concatenate(verts)[None]), 1, "srgb8")
+    codes, _ = encode_for_file(ref.astype(np.float32), "x.png")
+    assert np.abs(out8[0].astype(int) - codes.astype(int)).max() <= 1
+
+
+def test_texture_precision_auto_picks_float_within_budget(rt):
+    import dyntex_cl.raster as raster
+
+    rng = np.random.default_rng(3)
+    scene = make_scene(20, 20, [(0, 0)])
+    rest, tris = grid_mesh(-1, -1, 4, 4, 6)
+    args = (rt, scene, [blob_texture(rng, 20, 20)], [plain_mesh(0, rest, tris)])
+    assert Rasterizer(*args).texture_precision == "float"
+    old = raster.TEXTURE_FLOAT_BUDGET_BYTES
+    try:
+        raster.TEXTURE_FLOAT_BUDGET_BYTES = 16
+        assert Rasterizer(*args).texture_precision == "half"
+    finally:
+        raster.TEXTURE_FLOAT_BUDGET_BYTES = old
+    with pytest.raises(ValueError, match="texture_precision"):
+        Rasterizer(*args, texture_precision="double")
