@@ -163,6 +163,56 @@ def _unit(v):
     return v / np.maximum(n, 1e-300)[..., None]
 
 
+# Columns of the per-point table that :func:`_frame_core` gathers from.
+_X, _Y, _DX, _DY, _TX, _TY, _LEN, _H0, _H1, _CUM = range(10)
+
+
+def _frame_table(pts, seg_len, half_window, cum):
+    """Everything :func:`_frame_core` reads at global point ``g``, one row per point, float64.
+
+    Columns: the point, the segment vector ``pts[g + 1] - pts[g]`` and its unit tangent (zero after
+    the last point), the rest segment length, the joint half-windows at ``g`` and ``g + 1``, and the
+    rest arc length ``cum``. One row gather per evaluation replaces a dozen separate gathers and
+    ``_unit`` calls; the values are the same element-wise operations, so results are bit-identical.
+    """
+    P = len(pts)
+    tab = np.zeros((P, 10))
+    tab[:, _X:_Y + 1] = pts
+    tab[:-1, _DX:_DY + 1] = pts[1:] - pts[:-1]
+    tab[:, _TX:_TY + 1] = _unit(tab[:, _DX:_DY + 1])
+    tab[:, _LEN] = seg_len
+    tab[:, _H0] = half_window
+    tab[:-1, _H1] = half_window[1:]
+    tab[:, _CUM] = cum
+    return tab, np.ascontiguousarray(tab[:, _TX:_TY + 1])   # contiguous: np.take copies a strided source
+
+
+def _frame_core(tab, tan, g, seg, nseg, along, row=None):
+    """``C, T`` at global segment start ``g`` (see :func:`frame_at`) from :func:`_frame_table`.
+
+    ``row`` is ``tab[g]`` when the caller has gathered it already.
+    """
+    r = np.take(tab, g, axis=0) if row is None else row
+    lrest = r[:, _LEN]
+    C = r[:, _X:_Y + 1] + (along / lrest)[:, None] * r[:, _DX:_DY + 1]
+    t = r[:, _TX:_TY + 1]
+    T = t.copy()
+    h0, h1 = r[:, _H0], r[:, _H1]
+    start = (seg > 0) & (along < h0)
+    if start.any():
+        gs = g[start]
+        tp = np.take(tan, gs - 1, axis=0)
+        beta = np.clip(0.5 + 0.5 * along[start] / h0[start], 0.0, 1.0)[:, None]
+        T[start] = _unit((1 - beta) * tp + beta * t[start])
+    end = ~start & (seg < nseg - 1) & (along > lrest - h1)
+    if end.any():
+        ge = g[end]
+        tn = np.take(tan, ge + 1, axis=0)
+        beta = np.clip(0.5 * (along[end] - (lrest[end] - h1[end])) / h1[end], 0.0, 1.0)[:, None]
+        T[end] = _unit((1 - beta) * t[end] + beta * tn)
+    return C, T
+
+
 def frame_at(geom: SkeletonGeometry, skel, seg, along, points=None):
     """Curve point ``C`` and unit tangent ``T`` of the skinning frame, vectorized, float64.
 
@@ -187,25 +237,7 @@ def frame_at(geom: SkeletonGeometry, skel, seg, along, points=None):
     along = np.asarray(along, np.float64)
     g = geom.offsets[skel] + seg
     nseg = geom.offsets[skel + 1] - geom.offsets[skel] - 1
-    a, b = pts[g], pts[g + 1]
-    lrest = geom.seg_len[g]
-    C = a + (along / lrest)[:, None] * (b - a)
-    t = _unit(b - a)
-    T = t.copy()
-    h0, h1 = geom.half_window[g], geom.half_window[g + 1]
-    start = (seg > 0) & (along < h0)
-    if start.any():
-        gs = g[start]
-        tp = _unit(pts[gs] - pts[gs - 1])
-        beta = np.clip(0.5 + 0.5 * along[start] / h0[start], 0.0, 1.0)[:, None]
-        T[start] = _unit((1 - beta) * tp + beta * t[start])
-    end = ~start & (seg < nseg - 1) & (along > lrest - h1)
-    if end.any():
-        ge = g[end]
-        tn = _unit(pts[ge + 2] - pts[ge + 1])
-        beta = np.clip(0.5 * (along[end] - (lrest[end] - h1[end])) / h1[end], 0.0, 1.0)[:, None]
-        T[end] = _unit((1 - beta) * t[end] + beta * tn)
-    return C, T
+    return _frame_core(*_frame_table(pts, geom.seg_len, geom.half_window, geom.cum), g, seg, nseg, along)
 
 
 def invert_frames(geom: SkeletonGeometry, skel, v, iterations: int = 52):
@@ -230,37 +262,60 @@ def invert_frames(geom: SkeletonGeometry, skel, v, iterations: int = 52):
     v = np.asarray(v, np.float64).reshape(-1, 2)
     if len(skel) == 0:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
-    first = geom.offsets[skel]
-    last = geom.offsets[skel + 1] - 1
     L = geom.length[skel]
-    # Global search keys: skeleton k's points at base[k] + cum, ranges disjoint.
+    # Search keys: skeleton k's points at base[k] + cum, ranges disjoint (base over the whole rig, so
+    # the keys are those of the whole rig). Only the skeletons in ``skel`` are gathered, renumbered
+    # contiguously ("local" points): the bisection then searches and gathers a table of this layer's
+    # skeletons instead of the rig's, with the same values.
     S = len(geom.length)
     base = np.zeros(S)
     base[1:] = np.cumsum(geom.length[:-1] + 1.0)
-    point_skel = np.repeat(np.arange(S), np.diff(geom.offsets))
-    keys = base[point_skel] + geom.cum
+    used, inv = np.unique(skel, return_inverse=True)
+    count = geom.offsets[used + 1] - geom.offsets[used]
+    loc_off = np.zeros(len(used) + 1, np.int64)
+    loc_off[1:] = np.cumsum(count)
+    pidx = np.repeat(geom.offsets[used] - loc_off[:-1], count) + np.arange(loc_off[-1])   # rig point index
+    keys = np.repeat(base[used], count) + geom.cum[pidx]
+    pts = geom.points[pidx]
+    first = loc_off[inv]
+    last = loc_off[inv + 1] - 1
 
-    def locate(s):
-        q = base[skel] + np.clip(s, 0.0, L)
-        gidx = np.searchsorted(keys, q, side="right") - 1
-        seg = np.clip(gidx - first, 0, last - first - 1)
-        return seg, s - geom.cum[first + seg]
+    # Everything that does not depend on the arc length, hoisted out of the 52 bisection steps.
+    base_skel = base[skel]
+    last_seg = last - first - 1
+    nseg = last - first
+    tab, tan = _frame_table(pts, geom.seg_len[pidx], geom.half_window[pidx], geom.cum[pidx])
 
-    def residual(s):
-        seg, along = locate(s)
-        C, T = frame_at(geom, skel, seg, along)
-        return np.einsum("ij,ij->i", v - C, T)
+    def search(s):
+        return np.searchsorted(keys, base_skel + np.clip(s, 0.0, L), side="right") - 1
 
-    lo = -np.hypot(*(v - geom.points[first]).T) - 1.0
-    hi = L + np.hypot(*(v - geom.points[last]).T) + 1.0
+    def locate(s, gidx):
+        seg = np.clip(gidx - first, 0, last_seg)
+        g = first + seg
+        row = np.take(tab, g, axis=0)
+        return g, seg, s - row[:, _CUM], row
+
+    lo = -np.hypot(*(v - pts[first]).T) - 1.0
+    hi = L + np.hypot(*(v - pts[last]).T) + 1.0
+    # The key search is monotone in s (clip and a rounded addition are), so once lo and hi find the
+    # same key, every mid between them does too: search only where they still differ.
+    g_lo, g_hi = search(lo), search(hi)
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        pos = residual(mid) > 0
+        g_mid = g_lo.copy()
+        open_ = np.flatnonzero(g_lo != g_hi)
+        g_mid[open_] = np.searchsorted(keys, base_skel[open_] + np.clip(mid[open_], 0.0, L[open_]),
+                                       side="right") - 1
+        g, seg, along, row = locate(mid, g_mid)
+        C, T = _frame_core(tab, tan, g, seg, nseg, along, row)
+        pos = np.einsum("ij,ij->i", v - C, T) > 0
         lo = np.where(pos, mid, lo)
         hi = np.where(pos, hi, mid)
+        g_lo = np.where(pos, g_mid, g_lo)
+        g_hi = np.where(pos, g_hi, g_mid)
     s = 0.5 * (lo + hi)
-    seg, along = locate(s)
-    C, T = frame_at(geom, skel, seg, along)
+    g, seg, along, row = locate(s, search(s))
+    C, T = _frame_core(tab, tan, g, seg, nseg, along, row)
     normal = (v[:, 0] - C[:, 0]) * -T[:, 1] + (v[:, 1] - C[:, 1]) * T[:, 0]
     return seg, along, normal
 
@@ -320,12 +375,7 @@ def _three_nearest(points, polys):
         # Candidates from densely resampled polylines (spacing <= 1 px); exact distances below.
         from scipy.spatial import cKDTree
 
-        samples, owner = [], []
-        for k, poly in enumerate(polys):
-            dense = _resample(poly, 1.0)
-            samples.append(dense)
-            owner.append(np.full(len(dense), k))
-        samples, owner = np.concatenate(samples), np.concatenate(owner)
+        samples, owner = _resample_many(polys, 1.0)
         kq = min(len(samples), 64)
         _, nn = cKDTree(samples).query(points, k=kq)
         nn = nn.reshape(N, kq)
@@ -349,14 +399,66 @@ def _three_nearest(points, polys):
     return idx, d
 
 
-def _resample(poly, spacing):
-    poly = np.asarray(poly, np.float64)
-    out = [poly[:1]]
-    for a, b in zip(poly[:-1], poly[1:]):
-        n = max(1, int(np.ceil(np.hypot(*(b - a)) / spacing)))
-        t = (np.arange(1, n + 1) / n)[:, None]
-        out.append(a + t * (b - a))
-    return np.concatenate(out)
+def _resample_many(polys, spacing):
+    """Polylines resampled at spacing <= ``spacing``, concatenated, and the polyline of each sample.
+
+    Each polyline contributes its first point, then for every segment ``a -> b`` split into
+    ``n = max(1, ceil(|b - a| / spacing))`` parts the points ``a + (k / n) (b - a)``, k = 1..n.
+    All polylines at once: one array expression instead of a Python loop per segment.
+
+    Returns
+    -------
+    samples : ndarray (M, 2) float64
+    owner : ndarray (M,) int64
+        Index into ``polys`` of each sample.
+    """
+    polys = [np.asarray(p, np.float64).reshape(-1, 2) for p in polys]
+    npts = np.array([len(p) for p in polys], np.int64)
+    if len(polys) == 0:
+        return np.zeros((0, 2)), np.zeros(0, np.int64)
+    pts = np.concatenate(polys)
+    ends = np.cumsum(npts)
+    starts = ends - npts
+    # Segments a -> b: every point but the last of its polyline starts one.
+    is_seg = np.ones(len(pts), bool)
+    is_seg[ends[npts > 0] - 1] = False
+    seg_a = np.flatnonzero(is_seg)
+    a = pts[seg_a]
+    d = pts[seg_a + 1] - a
+    n = np.maximum(1, np.ceil(np.hypot(d[:, 0], d[:, 1]) / spacing).astype(np.int64))
+    seg_poly = np.repeat(np.arange(len(polys)), np.maximum(npts - 1, 0))
+    # Output layout per polyline: its first point, then its segments' samples in order.
+    per_poly = np.bincount(seg_poly, weights=n, minlength=len(polys)).astype(np.int64) + (npts > 0)
+    out_start = np.cumsum(per_poly) - per_poly
+    total = int(per_poly.sum())
+    samples = np.empty((total, 2))
+    first = npts > 0
+    samples[out_start[first]] = pts[starts[first]]
+    k = np.arange(1, int(n.sum()) + 1) - np.repeat(np.cumsum(n) - n, n)     # 1..n within each segment
+    s_id = np.repeat(np.arange(len(n)), n)
+    t = (k / n[s_id])[:, None]
+    is_sample = np.ones(total, bool)
+    is_sample[out_start[first]] = False
+    samples[is_sample] = a[s_id] + t * d[s_id]
+    owner = np.repeat(np.arange(len(polys)), per_poly)
+    return samples, owner
+
+
+def _dilate_square(a, r):
+    """Binary dilation of ``a`` by a (2r + 1)^2 square, zeros outside: separable, rows then columns.
+
+    Equal to ``ndimage.binary_dilation(a, np.ones((2r + 1, 2r + 1)))`` (a square is the product of
+    two segments) at a fraction of its cost.
+    """
+    rows = a.copy()
+    for s in range(1, r + 1):
+        rows[:, s:] |= a[:, :-s]
+        rows[:, :-s] |= a[:, s:]
+    out = rows.copy()
+    for s in range(1, r + 1):
+        out[s:] |= rows[:-s]
+        out[:-s] |= rows[s:]
+    return out
 
 
 # ---------------------------------------------------------------------------
@@ -397,13 +499,15 @@ def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom
     -------
     LayerMesh
     """
-    from scipy import ndimage
     from scipy.spatial import cKDTree
     from skimage.measure import label
 
     if cell_px < 1 or margin_px < 1:
         raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
-    mask = np.any(np.asarray(texture) != 0, axis=-1)
+    texture = np.asarray(texture)
+    mask = texture[..., 0] != 0            # any channel non-zero; a channel loop beats any(axis=-1) ~4x
+    for ch in range(1, texture.shape[-1]):
+        mask |= texture[..., ch] != 0
     if not mask.any():
         return _empty_mesh(index, offset, cell_px, margin_px)
     h, w = mask.shape
@@ -422,7 +526,7 @@ def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom
     ext[sy0 - ey0:sy1 - ey0, sx0 - ex0:sx1 - ex0] = mask[sy0:sy1, sx0:sx1]
 
     # Keep a cell when its footprint dilated by the margin touches a non-transparent texel.
-    dil = ndimage.binary_dilation(ext, structure=np.ones((2 * margin_px + 1,) * 2, bool))
+    dil = _dilate_square(ext, margin_px)
     cells = dil[margin_px:margin_px + ncy * cell_px, margin_px:margin_px + ncx * cell_px]
     keep = cells.reshape(ncy, cell_px, ncx, cell_px).any(axis=(1, 3))
 
@@ -450,11 +554,40 @@ def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom
     ty, tx = np.nonzero(labels)
     tree = cKDTree(np.column_stack([tx + ex0 + 0.5, ty + ey0 + 0.5]))
     texel_sprite = labels[ty, tx].astype(np.int32)
-    sprite = texel_sprite[tree.query(rest)[1]]
+
+    def nearest_sprite(p, squares):
+        # The k-d tree's nearest texel t to p and any non-transparent texel c whose closed square
+        # contains p are both within sqrt(1/2) (+ rounding) of p, so their centres are at most
+        # sqrt(2) apart: t and c are 8-neighbours (or equal), hence of one sprite. So c's label is
+        # the tree's answer, whichever of several equidistant texels the tree picks; only points
+        # with no such c are queried.
+        out = np.zeros(len(p), np.int32)
+        ix0 = np.floor(p[:, 0]).astype(np.int64) - ex0
+        iy0 = np.floor(p[:, 1]).astype(np.int64) - ey0
+        for dx, dy in squares:
+            ix, iy = ix0 + dx, iy0 + dy
+            todo = np.flatnonzero((out == 0) & (ix >= 0) & (ix < ew) & (iy >= 0) & (iy < eh))
+            out[todo] = labels[iy[todo], ix[todo]]
+        todo = np.flatnonzero(out == 0)
+        if todo.size:
+            out[todo] = texel_sprite[tree.query(p[todo])[1]]
+        return out
+
+    # Vertices lie on texel corners: the four texels around one contain it.
+    sprite = nearest_sprite(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
 
     # The sprite of each skeleton: the one most of its resampled polyline lies on (or nearest to).
-    skel_sprite = np.array([np.bincount(texel_sprite[tree.query(_resample(poly, 0.5))[1]]).argmax()
-                            for poly in skeleton_points], np.int64)
+    # All skeletons in one query; the label counted most often per skeleton, the smallest on a tie.
+    samples, owner = _resample_many(skeleton_points, 0.5)
+    skel_sprite = np.zeros(len(skeleton_points), np.int64)
+    if len(samples):
+        lab = nearest_sprite(samples, ((0, 0),)).astype(np.int64)
+        nlab = int(lab.max()) + 1
+        keys, counts = np.unique(owner * nlab + lab, return_counts=True)
+        k_skel, k_lab = keys // nlab, keys % nlab
+        order = np.lexsort((k_lab, -counts, k_skel))
+        best = order[np.r_[True, k_skel[order][1:] != k_skel[order][:-1]]]
+        skel_sprite[k_skel[best]] = k_lab[best]
 
     V = len(rest)
     bskel = np.full((V, 2), -1, np.int64)
@@ -528,7 +661,7 @@ def build_meshes(scene, rig, textures, *, cell_px: int = DEFAULT_CELL_PX, margin
     geom = skeleton_geometry(rig) if rig.count else None
     out = []
     for li, (layer, tex) in enumerate(zip(scene.layers, textures)):
-        ids = [k for k in range(rig.count) if int(rig.layer[k]) == li]
+        ids = np.flatnonzero(np.asarray(rig.layer[:rig.count]) == li).tolist()
         pts = [np.asarray(scene.skeletons[k].points, np.float64) for k in ids]
         out.append(build_layer_mesh(li, tex, layer.offset, ids, pts, geom, cell_px=cell_px,
                                     margin_px=margin_px, blend_px=blend_px))

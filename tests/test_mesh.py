@@ -278,3 +278,37 @@ def test_mesh_arrays_split_vertices_per_layer():
         np.testing.assert_array_equal(arrays[f"mesh{i}_vertices"], verts[:, sum(V[:i]):sum(V[:i + 1])])
     with pytest.raises(ValueError, match="expected"):
         mesh_arrays(meshes, verts[:, 1:])
+
+
+def _resample_loop_reference(poly, spacing):
+    """The per-segment loop that ``mesh._resample_many`` vectorises (float64, obviously correct)."""
+    poly = np.asarray(poly, np.float64)
+    out = [poly[:1]]
+    for a, b in zip(poly[:-1], poly[1:]):
+        n = max(1, int(np.ceil(np.hypot(*(b - a)) / spacing)))
+        out.append(a + (np.arange(1, n + 1) / n)[:, None] * (b - a))
+    return np.concatenate(out)
+
+
+def test_vectorised_helpers_match_their_loop_and_scipy_references_exactly():
+    """Mesh building must be bit-identical to the per-item formulation: the batched resampler equals
+    the per-segment loop, and the separable square dilation equals scipy's, exactly."""
+    from scipy import ndimage
+
+    from dyntex_cl.mesh import _dilate_square, _resample_many
+
+    rng = np.random.default_rng(7)
+    polys = [rng.uniform(-50, 500, (int(rng.integers(2, 7)), 2)) for _ in range(40)] + [np.array([[3.0, 4.0]])]
+    for spacing in (0.5, 1.0):
+        samples, owner = _resample_many(polys, spacing)
+        for k, poly in enumerate(polys):
+            ref = _resample_loop_reference(poly, spacing)
+            got = samples[owner == k]
+            assert got.shape == ref.shape and np.array_equal(got, ref), \
+                f"polyline {k}, spacing {spacing}: max |diff| {np.abs(got - ref).max() if got.shape == ref.shape else 'shape'}"
+    for r in (1, 2, 3):
+        for shape in ((1, 1), (3, 40), (37, 29)):
+            a = rng.random(shape) < 0.05
+            ref = ndimage.binary_dilation(a, structure=np.ones((2 * r + 1,) * 2, bool))
+            got = _dilate_square(a, r)
+            assert np.array_equal(got, ref), f"r={r} shape={shape}: {int((got != ref).sum())} texels differ"
