@@ -167,3 +167,17 @@ def test_bad_background_leaves_no_output_folder(tmp_path):
     p = run_cli("render", scene, "-o", out / "f.####.png", "--frames", "0")
     assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
     assert not (tmp_path / "new").exists()
+
+
+def test_render_without_a_scene_renders_the_built_in_demo(tmp_path):
+    """The README's first command: `dyntex render -o ...` with no SCENE renders the 1280x720 demo."""
+    env = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
+    out = tmp_path / "out"
+    run_cli("render", "-o", out / "frame.####.png", "--frames", "0", "--quiet", env=env, check=True)
+    img = read_image(out / "frame.0000.png")
+    assert img.shape == (720, 1280, 4) and np.all(img[..., 3] > 0.99)
+    cached = list((tmp_path / "cache" / "dyntex-cl").glob("demo-*/scene.toml"))
+    assert len(cached) == 1
+    # a second run reuses the cached demo instead of painting it again
+    run_cli("render", "-o", out / "frame.####.png", "--frames", "1", "--quiet", env=env, check=True)
+    assert list((tmp_path / "cache" / "dyntex-cl").glob("demo-*/scene.toml")) == cached
