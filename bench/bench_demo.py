@@ -4,9 +4,9 @@ User scenario: `dyntex demo DIR --skeletons N --size WxH` to make a benchmark or
 
     python bench/bench_demo.py
 """
-import statistics, sys, time, tempfile
+import statistics, time, tempfile
 from pathlib import Path
-import cv2, numpy as np
+import cv2
 from dyntex_cl.demo import write_demo
 
 def med(fn, n):

@@ -40,7 +40,7 @@ def _renderer_for(scene_path: str, device: str | None):
 
 
 def render_chunk(scene_path: str, frames: list, paths: list, encoding: str, unassociated: bool,
-                 options: dict, half: bool, device: str | None, batch: int) -> list:
+                 options: dict, device: str | None, batch: int) -> list:
     """Render ``frames`` into ``paths`` on this worker; return the paths written."""
     from .output import write_frame_file
 
@@ -51,15 +51,13 @@ def render_chunk(scene_path: str, frames: list, paths: list, encoding: str, unas
         for i in range(0, len(frames), step):
             sub = frames[i:i + step]
             for path, img in zip(paths[i:i + step], renderer.render(np.asarray(sub, np.int64), encoding)):
-                if half:
-                    img = img.astype(np.float16)
                 write_frame_file(Path(path), img, unassociated=unassociated, options=options)
                 written.append(path)
     return written
 
 
 def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociated: bool, options: dict,
-                   half: bool, device: str | None, batch: int, chunk: int, progress, stop) -> list:
+                   device: str | None, batch: int, chunk: int, progress, stop) -> list:
     """Send ``todo`` [(frame, path)] to the cluster at ``address`` in chunks; return paths written."""
     try:
         from distributed import Client, as_completed
@@ -76,7 +74,7 @@ def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociat
             part = todo[i:i + chunk]
             futures.append(client.submit(
                 render_chunk, str(scene.path), [f for f, _ in part], [str(p) for _, p in part], encoding,
-                unassociated, options, half, device, batch, pure=False, retries=1))
+                unassociated, options, device, batch, pure=False, retries=1))
         for fut in as_completed(futures):
             if stop.stopped:
                 for other in futures:

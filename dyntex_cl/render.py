@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from ._version import __version__
-from .errors import DyntexError, InputError
+from .errors import InputError
 from .frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
-from .images import FLOAT_FORMATS, read_image
+from .images import read_image
 from .output import (FrameWriter, Interrupt, Progress, check_output_path, format_options)
 from .rig import build_rig
 from .scene import Scene, load_scene
@@ -107,16 +107,13 @@ class Renderer:
         return int(max(1, min(16, budget // max(per_frame, 1))))
 
 
-def _encoding_for(path: str) -> str:
-    return "float" if Path(path).suffix.lower() in FLOAT_FORMATS else "srgb8"
-
-
 def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap=None) -> int:
     """``dyntex render``: validate everything, then render, write and report.
 
     ``renderer`` reuses stages already built for the same scene (benchmarks, tests);
     ``wrap`` (e.g. the rig overlay) wraps the renderer built here, after every check passed.
     """
+    from .raster import encoding_for
     from .runtime import Runtime
 
     scene = renderer.scene if renderer is not None else load_scene(scene_path)
@@ -144,12 +141,11 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     progress = Progress(len(todo), quiet=args.quiet)
     t_start = time.perf_counter()
     ext = Path(pattern).suffix.lower()
-    encoding = _encoding_for(pattern)
+    encoding = encoding_for(pattern)
     options = format_options(ext, exr_compression=args.exr_compression, png_level=args.png_level,
                              jpeg_quality=args.jpeg_quality, tiff_compression=args.tiff_compression)
     if ext == ".exr" and not args.exr_float:
         encoding = "half"   # converted on the device: half the bytes to copy back and to compress
-    half = False
     unassociated = encoding == "srgb8"
     if skipped and not args.quiet:
         progress.message(f"skipping {skipped} existing frame(s)")
@@ -164,7 +160,7 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         t_render = time.perf_counter()
         with Interrupt() as stop:
             written = render_on_dask(dask_address, scene, todo, encoding=encoding, unassociated=unassociated,
-                                     options=options, half=half, device=args.device, batch=args.batch,
+                                     options=options, device=args.device, batch=args.batch,
                                      chunk=args.chunk, progress=progress, stop=stop)
             interrupted = stop.signum
         device_text, timings, workers, batch = f"Dask cluster {dask_address}", {}, 0, args.batch
@@ -188,8 +184,6 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
                     chunk = todo[i:i + batch]
                     images = renderer.render([f for f, _ in chunk], encoding)
                     for (f, path), img in zip(chunk, images):
-                        if half:
-                            img = img.astype(np.float16)
                         writer.submit(path, img, unassociated=unassociated, options=options)
             finally:
                 writer.close()
