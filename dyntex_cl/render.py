@@ -30,15 +30,15 @@ FRAME_BYTES_PER_PIXEL = 16 + 16 + 4   # float4 accumulation, float4/half4 resolv
 
 def estimate_device_memory(scene: Scene, batch_frames: int = 8) -> int:
     """A rough upper estimate of the device memory a render of ``scene`` needs, in bytes."""
-    texels = sum(layer.width * layer.height for layer in scene.layers)
-    textures = 8 * texels                                     # half4 per texel (alpha box is smaller)
+    from .dynamics import plan_memory_bytes
+    from .raster import TEXTURE_FLOAT_BUDGET_BYTES
+
+    texels = sum(layer.width * layer.height for layer in scene.layers)   # the alpha boxes are smaller
+    textures = 16 * texels if 16 * texels <= TEXTURE_FLOAT_BUDGET_BYTES else 8 * texels   # float4, else half4
     vertices = sum(max(layer.width * layer.height // 64, 4) for layer in scene.layers)  # ~8 px grid
     mesh = vertices * (8 * batch_frames + 48) + 2 * vertices * 12
     frames = batch_frames * scene.width * scene.height * FRAME_BYTES_PER_PIXEL
-    S = len(scene.skeletons)
-    P = sum(len(s.points) for s in scene.skeletons)
-    motion = S * 4 * 2 * 4 * (scene.loop_frames // 64 + 2) + batch_frames * (P * 8 + S * 20)
-    return int(textures + mesh + frames + motion)
+    return int(textures + mesh + frames + plan_memory_bytes(scene, frames_per_request=batch_frames))
 
 
 def scene_hash(scene: Scene) -> str:
