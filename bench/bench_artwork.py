@@ -59,9 +59,9 @@ def main():
     from scipy import ndimage
     from skimage.morphology import skeletonize
 
-    from dyntex_cl.overlay import draw_overlay
-    from dyntex_cl.skeletonize import find_skeletons
-    from dyntex_cl.svgrig import read_svg_rig
+    from dyntex_cl.app.overlay import draw_overlay
+    from dyntex_cl.scene.skeletonize import find_skeletons
+    from dyntex_cl.scene.svgrig import read_svg_rig
 
     device = f"host {platform.processor() or platform.machine()}"
     rows = []

@@ -29,10 +29,10 @@ def main():
     ap.add_argument("--device", default=None)
     args = ap.parse_args()
 
-    from dyntex_cl.demo import write_demo
-    from dyntex_cl.render import Renderer, render_command
-    from dyntex_cl.runtime import Runtime
-    from dyntex_cl.scene import load_scene
+    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.app.commands import Renderer, render_command
+    from dyntex_cl.device.runtime import Runtime
+    from dyntex_cl.scene.parse import load_scene
 
     w, h = map(int, args.size.split("x"))
     tmp = Path(tempfile.mkdtemp(prefix="dyntex-bench-"))

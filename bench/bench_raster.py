@@ -13,7 +13,7 @@ Baselines, measured in the same run on the same meshes and vertices:
   mask, written into the layer, layers composited "over" in NumPy (float32 premultiplied);
 * ``skimage-PWA``: per layer, ``skimage.transform.PiecewiseAffineTransform`` from the deformed to the
   rest vertices and ``warp`` (bilinear) over the layer's bounding box, composited "over";
-* ``bare-pass``: ``composite_bare`` (kernels/raster_tile.cl): every pixel samples every layer at its
+* ``bare-pass``: ``composite_bare`` (dyntex_cl/raster/raster_tile.cl): every pixel samples every layer at its
   rest position and composites, then the same 8-bit resolve and copy to the host: no geometry at all,
   the floor of sample-and-composite on this device.
 
@@ -66,13 +66,13 @@ class Case:
     """One demo scene with every stage built and the poses on the device."""
 
     def __init__(self, rt, folder: Path, skeletons: int, size, frames: int):
-        from dyntex_cl.demo import write_demo
-        from dyntex_cl.images import read_image
-        from dyntex_cl.mesh import build_meshes
-        from dyntex_cl.raster import Rasterizer, load_background
-        from dyntex_cl.rig import build_rig
-        from dyntex_cl.scene import load_scene
-        from dyntex_cl.skin import Skinner
+        from dyntex_cl.app.demo import write_demo
+        from dyntex_cl.io.images import read_image
+        from dyntex_cl.mesh.meshes import build_meshes
+        from dyntex_cl.raster.rasterizer import Rasterizer, load_background
+        from dyntex_cl.scene.rig import build_rig
+        from dyntex_cl.scene.parse import load_scene
+        from dyntex_cl.mesh.skin import Skinner
 
         path = write_demo(folder / f"demo-{skeletons}", skeletons=skeletons, size=size, seed=1)
         self.scene = load_scene(path)
@@ -231,7 +231,7 @@ def main():
 
     import pyopencl as cl
 
-    from dyntex_cl.runtime import Runtime
+    from dyntex_cl.device.runtime import Runtime
 
     rt = Runtime.get(args.device)
     size = tuple(int(v) for v in args.size.split("x"))

@@ -52,7 +52,7 @@ modes = 3
 
 
 def write_scene(folder: Path, period: float) -> Path:
-    from dyntex_cl.images import write_image
+    from dyntex_cl.io.images import write_image
 
     img = np.zeros((600, 400, 4), np.uint8)
     img[100:580, 195:205] = (100, 180, 60, 255)
@@ -63,10 +63,10 @@ def write_scene(folder: Path, period: float) -> Path:
 
 
 def main():
-    from dyntex_cl.dynamics import Motion
-    from dyntex_cl.rig import build_rig
-    from dyntex_cl.runtime import Runtime
-    from dyntex_cl.scene import load_scene
+    from dyntex_cl.dynamics.motion import Motion
+    from dyntex_cl.scene.rig import build_rig
+    from dyntex_cl.device.runtime import Runtime
+    from dyntex_cl.scene.parse import load_scene
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

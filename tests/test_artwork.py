@@ -17,10 +17,10 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from dyntex_cl import artwork
+from dyntex_cl.io import layered as artwork
 from dyntex_cl.errors import InputError
-from dyntex_cl.images import read_image, write_image
-from dyntex_cl.scene import load_scene
+from dyntex_cl.io.images import read_image, write_image
+from dyntex_cl.scene.parse import load_scene
 
 from conftest import run_cli
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dyntex_cl.images import read_image
+from dyntex_cl.io.images import read_image
 
 from conftest import run_cli, write_tiny_scene
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dyntex_cl.images import read_image
+from dyntex_cl.io.images import read_image
 
 from conftest import run_cli, write_tiny_scene
 
@@ -32,7 +32,7 @@ def test_no_platform_message_says_how_to_get_one(monkeypatch):
     import pyopencl as cl
 
     from dyntex_cl.errors import DeviceError
-    from dyntex_cl.runtime import list_devices
+    from dyntex_cl.device.runtime import list_devices
 
     monkeypatch.setattr(cl, "get_platforms", lambda: [])
     with pytest.raises(DeviceError, match=r"dyntex-cl\[pocl\]"):
@@ -140,26 +140,21 @@ def test_simulate_with_mesh(tiny_scene, tmp_path):
 
 
 def test_kernels_ship_with_the_package():
-    """The .cl sources are found from an installed copy (package data), not only from a checkout."""
-    from pathlib import Path
+    """Every .cl/.h source sits beside the module that launches it and is found through the package
+    (package data), from an installed copy as from a checkout (CI runs ``python -P``: the installed copy)."""
+    from dyntex_cl.device.runtime import PACKAGE_DIR, kernel_path
 
-    import dyntex_cl
-    from dyntex_cl.runtime import kernel_dir
-
-    kdir = kernel_dir()
-    names = {p.name for p in kdir.iterdir()}
-    for needed in ("common.h", "oscillator.cl", "periodic.cl", "pose.cl", "skin.cl", "raster_setup.cl",
-                   "raster_bin.cl", "raster_tile.cl", "resolve.cl"):
-        assert needed in names, (needed, kdir)
-    pkg = Path(dyntex_cl.__file__).resolve().parent
-    if not (pkg.parent / "kernels" / "common.h").is_file():   # an installed copy: kernels inside the package
-        assert kdir.resolve() == (pkg / "kernels").resolve()
+    for needed in ("device/common.h", "dynamics/oscillator.cl", "dynamics/periodic.cl", "pose/pose.cl",
+                   "mesh/skin.cl", "raster/raster.h", "raster/raster_setup.cl", "raster/raster_bin.cl",
+                   "raster/raster_tile.cl", "raster/resolve.cl"):
+        assert kernel_path(needed).is_file(), (needed, PACKAGE_DIR)
+        assert kernel_path(needed).parent.joinpath("__init__.py").is_file(), needed   # inside a subpackage
 
 
 def test_bad_background_leaves_no_output_folder(tmp_path):
     """An input error found while building the stages still leaves nothing written."""
     scene = write_tiny_scene(tmp_path / "s")
-    from dyntex_cl.images import write_image
+    from dyntex_cl.io.images import write_image
 
     write_image(tmp_path / "s" / "bg.png", np.zeros((10, 10, 4), np.uint8), unassociated=True)
     scene.write_text(scene.read_text().replace("background = [0.2, 0.3, 0.5, 1.0]", 'background = "bg.png"'))

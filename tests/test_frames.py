@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.frames import check_pattern, expand_pattern, has_frame_token, parse_frames
+from dyntex_cl.io.frames import check_pattern, expand_pattern, has_frame_token, parse_frames
 
 
 @pytest.mark.parametrize("spec, expected", [

@@ -1,4 +1,4 @@
-"""Image I/O through OpenImageIO (dyntex_cl.images): colour and alpha handled on purpose.
+"""Image I/O through OpenImageIO (dyntex_cl.io.images): colour and alpha handled on purpose.
 
 Inside dyntex-cl an image is float32 premultiplied linear RGBA. The reference
 below is plain float64 NumPy: decode the *straight* sRGB colour (IEC 61966-2-1),
@@ -14,13 +14,13 @@ import OpenImageIO as oiio
 import pytest
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.images import encode_for_file, probe, read_image, write_image
+from dyntex_cl.io.images import encode_for_file, probe, read_image, write_image
 
 TOL = 2e-6
 
 
 def srgb_decode_ref(code):
-    """IEC 61966-2-1 sRGB decoding, float64, written out independently of dyntex_cl.images."""
+    """IEC 61966-2-1 sRGB decoding, float64, written out independently of dyntex_cl.io.images."""
     c = np.asarray(code, np.float64)
     out = np.empty_like(c)
     low = c <= 0.04045

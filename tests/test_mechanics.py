@@ -12,10 +12,10 @@ import pytest
 import scipy.linalg
 from scipy.integrate import quad
 
-from dyntex_cl import mechanics
+from dyntex_cl.dynamics import mechanics
 from dyntex_cl.errors import InputError
-from dyntex_cl.rig import build_rig
-from dyntex_cl.scene import parse_scene
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.scene.parse import parse_scene
 
 R4 = np.arange(4)
 

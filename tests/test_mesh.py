@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dyntex_cl.mesh import (DEFAULT_BLEND_PX, blend_weights, build_meshes, mesh_arrays, polyline_distance,
+from dyntex_cl.mesh.meshes import (DEFAULT_BLEND_PX, blend_weights, build_meshes, mesh_arrays, polyline_distance,
                             skeleton_geometry)
-from dyntex_cl.rig import build_rig
-from dyntex_cl.scene import Layer, Scene, Skeleton, Wind
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.scene.parse import Layer, Scene, Skeleton, Wind
 
 
 def make_scene(width, height, layers):
@@ -295,7 +295,7 @@ def test_vectorised_helpers_match_their_loop_and_scipy_references_exactly():
     the per-segment loop, and the separable square dilation equals scipy's, exactly."""
     from scipy import ndimage
 
-    from dyntex_cl.mesh import _dilate_square, _resample_many
+    from dyntex_cl.mesh.meshes import _dilate_square, _resample_many
 
     rng = np.random.default_rng(7)
     polys = [rng.uniform(-50, 500, (int(rng.integers(2, 7)), 2)) for _ in range(40)] + [np.array([[3.0, 4.0]])]

@@ -13,11 +13,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dyntex_cl.mesh import build_meshes, mesh_arrays, polyline_distance
-from dyntex_cl.raster import Rasterizer, composite_reference
-from dyntex_cl.rig import build_rig
-from dyntex_cl.runtime import Runtime
-from dyntex_cl.skin import Skinner
+from dyntex_cl.mesh.meshes import build_meshes, mesh_arrays, polyline_distance
+from dyntex_cl.raster.rasterizer import Rasterizer, composite_reference
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.mesh.skin import Skinner
 from test_mesh import make_scene, over, stroke
 from test_skin import bend
 

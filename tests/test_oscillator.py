@@ -1,4 +1,4 @@
-"""The oscillator kernel (kernels/oscillator.cl) against float64 references.
+"""The oscillator kernel (dyntex_cl/dynamics/oscillator.cl) against float64 references.
 
 A small harness below fills the kernel's buffers exactly as its header
 documents, so these tests check the kernel's own contract, independent of
@@ -17,12 +17,12 @@ import numpy as np
 import pyopencl as cl
 import pytest
 
-from dyntex_cl import mechanics
-from dyntex_cl.dynamics import MAX_SUBSTEPS, MIN_SUBSTEPS, choose_substeps
-from dyntex_cl.rig import build_rig
-from dyntex_cl.runtime import Runtime
-from dyntex_cl.scene import parse_scene
-from dyntex_cl.wind import WindField
+from dyntex_cl.dynamics import mechanics
+from dyntex_cl.dynamics.motion import MAX_SUBSTEPS, MIN_SUBSTEPS, choose_substeps
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.scene.parse import parse_scene
+from dyntex_cl.dynamics.wind import WindField
 
 EPS32 = 2.0 ** -24
 F_WRITE_CKPT, F_WRITE_MOMENTS, F_RECORD_MODAL, F_WRITE_STATE = 1, 2, 4, 8
@@ -73,7 +73,7 @@ class Bank:
         if slots is not None:
             self.slot[:S] = slots
         self.n_slots = max(1, int(self.slot.max()) + 1)
-        self.knl = rt.kernel("oscillator.cl", "integrate", R_MAX=R, SUBSTEPS=substeps, CKPT_FRAMES=ckpt_frames,
+        self.knl = rt.kernel("dynamics/oscillator.cl", "integrate", R_MAX=R, SUBSTEPS=substeps, CKPT_FRAMES=ckpt_frames,
                              HAS_BASE=int(has_base), RECORD_ACCEL=int(record_accel), DT_VEC_WIDTH=vec)
         self.bufs = dict(coef=self.ro(self.coef), par=self.ro(par), shift=self.ro(shift),
                          tab=self.ro(self.table), skel=self.ro(np.r_[np.arange(S), -np.ones(self.s_pad - S)]
@@ -394,7 +394,7 @@ def test_base_excitation_kernel(rt):
     ngeo = 3 * R + 6
     geo = rng.normal(size=(ngeo, s_pad)).astype(np.float32)
     link = np.array([[0, 2, 1, 0, 2, 0, 0, 0], [-1, 3, 0, -1, 1, -1, -1, -1]], np.int32)
-    knl = rt.kernel("oscillator.cl", "base_excitation", R_MAX=R, SUBSTEPS=M, CKPT_FRAMES=K, HAS_BASE=0, RECORD_ACCEL=0)
+    knl = rt.kernel("dynamics/oscillator.cl", "base_excitation", R_MAX=R, SUBSTEPS=M, CKPT_FRAMES=K, HAS_BASE=0, RECORD_ACCEL=0)
     mf = cl.mem_flags
     ro = lambda a: cl.Buffer(rt.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))  # noqa: E731
     frame_out = cl.Buffer(rt.ctx, mf.READ_WRITE | mf.COPY_HOST_PTR,

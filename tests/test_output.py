@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from dyntex_cl.errors import DyntexError, InputError
-from dyntex_cl.images import encode_for_file, read_image
-from dyntex_cl.output import (FrameWriter, Progress, check_output_path, stale_temps, temp_name,
+from dyntex_cl.io.images import encode_for_file, read_image
+from dyntex_cl.io.writer import (FrameWriter, Progress, check_output_path, stale_temps, temp_name,
                               write_frame_file)
 
 
@@ -38,7 +38,7 @@ def test_write_then_rename_leaves_only_the_final_file(tmp_path, ext):
 
 
 def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
-    import dyntex_cl.output as output
+    import dyntex_cl.io.writer as output
 
     def boom(path, *a, **k):
         Path(path).write_bytes(b"partial")

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dyntex_cl.images import read_image, srgb_to_linear
-from dyntex_cl.overlay import (DEPTH_RGB, MESH_ALPHA, MESH_RGB, ROOT_RGB, draw_overlay, mesh_edges,
+from dyntex_cl.io.images import read_image, srgb_to_linear
+from dyntex_cl.app.overlay import (DEPTH_RGB, MESH_ALPHA, MESH_RGB, ROOT_RGB, draw_overlay, mesh_edges,
                                skeleton_depths)
 
 from conftest import run_cli
@@ -77,7 +77,7 @@ def test_render_overlay_draws_the_rig_on_frames(tiny_scene, tmp_path):
         p = np.round(read_image(out / f"p.{f:04d}.png")[..., :3] ** (1 / 2.2) * 255)
         assert (np.abs(o - p).max(axis=-1) > 2).sum() > 50, "the overlay changes the frame"
     # the root of stem-a (back layer, no offset) does not move: the root dot sits on it in every frame
-    from dyntex_cl.images import srgb_to_linear as dec
+    from dyntex_cl.io.images import srgb_to_linear as dec
 
     got = read_image(out / "o.0001.png")[61, 20, :3]
     assert np.allclose(got, dec(np.array(ROOT_RGB) / 255.0), atol=2e-3), got

@@ -1,4 +1,4 @@
-"""The periodic solution (METHOD.md eq. 3, section 4): kernels/periodic.cl and the loop it closes.
+"""The periodic solution (METHOD.md eq. 3, section 4): dyntex_cl/dynamics/periodic.cl and the loop it closes.
 
 * The sketch's truncated sum of N shifted responses converges to the closed
   form (I - Phi_T)^-1 x(T) as N grows, geometrically at the rate |Phi_T|.
@@ -14,12 +14,12 @@ import numpy as np
 import pyopencl as cl
 import pytest
 
-from dyntex_cl import mechanics
-from dyntex_cl.dynamics import Motion
-from dyntex_cl.rig import build_rig
-from dyntex_cl.runtime import Runtime
-from dyntex_cl.scene import parse_scene
-from dyntex_cl.wind import WindField
+from dyntex_cl.dynamics import mechanics
+from dyntex_cl.dynamics.motion import Motion
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.scene.parse import parse_scene
+from dyntex_cl.dynamics.wind import WindField
 
 EPS32 = 2.0 ** -24
 
@@ -35,7 +35,7 @@ def run_periodic(rt, name, n, y_end, coef, n_shifts=None):
         return cl.Buffer(rt.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a, np.float32))
 
     out = cl.Buffer(rt.ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.full(2 * n, np.nan, np.float32))
-    knl = rt.kernel("periodic.cl", name)
+    knl = rt.kernel("dynamics/periodic.cl", name)
     args = [np.int32(n)] + ([np.int32(n_shifts)] if n_shifts is not None else []) + [ro(coef), ro(y_end), out]
     knl.set_args(*args)
     cl.enqueue_nd_range_kernel(rt.queue, knl, (n,), None)

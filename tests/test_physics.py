@@ -32,11 +32,11 @@ import pytest
 
 from scipy.optimize import brentq
 
-from dyntex_cl.dynamics import Motion, plan_memory_bytes
-from dyntex_cl.motion_cache import FrameArray, write_motion_cache
-from dyntex_cl.rig import build_rig
-from dyntex_cl.runtime import Runtime
-from dyntex_cl.scene import parse_scene
+from dyntex_cl.dynamics.motion import Motion, plan_memory_bytes
+from dyntex_cl.io.motion_cache import FrameArray, write_motion_cache
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.scene.parse import parse_scene
 
 TIP = np.array([2.0, -2.0, 2.0, -2.0])
 EPS32 = 2.0 ** -24
@@ -568,11 +568,11 @@ import resource, sys
 import numpy as np
 sys.path.insert(0, {tests!r})
 from test_physics import scene_text, stem
-from dyntex_cl.dynamics import Motion
-from dyntex_cl.motion_cache import write_motion_cache
-from dyntex_cl.rig import build_rig
-from dyntex_cl.runtime import Runtime
-from dyntex_cl.scene import parse_scene
+from dyntex_cl.dynamics.motion import Motion
+from dyntex_cl.io.motion_cache import write_motion_cache
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.scene.parse import parse_scene
 from pathlib import Path
 rng = np.random.default_rng(0)
 n = 10000

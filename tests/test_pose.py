@@ -1,4 +1,4 @@
-"""The pose kernel (kernels/pose.cl): modal coordinates -> polylines, against a float64 NumPy pose."""
+"""The pose kernel (dyntex_cl/pose/pose.cl): modal coordinates -> polylines, against a float64 NumPy pose."""
 
 from pathlib import Path
 
@@ -6,11 +6,11 @@ import numpy as np
 import pyopencl as cl
 import pytest
 
-from dyntex_cl import mechanics
-from dyntex_cl.pose import Poser
-from dyntex_cl.rig import build_rig
-from dyntex_cl.runtime import Runtime
-from dyntex_cl.scene import parse_scene
+from dyntex_cl.dynamics import mechanics
+from dyntex_cl.pose.pose import Poser
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.scene.parse import parse_scene
 
 EPS32 = 2.0 ** -24
 

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.images import encode_for_file, linear_to_srgb, write_image
-from dyntex_cl.mesh import LayerMesh, build_meshes
-from dyntex_cl.raster import (CODE_BUCKETS, Rasterizer, code_tables, composite_reference, encoding_for,
+from dyntex_cl.io.images import encode_for_file, linear_to_srgb, write_image
+from dyntex_cl.mesh.meshes import LayerMesh, build_meshes
+from dyntex_cl.raster.rasterizer import (CODE_BUCKETS, Rasterizer, code_tables, composite_reference, encoding_for,
                               support_box)
-from dyntex_cl.rig import build_rig
-from dyntex_cl.runtime import Runtime
-from dyntex_cl.scene import Layer, Scene, Wind
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.scene.parse import Layer, Scene, Wind
 
 cl = pytest.importorskip("pyopencl")
 
@@ -492,7 +492,7 @@ def test_support_windows_bound_the_texels_a_triangle_can_sample():
     box widened by the bilinear reach: one texel before, none after), or -1 when there are none.
     That skipping the pixels outside it is exact is checked by the reference comparisons above
     (test_deformed_layers_match_the_plain_reference_rasterizer draws every pixel of every triangle)."""
-    from dyntex_cl.raster import support_windows
+    from dyntex_cl.raster.rasterizer import support_windows
 
     tex = np.zeros((20, 20, 4), np.float32)
     tex[10, 10, 3] = 1.0                                        # texel [10, 11) x [10, 11)
@@ -544,7 +544,7 @@ def test_float_textures_reproduce_the_still_composite_exactly(rt, item_px):
 
 
 def test_texture_precision_auto_picks_float_within_budget(rt):
-    import dyntex_cl.raster as raster
+    import dyntex_cl.raster.rasterizer as raster
 
     rng = np.random.default_rng(3)
     scene = make_scene(20, 20, [(0, 0)])

@@ -1,4 +1,4 @@
-"""Property-based fuzzing of dyntex_cl.scene.parse_scene.
+"""Property-based fuzzing of dyntex_cl.scene.parse.parse_scene.
 
 Whatever text it is given, parse_scene returns a Scene or raises InputError,
 never any other exception; and a Scene it returns keeps every promise the
@@ -17,8 +17,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.images import write_image
-from dyntex_cl.scene import MAX_MODES, Scene, parse_scene
+from dyntex_cl.io.images import write_image
+from dyntex_cl.scene.parse import MAX_MODES, Scene, parse_scene
 
 from conftest import paint_bar
 from test_scene_validation import GOOD

@@ -1,4 +1,4 @@
-"""Scene file validation (CONTRACT.md "Scene file"; dyntex_cl.scene).
+"""Scene file validation (CONTRACT.md "Scene file"; dyntex_cl.scene.parse).
 
 Every bad scene must raise InputError with a message naming the file, the key
 path (``layers[1].skeletons[0].frequency``) and what was expected. The table
@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.images import write_image
-from dyntex_cl.scene import depth_order, load_scene, parse_scene
+from dyntex_cl.io.images import write_image
+from dyntex_cl.scene.parse import depth_order, load_scene, parse_scene
 
 from conftest import paint_bar, run_cli
 
@@ -378,13 +378,13 @@ def test_images_are_not_opened_when_not_asked(folder):
 
 def _has_check_command() -> bool:
     try:
-        from dyntex_cl import cli
+        from dyntex_cl.app import cli
     except ImportError:
         return False
     return "check" in getattr(cli, "COMMANDS", {})
 
 
-needs_check = pytest.mark.skipif(not _has_check_command(), reason="dyntex_cl.cli has no 'check' command yet")
+needs_check = pytest.mark.skipif(not _has_check_command(), reason="dyntex_cl.app.cli has no 'check' command yet")
 
 
 @needs_check

@@ -16,9 +16,9 @@ import math
 import numpy as np
 import pytest
 
-from dyntex_cl.images import write_image
-from dyntex_cl.scene import load_scene, parse_scene
-from dyntex_cl.skeletonize import RIG_DEFAULTS, find_skeletons, kinematics, scene_toml
+from dyntex_cl.io.images import write_image
+from dyntex_cl.scene.parse import load_scene, parse_scene
+from dyntex_cl.scene.skeletonize import RIG_DEFAULTS, find_skeletons, kinematics, scene_toml
 
 from conftest import run_cli
 from test_artwork import write_ora
@@ -254,7 +254,7 @@ def test_end_to_end_layered_file_with_auto_skeletons_renders(tmp_path):
     assert p.returncode == 0, p.stderr
     frames = sorted((tmp_path / "out").glob("f.*.png"))
     assert [f.name for f in frames] == ["f.0000.png", "f.0001.png", "f.0002.png"]
-    from dyntex_cl.images import read_image
+    from dyntex_cl.io.images import read_image
 
     a, b = read_image(frames[0]), read_image(frames[2])
     assert np.abs(a - b).max() > 0.01, "the grass moves"

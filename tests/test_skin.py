@@ -1,4 +1,4 @@
-"""The skinning kernel (kernels/skin.cl, METHOD.md section 7) against a plain float64 reference, and
+"""The skinning kernel (dyntex_cl/mesh/skin.cl, METHOD.md section 7) against a plain float64 reference, and
 its guarantees: an undeformed pose returns the rest vertices bit for bit, vertices no skeleton owns and
 the ground below a root stay still, and a hard sway neither folds nor tears the mesh.
 
@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dyntex_cl.mesh import ROOT_FADE_PX, build_meshes
-from dyntex_cl.rig import build_rig
-from dyntex_cl.runtime import Runtime
-from dyntex_cl.skin import Skinner
+from dyntex_cl.mesh.meshes import ROOT_FADE_PX, build_meshes
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.mesh.skin import Skinner
 from test_mesh import disk, make_scene, over, stroke, three_sprites
 
 cl = pytest.importorskip("pyopencl")

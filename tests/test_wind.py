@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dyntex_cl import wind
-from dyntex_cl.rig import build_rig
-from dyntex_cl.scene import parse_scene
+from dyntex_cl.dynamics import wind
+from dyntex_cl.scene.rig import build_rig
+from dyntex_cl.scene.parse import parse_scene
 
 
 def make_scene(*, fps=30, period=8.0, seed=1, speed=400.0, direction=0.0, turbulence=0.35, gust=300.0,

@@ -1,7 +1,7 @@
 """Skinning on the device: deformed skeleton polylines -> deformed mesh vertices (METHOD.md section 7).
 
 Stage order (STYLE.md habit 7): scene -> rig -> dynamics -> pose -> **skin** -> raster -> output.
-The bindings are planned by :mod:`dyntex_cl.mesh`; ``kernels/skin.cl`` moves every
+The bindings are planned by :mod:`dyntex_cl.mesh`; ``mesh/skin.cl`` moves every
 vertex of every layer for a batch of frames in one launch.
 
 Examples
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mesh import skeleton_geometry
+from .meshes import skeleton_geometry
 
 
 class Skinner:
@@ -69,7 +69,7 @@ class Skinner:
             bind_weight=buf(cat("weight", np.float32)),
         )
         self._dummy_points = cl.Buffer(self.ctx, mf.READ_ONLY, 16)
-        self.knl = runtime.kernel("skin.cl", "skin_vertices")
+        self.knl = runtime.kernel("mesh/skin.cl", "skin_vertices")
 
     def _points_buffer(self, points_dev, nframes):
         import pyopencl as cl

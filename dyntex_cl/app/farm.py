@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DyntexError, InputError
+from ..errors import DyntexError, InputError
 
 _worker_lock = threading.Lock()
 _worker_cache: dict = {}
@@ -24,9 +24,9 @@ _worker_cache: dict = {}
 
 def _renderer_for(scene_path: str, device: str | None):
     """The worker process's Renderer for a scene (built once per scene file version)."""
-    from .render import Renderer
-    from .runtime import Runtime
-    from .scene import load_scene
+    from .commands import Renderer
+    from ..device.runtime import Runtime
+    from ..scene.parse import load_scene
 
     key = (scene_path, os.stat(scene_path).st_mtime_ns, device)
     with _worker_lock:
@@ -42,7 +42,7 @@ def _renderer_for(scene_path: str, device: str | None):
 def render_chunk(scene_path: str, frames: list, paths: list, encoding: str, unassociated: bool,
                  options: dict, device: str | None, batch: int) -> list:
     """Render ``frames`` into ``paths`` on this worker; return the paths written."""
-    from .output import write_frame_file
+    from ..io.writer import write_frame_file
 
     renderer = _renderer_for(scene_path, device)
     written = []

@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 LAYERED_SUFFIXES = (".psd", ".psb", ".ora", ".tif", ".tiff", ".exr")
 _OIIO_MULTI = (".tif", ".tiff", ".exr")
@@ -422,7 +422,7 @@ def find_layer(doc: ArtDocument, ref: str) -> ArtLayer:
     InputError
         If no layer, or several layers, answer to ``ref``.
     """
-    from .errors import did_you_mean
+    from ..errors import did_you_mean
 
     by_ref = [l for l in doc.layers if l.ref == ref]
     if by_ref:

@@ -13,7 +13,7 @@ force per unit ``beta``: the skeleton's gain times its normalised drag, minus
 its base excitation (``dynamics.py`` assembles it).
 
 Everything here runs on the host in float64: the device only runs the
-recurrence ``y <- P y + g0 F_k + g1 F_{k+1}`` (``kernels/oscillator.cl``) with
+recurrence ``y <- P y + g0 F_k + g1 F_{k+1}`` (``dynamics/oscillator.cl``) with
 the coefficients computed by :func:`discretise`.
 
 Examples
@@ -32,7 +32,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 MAX_MODES = 4
 
@@ -400,7 +400,7 @@ def segment_slopes(rig, r_max: int) -> np.ndarray:
 
     Row ``k`` (the segment from point ``k`` to ``k + 1`` of its skeleton) holds
     ``(V_r(s_{k+1}) - V_r(s_k)) / |e_k|``: the deflection slope ``dv/dx`` averaged
-    over the segment (see ``kernels/pose.cl`` for why the secant). The last
+    over the segment (see ``pose/pose.cl`` for why the secant). The last
     point of each skeleton starts no segment; its row is 0, as are modes past
     a skeleton's count.
     """
@@ -427,7 +427,7 @@ def segment_slopes(rig, r_max: int) -> np.ndarray:
 def tip_vectors(rig, r_max: int) -> np.ndarray:
     """Linearised 2-D displacement of each skeleton's posed tip per unit modal coordinate: (S, r_max, 2).
 
-    The pose (``kernels/pose.cl``, METHOD.md section 6) turns segment ``k`` by
+    The pose (``pose/pose.cl``, METHOD.md section 6) turns segment ``k`` by
     ``atan(m_k)``, ``m_k = sum_r q_r slope_{k,r}`` (:func:`segment_slopes`),
     and chains the segments from the root; to first order in ``q`` that moves
     the tip by ``sum_k m_k perp(e_k)``, ``perp(x, y) = (-y, x)``, so::

@@ -53,7 +53,7 @@ import time
 import numpy as np
 
 from . import mechanics
-from .pose import Poser
+from ..pose.pose import Poser
 from .wind import WindField, skeleton_normals
 
 DEFAULT_CHECKPOINT_FRAMES = 64
@@ -136,7 +136,7 @@ def plan_memory_bytes(scene, *, frames_per_request: int = 64, checkpoint_frames:
     -------
     int
     """
-    from .rig import build_rig
+    from ..scene.rig import build_rig
 
     rig = build_rig(scene)
     R = rig.max_modes
@@ -263,9 +263,9 @@ class Motion:
             if self.need_chain and lv.n_slots:
                 self._integrate_kernel(lv.has_base, True)     # replays that feed children
         if self.need_chain:
-            self._base_knl = self.rt.kernel("oscillator.cl", "base_excitation", **self._defines(False, False))
+            self._base_knl = self.rt.kernel("dynamics/oscillator.cl", "base_excitation", **self._defines(False, False))
         name = "periodic_closed" if periodic == "closed" else "periodic_truncated"
-        self._periodic_knl = self.rt.kernel("periodic.cl", name)
+        self._periodic_knl = self.rt.kernel("dynamics/periodic.cl", name)
         self.poser = Poser(runtime, rig, self.r_max)
         self.timings["build"] = time.perf_counter() - t0
 
@@ -313,7 +313,7 @@ class Motion:
         key = (bool(has_base), bool(record_accel))
         knl = self._knl.get(key)
         if knl is None:
-            knl = self.rt.kernel("oscillator.cl", "integrate", **self._defines(has_base, record_accel))
+            knl = self.rt.kernel("dynamics/oscillator.cl", "integrate", **self._defines(has_base, record_accel))
             self._knl[key] = knl
         return knl
 

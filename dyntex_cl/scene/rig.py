@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scene import Scene, depth_order
+from .parse import Scene, depth_order
 
 
 @dataclass(frozen=True)

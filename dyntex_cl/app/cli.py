@@ -13,8 +13,8 @@ import time
 import traceback
 from pathlib import Path
 
-from ._version import __version__
-from .errors import DyntexError, InputError
+from .._version import __version__
+from ..errors import DyntexError, InputError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -125,8 +125,8 @@ def _demo_scene_path(quiet: bool) -> Path:
 
 
 def cmd_check(args) -> int:
-    from .scene import depth_order, load_scene
-    from .render import estimate_device_memory
+    from ..scene.parse import depth_order, load_scene
+    from .commands import estimate_device_memory
 
     scene = load_scene(args.scene)
     F = scene.loop_frames
@@ -158,7 +158,7 @@ def cmd_check(args) -> int:
 
 
 def cmd_devices(args) -> int:
-    from .runtime import describe_devices
+    from ..device.runtime import describe_devices
 
     print(describe_devices(args.device))
     return 0
@@ -178,12 +178,12 @@ def cmd_demo(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .render import render_command
+    from .commands import render_command
 
     scene_path = args.scene if args.scene is not None else _demo_scene_path(args.quiet)
     if args.overlay:
         # issue 6: the same render, with the rig drawn over each frame on the host
-        from .frames import VIDEO_FORMATS
+        from ..io.frames import VIDEO_FORMATS
         from .overlay import OverlayRenderer
 
         if args.dask:
@@ -195,9 +195,9 @@ def cmd_render(args) -> int:
 
 
 def cmd_skeletonize(args) -> int:
-    from .scene import load_scene
-    from .skeletonize import svg_layers, write_scene
-    from .svgrig import write_svg_rig
+    from ..scene.parse import load_scene
+    from ..scene.skeletonize import svg_layers, write_scene
+    from ..scene.svgrig import write_svg_rig
 
     scene = load_scene(args.scene)
     out = Path(args.output) if args.output else scene.path.with_name(f"{scene.path.stem}.rig.toml")
@@ -216,7 +216,7 @@ def cmd_skeletonize(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from .render import simulate_command
+    from .commands import simulate_command
 
     return simulate_command(args)
 

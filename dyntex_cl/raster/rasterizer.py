@@ -3,7 +3,7 @@
 Stage order (STYLE.md habit 7): scene -> rig -> dynamics -> pose -> skin -> **raster** -> output.
 
 The device work is a column of stages in the shape of cudaraster, one kernel
-file each (``kernels/``):
+file each, beside this module:
 
 1. ``raster_setup.cl``  per triangle and frame: fixed-point edge functions with
    the top-left fill rule, pixel bounding box, inverse-affine map to the rest
@@ -46,14 +46,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .images import FLOAT_FORMATS, linear_to_srgb, read_image
-from .scene import split_image_ref
+from ..errors import InputError
+from ..io.images import FLOAT_FORMATS, linear_to_srgb, read_image
+from ..scene.parse import split_image_ref
 
 TEXTURE_FLOAT_BUDGET_BYTES = 1 << 30   # float4 textures up to 1 GiB (and a quarter of the device)
 ENCODINGS = ("float", "half", "srgb8")
-TEX_BORDER = 1                   # kernels/raster.h DT_TEX_BORDER
-SUBPIXEL = 256                   # kernels/raster.h DT_SUBPIXEL
+TEX_BORDER = 1                   # raster.h DT_TEX_BORDER
+SUBPIXEL = 256                   # raster.h DT_SUBPIXEL
 BIN_SLACK = 16                   # extra bin room per tile on top of twice the rest count
 WINDOW_EPS = 1.0 / 64.0          # px of slack around a triangle's sample window (rounding of u is ~1e-4)
 DEFAULT_BATCH_BYTES = 256 * 2**20
@@ -84,7 +84,7 @@ def _alpha8_code(x):
     return np.round(np.clip(x, 0.0, 1.0) * 255.0)
 
 
-CODE_SHIFT = 15                                              # kernels/raster.h DT_CODE_SHIFT
+CODE_SHIFT = 15                                              # raster.h DT_CODE_SHIFT
 CODE_BUCKETS = (int(np.float32(1.0).view(np.uint32)) >> CODE_SHIFT) + 1
 
 
@@ -122,7 +122,7 @@ def code_thresholds(code) -> np.ndarray:
 
 
 def code_tables():
-    """The tables of ``dt_code8`` (kernels/raster.h): sRGB colour then alpha.
+    """The tables of ``dt_code8`` (raster.h): sRGB colour then alpha.
 
     For each code, ``lut[b]`` is the code of the first float of bucket ``b``
     (``bits >> CODE_SHIFT``) and ``thr`` its thresholds (:func:`code_thresholds`);
@@ -308,7 +308,7 @@ def composite_reference(scene, textures, background=None) -> np.ndarray:
 
 @dataclass
 class RasterBatch:
-    """Device buffers of one batch of frames (see ``kernels/raster.h`` for the layouts)."""
+    """Device buffers of one batch of frames (see ``raster.h`` for the layouts)."""
 
     frames: int                  # frames this batch holds room for
     tri_edge: object             # int8 (F, T)
@@ -438,7 +438,7 @@ class Rasterizer:
         self.tex_info_dev = self._const_buffer(self.tex_info)
         self.layer_offset_dev = self._const_buffer(self.layer_offset.astype(np.float32).reshape(-1, 2)
                                                    if self.layer_count else np.zeros((1, 2), np.float32))
-        pack = runtime.kernel("raster_setup.cl", "pack_layer", **self._tex_defs)
+        pack = runtime.kernel("raster/raster_setup.cl", "pack_layer", **self._tex_defs)
         for i, (tex, crop) in enumerate(zip(textures, crops)):
             if crop is None:
                 continue
@@ -468,14 +468,14 @@ class Rasterizer:
             raise ValueError(f"item_px {item_px} must divide the tile side {self.tile_size}")
         self.item_w = self.item_h = int(item_px)
         self.items_per_tile = (self.tile_size // self.item_w) * (self.tile_size // self.item_h)
-        self.k_setup = runtime.kernel("raster_setup.cl", "setup_triangles", **self._tex_defs)
-        self.k_bin = runtime.kernel("raster_bin.cl", "bin_triangles", **self._tex_defs)
+        self.k_setup = runtime.kernel("raster/raster_setup.cl", "setup_triangles", **self._tex_defs)
+        self.k_bin = runtime.kernel("raster/raster_bin.cl", "bin_triangles", **self._tex_defs)
         self._tile_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
                                DT_BG_IMAGE=int(self.bg_is_image), **self._tex_defs)
         self._k_tile = {}                       # encoding -> raster_tiles, built on first use
-        self.k_bare = runtime.kernel("raster_tile.cl", "composite_bare", DT_OUTPUT=0, **self._tile_defs)
-        self.k_srgb8 = runtime.kernel("resolve.cl", "resolve_srgb8", **self._tex_defs)
-        self.k_half = runtime.kernel("resolve.cl", "resolve_half", **self._tex_defs)
+        self.k_bare = runtime.kernel("raster/raster_tile.cl", "composite_bare", DT_OUTPUT=0, **self._tile_defs)
+        self.k_srgb8 = runtime.kernel("raster/resolve.cl", "resolve_srgb8", **self._tex_defs)
+        self.k_half = runtime.kernel("raster/resolve.cl", "resolve_half", **self._tex_defs)
         lut, thr = code_tables()
         self.code_lut_dev = self._const_buffer(lut)
         self.code_thr_dev = self._const_buffer(thr)
@@ -603,7 +603,7 @@ class Rasterizer:
         """``raster_tiles`` specialised for ``encoding`` (built once, kept)."""
         knl = self._k_tile.get(encoding)
         if knl is None:
-            knl = self.rt.kernel("raster_tile.cl", "raster_tiles", DT_OUTPUT=_OUTPUT_CODE[encoding], **self._tile_defs)
+            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", DT_OUTPUT=_OUTPUT_CODE[encoding], **self._tile_defs)
             self._k_tile[encoding] = knl
         return knl
 

@@ -2,15 +2,15 @@
 
 Device choice, in order: the ``--device`` option, the ``PYOPENCL_CTX``
 variable, the first GPU, the first CPU. Programs are built from the ``.cl``
-files shipped in ``dyntex_cl/kernels`` (the top-level ``kernels/`` folder of a
-checkout) with ``-I`` on that folder so that they can include ``common.h``,
-memoized per runtime (one runtime per context) and per set of ``-D``
-constants; kernels are fetched once and kept.
+files that sit beside the modules launching them (``dynamics/oscillator.cl``
+beside ``dynamics/``'s Python), with ``-I`` on ``device/`` (``common.h``) and
+on the kernel's own folder, memoized per runtime (one runtime per context) and
+per set of ``-D`` constants; kernels are fetched once and kept.
 
 Examples
 --------
 >>> rt = Runtime.get()                                   # doctest: +SKIP
->>> knl = rt.kernel("oscillator.cl", "integrate")        # doctest: +SKIP
+>>> knl = rt.kernel("dynamics/oscillator.cl", "integrate")   # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -18,12 +18,11 @@ from __future__ import annotations
 import os
 import threading
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from .errors import DeviceError, InputError
+from ..errors import DeviceError, InputError
 
 _NO_PLATFORM_HELP = (
     "no OpenCL platform found. Install a driver for your GPU, or the portable CPU "
@@ -32,18 +31,16 @@ _NO_PLATFORM_HELP = (
 )
 
 
-def kernel_dir() -> Path:
-    """The folder holding the ``.cl`` sources, in an installed copy or a checkout."""
-    try:
-        path = Path(str(resources.files("dyntex_cl.kernels")))
-        if (path / "common.h").is_file():
-            return path
-    except ModuleNotFoundError:
-        pass
-    path = Path(__file__).resolve().parent.parent / "kernels"
-    if (path / "common.h").is_file():
-        return path
-    raise DeviceError("cannot find the OpenCL kernel sources (dyntex_cl/kernels); reinstall dyntex-cl")
+PACKAGE_DIR = Path(__file__).resolve().parent.parent   # dyntex_cl/: kernels sit beside the modules that launch them
+DEVICE_DIR = Path(__file__).resolve().parent           # dyntex_cl/device/: common.h
+
+
+def kernel_path(name: str) -> Path:
+    """The source file ``name`` ('stage/file.cl'), relative to the package; raise if it is missing."""
+    path = PACKAGE_DIR / name
+    if not path.is_file():
+        raise DeviceError(f"kernel source {path} is missing; reinstall dyntex-cl")
+    return path
 
 
 def _platforms():
@@ -166,7 +163,11 @@ class Runtime:
         return f"{self.device.name.strip()} [{self.platform.name.strip()}, {self.platform_index}:{self.device_index}]"
 
     def program(self, filename: str, **extra_defines):
-        """Build ``kernels/filename`` (memoized per set of defines); raise with the log on failure."""
+        """Build ``filename`` ('stage/file.cl', relative to the package; memoized per set of defines).
+
+        The include path holds ``device/`` (common.h) and the kernel's own folder (its stage header).
+        A failed build raises with its log.
+        """
         import pyopencl as cl
 
         defines = dict(self.tunables.defines())
@@ -176,12 +177,9 @@ class Runtime:
             prg = self._programs.get(key)
             if prg is not None:
                 return prg
-            kdir = kernel_dir()
-            path = kdir / filename
-            if not path.is_file():
-                raise DeviceError(f"kernel source {path} is missing; reinstall dyntex-cl")
+            path = kernel_path(filename)
             source = path.read_text()
-            options = [f"-I{kdir}", "-cl-std=CL1.2"]
+            options = [f"-I{DEVICE_DIR}", f"-I{path.parent}", "-cl-std=CL1.2"]
             options += [f"-D{k}={int(v) if isinstance(v, (bool, np.bool_)) else v}" for k, v in sorted(defines.items())]
             try:
                 prg = cl.Program(self.ctx, source).build(options=options)

@@ -24,7 +24,7 @@ import re
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 _TOKEN = re.compile(r"(#+)|%(0?)(\d*)d|\$F(\d*)")
 

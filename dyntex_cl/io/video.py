@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DyntexError, InputError
-from .output import Interrupt, Progress
+from ..errors import DyntexError, InputError
+from .writer import Interrupt, Progress
 
 CODECS = {  # extension -> (ffmpeg encoder, its options)
     ".mp4": ("libx264", ["-pix_fmt", "yuv420p", "-crf", "18", "-preset", "medium"]),
@@ -40,9 +40,9 @@ def render_video(scene, args) -> int:
     """Render frames 0..F-1 of ``scene`` into the loop file ``args.output``."""
     import imageio_ffmpeg
 
-    from .output import check_output_path
-    from .render import Renderer
-    from .runtime import Runtime
+    from .writer import check_output_path
+    from ..app.commands import Renderer
+    from ..device.runtime import Runtime
 
     out = Path(args.output)
     ext = out.suffix.lower()

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import tomllib
 
-from .errors import InputError, did_you_mean
+from ..errors import InputError, did_you_mean
 from .skeletonize import RIG_DEFAULTS as _RIG_DEFAULTS
 
 MAX_MODES = 4          # cantilever modes tabulated in METHOD.md section 2
@@ -184,7 +184,7 @@ def split_image_ref(ref: str):
 
 def probe_image(ctx: _Ctx, where: str, path: Path, subimage: str | None):
     """Open the image header (no pixels); return (width, height, channels)."""
-    from .images import probe
+    from ..io.images import probe
 
     try:
         return probe(path, subimage)
@@ -221,7 +221,8 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
     _check_keys(ctx, doc, "", _TOP_KEYS)
     # Issue 6: `layers = "art.ora"` takes every visible layer of a layered file; [rig] says how
     # skeletons are made for layers without their own (README, "Layered files and found skeletons").
-    from . import artwork, skeletonize
+    from ..io import layered as artwork
+    from . import skeletonize
 
     rig_doc = _table(ctx, doc, "rig")
     skeletonize.check_rig_table(ctx.fail, rig_doc)

@@ -17,21 +17,21 @@ from pathlib import Path
 
 import numpy as np
 
-from ._version import __version__
-from .errors import InputError
-from .frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
-from .images import read_image
-from .output import (FrameWriter, Interrupt, Progress, check_output_path, format_options)
-from .rig import build_rig
-from .scene import Scene, load_scene
+from .._version import __version__
+from ..errors import InputError
+from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
+from ..io.images import read_image
+from ..io.writer import (FrameWriter, Interrupt, Progress, check_output_path, format_options)
+from ..scene.rig import build_rig
+from ..scene.parse import Scene, load_scene
 
 FRAME_BYTES_PER_PIXEL = 16 + 16 + 4   # float4 accumulation, float4/half4 resolve, uint8 output
 
 
 def estimate_device_memory(scene: Scene, batch_frames: int = 8) -> int:
     """A rough upper estimate of the device memory a render of ``scene`` needs, in bytes."""
-    from .dynamics import plan_memory_bytes
-    from .raster import TEXTURE_FLOAT_BUDGET_BYTES
+    from ..dynamics.motion import plan_memory_bytes
+    from ..raster.rasterizer import TEXTURE_FLOAT_BUDGET_BYTES
 
     texels = sum(layer.width * layer.height for layer in scene.layers)   # the alpha boxes are smaller
     textures = 16 * texels if 16 * texels <= TEXTURE_FLOAT_BUDGET_BYTES else 8 * texels   # float4, else half4
@@ -59,10 +59,10 @@ class Renderer:
     """
 
     def __init__(self, runtime, scene: Scene):
-        from .dynamics import Motion
-        from .mesh import build_meshes
-        from .raster import Rasterizer
-        from .skin import Skinner
+        from ..dynamics.motion import Motion
+        from ..mesh.meshes import build_meshes
+        from ..raster.rasterizer import Rasterizer
+        from ..mesh.skin import Skinner
 
         self.runtime = runtime
         self.scene = scene
@@ -113,15 +113,15 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     ``renderer`` reuses stages already built for the same scene (benchmarks, tests);
     ``wrap`` (e.g. the rig overlay) wraps the renderer built here, after every check passed.
     """
-    from .raster import encoding_for
-    from .runtime import Runtime
+    from ..raster.rasterizer import encoding_for
+    from ..device.runtime import Runtime
 
     scene = renderer.scene if renderer is not None else load_scene(scene_path)
     F = scene.loop_frames
     frames = parse_frames(args.frames, F)
     pattern = str(args.output)
     if pattern.lower().endswith(VIDEO_FORMATS):
-        from .video import render_video
+        from ..io.video import render_video
 
         return render_video(scene, args)
     check_pattern(pattern, frames)
@@ -232,9 +232,9 @@ def _write_json_atomic(path: Path, data: dict) -> None:
 
 def simulate_command(args) -> int:
     """``dyntex simulate``: write the motion cache of CONTRACT.md."""
-    from .dynamics import Motion
-    from .motion_cache import write_motion_cache
-    from .runtime import Runtime
+    from ..dynamics.motion import Motion
+    from ..io.motion_cache import write_motion_cache
+    from ..device.runtime import Runtime
 
     scene = load_scene(args.scene)
     frames = parse_frames(args.frames, scene.loop_frames)
@@ -251,8 +251,8 @@ def simulate_command(args) -> int:
             print(f"note: {note}")
     extra = None
     if args.with_mesh:
-        from .mesh import build_meshes, mesh_arrays
-        from .skin import Skinner
+        from ..mesh.meshes import build_meshes, mesh_arrays
+        from ..mesh.skin import Skinner
 
         textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
         meshes = build_meshes(scene, rig, textures)

@@ -58,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, did_you_mean
+from ..errors import InputError, did_you_mean
 from .svgrig import simplify_polyline
 
 SPUR_WIDTHS = 2.0          # an end branch shorter than this many half-widths at its junction is a spur
@@ -646,7 +646,7 @@ def layer_skeletons(fail, lkey: str, table: dict, rig_doc: dict, rig: dict, scen
     skeleton_source(fail, src, where)
     defaults = rig_defaults(fail, table, lkey, base=rig)
     if src == "auto":
-        from .images import read_image
+        from ..io.images import read_image
 
         try:
             rgba = read_image(image_path, subimage)

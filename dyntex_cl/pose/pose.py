@@ -2,7 +2,7 @@
 
 Each segment of a rest polyline turns by ``atan`` of the deflection slope and
 the segments are chained from the root, so lengths never change; children
-then turn and move with their parent's attachment point (``kernels/pose.cl``
+then turn and move with their parent's attachment point (``pose/pose.cl``
 has the equations). Stage order: scene -> rig -> dynamics -> **pose**; this
 module knows the rig and the modal coordinates only.
 
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mechanics import segment_slopes
+from ..dynamics.mechanics import segment_slopes
 
 
 class Poser:
@@ -35,7 +35,7 @@ class Poser:
         self.rt = runtime
         self.rig = rig
         self.r_max = int(r_max)
-        self.knl = runtime.kernel("pose.cl", "pose_level", R_MAX=self.r_max)
+        self.knl = runtime.kernel("pose/pose.cl", "pose_level", R_MAX=self.r_max)
         mf = cl.mem_flags
         ctx = runtime.ctx
         ro = mf.READ_ONLY | mf.COPY_HOST_PTR

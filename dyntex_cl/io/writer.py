@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DyntexError, InputError
+from ..errors import DyntexError, InputError
 from .images import FLOAT_FORMATS, write_image
 
 SUPPORTED_FORMATS = {".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".tga", ".hdr", ".dpx", ".webp"}

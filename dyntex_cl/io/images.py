@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 FLOAT_FORMATS = {".exr", ".hdr", ".pfm"}
 
@@ -84,7 +84,7 @@ def probe(path: Path, subimage: str | None = None):
     """(width, height, channels) of an image, reading its header only."""
     if Path(path).suffix.lower() == ".ora":
         # OpenRaster is a zip of PNGs that OpenImageIO cannot open (issue 6)
-        from .artwork import probe_layer
+        from .layered import probe_layer
 
         return probe_layer(path, "0" if subimage is None else subimage)
     inp = _open(path, subimage)
@@ -114,7 +114,7 @@ def read_image(path, subimage: str | None = None) -> np.ndarray:
     oiio = _oiio()
     path = Path(path)
     if path.suffix.lower() == ".ora":
-        from .artwork import read_layer
+        from .layered import read_layer
 
         return read_layer(path, subimage)
     inp = _open(path, subimage)
@@ -158,7 +158,7 @@ def read_image(path, subimage: str | None = None) -> np.ndarray:
     out[..., 3] = alpha
     if path.suffix.lower() in (".psd", ".psb") and index > 0:
         # OpenImageIO ignores a PSD layer's opacity; a layer should look as it does in Photoshop (issue 6)
-        from .artwork import layer_opacity
+        from .layered import layer_opacity
 
         out *= np.float32(layer_opacity(path, index))
     return out

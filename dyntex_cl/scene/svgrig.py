@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, did_you_mean
+from ..errors import InputError, did_you_mean
 
 FLATTEN_TOL_PX = 0.2      # curves are flattened to within this distance, in pixels
 _MAX_SAMPLES = 4096       # per curve segment

@@ -48,8 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .images import linear_to_srgb, srgb_to_linear, write_image
+from ..errors import InputError
+from ..io.images import linear_to_srgb, srgb_to_linear, write_image
 
 DEMO_DEFAULT_SKELETONS = 120
 DEMO_DEFAULT_SIZE = (1280, 720)

@@ -1,0 +1,1 @@
+"""The application: the command line, its commands, farm back-ends, the rig overlay and the demo."""

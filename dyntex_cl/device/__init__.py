@@ -1,0 +1,1 @@
+"""The OpenCL device: context, queue, memoized builds, per-device tunables, ``common.h``."""

@@ -1,1 +1,0 @@
-"""OpenCL C sources of dyntex-cl, shipped as package data (``dyntex_cl.kernels``)."""
