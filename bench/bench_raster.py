@@ -84,7 +84,7 @@ class Case:
         self.skinner = Skinner(rt, self.rig, self.meshes)
         self.raster = Rasterizer(rt, self.scene, self.textures, self.meshes)
         self.poses = sway_poses(self.rig, frames)
-        self.vertices = self.skinner.vertices(self.poses, frames).astype(np.float64)
+        self.vertices = self.skinner.vertices(self.poses).astype(np.float64)
         self._pose_bufs = {}
         bg = load_background(self.scene)
         self.background = (np.broadcast_to(np.float32(self.scene.background), (size[1], size[0], 4)).copy()
@@ -94,12 +94,11 @@ class Case:
 
     def points_dev(self, f0, batch):
         """Device poses of frames f0 .. f0 + batch - 1, uploaded once (as the dynamics leaves them)."""
-        import pyopencl as cl
+        from dyntex_cl.device.arrays import to_device
 
         key = (f0, batch)
         if key not in self._pose_bufs:
-            self._pose_bufs[key] = cl.Buffer(self.rt.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                                             hostbuf=np.ascontiguousarray(self.poses[f0:f0 + batch]))
+            self._pose_bufs[key] = to_device(self.rt, self.poses[f0:f0 + batch], np.float32)
         return self._pose_bufs[key]
 
     def layer_vertices(self, f, i):
@@ -114,7 +113,7 @@ def time_dyntex(case, encoding: str, batch: int, repeats: int):
     for r in range(repeats + 1):                         # the first run is the warm-up
         t0 = time.perf_counter()
         for f0 in range(0, nframes - batch + 1, batch):
-            vd = case.skinner.vertices_dev(case.points_dev(f0, batch), batch)
+            vd = case.skinner.vertices_dev(case.points_dev(f0, batch)).data
             case.raster.render(vd, batch, encoding)
         if r:
             runs.append((time.perf_counter() - t0) / (nframes // batch * batch))
@@ -252,7 +251,7 @@ def main():
                   f"{1.0:9.2f} {'':>9s}")
             print(f"{label:28s} {device:28s} {'dyntex float':18s} {tf * 1e3:10.2f} {1 / tf:9.1f} {reps:4d} "
                   f"{tf / t8:9.2f} {'':>9s}")
-            ref = case.raster.render(case.skinner.vertices_dev(case.points_dev(0, 1), 1), 1, "float")[0]
+            ref = case.raster.render(case.skinner.vertices_dev(case.points_dev(0, 1)).data, 1, "float")[0]
             for name in baselines:
                 if name == "bare":
                     tb, bare = time_bare(case, args.repeats)

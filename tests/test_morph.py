@@ -17,6 +17,7 @@ from dyntex_cl.mesh.meshes import build_meshes, mesh_arrays, polyline_distance
 from dyntex_cl.raster.rasterizer import Rasterizer, composite_reference
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.device.arrays import data
 from dyntex_cl.mesh.skin import Skinner
 from test_mesh import make_scene, over, stroke
 from test_skin import bend
@@ -38,8 +39,8 @@ def pipeline(rt, scene, textures, points, encoding="float", cell_px=8):
     ra = Rasterizer(rt, scene, textures, meshes)
     points = np.ascontiguousarray(points, np.float32)
     F = len(points)
-    frames = ra.render(sk.vertices_dev(points, F), F, encoding)
-    arrays = mesh_arrays(meshes, sk.vertices(points, F))
+    frames = ra.render(data(sk.vertices_dev(points)), F, encoding)
+    arrays = mesh_arrays(meshes, sk.vertices(points))
     return frames, arrays, rig
 
 

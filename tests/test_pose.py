@@ -7,6 +7,7 @@ import pyopencl as cl
 import pytest
 
 from dyntex_cl.dynamics import mechanics
+from dyntex_cl.device.arrays import to_device
 from dyntex_cl.pose.pose import Poser
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
@@ -94,27 +95,10 @@ def pose_reference(rig, modal, r_max=4):
 
 
 def nan_prefilled_pose(setup, modal, frame_row):
-    """Pose into buffers pre-filled with NaN (so an unwritten point fails the comparison)."""
+    """Pose into arrays pre-filled with NaN (so an unwritten point fails the comparison)."""
     rt, rig, poser = setup
-    n, P = len(frame_row), rig.point_count
-    pts_dev = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
-                        hostbuf=np.full(n * P * 2, np.nan, np.float32))
-    rot_dev = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
-                        hostbuf=np.full(n * P * 2, np.nan, np.float32))
-    modal_dev = cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                          hostbuf=np.ascontiguousarray(modal, np.float32))
-    rows_dev = cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                         hostbuf=np.asarray(frame_row, np.int32))
-    for lv, lv_dev in zip(poser.levels, poser.level_devs):
-        args = [np.int32(rig.count), np.int32(P), rows_dev, modal_dev, poser.rest_dev, poser.offsets_dev,
-                poser.slope_dev, lv_dev, poser.parent_dev, poser.attach_point_dev, poser.attach_t_dev, pts_dev, rot_dev]
-        poser.knl.set_args(*args)
-        cl.enqueue_nd_range_kernel(rt.queue, poser.knl, (lv.size, n), None)
-    out = np.empty((n, P, 2), np.float32)
-    rot = np.empty((n, P, 2), np.float32)
-    cl.enqueue_copy(rt.queue, out, pts_dev)
-    cl.enqueue_copy(rt.queue, rot, rot_dev)
-    return out, rot
+    pts, rot = poser.pose(to_device(rt, modal, np.float32), frame_row, fill=np.nan)
+    return pts.get(), rot.get()
 
 
 def random_modal(rig, n, scale, seed=0):

@@ -12,6 +12,7 @@ import pytest
 from dyntex_cl.mesh.meshes import ROOT_FADE_PX, build_meshes
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
+from dyntex_cl.device.arrays import empty
 from dyntex_cl.mesh.skin import Skinner
 from test_mesh import disk, make_scene, over, stroke, three_sprites
 
@@ -98,11 +99,8 @@ def test_skinning_matches_the_float64_reference(rt):
     sk = Skinner(rt, rig, meshes)
     rng = np.random.default_rng(0)
     frames = np.stack([bend(rig, rng.uniform(-0.9, 0.9, rig.count)) for _ in range(3)])
-    out = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE, frames.shape[0] * sk.vertex_count * 8)
-    cl.enqueue_fill_buffer(rt.queue, out, np.float32(np.nan), 0, frames.shape[0] * sk.vertex_count * 8)
-    sk.vertices_dev(frames.astype(np.float32), 3, out=out)
-    got = np.empty((3, sk.vertex_count, 2), np.float32)
-    cl.enqueue_copy(rt.queue, got, out)
+    out = empty(rt, (3, sk.vertex_count, 2), np.float32, fill=np.nan)   # an unwritten vertex fails
+    got = sk.vertices_dev(frames.astype(np.float32), out=out).get()
     for f in range(3):
         ref = skin_reference(rig, meshes, frames[f])
         err = np.abs(got[f] - ref).max()
@@ -116,7 +114,7 @@ def test_rest_pose_returns_the_rest_vertices_exactly(rt):
     rig = build_rig(scene)
     sk = Skinner(rt, rig, build_meshes(scene, rig, textures))
     pts = np.repeat(rig.rest_points.astype(np.float32)[None], 2, axis=0)
-    got = sk.vertices(pts, 2)
+    got = sk.vertices(pts)
     assert got.dtype == np.float32 and got.shape == (2, sk.vertex_count, 2)
     np.testing.assert_array_equal(got[0], sk.vertex_rest)
     np.testing.assert_array_equal(got[1], sk.vertex_rest)
@@ -136,7 +134,7 @@ def test_ground_below_the_root_and_unowned_vertices_stay_still(rt):
     meshes = build_meshes(scene, rig, textures)
     m = meshes[0]
     sk = Skinner(rt, rig, meshes)
-    got = sk.vertices(bend(rig, [0.8]).astype(np.float32)[None], 1)[0]
+    got = sk.vertices(bend(rig, [0.8]).astype(np.float32)[None])[0]
     fade = min(ROOT_FADE_PX, 0.5 * np.hypot(*np.diff(rig.polyline(0), axis=0).T)[0])
     below = (m.skeleton[:, 0] == 0) & (m.segment[:, 0] == 0) & (m.along_px[:, 0] <= -fade)
     unowned = m.weight.sum(axis=1) == 0
@@ -166,7 +164,7 @@ def test_hard_sway_neither_folds_nor_tears(rt, angle):
     meshes = build_meshes(scene, rig, textures)
     m = meshes[0]
     sk = Skinner(rt, rig, meshes)
-    got = sk.vertices(bend(rig, [angle]).astype(np.float32)[None], 1)[0].astype(np.float64)
+    got = sk.vertices(bend(rig, [angle]).astype(np.float32)[None])[0].astype(np.float64)
     r = m.rest.astype(np.float64)
     for name, pos in (("rest", r), ("deformed", got)):
         p = pos[m.triangles]
@@ -182,8 +180,10 @@ def test_points_buffer_size_is_checked(rt):
     scene, textures = bar_scene()
     rig = build_rig(scene)
     sk = Skinner(rt, rig, build_meshes(scene, rig, textures))
-    small = cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY, 16)
-    with pytest.raises(ValueError, match="points buffer holds 16 bytes"):
-        sk.vertices_dev(small, 2)
+    small = empty(rt, (2, 1, 2), np.float32)
+    with pytest.raises(ValueError, match=r"points is float32\(2, 1, 2\); expected float32\(2, "):
+        sk.vertices_dev(small)
     with pytest.raises(ValueError, match="expected"):
-        sk.vertices_dev(np.zeros((1, 3, 2), np.float32), 1)
+        sk.vertices_dev(np.zeros((1, 3, 2), np.float32))
+    with pytest.raises(ValueError, match="out is"):
+        sk.vertices_dev(np.repeat(rig.rest_points[None], 2, 0), out=empty(rt, (1, sk.vertex_count, 2), np.float32))

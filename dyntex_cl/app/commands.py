@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .._version import __version__
+from ..device.arrays import data
 from ..errors import InputError
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
 from ..io.images import read_image
@@ -88,11 +89,11 @@ class Renderer:
         """
         frames = np.asarray(frames, dtype=np.int64)
         t0 = time.perf_counter()
-        points_dev, n = self.motion.points_dev(frames)
+        points = self.motion.points_dev(frames)
         t1 = time.perf_counter()
-        vertices_dev = self.skinner.vertices_dev(points_dev, n)
+        vertices = self.skinner.vertices_dev(points)
         t2 = time.perf_counter()
-        out = self.raster.render(vertices_dev, n, encoding)
+        out = self.raster.render(data(vertices), len(frames), encoding)
         t3 = time.perf_counter()
         self.timings["dynamics_s"] += t1 - t0
         self.timings["skin_s"] += t2 - t1
@@ -257,7 +258,7 @@ def simulate_command(args) -> int:
         textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
         meshes = build_meshes(scene, rig, textures)
         skinner = Skinner(rt, rig, meshes)
-        extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(*motion.points_dev(chunk)))  # noqa: E731
+        extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(motion.points_dev(chunk)))  # noqa: E731
     _make_folders([out])
     write_motion_cache(out, scene, rig, motion, frames, extra_arrays=extra)
     if not args.quiet:

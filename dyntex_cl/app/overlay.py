@@ -199,7 +199,7 @@ class OverlayRenderer:
         t0 = time.perf_counter()
         frames = np.asarray(frames, np.int64)
         points = self.renderer.motion.points(frames)                     # (F, P, 2) output-frame pixels
-        vertices = self.renderer.skinner.vertices(points, len(frames))   # (F, V, 2), the geometry just rendered
+        vertices = self.renderer.skinner.vertices(points)   # (F, V, 2), the geometry just rendered
         out = []
         for i, img in enumerate(images):
             img = img if img.flags.writeable else img.copy()

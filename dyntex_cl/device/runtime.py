@@ -188,8 +188,13 @@ class Runtime:
             self._programs[key] = prg
             return prg
 
-    def kernel(self, filename: str, name: str, **extra_defines):
-        """The kernel ``name`` of ``filename``, fetched once per program and kept."""
+    def kernel(self, filename: str, name: str, *, arg_dtypes=None, **extra_defines):
+        """The kernel ``name`` of ``filename``, fetched once per program and kept.
+
+        ``arg_dtypes`` declares the argument types once (``set_scalar_arg_dtypes``: a NumPy dtype for a
+        scalar or a launch-constant struct, ``None`` for a buffer), so that launches pass plain Python
+        numbers and a wrong count of arguments fails at the call.
+        """
         import pyopencl as cl
 
         prg = self.program(filename, **extra_defines)
@@ -197,8 +202,18 @@ class Runtime:
         knl = self._kernels.get(key)
         if knl is None:
             knl = cl.Kernel(prg, name)
+            if arg_dtypes is not None:
+                knl.set_scalar_arg_dtypes(list(arg_dtypes))
             self._kernels[key] = knl
         return knl
+
+    def local_size(self, dims: int):
+        """The work-group shape of launches whose work items are independent: groups of one on a CPU.
+
+        Left to itself PoCL put all 625 work items of a 10^4-skeleton launch in one work-group, which
+        runs on one core; groups of one spread over the cores. GPUs choose better than we would.
+        """
+        return (1,) * int(dims) if self.is_cpu else None
 
     def memory_bytes(self) -> int:
         return int(self.device.global_mem_size)

@@ -833,23 +833,20 @@ class Motion:
 
         Returns
         -------
-        (pyopencl.Buffer, int)
-            ``(F, P, 2)`` float32 output-frame pixels, and ``F = len(frames)``.
+        pyopencl.array.Array
+            ``(F, P, 2)`` float32 output-frame pixels, ``F = len(frames)``.
         """
+        import pyopencl.array as cl_array
+
         u, inv = self._unique(frames)
-        modal = self.modal_rows_dev(u)
-        points_dev, _ = self.poser.pose_dev(modal, inv)
-        return points_dev, int(inv.size)
+        modal = cl_array.Array(self.rt.queue, (u.size, self.rig.count, self.r_max), np.float32,
+                               data=self.modal_rows_dev(u))
+        points, _ = self.poser.pose(modal, inv)
+        return points
 
     def points(self, frames) -> np.ndarray:
         """Deformed polylines of absolute ``frames``: (F, P, 2) float32 output-frame pixels."""
-        import pyopencl as cl
-
-        buf, n = self.points_dev(frames)
-        out = np.empty((n, self.rig.point_count, 2), np.float32)
-        if out.size:
-            cl.enqueue_copy(self.rt.queue, out, buf)
-        return out
+        return self.points_dev(frames).get()
 
     def period_closure(self) -> list:
         """Per level, ``(x0, y(T))``: the periodic start state and the state one period later.
