@@ -143,6 +143,10 @@ def cmd_check(args) -> int:
         sub = f"#{layer.subimage}" if layer.subimage is not None else ""
         print(f"  [{i}] {layer.name}: {layer.image.name}{sub} {layer.width}x{layer.height} at "
               f"({layer.offset[0]:g}, {layer.offset[1]:g}), {len(layer.skeletons)} skeletons")
+    from .images import read_image
+    from .raster import texel_report
+
+    print(f"texels    {texel_report([read_image(layer.image, layer.subimage) for layer in scene.layers])}")
     sk = scene.skeletons
     levels = depth_order(scene)
     print(f"skeletons {len(sk)} ({sum(s.modes for s in sk)} modes; {len(levels)} level(s) of parents)")

@@ -24,10 +24,13 @@ transparent are skipped, and triangles with no others left out of the
 drawing list: they would composite zero (:func:`support_windows`).
 
 Textures are stored compactly: each layer is cropped on the device to the box
-of its non-transparent texels plus a one-texel transparent border, premultiplied
-linear, as float4 (exact: a still frame reproduces the float64 composite to
-float32 rounding) while the textures fit ``TEXTURE_FLOAT_BUDGET_BYTES`` and a
-quarter of the device, else as half floats, which halve memory and bandwidth
+of its non-transparent texels plus a one-texel transparent border. A layer whose
+texels are exactly 8-bit values (an 8-bit file) stays 8-bit, uchar4 codes decoded
+by a table into the very float32 texels the reader gives, before filtering
+(:func:`srgb8_texels`): the same frames, bit for bit, at a quarter of the bytes.
+Other layers are premultiplied linear float4 (exact: a still frame reproduces the
+float64 composite to float32 rounding) while they fit ``TEXTURE_FLOAT_BUDGET_BYTES``
+and a quarter of the device, else half floats, which halve memory and bandwidth
 for a relative rounding error of at most 2^-11 per texel (the still-composite
 tests check both, each with its tolerance).
 
@@ -169,6 +172,111 @@ def support_box(texture: np.ndarray):
         return None
     cols = np.flatnonzero(mask.any(axis=0))
     return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+
+
+LUT8_ALPHA = 65536                # kernels/raster.h DT_LUT8_ALPHA
+
+
+def new_lut8() -> tuple[np.ndarray, np.ndarray]:
+    """An empty decode table of 8-bit texels (kernels/raster.h) and its filled-entry mask.
+
+    Code 0 is set to zero from the start: the transparent border of a crop is all zeros, so a
+    texture whose alpha-0 texels carry light (premultiplied colour) cannot be stored 8-bit.
+    """
+    lut, filled = np.zeros(LUT8_ALPHA + 256, np.float32), np.zeros(LUT8_ALPHA + 256, bool)
+    filled[[0, LUT8_ALPHA]] = True
+    return lut, filled
+
+
+def srgb8_texels(texture: np.ndarray, lut: np.ndarray, filled: np.ndarray) -> np.ndarray | None:
+    """The texture as 8-bit texels decoded exactly by ``lut``, or None when it is not 8-bit.
+
+    An 8-bit sRGB layer file read by ``images.read_image`` gives, for alpha code ``a`` and
+    colour code ``c``, one float32 alpha per ``a`` and one premultiplied linear colour per
+    ``(a, c)``. The codes are recovered from the floats (``a = round(255 alpha)``, ``c`` the sRGB
+    code of the straight colour) and the table entries ``lut[256 a + c]`` and
+    ``lut[LUT8_ALPHA + a]`` set to the floats; the texture is 8-bit when every texel's floats are
+    the table's, bit for bit, also against entries other layers filled (one table for all). So the
+    decoded texels, and every frame sampled from them, are those of float4 texels exactly; a layer
+    that fails (a float or 16-bit file, a PSD layer's opacity) is left to float texels.
+
+    Parameters
+    ----------
+    texture : ndarray (h, w, 4) float32
+        Premultiplied linear RGBA.
+    lut, filled : ndarray (LUT8_ALPHA + 256,)
+        The shared table and which entries are set (:func:`new_lut8`); updated only on success.
+
+    Returns
+    -------
+    ndarray (h, w, 4) uint8 or None
+        ``(c_r, c_g, c_b, a)`` per texel.
+    """
+    tex = np.asarray(texture)
+    if tex.dtype != np.float32 or tex.ndim != 3 or tex.shape[-1] != 4:
+        return None
+    alpha = tex[..., 3].astype(np.float64)
+    if not np.all((alpha >= 0) & (alpha <= 1)):
+        return None
+    a = np.round(alpha * 255.0).astype(np.int64)
+    safe = np.where(a > 0, alpha, 1.0)[..., None]
+    straight = np.where(a[..., None] > 0, tex[..., :3] / safe, 0.0)
+    c = np.round(np.clip(linear_to_srgb(np.clip(straight, 0.0, 1.0)), 0.0, 1.0) * 255.0).astype(np.int64)
+    c[a == 0] = 0
+    keys = np.concatenate([(a[..., None] << 8) + c, LUT8_ALPHA + a[..., None]], axis=-1).ravel()
+    vals = tex.reshape(-1).view(np.uint32)
+    # Every key must have one value: sort by key, compare neighbours, and agree with the table.
+    order = np.argsort(keys, kind="stable")
+    ks, vs = keys[order], vals[order]
+    same = ks[1:] == ks[:-1]
+    if np.any(vs[1:][same] != vs[:-1][same]):
+        return None
+    first = np.concatenate([[True], ~same])
+    uk, uv = ks[first], vs[first]
+    known = filled[uk]
+    if np.any(lut.view(np.uint32)[uk[known]] != uv[known]):
+        return None
+    lut.view(np.uint32)[uk] = uv
+    filled[uk] = True
+    return np.concatenate([c, a[..., None]], axis=-1).astype(np.uint8)
+
+
+def texel_report(textures) -> str:
+    """How ``Rasterizer`` (texture_precision "auto") stores each layer, for ``dyntex check``.
+
+    8-bit layers (:func:`srgb8_texels`) as uchar4; the others as float4 while they fit
+    ``TEXTURE_FLOAT_BUDGET_BYTES`` (a device with less than 4x that memory may still pick half4).
+    """
+    lut, filled = new_lut8()
+    kinds, other = [], 0
+    for tex in textures:
+        box = support_box(tex)
+        if box is None:
+            kinds.append("empty")
+            continue
+        x0, y0, x1, y1 = box
+        if srgb8_texels(np.asarray(tex)[y0:y1, x0:x1], lut, filled) is not None:
+            kinds.append("8-bit sRGB (uchar4, exact)")
+        else:
+            kinds.append(None)
+            other += (x1 - x0 + 2 * TEX_BORDER) * (y1 - y0 + 2 * TEX_BORDER)
+    rest = "float4 (exact)" if 16 * other <= TEXTURE_FLOAT_BUDGET_BYTES else "half4"
+    kinds = [k or rest for k in kinds]
+    groups = {}
+    for i, k in enumerate(kinds):
+        groups.setdefault(k, []).append(i)
+    return "; ".join(f"{k}: {_index_ranges(v)}" for k, v in groups.items()) or "no layers"
+
+
+def _index_ranges(idx) -> str:
+    """[0, 1, 2, 5] -> '[0-2, 5]'."""
+    runs, start = [], None
+    for a, b in zip(idx, list(idx[1:]) + [None]):
+        start = a if start is None else start
+        if b != a + 1:
+            runs.append(f"{start}" if start == a else f"{start}-{a}")
+            start = None
+    return "[" + ", ".join(runs) + "]"
 
 
 def support_windows(rest, triangles, texture) -> np.ndarray:
@@ -406,35 +514,55 @@ class Rasterizer:
         self.tri_window_dev = self._const_buffer(self.tri_window)
         self.rest_dev = self._const_buffer(self.rest)
 
-        # Compact textures, packed on the device.
+        # Compact textures, packed on the device. "auto": layers whose texels are exactly 8-bit
+        # values stay 8-bit (uchar4, decoded exactly by a table: the same frames at a quarter of
+        # the bytes); the others are float4 (exact) while they fit the budget, else half4
+        # (relative rounding 2^-11). "float" / "half": every layer so.
+        if texture_precision not in ("auto", "float", "half"):
+            raise ValueError(f"texture_precision must be 'auto', 'float' or 'half', not {texture_precision!r}")
         self.tex_info = np.zeros((max(self.layer_count, 1), 8), np.int32)
-        crops = []
-        base = 0
+        self.lut8, filled = new_lut8()
+        crops, texels8 = [], []
+        self.layer_texels = []                  # per layer: "srgb8", "float", "half" or "empty"
+        base = base8 = 0
         for i, tex in enumerate(textures):
             box = support_box(tex)
             if box is None:
                 crops.append(None)
+                self.layer_texels.append("empty")
                 self.tex_info[i] = (base, 0, 0, 0, 0, 0, 0, 0)
                 continue
             x0, y0, x1, y1 = box
             cx0, cy0 = x0 - TEX_BORDER, y0 - TEX_BORDER
             cw, ch = x1 - x0 + 2 * TEX_BORDER, y1 - y0 + 2 * TEX_BORDER
+            codes = (srgb8_texels(np.asarray(tex)[y0:y1, x0:x1], self.lut8, filled)
+                     if texture_precision == "auto" else None)
+            if codes is not None:
+                crop = np.zeros((ch, cw, 4), np.uint8)           # the border decodes to zero (lut8[0] = 0)
+                crop[TEX_BORDER:TEX_BORDER + y1 - y0, TEX_BORDER:TEX_BORDER + x1 - x0] = codes
+                texels8.append(crop.reshape(-1, 4))
+                crops.append(None)
+                self.layer_texels.append("srgb8")
+                self.tex_info[i] = (base8, cx0, cy0, cw, ch, 1, 0, 0)
+                base8 += cw * ch
+                continue
             crops.append((cx0, cy0, cw, ch))
+            self.layer_texels.append(None)
             self.tex_info[i] = (base, cx0, cy0, cw, ch, 0, 0, 0)
             base += cw * ch
-        self.texel_count = base
-        # float4 texels reproduce the input exactly; half4 halve the memory for huge scenes
-        # (relative rounding 2^-11). "auto": float while the textures fit the budget.
-        if texture_precision not in ("auto", "float", "half"):
-            raise ValueError(f"texture_precision must be 'auto', 'float' or 'half', not {texture_precision!r}")
+        self.texel_count = base + base8
+        self.texel8_count = base8
         if texture_precision == "auto":
             budget = min(runtime.memory_bytes() // 4, TEXTURE_FLOAT_BUDGET_BYTES)
             texture_precision = "float" if 16 * base <= budget else "half"
-        self.texture_precision = texture_precision
+        self.texture_precision = texture_precision            # of the layers not kept 8-bit
+        self.layer_texels = [t or texture_precision for t in self.layer_texels]
         self._tex_defs = dict(DT_TEX_FLOAT=int(texture_precision == "float"))
         texel_bytes = 16 if texture_precision == "float" else 8
-        self.texture_bytes = texel_bytes * base
+        self.texture_bytes = texel_bytes * base + 4 * base8
         self.tex_dev = cl.Buffer(self.ctx, mf.READ_WRITE, texel_bytes * max(base, 1))
+        self.tex8_dev = self._const_buffer(np.concatenate(texels8) if texels8 else np.zeros((1, 4), np.uint8))
+        self.lut8_dev = self._const_buffer(self.lut8)
         self.tex_info_dev = self._const_buffer(self.tex_info)
         self.layer_offset_dev = self._const_buffer(self.layer_offset.astype(np.float32).reshape(-1, 2)
                                                    if self.layer_count else np.zeros((1, 2), np.float32))
@@ -614,7 +742,7 @@ class Rasterizer:
             batch.tri_edge, batch.tri_c, batch.tri_map, batch.tri_bbox, self.tri_window_dev,
             np.int32(self.tri_count), batch.bins, self.bin_offset_dev, np.int32(batch.bins_total), batch.bin_count,
             np.int32(self.tiles_x), np.int32(self.tile_count), self.tex_dev, self.tex_info_dev,
-            self.bg_colour, self.bg_dev, np.int32(self.width), np.int32(self.height),
+            self.tex8_dev, self.lut8_dev, self.bg_colour, self.bg_dev, np.int32(self.width), np.int32(self.height),
             self.code_lut_dev, self.code_thr_dev, batch.frame)
 
     def download(self, frame_dev, frames: int, encoding: str, out=None) -> np.ndarray:
@@ -701,7 +829,8 @@ class Rasterizer:
     def bare(self, frame_dev):
         """Enqueue ``composite_bare`` into ``frame_dev`` (float4 (H, W))."""
         self.k_bare(self.queue, (_round_up(self.width, 16), self.height), None,
-                    self.tex_dev, self.tex_info_dev, self.layer_offset_dev, np.int32(self.layer_count),
+                    self.tex_dev, self.tex_info_dev, self.tex8_dev, self.lut8_dev, self.layer_offset_dev,
+                    np.int32(self.layer_count),
                     self.bg_colour, self.bg_dev, np.int32(self.width), np.int32(self.height), frame_dev)
 
 

@@ -33,7 +33,13 @@
  * textures fit the host's budget), half4 when 0 (half the memory, relative
  * rounding error 2^-11); layer l is described by tex_info[l] = int8
  *   (base texel index, crop x0, crop y0, crop width, crop height, 0, 0, 0)
- * with the crop in layer pixels. Each crop is the layer's non-transparent
+ * with the crop in layer pixels. A layer whose texels are all exactly 8-bit
+ * values (raster.py, srgb8_texels) lives in the uchar4 buffer tex8 instead,
+ * flagged by tex_info[l].s5 = 1 (s0 then indexes tex8): colour codes x, y, z
+ * and an alpha code w, decoded by lut8[(w << 8) + code] (premultiplied linear
+ * colour) and lut8[DT_LUT8_ALPHA + w] (alpha), the float32 values the host
+ * reader gives, bit for bit, before any filtering: frames are identical to
+ * float4 texels at a quarter of the bytes. Each crop is the layer's non-transparent
  * box plus a DT_TEX_BORDER-texel border of zeros, so clamping a bilinear tap
  * to the crop reads zeros: the texture is transparent outside its crop.
  */
@@ -106,7 +112,17 @@ DT_INLINE float4 dt_over(float4 src, float4 dst) { return src + (1.0f - src.w) *
  * spares clamping each tap. floor() is written as truncation plus a
  * correction: PoCL's floor is a library call, several times slower here. The lerps are written out instead of mix(), whose precision OpenCL
  * leaves to the implementation. */
-DT_INLINE float4 dt_sample(__global const DT_TEX_T *tex, int8 info, float2 u) {
+#define DT_LUT8_ALPHA 65536
+
+/* The exact float texel of an 8-bit texel (see the layout above). */
+DT_INLINE float4 dt_texel8(__global const uchar4 *tex8, __global const float *lut8, int i) {
+    const uchar4 t = tex8[i];
+    const int row = (int)t.w << 8;
+    return (float4)(lut8[row + t.x], lut8[row + t.y], lut8[row + t.z], lut8[DT_LUT8_ALPHA + t.w]);
+}
+
+DT_INLINE float4 dt_sample(__global const DT_TEX_T *tex, __global const uchar4 *tex8,
+                           __global const float *lut8, int8 info, float2 u) {
     const int w = info.s3, h = info.s4;
     /* Texel-centre coordinates in the crop, clamped so int conversion cannot overflow. */
     const float fx = DT_CLAMP(u.x - (float)info.s1 - 0.5f, -1.0f, (float)w);
@@ -119,10 +135,18 @@ DT_INLINE float4 dt_sample(__global const DT_TEX_T *tex, int8 info, float2 u) {
     const float wx = DT_CLAMP(fx - (float)x0, 0.0f, 1.0f);
     const float wy = DT_CLAMP(fy - (float)y0, 0.0f, 1.0f);
     const int i00 = info.s0 + y0 * w + x0;
-    const float4 t00 = DT_TEX_LOAD(i00, tex);
-    const float4 t10 = DT_TEX_LOAD(i00 + 1, tex);
-    const float4 t01 = DT_TEX_LOAD(i00 + w, tex);
-    const float4 t11 = DT_TEX_LOAD(i00 + w + 1, tex);
+    float4 t00, t10, t01, t11;
+    if (info.s5) {                                      /* same for every pixel of a triangle */
+        t00 = dt_texel8(tex8, lut8, i00);
+        t10 = dt_texel8(tex8, lut8, i00 + 1);
+        t01 = dt_texel8(tex8, lut8, i00 + w);
+        t11 = dt_texel8(tex8, lut8, i00 + w + 1);
+    } else {
+        t00 = DT_TEX_LOAD(i00, tex);
+        t10 = DT_TEX_LOAD(i00 + 1, tex);
+        t01 = DT_TEX_LOAD(i00 + w, tex);
+        t11 = DT_TEX_LOAD(i00 + w + 1, tex);
+    }
     const float4 top = t00 + (t10 - t00) * wx;
     const float4 bottom = t01 + (t11 - t01) * wx;
     return top + (bottom - top) * wy;

@@ -134,6 +134,7 @@ void raster_tiles(__global const int8 *tri_edge, __global const long4 *tri_c,
                   __global int *bins, __global const int *bin_offset, const int bin_total,
                   __global const int *bin_count, const int tiles_x, const int tile_count,
                   __global const DT_TEX_T *tex, __global const int8 *tex_info,
+                  __global const uchar4 *tex8, __global const float *lut8,
                   const float4 bg_colour, __global const float4 *bg_image,
                   const int width, const int height, __global const uchar *code_lut,
                   __global const float *code_thr, __global DT_OUT_T *frames)
@@ -209,7 +210,7 @@ void raster_tiles(__global const int8 *tri_edge, __global const long4 *tri_c,
                 const float px = (float)x + 0.5f;
                 const float2 u = (float2)(m.s0 * px + m.s1 * py + m.s4, m.s2 * px + m.s3 * py + m.s5);
                 const int i = (y - ry0) * DT_RASTER_ITEM_W + (x - rx0);
-                acc[i] = dt_over(dt_sample(tex, info, u), acc[i]);   /* back to front */
+                acc[i] = dt_over(dt_sample(tex, tex8, lut8, info, u), acc[i]);   /* back to front */
             }
             row0 += sy0; row1 += sy1; row2 += sy2;
         }
@@ -222,6 +223,7 @@ void raster_tiles(__global const int8 *tri_edge, __global const long4 *tri_c,
 }
 
 __kernel void composite_bare(__global const DT_TEX_T *tex, __global const int8 *tex_info,
+                             __global const uchar4 *tex8, __global const float *lut8,
                              __global const float2 *layer_offset, const int layer_count,
                              const float4 bg_colour, __global const float4 *bg_image,
                              const int width, const int height, __global float4 *frame)
@@ -237,7 +239,7 @@ __kernel void composite_bare(__global const DT_TEX_T *tex, __global const int8 *
         /* Outside its crop a layer is transparent (raster.h), so skip it. */
         if (u.x >= (float)info.s1 && u.x < (float)(info.s1 + info.s3) &&
             u.y >= (float)info.s2 && u.y < (float)(info.s2 + info.s4))
-            acc = dt_over(dt_sample(tex, info, u), acc);
+            acc = dt_over(dt_sample(tex, tex8, lut8, info, u), acc);
     }
     frame[(size_t)y * width + x] = acc;
 }
