@@ -81,7 +81,7 @@ void main() { colour = texture(tex, uv); }
 
 
 def srgb_codes(linear: np.ndarray) -> np.ndarray:
-    from dyntex_cl.images import linear_to_srgb
+    from dyntex_cl.io.images import linear_to_srgb
 
     return np.round(np.clip(linear_to_srgb(np.clip(linear, 0.0, 1.0)), 0, 1) * 255).astype(np.uint8)
 
@@ -113,7 +113,7 @@ class Peer:
             if precision == "8u":
                 a = np.clip(img[..., 3:4].astype(np.float64), 0, 1)
                 straight = np.where(a > 0, img[..., :3] / np.where(a > 0, a, 1), 0.0)
-                from dyntex_cl.images import linear_to_srgb
+                from dyntex_cl.io.images import linear_to_srgb
 
                 data = np.round(np.concatenate([np.clip(linear_to_srgb(straight), 0, 1) * a, a], -1) * 255)
                 t = ctx.texture((w, h), 4, np.ascontiguousarray(data.astype(np.uint8)).tobytes(), dtype="f1")
@@ -219,7 +219,7 @@ def peer_frame_to_straight8(frame: np.ndarray, precision: str) -> np.ndarray:
         rgb = np.where(a > 0, frame[..., :3] / np.where(a > 0, a, 1), 0.0)
         return np.concatenate([np.round(np.clip(rgb, 0, 255)), frame[..., 3:4]], -1).astype(np.uint8)
     if precision == "8":
-        from dyntex_cl.images import srgb_to_linear
+        from dyntex_cl.io.images import srgb_to_linear
 
         rgb = srgb_to_linear(frame[..., :3] / 255.0)
         lin = np.concatenate([rgb, frame[..., 3:4] / 255.0], axis=-1)
@@ -245,10 +245,10 @@ def time_ours(renderer, frames: np.ndarray, encoding: str, repeats: int):
 
 
 def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: int):
-    from dyntex_cl.images import read_image
-    from dyntex_cl.raster import load_background
-    from dyntex_cl.render import Renderer
-    from dyntex_cl.scene import load_scene
+    from dyntex_cl.io.images import read_image
+    from dyntex_cl.raster.rasterizer import load_background
+    from dyntex_cl.app.commands import Renderer
+    from dyntex_cl.scene.parse import load_scene
 
     folder = tmp / f"demo-{skeletons}"
     py = [sys.executable, "-m", "dyntex_cl"]
@@ -295,7 +295,7 @@ def main():
 
     import moderngl
 
-    from dyntex_cl.runtime import Runtime
+    from dyntex_cl.device.runtime import Runtime
 
     ctx = moderngl.create_context(standalone=True, backend="egl")
     renderer = ctx.info["GL_RENDERER"]

@@ -41,7 +41,7 @@ REF_FRAMES = (0, 37, 211)
 def list_devices_text() -> str:
     import pyopencl as cl
 
-    from dyntex_cl.runtime import list_devices
+    from dyntex_cl.device.runtime import list_devices
 
     lines = []
     for ip, idev, platform, device in list_devices():
@@ -56,7 +56,7 @@ def find_device(kind: str) -> str | None:
     """'P:D' of the first device of ``kind`` ('gpu' or 'cpu'), or None."""
     import pyopencl as cl
 
-    from dyntex_cl.runtime import list_devices
+    from dyntex_cl.device.runtime import list_devices
 
     want = cl.device_type.GPU if kind == "gpu" else cl.device_type.CPU
     for ip, idev, _p, device in list_devices():
@@ -66,15 +66,15 @@ def find_device(kind: str) -> str | None:
 
 
 def make_runtime(spec: str):
-    from dyntex_cl.runtime import Runtime
+    from dyntex_cl.device.runtime import Runtime
 
     return Runtime(spec)            # a runtime per device: PoCL and the GPU live side by side
 
 
 def make_renderer(rt, scene, force_gpu_layout: bool):
     """``Renderer`` on ``rt``; on a CPU device with ``force_gpu_layout``, a pixel per work item."""
-    from dyntex_cl.raster import Rasterizer
-    from dyntex_cl.render import Renderer
+    from dyntex_cl.raster.rasterizer import Rasterizer
+    from dyntex_cl.app.commands import Renderer
 
     renderer = Renderer(rt, scene)
     if force_gpu_layout and renderer.raster.item_w != 1:
@@ -83,8 +83,8 @@ def make_renderer(rt, scene, force_gpu_layout: bool):
 
 
 def demo_scene(folder: Path, skeletons: int, size):
-    from dyntex_cl.demo import write_demo
-    from dyntex_cl.scene import load_scene
+    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.scene.parse import load_scene
 
     return load_scene(write_demo(folder, skeletons=skeletons, size=size, seed=1))
 
@@ -111,7 +111,7 @@ def time_raster(rt, scene_folder: Path, skeletons, size, frames, repeats, force_
 
     case = bench_raster.Case(rt, scene_folder, skeletons, size, frames)
     if force_gpu_layout and case.raster.item_w != 1:
-        from dyntex_cl.raster import Rasterizer
+        from dyntex_cl.raster.rasterizer import Rasterizer
 
         case.raster = Rasterizer(rt, case.scene, case.textures, case.meshes, item_px=1)
     batch = max(1, min(case.raster.batch_frames, frames))
@@ -120,7 +120,7 @@ def time_raster(rt, scene_folder: Path, skeletons, size, frames, repeats, force_
 
 def time_batch(renderer, scene_path: Path, tmp: Path, frames: int, repeats: int, device: str) -> dict:
     """bench_batch.py's render-only and end-to-end rates, frames per second."""
-    from dyntex_cl.render import render_command
+    from dyntex_cl.app.commands import render_command
 
     batch = renderer.batch_size()
     idx = np.arange(frames)

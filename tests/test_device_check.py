@@ -13,7 +13,7 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
 
 @pytest.fixture(scope="module")
 def rt():
-    from dyntex_cl.runtime import Runtime
+    from dyntex_cl.device.runtime import Runtime
 
     return Runtime.get()
 

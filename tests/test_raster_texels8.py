@@ -1,4 +1,4 @@
-"""8-bit layers kept as 8-bit texels on the device (uchar4 + an exact decode table, kernels/raster.h):
+"""8-bit layers kept as 8-bit texels on the device (uchar4 + an exact decode table, raster/raster.h):
 the frames must be bit-identical to float4 texels, in both work layouts."""
 
 from __future__ import annotations
@@ -7,9 +7,9 @@ import numpy as np
 import pyopencl as cl
 import pytest
 
-from dyntex_cl.images import read_image, write_image
-from dyntex_cl.raster import LUT8_ALPHA, Rasterizer, new_lut8, srgb8_texels
-from dyntex_cl.runtime import Runtime
+from dyntex_cl.io.images import read_image, write_image
+from dyntex_cl.raster.rasterizer import LUT8_ALPHA, Rasterizer, new_lut8, srgb8_texels
+from dyntex_cl.device.runtime import Runtime
 
 from test_raster import blob_texture, grid_mesh, make_scene, plain_mesh, upload
 

@@ -55,7 +55,7 @@ class Renderer:
 
     Parameters
     ----------
-    runtime : dyntex_cl.runtime.Runtime
+    runtime : dyntex_cl.device.runtime.Runtime
     scene : Scene
     """
 

@@ -443,7 +443,7 @@ def tip_vectors(rig, r_max: int) -> np.ndarray:
 
     Parameters
     ----------
-    rig : dyntex_cl.rig.Rig
+    rig : dyntex_cl.scene.rig.Rig
     r_max : int
         Modes to tabulate; modes past a skeleton's count are 0.
 

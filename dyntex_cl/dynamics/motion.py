@@ -94,7 +94,7 @@ def choose_substeps(rig, fps: float, r_max: int) -> int:
 
     Parameters
     ----------
-    rig : dyntex_cl.rig.Rig
+    rig : dyntex_cl.scene.rig.Rig
     fps : float
     r_max : int
 
@@ -125,7 +125,7 @@ def plan_memory_bytes(scene, *, frames_per_request: int = 64, checkpoint_frames:
 
     Parameters
     ----------
-    scene : dyntex_cl.scene.Scene
+    scene : dyntex_cl.scene.parse.Scene
     frames_per_request : int
         Frames asked for at once (the CLI's chunk).
     checkpoint_frames : int
@@ -166,9 +166,9 @@ class Motion:
 
     Parameters
     ----------
-    runtime : dyntex_cl.runtime.Runtime
-    scene : dyntex_cl.scene.Scene
-    rig : dyntex_cl.rig.Rig
+    runtime : dyntex_cl.device.runtime.Runtime
+    scene : dyntex_cl.scene.parse.Scene
+    rig : dyntex_cl.scene.rig.Rig
     substeps : int, optional
         Integration steps per frame; by default :func:`choose_substeps`.
     checkpoint_frames : int

@@ -70,7 +70,7 @@ def synthesize(scene) -> tuple:
 
     Parameters
     ----------
-    scene : dyntex_cl.scene.Scene
+    scene : dyntex_cl.scene.parse.Scene
 
     Returns
     -------
@@ -113,8 +113,8 @@ class WindField:
 
     Parameters
     ----------
-    scene : dyntex_cl.scene.Scene
-    rig : dyntex_cl.rig.Rig
+    scene : dyntex_cl.scene.parse.Scene
+    rig : dyntex_cl.scene.rig.Rig
     substeps : int
         Integration steps per frame; the tables have ``F * substeps`` nodes,
         node ``k`` at time ``k / (fps * substeps)``.

@@ -109,7 +109,7 @@ def read_image(path, subimage: str | None = None) -> np.ndarray:
 
     Grey, grey+alpha and RGB inputs are expanded; missing alpha means opaque.
     A PSD layer or an OpenRaster (``.ora``) layer comes with its opacity
-    multiplied in (see :mod:`dyntex_cl.artwork`).
+    multiplied in (see :mod:`dyntex_cl.io.layered`).
     """
     oiio = _oiio()
     path = Path(path)

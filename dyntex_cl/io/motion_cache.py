@@ -103,9 +103,9 @@ def write_motion_cache(path, scene, rig, motion, frames, extra_arrays=None, *, c
     path : str or Path
         The ``.npz`` to write; it appears only once complete (a temporary
         name in the same folder, then ``os.replace``).
-    scene : dyntex_cl.scene.Scene
-    rig : dyntex_cl.rig.Rig
-    motion : dyntex_cl.dynamics.Motion
+    scene : dyntex_cl.scene.parse.Scene
+    rig : dyntex_cl.scene.rig.Rig
+    motion : dyntex_cl.dynamics.motion.Motion
         Planned motion of ``scene``; frames are computed chunk by chunk.
     frames : array of int
         Absolute frame numbers, in the order of the range (they may repeat

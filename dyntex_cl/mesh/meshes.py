@@ -132,7 +132,7 @@ def skeleton_geometry(rig) -> SkeletonGeometry:
 
     Parameters
     ----------
-    rig : dyntex_cl.rig.Rig
+    rig : dyntex_cl.scene.rig.Rig
 
     Returns
     -------
@@ -634,7 +634,7 @@ def build_meshes(scene, rig, textures, *, cell_px: int = DEFAULT_CELL_PX, margin
     Parameters
     ----------
     scene : Scene
-    rig : dyntex_cl.rig.Rig
+    rig : dyntex_cl.scene.rig.Rig
         Built from ``scene`` (its skeleton indices are the bindings' indices).
     textures : list of ndarray (h, w, 4)
         Premultiplied linear RGBA per layer (``images.read_image``).

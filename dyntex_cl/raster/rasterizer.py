@@ -174,7 +174,7 @@ def support_box(texture: np.ndarray):
     return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
 
 
-LUT8_ALPHA = 65536                # kernels/raster.h DT_LUT8_ALPHA
+LUT8_ALPHA = 65536                # raster.h DT_LUT8_ALPHA
 
 
 def new_lut8() -> tuple[np.ndarray, np.ndarray]:
@@ -441,7 +441,7 @@ class Rasterizer:
 
     Parameters
     ----------
-    runtime : dyntex_cl.runtime.Runtime
+    runtime : dyntex_cl.device.runtime.Runtime
     scene : Scene
         Output size, layer offsets and background.
     textures : list of ndarray (h, w, 4) float32

@@ -517,7 +517,7 @@ def scene_toml(scene, out_path) -> str:
     """The TOML text of ``scene`` with every skeleton written out (CONTRACT.md form).
 
     Paths are made relative to the folder of ``out_path``. Reading the text
-    back with :func:`dyntex_cl.scene.parse_scene` at ``out_path`` gives the same
+    back with :func:`dyntex_cl.scene.parse.parse_scene` at ``out_path`` gives the same
     scene.
     """
     folder = Path(out_path).resolve().parent

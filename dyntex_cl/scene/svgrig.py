@@ -33,7 +33,7 @@ Kinematic parameters
 ``data-modes``, ``data-base-excitation`` and ``data-parent`` (a skeleton name)
 on an element, or on a group holding it (the nearest wins), set that
 skeleton's parameters; what they leave out comes from the layer's defaults
-(see :mod:`dyntex_cl.skeletonize`).
+(see :mod:`dyntex_cl.scene.skeletonize`).
 
 Examples
 --------
