@@ -290,12 +290,19 @@ def _list_oiio(path: Path) -> ArtDocument:
 
 
 def _ora_zip(path: Path) -> zipfile.ZipFile:
-    if not path.exists():
-        raise InputError(f"image file not found: {path}")
+    from .images import check_input_file
+
+    check_input_file(path)
     try:
         return zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:
         raise InputError(f"{path}: not an OpenRaster file (it is not a valid zip archive: {exc})") from exc
+
+
+# Issue 9: stack.xml figures that float32 layer positions and the renderer's budgets can honour.
+ORA_MAX_COORD_PX = 1.0e6
+ORA_MAX_CANVAS_PX = 1 << 20
+ORA_MAX_DEPTH = 64          # nested <stack>s; deeper is no painting but a hostile file
 
 
 def _ora_float(el, attr: str, default: float, path: Path) -> float:
@@ -303,10 +310,16 @@ def _ora_float(el, attr: str, default: float, path: Path) -> float:
     if text is None or text.strip() == "":
         return default
     try:
-        return float(text)
+        v = float(text)
     except ValueError:
-        raise InputError(f"{path}: stack.xml: <{el.tag} name='{el.get('name', '')}'> has {attr}='{text}'; "
+        raise InputError(f"{path}: stack.xml: <{el.tag} name='{el.get('name', '')}'> has {attr}='{text[:40]}'; "
                          "expected a number") from None
+    limit = 1.0 if attr == "opacity" else ORA_MAX_COORD_PX
+    lo = 0.0 if attr == "opacity" else -limit
+    if not lo <= v <= limit:                    # also refuses nan and inf
+        raise InputError(f"{path}: stack.xml: <{el.tag} name='{el.get('name', '')}'> has {attr}='{text[:40]}'; "
+                         f"expected a finite number from {lo:g} to {limit:g}")
+    return v
 
 
 def _ora_stack(path: Path, zf: zipfile.ZipFile):
@@ -327,19 +340,25 @@ def _ora_stack(path: Path, zf: zipfile.ZipFile):
     except (TypeError, ValueError):
         raise InputError(f"{path}: stack.xml: <image> needs integer w and h attributes "
                          f"(got w={root.get('w')!r}, h={root.get('h')!r})") from None
+    if not all(1 <= v <= ORA_MAX_CANVAS_PX for v in canvas):
+        raise InputError(f"{path}: stack.xml: <image> is {canvas[0]}x{canvas[1]} px (w={root.get('w')!r}, "
+                         f"h={root.get('h')!r}); expected a canvas from 1 to {ORA_MAX_CANVAS_PX} px on each side")
     top = root.find("stack")
     if top is None:
         raise InputError(f"{path}: stack.xml: <image> holds no <stack>")
     out = []
 
-    def walk(stack, ox, oy, opacity, visible):
+    def walk(stack, ox, oy, opacity, visible, depth=1):
+        if depth > ORA_MAX_DEPTH:
+            raise InputError(f"{path}: stack.xml: <stack> elements nested more than {ORA_MAX_DEPTH} deep; "
+                             "expected a layer tree of at most that depth")
         for el in stack:
             x = ox + int(round(_ora_float(el, "x", 0.0, path)))
             y = oy + int(round(_ora_float(el, "y", 0.0, path)))
             op = opacity * min(max(_ora_float(el, "opacity", 1.0, path), 0.0), 1.0)
             vis = visible and el.get("visibility", "visible") != "hidden"
             if el.tag == "stack":
-                walk(el, x, y, op, vis)
+                walk(el, x, y, op, vis, depth + 1)
             elif el.tag == "layer":
                 src = el.get("src")
                 if not src:
@@ -399,7 +418,9 @@ def list_layers(path) -> ArtDocument:
     InputError
         If the file is missing, damaged or not what its extension says.
     """
-    path = Path(path)
+    from .images import check_input_file
+
+    path = check_input_file(Path(path))     # a FIFO would block the zip or PSD reader forever
     try:
         st = path.stat()
     except OSError:

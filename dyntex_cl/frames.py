@@ -28,6 +28,9 @@ from .errors import InputError
 
 _TOKEN = re.compile(r"(#+)|%(0?)(\d*)d|\$F(\d*)")
 
+# Frame numbers up to 10^15: exact as float64 (fileseq's) and as int64, with room for n * substeps.
+MAX_FRAME = 10**15
+
 VIDEO_FORMATS = (".mp4", ".webm", ".gif", ".mov", ".mkv")
 
 
@@ -51,6 +54,11 @@ def parse_frames(spec: str | None, loop_frames: int, *, option: str = "--frames"
     frames = [int(f) for f in fs]
     if not frames:
         raise InputError(f"{option}: frame range '{spec}' holds no frames")
+    big = [f for f in frames if abs(f) > MAX_FRAME]
+    if big:
+        # before the fractional test: a 23-digit whole number is not exact as a float
+        raise InputError(f"{option}: frame {big[0]} in '{spec}' is too large; expected frame numbers "
+                         f"from 0 to {MAX_FRAME:,}")
     if any(float(f) != int(f) for f in fs):
         raise InputError(f"{option}: frame range '{spec}' has fractional frames; expected whole frame numbers")
     if any(f < 0 for f in frames):

@@ -44,16 +44,51 @@ def _oiio():
     return oiio
 
 
+PATH_MAX_BYTES = 4095     # Linux PATH_MAX less its NUL; NAME_MAX is 255 bytes per component
+
+
+def short_path(path, limit: int = 120) -> str:
+    """``path`` for a message: a 5,000-character path would bury the message."""
+    s = str(path)
+    return s if len(s) <= limit else f"{s[:limit // 2]}...{s[-limit // 2:]} ({len(s):,} characters)"
+
+
+def check_input_file(path, what: str = "image file") -> Path:
+    """Refuse, with an InputError, a path that cannot name a readable regular file, before opening it.
+
+    A NUL byte, an over-long path or name, a symlink loop, a missing file, a folder, and anything that
+    is not a regular file: a FIFO or a device would block the reader forever, a socket cannot be read.
+    """
+    s = str(path)
+    if "\0" in s:
+        raise InputError(f"{what} path {short_path(s)!r} holds a NUL character; expected a file path")
+    raw = os.fsencode(s)
+    if len(raw) > PATH_MAX_BYTES or any(len(part) > 255 for part in raw.split(b"/")):
+        raise InputError(f"{what} path {short_path(s)} is too long ({len(raw):,} bytes); expected at most "
+                         f"{PATH_MAX_BYTES} bytes, and at most 255 per file or folder name")
+    try:
+        st = os.stat(s)
+    except FileNotFoundError:
+        raise InputError(f"{what} not found: {short_path(s)}") from None
+    except OSError as exc:                      # ELOOP (a symlink loop), ENOTDIR, EACCES...
+        raise InputError(f"{what} {short_path(s)}: cannot be opened: {exc.strerror}") from None
+    import stat
+
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"is a folder, expected an {what}: {short_path(s)}")
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode)
+                else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a regular file")
+        raise InputError(f"{what} {short_path(s)} is {kind}; expected a regular file")
+    if not os.access(s, os.R_OK):
+        raise InputError(f"{what} is not readable: {short_path(s)}")
+    return Path(s)
+
+
 def _open(path: Path, subimage: str | None):
     """Open ``path`` (at ``subimage``: an index, or a layer name) with unassociated alpha kept."""
     oiio = _oiio()
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"image file not found: {path}")
-    if path.is_dir():
-        raise InputError(f"is a folder, expected an image file: {path}")
-    if not os.access(path, os.R_OK):
-        raise InputError(f"image file is not readable: {path}")
+    path = check_input_file(path)
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)
     inp = oiio.ImageInput.open(str(path), config)

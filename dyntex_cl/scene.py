@@ -15,6 +15,7 @@ Examples
 from __future__ import annotations
 
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +27,24 @@ from .skeletonize import RIG_DEFAULTS as _RIG_DEFAULTS
 
 MAX_MODES = 4          # cantilever modes tabulated in METHOD.md section 2
 MAX_SIZE_PX = 16384    # output frames larger than this are refused
+# Issue 9: numeric ranges that the physics and float32 can honour (README, "Scene file", "Ranges").
+# Coordinates: float32 keeps 1/16 px at 1e6 px, finer than the rasterizer's fixed point needs.
+MAX_COORD_PX = 1.0e6
+MAX_FPS = 1000.0
+# The integrator indexes its steps (loop frames x up to 16 substeps) with 32-bit integers.
+MAX_LOOP_FRAMES = (2**31 - 1) // 16
+MIN_FREQ_HZ = 1.0e-3           # one sway in 17 minutes; slower is a still image
+MIN_DAMPING_S, MAX_DAMPING_S = 1.0e-3, 1.0e4
+# Damping ratio of mode 1, 1 / (2 pi f tau): above this a stem creeps so slowly back that its
+# decay over a loop vanishes in float32 and the periodic state is undefined (plants: 0.01 to 0.3).
+MAX_DAMPING_RATIO = 10.0
+MAX_BASE_EXCITATION = 100.0
+MAX_SPEED_PX_S = 1.0e7         # wind and gust figures: a pixel per 1000 s to a frame per 0.1 us
+MIN_SPEED_PX_S = 1.0e-3
+MAX_TURBULENCE = 10.0
+MAX_STRENGTH = 1.0e3
+MAX_DIRECTION_DEG = 1.0e6
+MAX_BACKGROUND = 65504.0       # the largest half float: EXR frames are half by default
 
 
 @dataclass(frozen=True)
@@ -122,7 +141,8 @@ def _check_keys(ctx: _Ctx, table: dict, key: str, allowed: dict):
             ctx.fail(where, f"unknown key{did_you_mean(k, allowed)}; expected one of: {', '.join(allowed)}")
 
 
-def _number(ctx, table, key, name, default=None, *, positive=False, nonneg=False, below=None, integer=False):
+def _number(ctx, table, key, name, default=None, *, positive=False, nonneg=False, below=None, integer=False,
+            lo=None, hi=None, unit=""):
     where = f"{key}.{name}"
     if name not in table:
         if default is None:
@@ -142,7 +162,18 @@ def _number(ctx, table, key, name, default=None, *, positive=False, nonneg=False
         ctx.fail(where, f"got {_fmt(v)}; expected a number >= 0")
     if below is not None and not v < below[0]:
         ctx.fail(where, f"got {_fmt(v)}; expected a number < {below[0]:g} ({below[1]})")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        ctx.fail(where, f"got {_fmt(v)}; expected {_range_text(lo, hi, unit)}")
     return v
+
+
+def _range_text(lo, hi, unit="") -> str:
+    u = f" {unit}" if unit else ""
+    if lo is not None and hi is not None:
+        return f"a number from {lo:g} to {hi:g}{u}"
+    if lo is not None:
+        return f"a number >= {lo:g}{u}"
+    return f"a number <= {hi:g}{u}"
 
 
 def _string(ctx, table, key, name, default=None, *, nonempty=False):
@@ -164,6 +195,8 @@ def _point(ctx, v, where):
         ctx.fail(where, f"got {_fmt(v)}; expected a point [x, y] of two numbers")
     if not all(_finite(c) for c in v):
         ctx.fail(where, f"got {_fmt(v)}; expected finite coordinates")
+    if not all(abs(c) <= MAX_COORD_PX for c in v):
+        ctx.fail(where, f"got {_fmt(v)}; expected coordinates within +-{MAX_COORD_PX:g} px")
     return (float(v[0]), float(v[1]))
 
 
@@ -172,6 +205,26 @@ def _table(ctx, doc, name, key=None):
     if not isinstance(v, dict):
         ctx.fail(key or name, f"got {_fmt(v)}; expected a table [{name}]")
     return v
+
+
+def resolve_ref(ctx: _Ctx, where: str, base: Path, ref: str) -> Path:
+    """``base / ref`` made absolute; a path that cannot be resolved (a NUL, a symlink loop, too long) is
+    an input error naming ``where``."""
+    from .images import check_input_file, short_path
+
+    if "\0" in ref or len(os.fsencode(ref)) > 4095:
+        try:
+            check_input_file(ref)
+        except InputError as exc:
+            ctx.fail(where, str(exc))
+    try:
+        return (base / ref).resolve()
+    except (OSError, RuntimeError, ValueError):     # RuntimeError: a symlink loop (Python 3.11)
+        try:
+            check_input_file(base / ref)
+        except InputError as exc:
+            ctx.fail(where, str(exc))
+        ctx.fail(where, f"got {short_path(ref)!r}; cannot resolve the path")
 
 
 def split_image_ref(ref: str):
@@ -237,7 +290,7 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
     for name, v in (("width", width), ("height", height)):
         if v > MAX_SIZE_PX:
             ctx.fail(f"scene.{name}", f"got {v}; expected at most {MAX_SIZE_PX} pixels")
-    fps = float(_number(ctx, sc, "scene", "fps", positive=True))
+    fps = float(_number(ctx, sc, "scene", "fps", positive=True, hi=MAX_FPS, unit="frames per second"))
     period = float(_number(ctx, sc, "scene", "period", positive=True))
     if not math.isfinite(period * fps):
         ctx.fail("scene.period", f"got {period:g} s at {fps:g} fps, which is more frames than can be counted; "
@@ -245,6 +298,9 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
     if round(period * fps) < 1:
         ctx.fail("scene.period", f"got {period:g} s at {fps:g} fps, which is less than one frame; "
                  "expected period * fps >= 1")
+    if round(period * fps) > MAX_LOOP_FRAMES:
+        ctx.fail("scene.period", f"got {period:g} s at {fps:g} fps = {round(period * fps):,} loop frames; expected "
+                 f"at most {MAX_LOOP_FRAMES:,} (the integrator counts its steps with 32-bit integers)")
     seed = _number(ctx, sc, "scene", "seed", 1, integer=True)
     if not 0 <= seed < 2**63:
         ctx.fail("scene.seed", f"got {seed}; expected an integer from 0 to 2**63-1")
@@ -254,12 +310,13 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
         bg = sc["background"]
         if isinstance(bg, str):
             base, sub = split_image_ref(bg)
-            bpath = (path.parent / base).resolve()
+            bpath = resolve_ref(ctx, "scene.background", path.parent, base)
             probe_image(ctx, "scene.background", bpath, sub) if check_images else None
             background = bpath if sub is None else Path(f"{bpath}#{sub}")
         elif isinstance(bg, list) and len(bg) in (3, 4) and all(_is_number(c) for c in bg):
-            if not all(_finite(c) and c >= 0 for c in bg):
-                ctx.fail("scene.background", f"got {_fmt(bg)}; expected finite values >= 0")
+            if not all(_finite(c) and 0 <= c <= MAX_BACKGROUND for c in bg):
+                ctx.fail("scene.background", f"got {_fmt(bg)}; expected finite values >= 0 and <= {MAX_BACKGROUND:g} "
+                         "(the largest half float, which EXR frames store)")
             if len(bg) == 4 and bg[3] > 1:
                 ctx.fail("scene.background", f"got alpha {bg[3]:g}; expected alpha in [0, 1]")
             rgba = [float(c) for c in bg] + ([1.0] if len(bg) == 3 else [])
@@ -271,11 +328,14 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
     wt = _table(ctx, doc, "wind")
     _check_keys(ctx, wt, "wind", _WIND_KEYS)
     wind = Wind(
-        speed_px_s=float(_number(ctx, wt, "wind", "speed", 400.0, positive=True)),
-        direction_deg=float(_number(ctx, wt, "wind", "direction", 0.0)),
-        turbulence=float(_number(ctx, wt, "wind", "turbulence", 0.35, nonneg=True)),
-        gust_size_px=float(_number(ctx, wt, "wind", "gust_size", 300.0, positive=True)),
-        strength=float(_number(ctx, wt, "wind", "strength", 1.0, nonneg=True)),
+        speed_px_s=float(_number(ctx, wt, "wind", "speed", 400.0, positive=True, lo=MIN_SPEED_PX_S,
+                                 hi=MAX_SPEED_PX_S, unit="px/s")),
+        direction_deg=float(_number(ctx, wt, "wind", "direction", 0.0, lo=-MAX_DIRECTION_DEG, hi=MAX_DIRECTION_DEG,
+                                    unit="degrees")),
+        turbulence=float(_number(ctx, wt, "wind", "turbulence", 0.35, nonneg=True, hi=MAX_TURBULENCE)),
+        gust_size_px=float(_number(ctx, wt, "wind", "gust_size", 300.0, positive=True, lo=MIN_SPEED_PX_S,
+                                   hi=MAX_SPEED_PX_S, unit="px")),
+        strength=float(_number(ctx, wt, "wind", "strength", 1.0, nonneg=True, hi=MAX_STRENGTH)),
     )
 
     if "layers" not in doc:
@@ -302,7 +362,7 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
         layer_names[lname] = lkey
         ref = _string(ctx, lt, lkey, "image", nonempty=True)
         base, sub = split_image_ref(ref)
-        ipath = (path.parent / base).resolve()
+        ipath = resolve_ref(ctx, f"{lkey}.image", path.parent, base)
         if check_images:
             w, h, _ = probe_image(ctx, f"{lkey}.image", ipath, sub)
         else:
@@ -337,16 +397,23 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
                 if pts[k] == pts[k - 1]:
                     ctx.fail(f"{skey}.points[{k}]", f"repeats the point before it {list(pts[k])}; "
                              "expected consecutive points to be distinct")
-            freq = float(_number(ctx, st, skey, "frequency", positive=True,
+            freq = float(_number(ctx, st, skey, "frequency", positive=True, lo=MIN_FREQ_HZ, unit="Hz",
                                  below=(nyquist, f"half the frame rate {fps:g} fps; faster motion cannot be shown")))
-            amp = float(_number(ctx, st, skey, "amplitude", 10.0, nonneg=True))
-            tau = float(_number(ctx, st, skey, "damping_time", 1.0, positive=True))
-            lean = float(_number(ctx, st, skey, "lean", 0.0))
+            amp = float(_number(ctx, st, skey, "amplitude", 10.0, nonneg=True, hi=MAX_COORD_PX, unit="px"))
+            tau = float(_number(ctx, st, skey, "damping_time", 1.0, positive=True, lo=MIN_DAMPING_S,
+                                hi=MAX_DAMPING_S, unit="s"))
+            zeta = 1.0 / (2.0 * math.pi * freq * tau)
+            if zeta > MAX_DAMPING_RATIO:
+                ctx.fail(f"{skey}.damping_time", f"got {tau:g} s at frequency {freq:g} Hz, a damping ratio "
+                         f"1 / (2 pi f tau) = {zeta:.3g}; expected at most {MAX_DAMPING_RATIO:g} (damping_time >= "
+                         f"{1.0 / (2.0 * math.pi * freq * MAX_DAMPING_RATIO):.3g} s): a stem damped harder "
+                         "creeps too slowly for its motion over a loop to be computed")
+            lean = float(_number(ctx, st, skey, "lean", 0.0, lo=-MAX_COORD_PX, hi=MAX_COORD_PX, unit="px"))
             modes = _number(ctx, st, skey, "modes", 3, integer=True)
             if not 1 <= modes <= MAX_MODES:
                 ctx.fail(f"{skey}.modes", f"got {modes}; expected an integer from 1 to {MAX_MODES}")
             parent = _string(ctx, st, skey, "parent", "")
-            bex = float(_number(ctx, st, skey, "base_excitation", 1.0, nonneg=True))
+            bex = float(_number(ctx, st, skey, "base_excitation", 1.0, nonneg=True, hi=MAX_BASE_EXCITATION))
             sk = Skeleton(name=sname, points=tuple(pts), freq_hz=freq, amplitude_px=amp, damping_time_s=tau,
                           lean_px=lean, modes=int(modes), parent=parent, base_excitation=bex,
                           layer_index=il, key=skey)
@@ -381,17 +448,21 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
 
 def load_scene(path, *, check_images: bool = True) -> Scene:
     """Read and validate the scene file at ``path``; raise :class:`InputError` if it is bad."""
+    from .images import check_input_file, short_path
+
     path = Path(path)
-    if path.is_dir() and (path / "scene.toml").is_file():
-        path = path / "scene.toml"
-    if not path.exists():
-        raise InputError(f"{path}: scene file not found")
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder without a scene.toml; expected a scene file")
+    try:
+        if path.is_dir() and (path / "scene.toml").is_file():
+            path = path / "scene.toml"
+        if path.is_dir():
+            raise InputError(f"{short_path(path)}: is a folder without a scene.toml; expected a scene file")
+    except (OSError, ValueError):
+        pass                                       # a NUL or an over-long path: check_input_file says which
+    path = check_input_file(path, "scene file")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read the scene file: {exc}") from exc
+        raise InputError(f"{short_path(path)}: cannot read the scene file: {exc}") from exc
     return parse_scene(text, path.resolve(), check_images=check_images)
 
 

@@ -80,6 +80,13 @@ RIG_DEFAULTS = {
     "simplify": 1.0,            # px, auto skeletons: polyline tolerance
     "alpha_threshold": 0.5,     # auto skeletons: texels this opaque (relative to the layer's peak) make the shape
 }
+# Issue 9: the ranges of the numeric rig keys; the skeletons they make are then checked by the
+# scene's own ranges (README, "Scene file"). length_exponent within 4 keeps L ** -exponent finite.
+RIG_RANGES = {
+    "frequency": (1e-3, 1e3, " Hz"), "amplitude": (0.0, 1e6, " px"), "damping_time": (1e-3, 1e4, " s"),
+    "lean": (-1e6, 1e6, " px"), "base_excitation": (0.0, 100.0, ""), "reference_length": (1e-3, 1e6, " px"),
+    "length_exponent": (0.0, 4.0, ""), "min_length": (0.0, 1e6, " px"), "simplify": (1e-3, 1e6, " px"),
+}
 RIG_KEYS = {"skeletons": 0, **{k: 0 for k in RIG_DEFAULTS}, "layers": 0}
 _LAYER_OVERRIDE_KEYS = {"skeletons": 0, **{k: 0 for k in RIG_DEFAULTS}}
 
@@ -389,7 +396,8 @@ def kinematics(length_px: float, defaults: dict, fps: float) -> dict:
     ratio = max(length_px, 1e-9) / defaults["reference_length"]
     freq = defaults["frequency"] * ratio ** (-defaults["length_exponent"])
     return {
-        "frequency": float(min(freq, MAX_FREQ_FRACTION * fps)),
+        # within the scene's range: at most 0.45 fps, at least its 1e-3 Hz (a very long found branch)
+        "frequency": float(max(min(freq, MAX_FREQ_FRACTION * fps), RIG_RANGES["frequency"][0])),
         "amplitude": float(defaults["amplitude"] * ratio),
         "damping_time": float(defaults["damping_time"]),
         "lean": float(defaults["lean"] * ratio),
@@ -415,8 +423,10 @@ def rig_defaults(fail, table: dict, key: str, base: dict | None = None) -> dict:
             if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 4:
                 fail(where, f"got {v!r}; expected an integer from 1 to 4")
         else:
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                fail(where, f"got {v!r}; expected a finite number")
+            # an int past the float range: math.isfinite would raise OverflowError
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or \
+                    (isinstance(v, int) and abs(v) > 1e308) or not math.isfinite(v):
+                fail(where, f"got {str(v)[:40]}; expected a finite number")
             positive = name in ("frequency", "damping_time", "reference_length", "simplify")
             if positive and not v > 0:
                 fail(where, f"got {v!r}; expected a number > 0")
@@ -424,6 +434,9 @@ def rig_defaults(fail, table: dict, key: str, base: dict | None = None) -> dict:
                 fail(where, f"got {v!r}; expected a number >= 0")
             if name == "alpha_threshold" and not 0 < v <= 1:
                 fail(where, f"got {v!r}; expected a number in (0, 1]")
+            lo, hi, unit = RIG_RANGES.get(name, (None, None, ""))
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                fail(where, f"got {v!r}; expected a number from {lo:g} to {hi:g}{unit}")
         out[name] = v
     return out
 

@@ -118,8 +118,27 @@ class SvgRig:
 _NUM = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 
 
+# Issue 9: figures a drawn rig may use. Coordinates, lengths and transform arguments within
+# SVG_MAX_NUMBER; the accumulated transform scales by at most SVG_MAX_SCALE and moves by at most
+# SVG_MAX_TRANSLATE px, so that a curve's samples (which grow with its size in pixels) stay few and
+# every point stays finite; the scene then holds the points to its own +-1e6 px.
+SVG_MAX_NUMBER = 1.0e6
+SVG_MAX_SCALE = 1.0e4
+SVG_MAX_TRANSLATE = 1.0e7
+SVG_MAX_DEPTH = 64          # nested <g>/<svg>/<a>/<switch>; deeper is a hostile file, not a drawing
+
+
 def _fail(path, msg):
     raise InputError(f"{path}: {msg}")
+
+
+def _bounded(values, where: str) -> list:
+    """``values`` if every one is finite and within +-SVG_MAX_NUMBER, else an InputError naming them."""
+    for v in values:
+        if not -SVG_MAX_NUMBER <= v <= SVG_MAX_NUMBER:          # also refuses nan and inf
+            raise InputError(f"{where}: got the number {v!r}; expected finite numbers within "
+                             f"+-{SVG_MAX_NUMBER:g}")
+    return values
 
 
 def _length_px(text, path, what) -> float | None:
@@ -129,11 +148,12 @@ def _length_px(text, path, what) -> float | None:
     m = re.fullmatch(r"\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*([a-zA-Z]*)\s*", text)
     if not m or m.group(2).lower() not in _CSS_PX:
         _fail(path, f"<svg {what}='{text}'>: expected a length in px, mm, cm, in, pt or pc")
+    _bounded([float(m.group(1))], f"{path}: <svg {what}='{text.strip()[:40]}'>")
     return float(m.group(1)) * _CSS_PX[m.group(2).lower()]
 
 
-def _numbers(text: str) -> list:
-    return [float(t) for t in _NUM.findall(text or "")]
+def _numbers(text: str, where: str = "SVG") -> list:
+    return _bounded([float(t) for t in _NUM.findall(text or "")], where)
 
 
 def _matrix(a, b, c, d, e, f) -> np.ndarray:
@@ -154,7 +174,7 @@ def parse_transform(text: str | None, where: str = "transform") -> np.ndarray:
         if fn.start() != pos:
             break
         pos = fn.end()
-        name, args = fn.group(1), _numbers(fn.group(2))
+        name, args = fn.group(1), _numbers(fn.group(2), f"{where}: transform '{fn.group(0).strip()[:60]}'")
         n = len(args)
         if name == "matrix" and n == 6:
             t = _matrix(*args)
@@ -191,7 +211,7 @@ def _viewport(root, path) -> tuple:
             _fail(path, "the <svg> element has neither width and height nor a viewBox, so its size in pixels "
                   "is unknown")
         return np.eye(3), (w, h)
-    vals = _numbers(vb)
+    vals = _numbers(vb, f"{path}: <svg viewBox>")
     if len(vals) != 4 or vals[2] <= 0 or vals[3] <= 0:
         _fail(path, f"<svg viewBox='{vb}'>: expected four numbers 'min-x min-y width height', width and height > 0")
     vx, vy, vw, vh = vals
@@ -358,7 +378,7 @@ def parse_path(d: str, m: np.ndarray = None, where: str = "path") -> list:
                     tokens[f:f + 1] = [tokens[f][0], tokens[f][1:]]
         if i + nargs > len(tokens) or any(t.isalpha() for t in tokens[i:i + nargs]):
             raise InputError(f"{where}: command '{cmd}' needs {nargs} numbers")
-        a = [float(t) for t in tokens[i:i + nargs]]
+        a = _bounded([float(t) for t in tokens[i:i + nargs]], f"{where}: command '{cmd}'")
         i += nargs
         base = pos if rel else np.zeros(2)
         if up == "M":
@@ -500,9 +520,9 @@ def read_svg_rig(path) -> SvgRig:
         A missing or malformed file, an unreadable transform, path or length,
         a bad ``data-*`` attribute, or two skeletons with the same name.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"SVG rig not found: {path}")
+    from .images import check_input_file
+
+    path = check_input_file(Path(path), "SVG rig")
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as exc:
@@ -513,7 +533,9 @@ def read_svg_rig(path) -> SvgRig:
     skeletons = []
     names: dict = {}
 
-    def visit(el, m, groups, params):
+    def visit(el, m, groups, params, depth=1):
+        if depth > SVG_MAX_DEPTH:
+            raise InputError(f"{path}: groups nested more than {SVG_MAX_DEPTH} deep; expected at most that depth")
         for child in el:
             tag = _local(child.tag)
             if tag in _SKIP_CONTAINERS or _hidden(child):
@@ -521,19 +543,26 @@ def read_svg_rig(path) -> SvgRig:
             ident = child.get("id") or child.get(_LABEL) or ""
             where = f"<{tag} id='{ident}'>" if ident else f"<{tag}>"
             cm = m @ parse_transform(child.get("transform"), f"{path}: {where}")
+            if not (np.abs(cm[:2, :2]).max() <= SVG_MAX_SCALE and np.abs(cm[:2, 2]).max() <= SVG_MAX_TRANSLATE):
+                raise InputError(f"{path}: {where}: its transforms (with its groups' and the viewBox) scale by "
+                                 f"{np.abs(cm[:2, :2]).max():.3g} and move by {np.abs(cm[:2, 2]).max():.3g} px; "
+                                 f"expected at most {SVG_MAX_SCALE:g} times and {SVG_MAX_TRANSLATE:g} px")
             cparams = {**params, **_data_params(child, where, path)}
             if tag in ("g", "svg", "a", "switch"):
                 names_here = frozenset(n for n in (child.get("id"), child.get(_LABEL)) if n)
-                visit(child, cm, groups + (names_here,) if tag == "g" else groups, cparams)
+                visit(child, cm, groups + (names_here,) if tag == "g" else groups, cparams, depth + 1)
                 continue
             if tag == "path":
                 subs = parse_path(child.get("d", ""), cm, f"{path}: {where}")
             elif tag == "polyline":
-                nums = _numbers(child.get("points", ""))
+                nums = _numbers(child.get("points", ""), f"{path}: {where}: points")
                 subs = [np.array(nums[:len(nums) // 2 * 2]).reshape(-1, 2)] if len(nums) >= 4 else []
             elif tag == "line":
-                subs = [np.array([[float(child.get(k, 0) or 0) for k in ("x1", "y1")],
-                                  [float(child.get(k, 0) or 0) for k in ("x2", "y2")]])]
+                try:
+                    xy = [float(child.get(k, 0) or 0) for k in ("x1", "y1", "x2", "y2")]
+                except ValueError:
+                    raise InputError(f"{path}: {where}: x1, y1, x2 and y2 must be numbers") from None
+                subs = [np.array(_bounded(xy, f"{path}: {where}")).reshape(2, 2)]
             else:
                 continue                      # images, text, closed shapes: not skeletons
             base = ident or f"{tag}{len(skeletons)}"

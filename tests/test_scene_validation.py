@@ -189,7 +189,7 @@ BAD = [
     ("fps-nan", sub("fps = 24", "fps = nan"), "scene.fps", ["got nan", "expected a finite number"]),
     ("period-inf", sub("period = 2.0", "period = inf"), "scene.period", ["got inf", "expected a finite number"]),
     ("period-under-a-frame", sub("period = 2.0", "period = 0.01"), "scene.period", ["less than one frame"]),
-    ("period-frames-overflow", lambda t: _sub(_sub(t, "fps = 24", "fps = 1e308"), "period = 2.0", "period = 1e308"),
+    ("period-frames-overflow", lambda t: _sub(_sub(t, "fps = 24", "fps = 1000"), "period = 2.0", "period = 1e308"),
      "scene.period", ["expected a finite period * fps"]),
     ("integer-past-float-range", sub("fps = 24", "fps = 1" + "0" * 400), "scene.fps", ["expected a finite number"]),
     ("integer-past-int-parsing", sub("seed = 3", "seed = " + "9" * 5000), "", ["TOML value error", "4300 digits"]),
