@@ -37,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"dyntex-cl {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
+    def memory_opt(sp):    # issue 9: budgets checked before any work (dyntex_cl/budget.py)
+        sp.add_argument("--max-memory", metavar="SIZE", help="memory budget, e.g. 8G or 512M, for the host and "
+                        "the device (default: half the physical memory; the device's memory)")
+
     def device_opt(sp):
         sp.add_argument("--device", help="OpenCL device: 'PLATFORM:DEVICE' indices or part of its name "
                         "(default: PYOPENCL_CTX, else the first GPU, else the first CPU)")
@@ -65,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--overlay", action="store_true", help="draw the rig over each frame: mesh edges, deformed "
                    "skeletons (coloured by depth) and roots, to check a rig at a glance")
     device_opt(r)
+    memory_opt(r)
 
     s = sub.add_parser("simulate", help="write the motion cache (.npz) of a scene")
     s.add_argument("scene")
@@ -73,6 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--with-mesh", action="store_true", help="also export each layer's mesh and its vertices per frame")
     s.add_argument("--quiet", action="store_true")
     device_opt(s)
+    memory_opt(s)
 
     d = sub.add_parser("demo", help="write a procedural demo scene (layer images + scene.toml) to DIR")
     d.add_argument("dir")
@@ -89,6 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("check", help="validate a scene and print what it holds")
     c.add_argument("scene")
+    memory_opt(c)
 
     v = sub.add_parser("devices", help="list OpenCL platforms and devices and which one is used")
     device_opt(v)
@@ -126,7 +133,6 @@ def _demo_scene_path(quiet: bool) -> Path:
 
 def cmd_check(args) -> int:
     from .scene import depth_order, load_scene
-    from .render import estimate_device_memory
 
     scene = load_scene(args.scene)
     F = scene.loop_frames
@@ -151,8 +157,19 @@ def cmd_check(args) -> int:
         print(f"  frequency {min(fr):g}-{max(fr):g} Hz, amplitude {min(s.amplitude_px for s in sk):g}-"
               f"{max(s.amplitude_px for s in sk):g} px, damping time {min(s.damping_time_s for s in sk):g}-"
               f"{max(s.damping_time_s for s in sk):g} s")
-    est = estimate_device_memory(scene)
-    print(f"device memory (estimate) {est / 2**20:.0f} MiB")
+    from .budget import budgets, check, estimate, gib
+    from .dynamics import check_plan
+    from .images import texture_boxes
+
+    check_plan(scene)                    # the periodic solution exists for every mode (issue 9)
+    est = estimate(scene, texels=texture_boxes(scene))
+    host_budget, _ = budgets(args.max_memory)
+    print(f"device memory (estimate) {est.device / 2**20:.0f} MiB")
+    print(f"budget    host {gib(host_budget)}; loop {est.loop_frames:,} frames x {est.substeps} substeps, "
+          f"{est.harmonics:,} wind harmonics, {est.texels:,} texels after cropping")
+    for line in est.lines():
+        print(line)
+    check(est, args.max_memory)
     print("valid")
     return 0
 

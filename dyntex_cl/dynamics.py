@@ -115,7 +115,7 @@ def choose_substeps(rig, fps: float, r_max: int) -> int:
 
 
 def plan_memory_bytes(scene, *, frames_per_request: int = 64, checkpoint_frames: int = DEFAULT_CHECKPOINT_FRAMES,
-                      vec_width: int = 16) -> int:
+                      vec_width: int = 16, rig=None) -> int:
     """Estimate of the device memory a :class:`Motion` of ``scene`` holds (bytes).
 
     Counts the per-oscillator coefficients, the wind table, the checkpoints
@@ -138,7 +138,7 @@ def plan_memory_bytes(scene, *, frames_per_request: int = 64, checkpoint_frames:
     """
     from .rig import build_rig
 
-    rig = build_rig(scene)
+    rig = build_rig(scene) if rig is None else rig
     R = rig.max_modes
     F = scene.loop_frames
     M = choose_substeps(rig, scene.fps, R)
@@ -155,6 +155,79 @@ def plan_memory_bytes(scene, *, frames_per_request: int = 64, checkpoint_frames:
     total += frames_per_request * rig.count * R * 4      # modal rows
     total += frames_per_request * rig.point_count * 16   # points + segment rotations
     return int(total)
+
+
+# Issue 9: a periodic state x0 = (I - Phi_T)^-1 x(T) amplified more than this is float32 noise, not
+# motion: the loop leaves the mode unchanged (undamped at a harmonic of 1 / period, or so slow a
+# creep that its decay over the loop rounds away). 1.7e5 is what a lightly damped harmonic gives.
+MAX_PERIODIC_GAIN = 1.0e7
+
+
+def _mode_text(scene, rig, s: int, r: int, omega) -> str:
+    sk = scene.skeletons[s] if scene.skeletons else None
+    key = f"{sk.key}: " if sk is not None else ""
+    return (f"skeleton '{rig.names[s]}': {key}mode {r + 1} ({omega[s, r] / (2 * math.pi):.3g} Hz, frequency "
+            f"{rig.freq_hz[s]:g} Hz, damping_time {rig.damping_time_s[s]:g} s)")
+
+
+def periodic_inverse(P32, steps: int, kept, describe):
+    """``Phi_T = P^steps`` and ``(I - Phi_T)^-1`` of each oscillator; an InputError where a kept mode has none.
+
+    ``describe(i)`` names oscillator ``i`` for the message.
+    """
+    from .errors import InputError
+
+    phi_t = mechanics.period_transition(P32, steps)
+    a = np.eye(2)[None] - phi_t
+    with np.errstate(all="ignore"):
+        det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
+        singular = ~(np.abs(det) > 0) & np.asarray(kept, bool)
+        if not singular.any():
+            minv = np.linalg.inv(a) if not (~(np.abs(det) > 0)).any() else \
+                np.linalg.inv(np.where((np.abs(det) > 0)[:, None, None], a, np.eye(2)[None]))
+            gain = np.abs(minv).max(axis=(1, 2))
+            bad = ~(gain <= MAX_PERIODIC_GAIN) & np.asarray(kept, bool)
+        else:
+            bad = singular
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{describe(i)}: has no periodic motion over the loop of {steps:,} integration steps: "
+                         "the loop leaves it unchanged to float32 precision (undamped at a harmonic of 1 / "
+                         "period, or damped so hard it barely moves); expected a shorter damping_time, a "
+                         "frequency that is not a multiple of 1 / period, or a longer period")
+    return phi_t, minv
+
+
+def check_plan(scene, rig=None) -> None:
+    """The host half of planning, without a device: every kept mode's coefficients are finite and its
+    periodic state exists (``dyntex check``, and the fuzzer's proof that no scene gets further and fails)."""
+    from .errors import InputError
+    from .rig import build_rig
+
+    rig = build_rig(scene) if rig is None else rig
+    if rig.count == 0:
+        return
+    R = rig.max_modes
+    fps = float(scene.fps)
+    M = choose_substeps(rig, fps, R)
+    omega, c = mechanics.modal_frequencies(rig.freq_hz, rig.damping_time_s, R)
+    zeta = 0.5 * c[:, None] * omega
+    r = np.arange(R)
+    kept = r[None, :] < rig.modes[:, None]
+    beta = np.where(kept, mechanics.participation(r)[None, :], 0.0)
+    om = np.where(kept, omega, 0.0)
+    with np.errstate(all="ignore"):
+        disc = mechanics.discretise(om.ravel(), zeta.ravel(), beta.ravel(), 1.0 / (fps * M))
+        coef = np.stack([disc.P[:, 0, 0], disc.P[:, 0, 1], disc.P[:, 1, 0], disc.P[:, 1, 1], disc.g0[:, 0],
+                         disc.g0[:, 1], disc.g1[:, 0], disc.g1[:, 1], disc.m[:, 0], disc.m[:, 1], disc.ma[:, 0],
+                         disc.ma[:, 1]]).astype(np.float32)
+    finite = np.isfinite(coef).all(axis=0) | ~kept.ravel()
+    if not finite.all():
+        i = int(np.flatnonzero(~finite)[0])
+        raise InputError(f"{_mode_text(scene, rig, i // R, i % R, omega)}: its step coefficients overflow float32; "
+                         "expected a frequency and damping_time within the ranges of the README")
+    P32 = coef[:4].T.reshape(-1, 2, 2)
+    periodic_inverse(P32, scene.loop_frames * M, kept.ravel(), lambda i: _mode_text(scene, rig, i // R, i % R, omega))
 
 
 class _Level:
@@ -349,8 +422,8 @@ class Motion:
         lv.coef_dev = self._ro(coef)
         # Phi_T of the float32 recurrence actually run (mechanics.period_transition)
         P32 = np.stack([coef[0], coef[1], coef[2], coef[3]], -1).reshape(n, 2, 2)
-        phi_t = mechanics.period_transition(P32, self.table_len)
-        minv = np.linalg.inv(np.eye(2)[None] - phi_t)
+        kept = lanes(self.kept[skel], False, bool).T.ravel()                   # (R * s_pad,)
+        phi_t, minv = periodic_inverse(P32, self.table_len, kept, lambda i: self._osc_text(skel, lv.s_pad, i))
         lv.phi_t_dev = self._ro(phi_t.reshape(n, 4).T.astype(np.float32))
         lv.minv_dev = self._ro(minv.reshape(n, 4).T.astype(np.float32))
         par = np.stack([lanes(wf.shift_weight[skel]), lanes(wf.along[skel]), lanes(wf.across[skel]),
@@ -365,6 +438,10 @@ class Motion:
         lv.slot = np.full(lv.s_pad, -1, np.int32)                            # filled by _link_children
         lv.n_slots = 0
         return lv
+
+    def _osc_text(self, skel, s_pad: int, i: int) -> str:
+        r, lane = divmod(int(i), s_pad)
+        return _mode_text(self.scene, self.rig, int(skel[lane]), r, self.omega)
 
     def _link_children(self):
         """Parent slots (which lanes write q'') and the children's attachment geometry."""

@@ -139,19 +139,44 @@ def _is_srgb(spec, is_float: bool) -> bool:
     return not is_float  # 8/16-bit files are sRGB unless they say otherwise
 
 
+READ_BAND_BYTES = 32 << 20   # float32 scanlines read at once: a band, never the whole file in float64
+
+
 def read_image(path, subimage: str | None = None) -> np.ndarray:
-    """Read an image as float32 (H, W, 4) premultiplied linear RGBA.
+    return read_image_box(path, subimage)[0]
+
+
+def texture_boxes(scene) -> list:
+    """Per layer of ``scene``, the texels of its box of non-zero texels, as read (budget.estimate)."""
+    out = []
+    for layer in scene.layers:
+        _, box = read_image_box(layer.image, layer.subimage)
+        out.append(0 if box is None else (box[2] - box[0]) * (box[3] - box[1]))
+    return out
+
+
+def read_image_box(path, subimage: str | None = None) -> tuple:
+    """Read an image as float32 (H, W, 4) premultiplied linear RGBA, and its box ``(x0, y0, x1, y1)`` of
+    texels that are not +0.0 (None if there are none).
 
     Grey, grey+alpha and RGB inputs are expanded; missing alpha means opaque.
     A PSD layer or an OpenRaster (``.ora``) layer comes with its opacity
     multiplied in (see :mod:`dyntex_cl.artwork`).
+
+    Scanline files are read in bands of ``READ_BAND_BYTES`` (issue 9): each band
+    is converted on its own (every conversion is per texel, so the values are
+    those of a whole-file read) and only its box of non-zero texels is stored
+    into an array that starts as untouched zero pages. A huge, mostly
+    transparent layer therefore costs host memory for its painted box only.
+    Non-finite texels (NaN, inf in a float file) are refused.
     """
     oiio = _oiio()
     path = Path(path)
     if path.suffix.lower() == ".ora":
         from .artwork import read_layer
 
-        return read_layer(path, subimage)
+        tex = read_layer(path, subimage)
+        return tex, _box(np.any(tex.view(np.uint32) != 0, axis=-1), 0)
     inp = _open(path, subimage)
     index = inp.current_subimage()
     spec = inp.spec()
@@ -160,12 +185,69 @@ def read_image(path, subimage: str | None = None) -> np.ndarray:
         raise InputError(f"image {path} is {spec.width}x{spec.height}; expected at least 1x1 pixels")
     is_float = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
     associated = not bool(spec.get_int_attribute("oiio:UnassociatedAlpha", 0))
-    pix = inp.read_image(subimage=inp.current_subimage(), miplevel=0, chbegin=0, chend=spec.nchannels,
-                         format=oiio.FLOAT)
-    inp.close()
-    if pix is None:
-        raise InputError(f"cannot read the pixels of {path}: {oiio.geterror()}")
-    pix = np.asarray(pix, dtype=np.float64).reshape(spec.height, spec.width, spec.nchannels)
+    opacity = None
+    if path.suffix.lower() in (".psd", ".psb") and index > 0:
+        # OpenImageIO ignores a PSD layer's opacity; a layer should look as it does in Photoshop (issue 6)
+        from .artwork import layer_opacity
+
+        opacity = np.float32(layer_opacity(path, index))
+    W, H, nch = spec.width, spec.height, spec.nchannels
+    # np.zeros maps zero pages lazily: rows and columns never written cost no memory
+    out = np.zeros((H, W, 4), np.float32)
+    bad = 0
+    box = None
+    try:
+        if spec.tile_width > 0:
+            bands = [(0, H, inp.read_image(subimage=index, miplevel=0, chbegin=0, chend=nch, format=oiio.FLOAT))]
+        else:
+            rows = max(1, READ_BAND_BYTES // max(1, W * nch * 4))
+            bands = ((y0, min(y0 + rows, H), None) for y0 in range(0, H, rows))
+        for y0, y1, pix in bands:
+            if pix is None and spec.tile_width <= 0:
+                pix = inp.read_scanlines(index, 0, spec.y + y0, spec.y + y1, spec.z, 0, nch, oiio.FLOAT)
+            if pix is None:
+                why = (inp.geterror() or oiio.geterror()).strip() or "the file is truncated or corrupt"
+                raise InputError(f"cannot read the pixels of {path}: {why}")
+            pix = np.asarray(pix, dtype=np.float64).reshape(y1 - y0, W, nch)
+            finite = np.isfinite(pix).all(axis=-1)
+            if not finite.all():
+                bad += int(finite.size - np.count_nonzero(finite))
+                continue
+            band = _convert(pix, spec, is_float, associated)
+            if opacity is not None:
+                band *= opacity
+            b = _store_box(out, y0, band)
+            if b is not None:
+                box = b if box is None else (min(box[0], b[0]), min(box[1], b[1]), max(box[2], b[2]),
+                                             max(box[3], b[3]))
+    finally:
+        inp.close()
+    if bad:
+        raise InputError(f"image {path} has {bad:,} texel(s) that are not finite (NaN or infinite); "
+                         "expected finite colour and alpha values")
+    return out, box
+
+
+def _box(nz: np.ndarray, y0: int):
+    """(x0, y0, x1, y1) of the True entries of ``nz`` (rows from ``y0``), or None."""
+    if not nz.any():
+        return None
+    r = np.flatnonzero(nz.any(axis=1))
+    c = np.flatnonzero(nz.any(axis=0))
+    return int(c[0]), y0 + int(r[0]), int(c[-1]) + 1, y0 + int(r[-1]) + 1
+
+
+def _store_box(out: np.ndarray, y0: int, band: np.ndarray):
+    """Copy the box of ``band``'s texels that are not bit-for-bit +0.0 into ``out`` at row ``y0``; return it."""
+    b = _box(np.any(band.view(np.uint32) != 0, axis=-1), y0)            # -0.0 is kept as it is
+    if b is not None:
+        x0, ya, x1, yb = b
+        out[ya:yb, x0:x1] = band[ya - y0:yb - y0, x0:x1]
+    return b
+
+
+def _convert(pix: np.ndarray, spec, is_float: bool, associated: bool) -> np.ndarray:
+    """Texels of ``pix`` (rows, W, C) float64 as stored -> float32 (rows, W, 4) premultiplied linear RGBA."""
     nch = spec.nchannels
     alpha_ch = spec.alpha_channel
     if alpha_ch < 0 and nch in (2, 4):
@@ -188,14 +270,9 @@ def read_image(path, subimage: str | None = None) -> np.ndarray:
         rgb = rgb * alpha[..., None]
     elif not associated and alpha_ch >= 0:
         rgb = rgb * alpha[..., None]
-    out = np.empty((spec.height, spec.width, 4), np.float32)
+    out = np.empty(pix.shape[:2] + (4,), np.float32)
     out[..., :3] = rgb
     out[..., 3] = alpha
-    if path.suffix.lower() in (".psd", ".psb") and index > 0:
-        # OpenImageIO ignores a PSD layer's opacity; a layer should look as it does in Photoshop (issue 6)
-        from .artwork import layer_opacity
-
-        out *= np.float32(layer_opacity(path, index))
     return out
 
 

@@ -25,20 +25,14 @@ from .output import (FrameWriter, Interrupt, Progress, check_output_path, format
 from .rig import build_rig
 from .scene import Scene, load_scene
 
-FRAME_BYTES_PER_PIXEL = 16 + 16 + 4   # float4 accumulation, float4/half4 resolve, uint8 output
+from .budget import FRAME_BYTES_PER_PIXEL  # one figure for the estimate and the batch size
 
 
 def estimate_device_memory(scene: Scene, batch_frames: int = 8) -> int:
-    """A rough upper estimate of the device memory a render of ``scene`` needs, in bytes."""
-    from .dynamics import plan_memory_bytes
-    from .raster import TEXTURE_FLOAT_BUDGET_BYTES
+    """A rough upper estimate of the device memory a render of ``scene`` needs, in bytes (budget.estimate)."""
+    from .budget import estimate
 
-    texels = sum(layer.width * layer.height for layer in scene.layers)   # the alpha boxes are smaller
-    textures = 16 * texels if 16 * texels <= TEXTURE_FLOAT_BUDGET_BYTES else 8 * texels   # float4, else half4
-    vertices = sum(max(layer.width * layer.height // 64, 4) for layer in scene.layers)  # ~8 px grid
-    mesh = vertices * (8 * batch_frames + 48) + 2 * vertices * 12
-    frames = batch_frames * scene.width * scene.height * FRAME_BYTES_PER_PIXEL
-    return int(textures + mesh + frames + plan_memory_bytes(scene, frames_per_request=batch_frames))
+    return estimate(scene, batch_frames=batch_frames).device
 
 
 def scene_hash(scene: Scene) -> str:
@@ -116,9 +110,13 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     from .raster import encoding_for
     from .runtime import Runtime
 
+    from .budget import check, check_scene
+
     scene = renderer.scene if renderer is not None else load_scene(scene_path)
     F = scene.loop_frames
     frames = parse_frames(args.frames, F)
+    max_memory = getattr(args, "max_memory", None)
+    est = check_scene(scene, max_memory=max_memory) if renderer is None else None   # issue 9: before any work
     pattern = str(args.output)
     if pattern.lower().endswith(VIDEO_FORMATS):
         from .video import render_video
@@ -167,6 +165,8 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         encode_s = 0.0
     else:
         rt = renderer.runtime if renderer is not None else Runtime.get(args.device)
+        if est is not None:
+            check(est, max_memory, rt.memory_bytes())
         renderer = renderer or Renderer(rt, scene)
         if wrap is not None:
             renderer = wrap(renderer)
@@ -236,13 +236,17 @@ def simulate_command(args) -> int:
     from .motion_cache import write_motion_cache
     from .runtime import Runtime
 
+    from .budget import check, check_scene
+
     scene = load_scene(args.scene)
     frames = parse_frames(args.frames, scene.loop_frames)
+    est = check_scene(scene, max_memory=getattr(args, "max_memory", None))   # issue 9: before any work
     out = Path(args.output)
     if out.suffix.lower() != ".npz":
         raise InputError(f"-o: '{out}' should end in .npz (the motion cache is a NumPy .npz file)")
     check_output_path(str(out.with_suffix(".exr")))
     rt = Runtime.get(args.device)
+    check(est, getattr(args, "max_memory", None), rt.memory_bytes())
     rig = build_rig(scene)
     t0 = time.perf_counter()
     motion = Motion(rt, scene, rig)

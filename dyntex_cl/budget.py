@@ -1,0 +1,182 @@
+"""Memory and work budgets, estimated from the scene before any work starts (issue 9).
+
+One estimator, :func:`estimate`, serves ``dyntex check`` (which prints it), ``render`` and
+``simulate`` (which refuse, exit 2, what exceeds a budget). Each figure names the scene keys it
+grows with, so that a refusal says what to change:
+
+- **wind synthesis** (host): the Fourier method tabulates the wind at every integration node of the
+  loop, ``N = loop frames x substeps``, in float64 with FFT scratch, and holds ``F / 2`` harmonics;
+- **dynamics plan** (device): the wind table, the coefficients and checkpoints of every oscillator
+  (:func:`dynamics.plan_memory_bytes`), and its work, oscillators x integration steps;
+- **textures** (host and device): texels of each layer's box of non-transparent texels once read
+  (the header's size, an upper bound, before the pixels are read), float4 or half4 on the device;
+- **meshes** and **frames** (device): vertices of the ~8 px layer grids, and a batch of frames.
+
+Budgets: the host's is half the physical memory, the device's its global memory where a device is
+open; ``--max-memory SIZE`` (``8G``, ``512M``) replaces both.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+
+from .errors import InputError
+
+FRAME_BYTES_PER_PIXEL = 16 + 16 + 4   # float4 accumulation, float4/half4 resolve, uint8 output
+# Host bytes per wind node while WindField is built: g and h tables (float64), their irfft spectra
+# and scratch, the (N, 4) float32 device table and np.roll copies, and the mean-drag temporaries.
+# Measured: 56 bytes per node (ru_maxrss over WindField + device_table at 1.2e7 nodes); the issue's
+# 6.3 GB for a 1e6 s loop at 30 fps (1.2e8 nodes) is 52. Rounded up for allocator slack.
+WIND_HOST_BYTES_PER_NODE = 64
+WIND_HOST_BYTES_PER_HARMONIC = 64     # frequencies, amplitudes, two phase sets, the spectrum shape
+# Host bytes per texel while a layer is read: the kept float32 RGBA box; the band being converted
+# is bounded by images.READ_BAND_BYTES (times the float64 conversion temporaries).
+TEXTURE_HOST_BYTES_PER_TEXEL = 16
+READ_BYTES_PER_BAND_TEXEL = 100       # float64 scanlines and the conversion's temporaries
+READ_BAND_TEXELS = 1 << 21            # at most a band of images.READ_BAND_BYTES of float32 RGBA
+
+
+def physical_memory_bytes() -> int:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+def parse_size(text: str, option: str = "--max-memory") -> int:
+    """``"8G"``, ``"512M"``, ``"1.5T"``, ``"4096"`` (bytes) -> bytes; binary units (G = 2^30)."""
+    m = re.fullmatch(r"\s*(\d+(?:\.\d*)?|\.\d+)\s*([kKmMgGtT]?)(?:i?[bB])?\s*", str(text))
+    if not m:
+        raise InputError(f"{option}: got {str(text)[:40]!r}; expected a size such as 8G, 512M or 1.5T")
+    value = float(m.group(1)) * {"": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}[m.group(2).lower()]
+    if not 1 <= value <= 2**60:
+        raise InputError(f"{option}: got {text!r}; expected a size from 1 byte to 1 EiB")
+    return int(value)
+
+
+def gib(n: float) -> str:
+    return f"{n / 2**30:,.2f} GiB" if n >= 2**28 else f"{n / 2**20:,.1f} MiB"
+
+
+@dataclass
+class Item:
+    name: str          # what needs it ("wind synthesis")
+    cause: str         # the scene keys and figure it grows with
+    host: int = 0
+    device: int = 0
+
+
+@dataclass
+class Estimate:
+    items: list = field(default_factory=list)
+    loop_frames: int = 0
+    substeps: int = 0
+    harmonics: int = 0
+    oscillator_steps: int = 0          # work of the dynamics plan: oscillators x integration steps
+    texels: int = 0
+
+    @property
+    def host(self) -> int:
+        return sum(i.host for i in self.items)
+
+    @property
+    def device(self) -> int:
+        return sum(i.device for i in self.items)
+
+    def lines(self) -> list:
+        out = [f"  {i.name}: host {gib(i.host)}, device {gib(i.device)} ({i.cause})" for i in self.items]
+        out.append(f"  total: host {gib(self.host)}, device {gib(self.device)}; dynamics work "
+                   f"{self.oscillator_steps:,} oscillator steps")
+        return out
+
+
+def estimate(scene, rig=None, *, texels=None, batch_frames: int = 8) -> Estimate:
+    """Host and device memory, and the dynamics plan's work, of rendering ``scene``.
+
+    Parameters
+    ----------
+    scene : dyntex_cl.scene.Scene
+    rig : dyntex_cl.rig.Rig, optional
+        Built from ``scene`` when not given.
+    texels : list of int, optional
+        Per layer, the texels of its box of non-transparent texels once read; by default
+        the header's ``width * height`` (an upper bound).
+    batch_frames : int
+        Frames rendered per device launch.
+    """
+    from .dynamics import choose_substeps, plan_memory_bytes
+    from .raster import TEXTURE_FLOAT_BUDGET_BYTES
+    from .rig import build_rig
+
+    rig = build_rig(scene) if rig is None else rig
+    F = scene.loop_frames
+    M = choose_substeps(rig, scene.fps, rig.max_modes)
+    N = F * M
+    K = max(0, -(-F // 2) - 1)
+    est = Estimate(loop_frames=F, substeps=M, harmonics=K)
+    loop = (f"scene.period x scene.fps = {scene.period_s:g} s x {scene.fps:g} = {F:,} loop frames, "
+            f"x {M} substeps = {N:,} wind nodes")
+    est.items.append(Item("wind synthesis", f"{loop}; {K:,} harmonics",
+                          host=WIND_HOST_BYTES_PER_NODE * N + WIND_HOST_BYTES_PER_HARMONIC * K))
+    plan = plan_memory_bytes(scene, frames_per_request=batch_frames, rig=rig)
+    osc = sum(rig.max_modes * len(lv) for lv in rig.levels)
+    # pass 1 and pass 2 over the loop, and for a child level the base, sum and chained replays
+    passes = sum(rig.max_modes * len(lv) * (2 if d == 0 else 8) for d, lv in enumerate(rig.levels))
+    est.oscillator_steps = int(passes * N)
+    est.items.append(Item("dynamics plan", f"{len(rig.names):,} skeletons, {osc:,} oscillators, "
+                          f"checkpoints of {F:,} loop frames and the {N:,}-node wind table",
+                          host=16 * N, device=plan))
+    if texels is None:
+        texels = [layer.width * layer.height for layer in scene.layers]
+    total = int(sum(texels))
+    est.texels = total
+    tex_dev = 16 * total if 16 * total <= TEXTURE_FLOAT_BUDGET_BYTES else 8 * total
+    biggest = max(range(len(texels)), key=lambda i: texels[i]) if texels else None
+    where = (f"{total:,} texels; the largest, {scene.layers[biggest].key}.image, {texels[biggest]:,}"
+             if biggest is not None else "no layers")
+    widest = max((layer.width * layer.height for layer in scene.layers), default=0)
+    reading = READ_BYTES_PER_BAND_TEXEL * min(widest, READ_BAND_TEXELS)
+    est.items.append(Item("textures", where, host=TEXTURE_HOST_BYTES_PER_TEXEL * total + reading,
+                          device=tex_dev))
+    vertices = sum(max(t // 64, 4) for t in texels)                     # ~8 px grid
+    mesh = vertices * (8 * batch_frames + 48) + 2 * vertices * 12
+    est.items.append(Item("meshes", f"{vertices:,} vertices (~8 px grids over the textures) and "
+                          f"{rig.point_count:,} skeleton points", host=vertices * 64 + rig.point_count * 64,
+                          device=mesh))
+    frames = batch_frames * scene.width * scene.height * FRAME_BYTES_PER_PIXEL
+    est.items.append(Item("frames", f"scene.width x scene.height = {scene.width} x {scene.height} px, "
+                          f"{batch_frames} frames per launch", host=frames, device=frames))
+    return est
+
+
+def budgets(max_memory=None, device_bytes=None) -> tuple:
+    """(host, device) budgets in bytes; ``max_memory`` (bytes or a size text) replaces both."""
+    if max_memory is not None:
+        b = parse_size(max_memory) if isinstance(max_memory, str) else int(max_memory)
+        return b, b
+    return physical_memory_bytes() // 2, device_bytes
+
+
+def check(est: Estimate, max_memory=None, device_bytes=None) -> None:
+    """Refuse (InputError, exit 2) an estimate over a budget, naming the largest item and its cause."""
+    host_budget, device_budget = budgets(max_memory, device_bytes)
+    how = "--max-memory" if max_memory is not None else "half the physical memory; --max-memory raises it"
+    if est.host > host_budget:
+        top = max(est.items, key=lambda i: i.host)
+        raise InputError(f"{top.cause}: the {top.name} needs ~{gib(top.host)} of host memory (~{gib(est.host)} "
+                         f"in all); the budget is {gib(host_budget)} ({how})")
+    if device_budget is not None and est.device > device_budget:
+        top = max(est.items, key=lambda i: i.device)
+        dev_how = "--max-memory" if max_memory is not None else "the device's memory"
+        raise InputError(f"{top.cause}: the {top.name} needs ~{gib(top.device)} of device memory "
+                         f"(~{gib(est.device)} in all); the budget is {gib(device_budget)} ({dev_how})")
+
+
+def check_scene(scene, rig=None, *, max_memory=None, device_bytes=None, texels=None,
+                batch_frames: int = 8) -> Estimate:
+    """:func:`estimate` then :func:`check`; returns the estimate."""
+    est = estimate(scene, rig, texels=texels, batch_frames=batch_frames)
+    check(est, max_memory, device_bytes)
+    return est
