@@ -332,10 +332,10 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
                                  hi=MAX_SPEED_PX_S, unit="px/s")),
         direction_deg=float(_number(ctx, wt, "wind", "direction", 0.0, lo=-MAX_DIRECTION_DEG, hi=MAX_DIRECTION_DEG,
                                     unit="degrees")),
-        turbulence=float(_number(ctx, wt, "wind", "turbulence", 0.35, nonneg=True, hi=MAX_TURBULENCE)),
+        turbulence=float(_number(ctx, wt, "wind", "turbulence", 0.35, nonneg=True, lo=0.0, hi=MAX_TURBULENCE)),
         gust_size_px=float(_number(ctx, wt, "wind", "gust_size", 300.0, positive=True, lo=MIN_SPEED_PX_S,
                                    hi=MAX_SPEED_PX_S, unit="px")),
-        strength=float(_number(ctx, wt, "wind", "strength", 1.0, nonneg=True, hi=MAX_STRENGTH)),
+        strength=float(_number(ctx, wt, "wind", "strength", 1.0, nonneg=True, lo=0.0, hi=MAX_STRENGTH)),
     )
 
     if "layers" not in doc:
@@ -399,7 +399,7 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
                              "expected consecutive points to be distinct")
             freq = float(_number(ctx, st, skey, "frequency", positive=True, lo=MIN_FREQ_HZ, unit="Hz",
                                  below=(nyquist, f"half the frame rate {fps:g} fps; faster motion cannot be shown")))
-            amp = float(_number(ctx, st, skey, "amplitude", 10.0, nonneg=True, hi=MAX_COORD_PX, unit="px"))
+            amp = float(_number(ctx, st, skey, "amplitude", 10.0, nonneg=True, lo=0.0, hi=MAX_COORD_PX, unit="px"))
             tau = float(_number(ctx, st, skey, "damping_time", 1.0, positive=True, lo=MIN_DAMPING_S,
                                 hi=MAX_DAMPING_S, unit="s"))
             zeta = 1.0 / (2.0 * math.pi * freq * tau)
@@ -413,7 +413,7 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
             if not 1 <= modes <= MAX_MODES:
                 ctx.fail(f"{skey}.modes", f"got {modes}; expected an integer from 1 to {MAX_MODES}")
             parent = _string(ctx, st, skey, "parent", "")
-            bex = float(_number(ctx, st, skey, "base_excitation", 1.0, nonneg=True, hi=MAX_BASE_EXCITATION))
+            bex = float(_number(ctx, st, skey, "base_excitation", 1.0, nonneg=True, lo=0.0, hi=MAX_BASE_EXCITATION))
             sk = Skeleton(name=sname, points=tuple(pts), freq_hz=freq, amplitude_px=amp, damping_time_s=tau,
                           lean_px=lean, modes=int(modes), parent=parent, base_excitation=bex,
                           layer_index=il, key=skey)
