@@ -79,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--skeletons", type=int, default=None, help="number of skeletons, 10 to 20000 [120]")
     d.add_argument("--size", type=_size, default=(1280, 720), help="WIDTHxHEIGHT [1280x720]")
     d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--force", action="store_true", help="write into a folder that is not empty (its files of "
+                   "the same names are replaced)")
 
     k = sub.add_parser("skeletonize", help="write a scene with every skeleton spelled out (those found with "
                        "skeletons = \"auto\" or read from an SVG rig), for the artist to edit")
@@ -171,6 +173,10 @@ def cmd_demo(args) -> int:
     out = Path(args.dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        # issue 9: a demo over an artist's scene would replace its images without asking
+        raise InputError(f"{out}: the folder is not empty; use --force to write the demo into it "
+                         "(files of the same names are replaced)")
     t0 = time.perf_counter()
     scene = demo.write_demo(out, skeletons=n, size=args.size, seed=args.seed)
     print(f"wrote {scene} ({n} skeletons, {args.size[0]}x{args.size[1]}) in {time.perf_counter() - t0:.1f} s")
@@ -202,6 +208,12 @@ def cmd_skeletonize(args) -> int:
     scene = load_scene(args.scene)
     out = Path(args.output) if args.output else scene.path.with_name(f"{scene.path.stem}.rig.toml")
     targets = [out] + ([Path(args.svg)] if args.svg else [])
+    from .output import refuse_folder, refuse_inputs
+
+    for path, option in zip(targets, ("-o", "--svg")):
+        refuse_folder(option, path)
+    # never over the scene, its images or its SVG rig, even with --force
+    refuse_inputs(scene, list(zip(("-o", "--svg"), targets)))
     for path in targets:
         if path.exists() and not args.force:
             raise InputError(f"{path}: exists; pass --force to overwrite it")
@@ -232,16 +244,31 @@ def main(argv=None) -> int:
         if not args.command:
             parser.print_help()
             return 2
-        return COMMANDS[args.command](args) or 0
+        if args.command in ("render", "demo"):
+            from .images import date_time_attribute
+
+            date_time_attribute()   # a malformed SOURCE_DATE_EPOCH: exit 2 before libraries trip on it
+        status = COMMANDS[args.command](args) or 0
+        sys.stdout.flush()   # inside the try: a reader that left shows here, not at exit
+        return status
     except InputError as exc:
         print(f"dyntex: error: {exc}", file=sys.stderr)
         return 2
     except DyntexError as exc:
         print(f"dyntex: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except BrokenPipeError:
+        # `dyntex check | head -3`: the reader left; stop quietly, as shell tools do
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141   # 128 + SIGPIPE
+    except KeyboardInterrupt as exc:
         print("dyntex: interrupted", file=sys.stderr)
-        return 130
+        # a second signal during a render: 128 + the first one (output.Stopped), else SIGINT's
+        return 128 + int(getattr(exc, "signum", 2))
     except Exception:  # an internal failure: show where, exit 1
         traceback.print_exc()
         print("dyntex: internal error (exit 1); please report it with the traceback above", file=sys.stderr)

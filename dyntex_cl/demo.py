@@ -979,5 +979,7 @@ def write_demo(directory, skeletons: int = DEMO_DEFAULT_SKELETONS, size=DEMO_DEF
                     if sk.parent:
                         lines.append(f'parent = "{sk.parent}"')
     path = directory / "scene.toml"
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    from .output import write_bytes_atomic
+
+    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode("utf-8"))   # whole and checked, or not at all
     return path

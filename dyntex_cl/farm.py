@@ -51,24 +51,45 @@ def render_chunk(scene_path: str, frames: list, paths: list, encoding: str, unas
         for i in range(0, len(frames), step):
             sub = frames[i:i + step]
             for path, img in zip(paths[i:i + step], renderer.render(np.asarray(sub, np.int64), encoding)):
-                write_frame_file(Path(path), img, unassociated=unassociated, options=options)
-                written.append(path)
+                digest = write_frame_file(Path(path), img, unassociated=unassociated, options=options)
+                written.append((path, digest))
     return written
 
 
+_ADDRESS_RE = __import__("re").compile(r"^(?:(?:tcp|tls|ucx|ws|wss)://)?(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+)"
+                                       r"(?::\d{1,5})?/?$")
+
+
+def check_dask_address(address: str) -> None:
+    """Refuse an address that is not a scheduler address before anything is done (exit 2)."""
+    if not isinstance(address, str):
+        return
+    if not _ADDRESS_RE.match(address.strip()):
+        raise InputError(f"--dask: got '{address}'; expected a scheduler address such as tcp://10.0.0.5:8786 "
+                         "or 10.0.0.5:8786")
+
+
 def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociated: bool, options: dict,
-                   device: str | None, batch: int, chunk: int, progress, stop) -> list:
-    """Send ``todo`` [(frame, path)] to the cluster at ``address`` in chunks; return paths written."""
+                   device: str | None, batch: int, chunk: int, progress, stop, hashes: dict | None = None,
+                   on_connected=None) -> list:
+    """Send ``todo`` [(frame, path)] to the cluster at ``address`` in chunks; return paths written.
+
+    ``hashes`` (path -> SHA-256 of the bytes written) is filled in as chunks come back;
+    ``on_connected()`` runs once the scheduler answered (the caller makes the output folders
+    then, so a failed connection leaves nothing behind).
+    """
     try:
         from distributed import Client, as_completed
     except ImportError as exc:
         raise InputError("--dask needs the 'distributed' package: pip install 'dyntex-cl[dask]'") from exc
     try:
         client = Client(address, timeout="20s") if isinstance(address, str) else Client(address)
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, ValueError, TypeError) as exc:
         raise InputError(f"--dask: cannot connect to the Dask scheduler at '{address}': {exc}") from exc
     written = []
     try:
+        if on_connected is not None:
+            on_connected()
         futures = []
         for i in range(0, len(todo), chunk):
             part = todo[i:i + chunk]
@@ -84,9 +105,11 @@ def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociat
                 paths = fut.result()
             except Exception as exc:
                 raise DyntexError(f"a Dask worker failed to render a chunk: {exc}") from exc
-            for p in paths:
+            for p, digest in paths:
                 progress.saved(p)
-            written.extend(paths)
+                written.append(p)
+                if hashes is not None:
+                    hashes[str(p)] = digest
     finally:
         if isinstance(address, str):
             client.close()

@@ -186,11 +186,56 @@ def encode_for_file(rgba_premul: np.ndarray, path) -> tuple:
     return out, True
 
 
-def write_image(path, pixels: np.ndarray, *, unassociated: bool, options: dict | None = None) -> None:
-    """Write ``pixels`` (H, W, C) to ``path`` exactly as given (no conversions by OpenImageIO)."""
-    oiio = _oiio()
-    path = Path(path)
-    pixels = np.ascontiguousarray(pixels)
+def date_time_attribute() -> str:
+    """The ``DateTime`` written into TIFF and EXR headers: none, or ``SOURCE_DATE_EPOCH``'s.
+
+    OpenImageIO stamps TIFF (DateTime and XMP CreateDate) and EXR (capDate) with the
+    clock unless ``DateTime`` is set; an empty one writes no date at all, so the same
+    frame gives the same bytes in any run (issue 11). ``SOURCE_DATE_EPOCH`` (the
+    reproducible-builds convention) asks for a fixed date instead.
+    """
+    import time
+
+    sde = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    if not sde:
+        return ""
+    try:
+        stamp = time.gmtime(int(sde))
+    except (ValueError, OverflowError, OSError):
+        raise InputError(f"SOURCE_DATE_EPOCH: got {sde!r}; expected a whole number of seconds since "
+                         "1970-01-01 UTC") from None
+    return time.strftime("%Y:%m:%d %H:%M:%S", stamp)
+
+
+_scratch_lock = __import__("threading").Lock()
+_scratch_seq = [0]
+
+
+def _scratch_dir(need: int) -> str:
+    """A folder to encode into, memory-backed where possible, with ``need`` bytes free.
+
+    Encoders are never run against a full disk: OpenImageIO's JPEG writer crashed the
+    process (SIGSEGV) there and its PNG writer reported success for truncated files. The
+    encoded bytes are then copied to the destination with every write checked.
+    """
+    import errno
+    import tempfile
+
+    candidates = [os.environ.get("DYNTEX_SCRATCH"), "/dev/shm", tempfile.gettempdir()]
+    for folder in candidates:
+        if not folder or not os.path.isdir(folder) or not os.access(folder, os.W_OK | os.X_OK):
+            continue
+        try:
+            st = os.statvfs(folder)
+        except OSError:
+            continue
+        if st.f_bavail * st.f_frsize >= need:
+            return folder
+    raise OSError(errno.ENOSPC, f"No space left on device (no scratch folder with {need} bytes free to encode "
+                  f"into; tried {', '.join(c for c in candidates if c)}; set DYNTEX_SCRATCH)")
+
+
+def _image_spec(oiio, pixels: np.ndarray, unassociated: bool, options: dict | None):
     h, w, c = pixels.shape
     if pixels.dtype == np.uint8:
         fmt = oiio.UINT8
@@ -208,19 +253,86 @@ def write_image(path, pixels: np.ndarray, *, unassociated: bool, options: dict |
         spec.attribute("oiio:ColorSpace", "srgb_rec709_scene")
     else:
         spec.attribute("oiio:ColorSpace", "lin_rec709_scene")
+    spec.attribute("DateTime", date_time_attribute())
     for k, v in (options or {}).items():
         spec.attribute(k, v)
-    out = oiio.ImageOutput.create(str(path))
-    if out is None:
-        raise InputError(f"cannot write {path}: no image format for '{path.suffix}' ({oiio.geterror()})")
-    # The extension picks the format, but a temporary name (frame.exr.tmp) must not
-    # change the format, so open by the real format name.
-    if not out.open(str(path), spec):
-        err = out.geterror()
-        raise OSError(f"cannot write {path}: {err}")
-    ok = out.write_image(pixels)
-    if not ok:
-        err = out.geterror()
-        out.close()
-        raise OSError(f"cannot write {path}: {err}")
-    out.close()
+    return spec
+
+
+def check_image_file(path, width: int | None = None, height: int | None = None) -> None:
+    """Open ``path``'s header and raise ``OSError`` unless it decodes (at ``width`` x ``height``)."""
+    import errno
+
+    oiio = _oiio()
+    oiio.geterror()
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise OSError(errno.EIO, f"the written file does not decode: {oiio.geterror() or 'unknown format'}")
+    try:
+        spec = inp.spec()
+        if (width is not None and spec.width != width) or (height is not None and spec.height != height):
+            raise OSError(errno.EIO, f"the written file reads back as {spec.width}x{spec.height}; "
+                          f"expected {width}x{height}")
+    finally:
+        inp.close()
+
+
+def encode_image(pixels: np.ndarray, ext: str, *, unassociated: bool, options: dict | None = None) -> bytes:
+    """Encode ``pixels`` (H, W, C) as a file of format ``ext`` (".png", ...) and return its bytes.
+
+    Written exactly as given (no conversions by OpenImageIO), into a private scratch
+    file, with OpenImageIO's error state checked after open, write and close (they can
+    return True while an error is set), and the header read back before the bytes are used.
+    """
+    import errno
+    import tempfile
+
+    oiio = _oiio()
+    pixels = np.ascontiguousarray(pixels)
+    h, w, c = pixels.shape
+    ext = ext.lower()
+    spec = _image_spec(oiio, pixels, unassociated, options)
+    # An upper bound on any of our formats' size (stored, uncompressed, plus headers).
+    need = int(pixels.nbytes * 1.05) + (1 << 20)
+    folder = _scratch_dir(need)
+    with _scratch_lock:
+        _scratch_seq[0] += 1
+        seq = _scratch_seq[0]
+    fd, scratch = tempfile.mkstemp(prefix=f"dyntex-encode-{os.getpid()}-{seq}-", suffix=ext, dir=folder)
+    os.close(fd)
+    try:
+        oiio.geterror()           # clear this thread's stale message, so what follows is ours
+        out = oiio.ImageOutput.create(scratch)
+        if out is None:
+            raise InputError(f"cannot write a '{ext}' file: no image format for it ({oiio.geterror()})")
+        ok = out.open(scratch, spec)
+        ok = ok and out.write_image(pixels) and not out.has_error
+        closed = out.close()
+        err = out.geterror() or oiio.geterror()
+        if not (ok and closed) or err:
+            raise OSError(errno.EIO, f"OpenImageIO could not encode it: {err or 'unknown error'}")
+        check_image_file(scratch, w, h)
+        with open(scratch, "rb") as f:
+            return f.read()
+    finally:
+        try:
+            os.unlink(scratch)
+        except OSError:
+            pass
+
+
+def write_image(path, pixels: np.ndarray, *, unassociated: bool, options: dict | None = None) -> str:
+    """Write ``pixels`` (H, W, C) to ``path`` exactly as given, whole or not at all.
+
+    Encoded in memory (:func:`encode_image`), then written by
+    :func:`dyntex_cl.output.write_bytes_atomic` (every write checked, fsync, rename).
+    Returns the SHA-256 of the file's bytes.
+    """
+    import hashlib
+
+    from .output import write_bytes_atomic
+
+    path = Path(path)
+    data = encode_image(pixels, path.suffix, unassociated=unassociated, options=options)
+    write_bytes_atomic(path, data)
+    return hashlib.sha256(data).hexdigest()

@@ -152,8 +152,11 @@ def write_motion_cache(path, scene, rig, motion, frames, extra_arrays=None, *, c
     loop = scene.loop_frames
     S, P, R = rig.count, rig.point_count, motion.r_max
     names = np.array(rig.names, dtype=str) if S else np.zeros(0, dtype="<U1")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    spool = {name: path.with_name(f".{path.name}.{os.getpid()}.{name}.tmp") for name in spooled}
+    from .output import WriteError, remove_stale_temps, temp_name
+
+    remove_stale_temps(path)
+    tmp = temp_name(path)                             # per host, process and thread (issue 9)
+    spool = {name: tmp.with_name(f"{tmp.stem}.{name}.npy") for name in spooled}
     try:
         if spooled:
             _spool(extra_fn, frames, spooled, spool, chunk_bytes)
@@ -175,14 +178,38 @@ def write_motion_cache(path, scene, rig, motion, frames, extra_arrays=None, *, c
                     _write_small(zf, name, value)
             for name, file in spool.items():
                 zf.write(file, name + ".npy")
+        _verify(tmp, len(extra_arrays) + len(spool))
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         # a stopped or failed write leaves nothing behind (CONTRACT.md: nothing partial)
         tmp.unlink(missing_ok=True)
+        for file in spool.values():
+            file.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise WriteError(f"cannot write {path}: {exc.strerror or exc}") from exc
         raise
     finally:
         for file in spool.values():
             file.unlink(missing_ok=True)
+
+
+def _verify(tmp: Path, extra: int) -> None:
+    """The bytes reached the disk (fsync) and the archive's directory reads back with every member."""
+    import errno
+
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    try:
+        with zipfile.ZipFile(tmp) as zf:
+            names = zf.namelist()
+    except zipfile.BadZipFile as exc:
+        raise OSError(errno.EIO, f"the written archive does not read back: {exc}") from exc
+    missing = [n for n in CONTRACT_ARRAYS if n + ".npy" not in names]
+    if missing or len(names) != len(CONTRACT_ARRAYS) + extra:
+        raise OSError(errno.EIO, f"the written archive lacks members {missing}")
 
 
 def _spool(fn, frames: np.ndarray, spooled: dict, files: dict, chunk_bytes: int) -> None:

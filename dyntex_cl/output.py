@@ -1,11 +1,13 @@
 """Frame files: safe writes, a pool of encoders, interruption, progress.
 
-A frame file appears only when it is complete: each frame is written under a
-hidden temporary name in the destination folder (same extension, so the format
-does not change) and then renamed with :func:`os.replace`, which is atomic on
-POSIX file systems. A ``kill -9`` can leave a hidden ``.NAME.partial-PID.EXT``
-behind but never an incomplete file under a final name; such leftovers are
-removed when the frame is written again.
+A frame file appears only when it is complete and verified (issue 9): each
+frame is encoded into memory (a scratch file on /dev/shm), its header read
+back, then its bytes written under a hidden temporary name in the destination
+folder with every ``write`` checked, ``fsync``-ed, its size checked, and
+renamed with :func:`os.replace`, which is atomic on POSIX file systems. A
+``kill -9`` can leave a hidden ``.NAME.partial-HOST-PID-TID.EXT`` behind but
+never an incomplete file under a final name; leftovers whose process is gone
+are removed when the frame is written again (a live writer's never are).
 
 Encoding runs in a pool of threads while the device renders the next batch.
 OpenImageIO releases the GIL while it compresses, and its own thread pool is
@@ -15,9 +17,13 @@ OpenImageIO, decides how many cores encode.
 
 from __future__ import annotations
 
+import errno
 import glob
+import hashlib
 import os
+import re
 import signal
+import socket
 import sys
 import threading
 import time
@@ -27,18 +33,117 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DyntexError, InputError
-from .images import FLOAT_FORMATS, write_image
+from .images import FLOAT_FORMATS, check_image_file, encode_image
 
 SUPPORTED_FORMATS = {".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".tga", ".hdr", ".dpx", ".webp"}
 
 
+class WriteError(DyntexError):
+    """Writing an output file failed (exit status 1); the message names the file and the OS error."""
+
+
+def _host_tag() -> str:
+    # Temporaries on shared farm storage carry the host, so a process only judges the
+    # liveness of owners on its own machine (a PID means nothing on another host).
+    return re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname() or "host")[:40]
+
+
+_TEMP_RE = re.compile(r"\.partial-(?:(?P<host>[A-Za-z0-9_]+)-)?(?P<pid>\d+)(?:-(?P<tid>\d+))?(?:\.|$)")
+
+
 def temp_name(final: Path) -> Path:
-    """The hidden temporary name a frame is written under before its rename."""
-    return final.with_name(f".{final.stem}.partial-{os.getpid()}{final.suffix}")
+    """The hidden temporary name ``final`` is written under before its rename.
+
+    Named per host, process and thread (and per frame, through the final name), so two
+    renders, or two threads, writing the same frame never share a temporary.
+    """
+    final = Path(final)
+    tag = f"partial-{_host_tag()}-{os.getpid()}-{threading.get_native_id()}"
+    return final.with_name(f".{final.stem}.{tag}{final.suffix}")
 
 
 def stale_temps(final: Path) -> list:
+    """Every temporary of ``final``, whoever owns it."""
+    final = Path(final)
     return glob.glob(str(final.with_name(f".{glob.escape(final.stem)}.partial-*{final.suffix}")))
+
+
+def _owner_gone(temp: str) -> bool:
+    """True when ``temp``'s owner process is known to be dead (same host, PID not running)."""
+    m = _TEMP_RE.search(os.path.basename(temp))
+    if m is None:
+        return False
+    if m.group("host") is not None and m.group("host") != _host_tag():
+        return False
+    pid = int(m.group("pid"))
+    if pid == os.getpid():
+        return False        # ours: our own writes clean up after themselves
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError, OSError):
+        return False
+    return False
+
+
+def remove_stale_temps(final: Path) -> None:
+    """Remove the temporaries of ``final`` left by dead processes (kill -9), never a live writer's."""
+    for old in stale_temps(final):
+        if _owner_gone(old):
+            try:
+                os.unlink(old)
+            except FileNotFoundError:
+                pass
+
+
+def _describe(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+def write_bytes_atomic(final, data, *, check=None) -> Path:
+    """Write ``data`` to ``final``: a private temporary, every byte checked, fsync, size check, rename.
+
+    ``check(temp_path)``, when given, reads the temporary back (a header) and raises if it is
+    not what was meant. Any failure raises :class:`WriteError` naming ``final`` and the OS
+    error, and removes the temporary: a file under a final name is always whole.
+    """
+    final = Path(final)
+    view = memoryview(data).cast("B")
+    remove_stale_temps(final)
+    tmp = temp_name(final)
+    fd = None
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+        done = 0
+        while done < len(view):
+            n = os.write(fd, view[done:done + (1 << 20)])
+            if n <= 0:
+                raise OSError(errno.EIO, f"the system wrote {n} bytes")
+            done += n
+        os.fsync(fd)
+        size = os.fstat(fd).st_size
+        if size != len(view):
+            raise OSError(errno.EIO, f"the file holds {size} of {len(view)} bytes after writing")
+        fd, _fd = None, fd
+        os.close(_fd)   # close reports deferred errors (NFS): checked like a write
+        if check is not None:
+            check(tmp)
+        os.replace(tmp, final)
+    except BaseException as exc:
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError):
+            raise WriteError(f"cannot write {final}: {_describe(exc)}") from exc
+        raise
+    return final
 
 
 def check_output_path(pattern: str, option: str = "-o", *, create: bool = False) -> Path:
@@ -85,34 +190,48 @@ def format_options(ext: str, *, exr_compression: str = "zip", exr_half: bool = T
     return {}
 
 
-def write_frame_file(final: Path, pixels: np.ndarray, *, unassociated: bool, options: dict) -> Path:
-    """Write one frame under a temporary name, then rename it into place."""
+def write_frame_file(final: Path, pixels: np.ndarray, *, unassociated: bool, options: dict) -> str:
+    """Encode one frame in memory, write it under a private temporary name, verify it, rename it.
+
+    Returns the SHA-256 of the bytes written (the run report lists it; nothing is read back
+    to compute it). Raises :class:`WriteError` naming the file and the OS error.
+    """
     import OpenImageIO as oiio
 
     oiio.attribute("threads", 1)
     final = Path(final)
-    for old in stale_temps(final):
-        try:
-            os.unlink(old)
-        except FileNotFoundError:
-            pass
-    tmp = temp_name(final)
+    if final.suffix.lower() in (".jpg", ".jpeg") and pixels.shape[-1] == 4:
+        pixels = pixels[..., :3]  # JPEG has no alpha channel
     try:
-        if final.suffix.lower() in (".jpg", ".jpeg") and pixels.shape[-1] == 4:
-            pixels = pixels[..., :3]  # JPEG has no alpha channel
-        write_image(tmp, pixels, unassociated=unassociated, options=options)
-        os.replace(tmp, final)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return final
+        data = encode_image(pixels, final.suffix, unassociated=unassociated, options=options)
+    except OSError as exc:
+        raise WriteError(f"cannot write {final}: {_describe(exc)}") from exc
+    write_bytes_atomic(final, data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def frame_file_ok(path, width: int | None = None, height: int | None = None) -> bool:
+    """A cheap test that an existing frame is whole enough to skip: not empty, and its header
+    decodes at the frame size (``--skip-existing`` re-renders anything else)."""
+    try:
+        if os.stat(path).st_size == 0:
+            return False
+        check_image_file(path, width, height)
+    except OSError:
+        return False
+    return True
+
+
+class Stopped(KeyboardInterrupt):
+    """A second SIGINT/SIGTERM: stop at once; the exit status is 128 + the *first* signal."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = int(signum)
 
 
 class Interrupt:
-    """SIGINT/SIGTERM turned into a flag the render loop polls between batches."""
+    """SIGINT/SIGTERM turned into a flag the render loop polls between frames."""
 
     def __init__(self):
         self.signum = None
@@ -125,8 +244,8 @@ class Interrupt:
         return self
 
     def _handle(self, signum, frame):
-        if self.signum is not None:  # a second signal: stop now
-            raise KeyboardInterrupt
+        if self.signum is not None:  # a second signal: stop now, reporting the first
+            raise Stopped(self.signum)
         self.signum = signum
 
     @property
@@ -192,17 +311,18 @@ class FrameWriter:
         self.pending: list = []
         self.progress = progress
         self.written: list = []
+        self.hashes: dict = {}          # path -> SHA-256 of the bytes written
         self.failed: list = []
         self.encode_seconds = 0.0
         self._lock = threading.Lock()
 
     def _job(self, path, pixels, unassociated, options):
         t0 = time.perf_counter()
-        write_frame_file(path, pixels, unassociated=unassociated, options=options)
+        digest = write_frame_file(path, pixels, unassociated=unassociated, options=options)
         with self._lock:
             self.encode_seconds += time.perf_counter() - t0
         self.progress.saved(path)
-        return path
+        return path, digest
 
     def submit(self, path: Path, pixels: np.ndarray, *, unassociated: bool, options: dict) -> None:
         while len(self.pending) >= self.max_pending:
@@ -211,38 +331,173 @@ class FrameWriter:
         self.pending.append(fut)
         self._reap(block=False)
 
+    def _collect(self, fut) -> None:
+        exc = fut.exception()
+        if exc is not None:
+            self.failed.append(exc)
+        else:
+            path, digest = fut.result()
+            self.written.append(path)
+            self.hashes[str(path)] = digest
+
+    def _raise_failed(self) -> None:
+        if self.failed:
+            raise DyntexError(f"writing a frame failed: {self.failed[0]}") from self.failed[0]
+
     def _reap(self, block: bool) -> None:
         if block and self.pending:
             wait([self.pending[0]])
         keep = []
         for fut in self.pending:
             if fut.done():
-                exc = fut.exception()
-                if exc is not None:
-                    self.failed.append(exc)
-                else:
-                    self.written.append(fut.result())
+                self._collect(fut)
             else:
                 keep.append(fut)
         self.pending = keep
-        if self.failed:
-            raise DyntexError(f"writing a frame failed: {self.failed[0]}")
+        self._raise_failed()
 
-    def close(self) -> None:
-        """Wait for every frame in flight (they are whole frames: finish them)."""
+    def close(self, *, cancel: bool = False) -> None:
+        """Wait for the frames in flight (they are whole frames: finish them).
+
+        ``cancel`` (a signal, or a failure): frames queued but not started are dropped, so
+        stopping waits for at most one encode per worker, never for a whole batch.
+        """
         try:
+            if cancel:
+                for fut in self.pending:
+                    fut.cancel()
             for fut in self.pending:
-                exc = fut.exception()
-                if exc is not None:
-                    self.failed.append(exc)
-                else:
-                    self.written.append(fut.result())
+                if not fut.cancelled():
+                    self._collect(fut)
             self.pending = []
         finally:
-            self.pool.shutdown(wait=True)
-        if self.failed:
-            raise DyntexError(f"writing a frame failed: {self.failed[0]}")
+            self.pool.shutdown(wait=True, cancel_futures=cancel)
+        self._raise_failed()
 
 
 def is_float_format(path) -> bool:
     return Path(path).suffix.lower() in FLOAT_FORMATS
+
+
+# --------------------------------------------------------------------------
+# Inputs are sacred (issue 9): no output may land on a file the render reads.
+
+EXR_COMPRESSIONS = ("none", "rle", "zips", "zip", "piz", "pxr24", "b44", "b44a", "dwaa", "dwab")
+EXR_LEVELLED = ("zip", "zips", "dwaa", "dwab")    # these take "NAME:LEVEL"
+TIFF_COMPRESSIONS = ("none", "lzw", "zip", "packbits")
+
+
+def check_compression(option: str, value: str, accepted: tuple, levelled: tuple = ()) -> str:
+    """Refuse a compression OpenImageIO would silently replace by zip (exit 2, listing the accepted)."""
+    name, _, level = str(value).partition(":")
+    ok = name in accepted and (not level or (name in levelled and level.isdigit()))
+    if not ok:
+        extra = f" ({', '.join(levelled)} also take ':LEVEL', e.g. {levelled[0]}:4)" if levelled else ""
+        raise InputError(f"{option}: got '{value}'; expected one of {', '.join(accepted)}{extra}")
+    return value
+
+
+def scene_inputs(scene) -> list:
+    """Every file ``scene`` reads: the scene file, layer images (layered PSD/ORA/TIFF/EXR files
+    once, whatever their '#N' part), the background image and the SVG rigs."""
+    files = [Path(scene.path)]
+    for layer in scene.layers:
+        files.append(Path(layer.image))
+    bg = scene.background
+    if isinstance(bg, Path):
+        files.append(Path(str(bg).split("#", 1)[0]) if not bg.exists() else bg)
+    files.extend(_svg_rigs(Path(scene.path)))
+    seen, out = set(), []
+    for f in files:
+        if str(f) not in seen:
+            seen.add(str(f))
+            out.append(f)
+    return out
+
+
+def _svg_rigs(scene_path: Path) -> list:
+    """The SVG rig files a scene names (the scene model keeps only the skeletons read from them)."""
+    try:
+        text = scene_path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return []
+    if ".svg" not in text.lower():          # cheap: most scenes name none, and big ones are slow to parse
+        return []
+    import tomllib
+
+    try:
+        doc = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, RecursionError, ValueError):
+        return []
+    found = []
+
+    def take(table):
+        if isinstance(table, dict):
+            src = table.get("skeletons")
+            if isinstance(src, str) and src.lower().endswith(".svg"):
+                found.append((scene_path.parent / src).resolve())
+
+    rig = doc.get("rig", {})
+    take(rig)
+    if isinstance(rig, dict) and isinstance(rig.get("layers"), dict):
+        for t in rig["layers"].values():
+            take(t)
+    if isinstance(doc.get("layers"), list):
+        for t in doc["layers"]:
+            take(t)
+    return found
+
+
+def _identity(path):
+    """(realpath, (st_dev, st_ino) or None): the same file however it is named (symlink, hard link)."""
+    real = os.path.realpath(path)
+    try:
+        st = os.stat(path)
+        return real, (st.st_dev, st.st_ino)
+    except (OSError, ValueError):
+        return real, None
+
+
+class _FileSet:
+    def __init__(self, items):
+        self.by_real, self.by_ino = {}, {}
+        for path, what in items:
+            real, ino = _identity(path)
+            self.by_real.setdefault(real, (path, what))
+            if ino is not None:
+                self.by_ino.setdefault(ino, (path, what))
+
+    def find(self, path):
+        real, ino = _identity(path)
+        if ino is not None and ino in self.by_ino:
+            return self.by_ino[ino]
+        return self.by_real.get(real)
+
+
+def refuse_inputs(scene, outputs, frames=()) -> None:
+    """Refuse (exit 2, before any work) an output that is one of ``scene``'s inputs, or that the
+    same run also writes as a frame.
+
+    ``outputs``: [(option, path)]; ``frames``: the frame paths the run writes (option ``-o``).
+    """
+    inputs = _FileSet((p, "the scene file" if i == 0 else "an input of the scene")
+                      for i, p in enumerate(scene_inputs(scene)))
+    for path in frames:
+        hit = inputs.find(path)
+        if hit is not None:
+            raise InputError(f"-o: the frame file '{path}' is {hit[1]} ({hit[0]}); refusing to overwrite an input")
+    for option, path in outputs:
+        hit = inputs.find(path)
+        if hit is not None:
+            raise InputError(f"{option}: '{path}' is {hit[1]} ({hit[0]}); refusing to overwrite an input")
+    if frames and outputs:
+        frame_set = _FileSet((p, "a frame this render writes") for p in frames)
+        for option, path in outputs:
+            hit = frame_set.find(path)
+            if hit is not None:
+                raise InputError(f"{option}: '{path}' is {hit[1]}; give it another name")
+
+
+def refuse_folder(option: str, path) -> None:
+    if Path(path).is_dir():
+        raise InputError(f"{option}: '{path}' is a folder; expected a file name")

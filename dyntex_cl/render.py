@@ -21,7 +21,9 @@ from ._version import __version__
 from .errors import InputError
 from .frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
 from .images import read_image
-from .output import (FrameWriter, Interrupt, Progress, check_output_path, format_options)
+from .output import (EXR_COMPRESSIONS, EXR_LEVELLED, TIFF_COMPRESSIONS, FrameWriter, Interrupt, Progress,
+                     check_compression, check_output_path, format_options, frame_file_ok, refuse_folder,
+                     refuse_inputs, write_bytes_atomic)
 from .rig import build_rig
 from .scene import Scene, load_scene
 
@@ -131,11 +133,24 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         raise InputError(f"--jpeg-quality: got {args.jpeg_quality}; expected 1 to 100")
     if args.batch < 0 or args.workers < 0:
         raise InputError("--batch and --workers: expected numbers >= 0")
+    check_compression("--exr-compression", args.exr_compression, EXR_COMPRESSIONS, EXR_LEVELLED)
+    check_compression("--tiff-compression", args.tiff_compression, TIFF_COMPRESSIONS)
     check_output_path(pattern)
+    dask_address = getattr(args, "dask", None)
+    if dask_address:
+        from .farm import check_dask_address
+
+        check_dask_address(dask_address)
     if args.report:
+        refuse_folder("--report", args.report)
         check_output_path(str(Path(args.report).with_suffix(".exr")), option="--report")
     paths = [Path(expand_pattern(pattern, int(f))) for f in frames]
-    todo = [(int(f), p) for f, p in zip(frames, paths) if not (args.skip_existing and p.exists())]
+    refuse_inputs(scene, [("--report", args.report)] if args.report else [], frames=paths)
+    for p in paths:
+        refuse_folder("-o", p)
+    # --skip-existing leaves only frames that look whole: a 0-byte or undecodable file is rendered again
+    todo = [(int(f), p) for f, p in zip(frames, paths)
+            if not (args.skip_existing and p.exists() and frame_file_ok(p, scene.width, scene.height))]
     skipped = len(frames) - len(todo)
 
     progress = Progress(len(todo), quiet=args.quiet)
@@ -150,18 +165,24 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     if skipped and not args.quiet:
         progress.message(f"skipping {skipped} existing frame(s)")
     interrupted = None
-    dask_address = getattr(args, "dask", None)
+    hashes: dict = {}
+    created: list = []
     if dask_address:
         from .farm import render_on_dask
 
         if args.chunk < 1:
             raise InputError(f"--chunk: got {args.chunk}; expected at least 1 frame per task")
-        _make_folders(paths)
         t_render = time.perf_counter()
         with Interrupt() as stop:
-            written = render_on_dask(dask_address, scene, todo, encoding=encoding, unassociated=unassociated,
-                                     options=options, device=args.device, batch=args.batch,
-                                     chunk=args.chunk, progress=progress, stop=stop)
+            try:
+                # the folders are made once the scheduler answered: a failed connection leaves nothing
+                written = render_on_dask(dask_address, scene, todo, encoding=encoding, unassociated=unassociated,
+                                         options=options, device=args.device, batch=args.batch,
+                                         chunk=args.chunk, progress=progress, stop=stop, hashes=hashes,
+                                         on_connected=lambda: created.extend(_make_folders(paths)))
+            except BaseException:
+                _remove_empty_folders(created)
+                raise
             interrupted = stop.signum
         device_text, timings, workers, batch = f"Dask cluster {dask_address}", {}, 0, args.batch
         encode_s = 0.0
@@ -170,13 +191,14 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         renderer = renderer or Renderer(rt, scene)
         if wrap is not None:
             renderer = wrap(renderer)
-        _make_folders(paths)
+        created = _make_folders(paths)
         for note in renderer.motion.notes:
             progress.message(f"note: {note}")
         writer = FrameWriter(workers=args.workers or None, progress=progress)
         batch = renderer.batch_size(args.batch)
         t_render = time.perf_counter()
         with Interrupt() as stop:
+            ok = False
             try:
                 for i in range(0, len(todo), batch):
                     if stop.stopped:
@@ -184,11 +206,20 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
                     chunk = todo[i:i + batch]
                     images = renderer.render([f for f, _ in chunk], encoding)
                     for (f, path), img in zip(chunk, images):
+                        if stop.stopped:     # between frames too: never queue the rest of a batch
+                            break
                         writer.submit(path, img, unassociated=unassociated, options=options)
+                ok = True
             finally:
-                writer.close()
+                try:
+                    # stopped or failed: drop the queued encodes, finish only those in flight
+                    writer.close(cancel=not ok or stop.stopped)
+                finally:
+                    if not writer.written:
+                        _remove_empty_folders(created)
             interrupted = stop.signum
         written = writer.written
+        hashes = writer.hashes
         device_text, timings, workers = rt.description, renderer.timings, writer.workers
         encode_s = writer.encode_seconds
     elapsed = time.perf_counter() - t_render
@@ -208,6 +239,9 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
             "seconds_render_and_write": elapsed, "seconds_encoding_threads": encode_s,
             "frames_per_second": done / max(elapsed, 1e-9), "stages": timings,
             "output": pattern, "batch_frames": batch, "encoder_workers": workers,
+            # sha256 of each file's bytes as written (issue 11: a farm checks a re-rendered frame by hash)
+            "frames": [{"frame": f, "path": str(p), "sha256": hashes.get(str(p))} for f, p in todo
+                       if str(p) in hashes],
         }
         _write_json_atomic(Path(args.report), report)
     if interrupted is not None:
@@ -215,19 +249,37 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     return 0
 
 
-def _make_folders(paths) -> None:
+def _make_folders(paths) -> list:
+    """Make the folders of ``paths``; return those that did not exist, parents first."""
+    created = []
     for folder in sorted({Path(p).parent for p in paths}):
+        missing = []
+        probe = folder
+        while not probe.exists() and probe != probe.parent:
+            missing.append(probe)
+            probe = probe.parent
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise InputError(f"-o: cannot create the output folder '{folder}': {exc}") from exc
+        created.extend(reversed(missing))
+    return created
+
+
+def _remove_empty_folders(created) -> None:
+    """Remove the folders a failed run made, when still empty (never anything else)."""
+    for folder in reversed(list(created)):
+        try:
+            os.rmdir(folder)
+        except OSError:
+            pass
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:
+    """The report: encoded first, then written whole and verified (WriteError naming it), or not at all."""
+    text = json.dumps(data, indent=2, default=str) + "\n"
     _make_folders([path])
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
+    write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def simulate_command(args) -> int:
@@ -241,7 +293,9 @@ def simulate_command(args) -> int:
     out = Path(args.output)
     if out.suffix.lower() != ".npz":
         raise InputError(f"-o: '{out}' should end in .npz (the motion cache is a NumPy .npz file)")
+    refuse_folder("-o", out)
     check_output_path(str(out.with_suffix(".exr")))
+    refuse_inputs(scene, [("-o", out)])
     rt = Runtime.get(args.device)
     rig = build_rig(scene)
     t0 = time.perf_counter()

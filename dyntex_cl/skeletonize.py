@@ -552,10 +552,11 @@ def scene_toml(scene, out_path) -> str:
 
 def write_scene(scene, out_path) -> None:
     """Write :func:`scene_toml` to ``out_path`` (a temporary name, then renamed)."""
+    from .output import write_bytes_atomic
+
     out_path = Path(out_path)
-    tmp = out_path.with_name(f".{out_path.name}.partial")
-    tmp.write_text(scene_toml(scene, out_path), encoding="utf-8")
-    tmp.replace(out_path)
+    # issue 9: a private temporary, every write checked, fsync, rename; removed on failure
+    write_bytes_atomic(out_path, scene_toml(scene, out_path).encode("utf-8"))
 
 
 def svg_layers(scene) -> list:

@@ -626,6 +626,10 @@ def write_svg_rig(path, size_px, layers) -> None:
                     attrs[attr] = f"{sk[key]:.9g}" if isinstance(sk[key], float) else str(sk[key])
             ET.SubElement(g, f"{{{SVG_NS}}}polyline", attrs)
     ET.indent(root)
-    tmp = Path(path).with_name(f".{Path(path).name}.partial")
-    ET.ElementTree(root).write(tmp, encoding="utf-8", xml_declaration=True)
-    tmp.replace(path)
+    import io
+
+    from .output import write_bytes_atomic
+
+    buf = io.BytesIO()
+    ET.ElementTree(root).write(buf, encoding="utf-8", xml_declaration=True)
+    write_bytes_atomic(path, buf.getvalue())   # issue 9: checked writes, fsync, rename; nothing left on failure

@@ -59,19 +59,22 @@ def render_video(scene, args) -> int:
     W, H = scene.width, scene.height
     if ext != ".gif" and (W % 2 or H % 2):
         raise InputError(f"{scene.path}: scene.width x height = {W}x{H}; {ext} (yuv420p) needs even sizes")
+    from .output import refuse_folder, refuse_inputs
+
+    refuse_folder("-o", out)
+    refuse_inputs(scene, [("-o", out)])
     rt = Runtime.get(args.device)
     renderer = Renderer(rt, scene)
     check_output_path(str(out.with_suffix(".png")), create=True)   # every input checked: make the folder
-    tmp = out.with_name(f".{out.stem}.partial-{os.getpid()}{out.suffix}")
+    from .output import remove_stale_temps, temp_name
+
+    remove_stale_temps(out)
+    tmp = temp_name(out)
     progress = Progress(F, quiet=args.quiet)
     codec, params = CODECS[ext]
-    writer = imageio_ffmpeg.write_frames(
-        str(tmp), (W, H), fps=scene.fps, codec=codec, pix_fmt_in="rgb24", output_params=params,
-        macro_block_size=1, quality=None, ffmpeg_log_level="error")
-    writer.send(None)
+    enc = _Ffmpeg(imageio_ffmpeg.get_ffmpeg_exe(), tmp, (W, H), scene.fps, codec, params)
     batch = renderer.batch_size(getattr(args, "batch", 0))
     t0 = time.perf_counter()
-    ok = False
     interrupted = None
     try:
         with Interrupt() as stop:
@@ -80,30 +83,92 @@ def render_video(scene, args) -> int:
                     break
                 frames = np.arange(i, min(i + batch, F))
                 for f, img in zip(frames, renderer.render(frames, "srgb8")):
-                    writer.send(np.ascontiguousarray(_composite_on_black(img)))
+                    enc.send(np.ascontiguousarray(_composite_on_black(img)), out)
                     progress.saved(f"{out} frame {int(f)}")
             interrupted = stop.signum
-        ok = interrupted is None
+        if interrupted is None:
+            enc.finish(out)
+            _verify_video(imageio_ffmpeg, tmp, out, F)
+            os.replace(tmp, out)
     finally:
-        try:
-            writer.close()
-        except Exception as exc:  # ffmpeg failed: report it, never leave the partial file
-            ok = False
-            if interrupted is None:
-                raise DyntexError(f"encoding {out} failed: {exc}") from exc
-        finally:
-            if ok and (not tmp.exists() or tmp.stat().st_size == 0):
-                ok = False
-                if tmp.exists():
-                    tmp.unlink()
-                raise DyntexError(f"encoding {out} failed: ffmpeg wrote nothing")
-            if ok:
-                os.replace(tmp, out)
-            elif tmp.exists():
-                tmp.unlink()
+        enc.kill()
+        if tmp.exists():
+            tmp.unlink()
     elapsed = time.perf_counter() - t0
     if interrupted is not None:
         progress.message(f"stopped by signal {interrupted}; {out} was not written")
         return 128 + int(interrupted)
     progress.message(f"wrote {out}: frames 0-{F - 1} ({F / scene.fps:g} s loop) in {elapsed:.1f} s")
     return 0
+
+
+class _Ffmpeg:
+    """ffmpeg reading raw RGB frames on stdin; its exit status and stderr are checked (issue 9:
+    "Error writing trailer: No space left on device" was reported as success)."""
+
+    def __init__(self, exe, path: Path, size, fps, codec, params):
+        import subprocess
+        import tempfile
+        from fractions import Fraction
+
+        self.path = Path(path)
+        self.log = tempfile.TemporaryFile()     # stderr: a file, so a chatty ffmpeg never blocks on a pipe
+        cmd = [exe, "-y", "-hide_banner", "-f", "rawvideo", "-vcodec", "rawvideo",
+               "-s", f"{size[0]}x{size[1]}", "-pix_fmt", "rgb24", "-r", str(Fraction(fps).limit_denominator()),
+               "-i", "-", "-an", "-vcodec", codec, "-v", "error", *params, str(self.path)]
+        # its own process group: the user's Ctrl-C reaches us, and we decide what ffmpeg does
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=self.log,
+                                     start_new_session=True)
+
+    def _stderr(self) -> str:
+        self.log.seek(0)
+        text = self.log.read().decode("utf-8", "replace").strip()
+        return " / ".join(line.strip() for line in text.splitlines()[-4:] if line.strip())
+
+    def send(self, rgb: np.ndarray, out: Path) -> None:
+        try:
+            self.proc.stdin.write(rgb.tobytes())
+        except (BrokenPipeError, OSError) as exc:
+            self.proc.wait()
+            raise DyntexError(f"encoding {out} failed: ffmpeg stopped (exit {self.proc.returncode}): "
+                              f"{self._stderr() or exc}") from exc
+
+    def finish(self, out: Path) -> None:
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        rc = self.proc.wait()
+        err = self._stderr()
+        if rc != 0 or err:
+            raise DyntexError(f"encoding {out} failed: ffmpeg exit {rc}: {err or 'no message'}")
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError as exc:
+            raise DyntexError(f"cannot write {out}: {exc.strerror or exc}") from exc
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        self.log.close()
+
+
+def _verify_video(imageio_ffmpeg, tmp: Path, out: Path, frames: int) -> None:
+    """The loop file decodes as a container with every frame (read back without decoding pixels)."""
+    if not tmp.exists() or tmp.stat().st_size == 0:
+        raise DyntexError(f"encoding {out} failed: ffmpeg wrote nothing")
+    try:
+        n, _ = imageio_ffmpeg.count_frames_and_secs(str(tmp))
+    except Exception as exc:
+        raise DyntexError(f"encoding {out} failed: the written file does not read back: {exc}") from exc
+    if n != frames:
+        raise DyntexError(f"encoding {out} failed: the written file holds {n} frames; expected {frames}")

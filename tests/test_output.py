@@ -40,12 +40,16 @@ def test_write_then_rename_leaves_only_the_final_file(tmp_path, ext):
 def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
     import dyntex_cl.output as output
 
-    def boom(path, *a, **k):
-        Path(path).write_bytes(b"partial")
-        raise OSError("disk full")
+    import errno
 
-    monkeypatch.setattr(output, "write_image", boom)
-    with pytest.raises(OSError):
+    real_write = os.write
+
+    def boom(fd, data):          # half the bytes land, then the disk is full
+        real_write(fd, bytes(data[:10]))
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(output.os, "write", boom)
+    with pytest.raises(DyntexError, match="No space left on device"):
         write_frame_file(tmp_path / "f.png", np.zeros((2, 2, 4), np.uint8), unassociated=True, options={})
     assert list(tmp_path.iterdir()) == []
     assert stale_temps(tmp_path / "f.png") == []
