@@ -146,8 +146,6 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         check_output_path(str(Path(args.report).with_suffix(".exr")), option="--report")
     paths = [Path(expand_pattern(pattern, int(f))) for f in frames]
     refuse_inputs(scene, [("--report", args.report)] if args.report else [], frames=paths)
-    for p in paths:
-        refuse_folder("-o", p)
     # --skip-existing leaves only frames that look whole: a 0-byte or undecodable file is rendered again
     todo = [(int(f), p) for f, p in zip(frames, paths)
             if not (args.skip_existing and p.exists() and frame_file_ok(p, scene.width, scene.height))]

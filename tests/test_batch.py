@@ -53,9 +53,13 @@ def test_same_bytes_for_any_chunking_and_order(tiny_scene, tmp_path):
 def test_skip_existing_resumes(tiny_scene, tmp_path):
     out = tmp_path / "o"
     out.mkdir()
-    (out / "f.0001.png").write_bytes(b"keep me")
+    # a whole frame is kept (issue 9: an empty or undecodable one would be rendered again)
+    from dyntex_cl.images import write_image
+
+    write_image(out / "f.0001.png", np.full((64, 96, 4), 7, np.uint8), unassociated=True)
+    keep = (out / "f.0001.png").read_bytes()
     p = run_cli("render", tiny_scene, "-o", out / "f.####.png", "--frames", "0-2", "--skip-existing", check=True)
-    assert (out / "f.0001.png").read_bytes() == b"keep me"
+    assert (out / "f.0001.png").read_bytes() == keep
     assert (out / "f.0000.png").is_file() and (out / "f.0002.png").is_file()
     assert p.stdout.count("Saved: ") == 2 and "skipping 1" in p.stdout
 
