@@ -116,7 +116,13 @@ def _demo_scene_path(quiet: bool) -> Path:
     tmp = root / f".{folder.name}.partial-{os.getpid()}"
     if not quiet:
         print(f"writing the built-in demo scene to {folder}", flush=True)
-    demo.write_demo(tmp, skeletons=demo.DEMO_DEFAULT_SKELETONS, size=(1280, 720), seed=1)
+    try:
+        demo.write_demo(tmp, skeletons=demo.DEMO_DEFAULT_SKELETONS, size=(1280, 720), seed=1)
+    except BaseException:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)   # a failed write leaves no half-made demo folder
+        raise
     try:
         os.replace(tmp, folder)
     except OSError:

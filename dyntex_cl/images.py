@@ -211,6 +211,29 @@ _scratch_lock = __import__("threading").Lock()
 _scratch_seq = [0]
 
 
+_scratch_swept: set = set()
+
+
+def _sweep_scratch(folder: str) -> None:
+    """Remove scratch files of processes that died mid-encode (kill -9), once per process and folder."""
+    import glob
+    import re
+
+    for name in glob.glob(os.path.join(glob.escape(folder), "dyntex-encode-*")):
+        m = re.match(r"dyntex-encode-(\d+)-", os.path.basename(name))
+        if m is None or int(m.group(1)) == os.getpid():
+            continue
+        try:
+            os.kill(int(m.group(1)), 0)
+        except ProcessLookupError:
+            try:
+                os.unlink(name)
+            except OSError:
+                pass
+        except (OSError, OverflowError):
+            pass
+
+
 def _scratch_dir(need: int) -> str:
     """A folder to encode into, memory-backed where possible, with ``need`` bytes free.
 
@@ -230,6 +253,9 @@ def _scratch_dir(need: int) -> str:
         except OSError:
             continue
         if st.f_bavail * st.f_frsize >= need:
+            if folder not in _scratch_swept:
+                _scratch_swept.add(folder)
+                _sweep_scratch(folder)
             return folder
     raise OSError(errno.ENOSPC, f"No space left on device (no scratch folder with {need} bytes free to encode "
                   f"into; tried {', '.join(c for c in candidates if c)}; set DYNTEX_SCRATCH)")

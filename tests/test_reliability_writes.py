@@ -448,3 +448,19 @@ def test_failed_skeletonize_and_report_leave_no_partials(tiny_scene, tmp_path, m
     with pytest.raises(output.WriteError, match="dd.toml"):
         write_scene(scene, tmp_path / "dd.toml")
     assert _temporaries(tmp_path) == [] and not (tmp_path / "dd.toml").exists()
+
+
+def test_scratch_files_of_dead_processes_are_swept(tmp_path, monkeypatch):
+    from dyntex_cl import images
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f"dyntex-encode-{dead.pid}-1-abc.png"
+    live = tmp_path / f"dyntex-encode-{os.getppid()}-1-abc.png"
+    stale.write_bytes(b"x")
+    live.write_bytes(b"x")
+    monkeypatch.setenv("DYNTEX_SCRATCH", str(tmp_path))
+    monkeypatch.setattr(images, "_scratch_swept", set())
+    images.encode_image(np.zeros((4, 4, 4), np.uint8), ".png", unassociated=True)
+    assert not stale.exists() and live.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [live.name]     # its own scratch file is gone too
