@@ -30,7 +30,8 @@ def main():
     args = ap.parse_args()
 
     from dyntex_cl.app.demo import write_demo
-    from dyntex_cl.app.commands import Renderer, render_command
+    from dyntex_cl.pipeline import Renderer
+from dyntex_cl.app.commands import render_command
     from dyntex_cl.device.runtime import Runtime
     from dyntex_cl.scene.parse import load_scene
 

@@ -74,7 +74,7 @@ def make_runtime(spec: str):
 def make_renderer(rt, scene, force_gpu_layout: bool):
     """``Renderer`` on ``rt``; on a CPU device with ``force_gpu_layout``, a pixel per work item."""
     from dyntex_cl.raster.rasterizer import Rasterizer
-    from dyntex_cl.app.commands import Renderer
+    from dyntex_cl.pipeline import Renderer
 
     renderer = Renderer(rt, scene)
     if force_gpu_layout and renderer.raster.item_w != 1:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dyntex_cl.app import budget
+from dyntex_cl import budget
 from dyntex_cl.errors import InputError
 from dyntex_cl.io.images import texture_boxes, write_image
 from dyntex_cl.app.commands import estimate_device_memory

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dyntex_cl.app import budget
+from dyntex_cl import budget
 from dyntex_cl.dynamics.motion import check_plan
 from dyntex_cl.errors import InputError
 from dyntex_cl.io.images import write_image

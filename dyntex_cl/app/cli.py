@@ -169,7 +169,7 @@ def cmd_check(args) -> int:
         print(f"  frequency {min(fr):g}-{max(fr):g} Hz, amplitude {min(s.amplitude_px for s in sk):g}-"
               f"{max(s.amplitude_px for s in sk):g} px, damping time {min(s.damping_time_s for s in sk):g}-"
               f"{max(s.damping_time_s for s in sk):g} s")
-    from .budget import budgets, check, estimate, gib
+    from ..budget import budgets, check, estimate, gib
     from ..dynamics.motion import check_plan
     from ..io.images import texture_boxes
 

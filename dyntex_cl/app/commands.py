@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .._version import __version__
+from ..pipeline import Renderer
 from ..errors import InputError
 from ..device.arrays import data
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
@@ -28,12 +29,11 @@ from ..io.writer import (EXR_COMPRESSIONS, EXR_LEVELLED, TIFF_COMPRESSIONS, Fram
 from ..scene.rig import build_rig
 from ..scene.parse import Scene, load_scene
 
-from .budget import FRAME_BYTES_PER_PIXEL  # one figure for the estimate and the batch size
 
 
 def estimate_device_memory(scene: Scene, batch_frames: int = 8) -> int:
     """A rough upper estimate of the device memory a render of ``scene`` needs, in bytes (budget.estimate)."""
-    from .budget import estimate
+    from ..budget import estimate
 
     return estimate(scene, batch_frames=batch_frames).device
 
@@ -46,64 +46,6 @@ def scene_hash(scene: Scene) -> str:
     return h.hexdigest()
 
 
-class Renderer:
-    """Every stage of one scene on one device; renders batches of frames.
-
-    Parameters
-    ----------
-    runtime : dyntex_cl.device.runtime.Runtime
-    scene : Scene
-    """
-
-    def __init__(self, runtime, scene: Scene):
-        from ..dynamics.motion import Motion
-        from ..mesh.meshes import build_meshes
-        from ..raster.rasterizer import Rasterizer
-        from ..mesh.skin import Skinner
-
-        self.runtime = runtime
-        self.scene = scene
-        self.timings: dict = {}
-        t0 = time.perf_counter()
-        self.rig = build_rig(scene)
-        self.textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
-        t1 = time.perf_counter()
-        self.motion = Motion(runtime, scene, self.rig)
-        t2 = time.perf_counter()
-        self.meshes = build_meshes(scene, self.rig, self.textures)
-        self.skinner = Skinner(runtime, self.rig, self.meshes)
-        self.raster = Rasterizer(runtime, scene, self.textures, self.meshes)
-        t3 = time.perf_counter()
-        self.timings = {"load_s": t1 - t0, "plan_dynamics_s": t2 - t1, "build_meshes_s": t3 - t2,
-                        "dynamics_s": 0.0, "skin_s": 0.0, "raster_s": 0.0}
-
-    def render(self, frames, encoding: str = "float") -> list:
-        """Render absolute ``frames``; return one array per frame.
-
-        ``encoding``: ``"float"`` / ``"half"`` (float32 / float16 premultiplied linear RGBA, for EXR) or
-        ``"srgb8"`` (uint8 straight sRGB RGBA, for 8-bit formats).
-        """
-        frames = np.asarray(frames, dtype=np.int64)
-        t0 = time.perf_counter()
-        points = self.motion.points_dev(frames)
-        t1 = time.perf_counter()
-        vertices = self.skinner.vertices_dev(points)
-        t2 = time.perf_counter()
-        out = self.raster.render(data(vertices), len(frames), encoding)
-        t3 = time.perf_counter()
-        self.timings["dynamics_s"] += t1 - t0
-        self.timings["skin_s"] += t2 - t1
-        self.timings["raster_s"] += t3 - t2
-        return out
-
-    def batch_size(self, requested: int = 0) -> int:
-        if requested > 0:
-            return requested
-        per_frame = self.scene.width * self.scene.height * FRAME_BYTES_PER_PIXEL
-        budget = min(self.runtime.memory_bytes() // 8, 512 * 2**20)
-        return int(max(1, min(16, budget // max(per_frame, 1))))
-
-
 def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap=None) -> int:
     """``dyntex render``: validate everything, then render, write and report.
 
@@ -113,7 +55,7 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     from ..raster.rasterizer import encoding_for
     from ..device.runtime import Runtime
 
-    from .budget import check, check_scene
+    from ..budget import check, check_scene
 
     scene = renderer.scene if renderer is not None else load_scene(scene_path)
     F = scene.loop_frames
@@ -122,7 +64,7 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     est = check_scene(scene, max_memory=max_memory) if renderer is None else None   # issue 9: before any work
     pattern = str(args.output)
     if pattern.lower().endswith(VIDEO_FORMATS):
-        from ..io.video import render_video
+        from .loopfile import render_video
 
         return render_video(scene, args)
     check_pattern(pattern, frames)
@@ -287,7 +229,7 @@ def simulate_command(args) -> int:
     from ..io.motion_cache import write_motion_cache
     from ..device.runtime import Runtime
 
-    from .budget import check, check_scene
+    from ..budget import check, check_scene
 
     scene = load_scene(args.scene)
     frames = parse_frames(args.frames, scene.loop_frames)

@@ -24,7 +24,7 @@ _worker_cache: dict = {}
 
 def _renderer_for(scene_path: str, device: str | None):
     """The worker process's Renderer for a scene (built once per scene file version)."""
-    from .commands import Renderer
+    from ..pipeline import Renderer
     from ..device.runtime import Runtime
     from ..scene.parse import load_scene
 

@@ -166,14 +166,14 @@ def skeleton_depths(rig) -> np.ndarray:
 
 
 class OverlayRenderer:
-    """A :class:`dyntex_cl.app.commands.Renderer` whose frames carry the rig overlay.
+    """A :class:`dyntex_cl.pipeline.Renderer` whose frames carry the rig overlay.
 
     It has the renderer's interface (every attribute but :meth:`render` is
     the wrapped renderer's), so ``render_command`` runs it unchanged.
 
     Parameters
     ----------
-    renderer : dyntex_cl.app.commands.Renderer
+    renderer : dyntex_cl.pipeline.Renderer
     """
 
     def __init__(self, renderer):

@@ -4,7 +4,9 @@ The file holds frames 0 to F-1 and never frame F (which equals frame 0): a
 player that repeats the file then shows the loop without a doubled frame. The
 encoder is the ffmpeg binary that imageio-ffmpeg ships; frames are piped to it
 as 8-bit sRGB while the device renders the next batch, into a temporary name
-that is renamed when ffmpeg has finished.
+that is renamed when ffmpeg has finished and the file reads back whole.
+
+This module is the encoder only; ``app/loopfile.py`` drives a render into it.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DyntexError, InputError
-from .writer import Interrupt, Progress
 
 CODECS = {  # extension -> (ffmpeg encoder, its options)
     ".mp4": ("libx264", ["-pix_fmt", "yuv420p", "-crf", "18", "-preset", "medium"]),
@@ -30,79 +31,13 @@ CODECS = {  # extension -> (ffmpeg encoder, its options)
 }
 
 
-def _composite_on_black(rgba: np.ndarray) -> np.ndarray:
+def composite_on_black(rgba: np.ndarray) -> np.ndarray:
     """Video has no alpha: straight sRGB uint8 RGBA -> RGB over black (in sRGB, as viewers do)."""
     a = rgba[..., 3:4].astype(np.uint16)
     return ((rgba[..., :3].astype(np.uint16) * a + 127) // 255).astype(np.uint8)
 
 
-def render_video(scene, args) -> int:
-    """Render frames 0..F-1 of ``scene`` into the loop file ``args.output``."""
-    import imageio_ffmpeg
-
-    from .writer import check_output_path
-    from ..app.commands import Renderer
-    from ..device.runtime import Runtime
-
-    out = Path(args.output)
-    ext = out.suffix.lower()
-    if ext not in CODECS:
-        raise InputError(f"-o: '{out}': loop files are {', '.join(sorted(CODECS))}")
-    if args.frames is not None:
-        raise InputError("--frames: a loop file always holds one whole loop, frames 0 to F-1; "
-                         "drop --frames or write an image sequence")
-    # Folder checks use an image name in the same folder.
-    check_output_path(str(out.with_suffix(".png")))
-    if args.skip_existing and out.exists():
-        return 0
-    F = scene.loop_frames
-    W, H = scene.width, scene.height
-    if ext != ".gif" and (W % 2 or H % 2):
-        raise InputError(f"{scene.path}: scene.width x height = {W}x{H}; {ext} (yuv420p) needs even sizes")
-    from .writer import refuse_folder, refuse_inputs
-
-    refuse_folder("-o", out)
-    refuse_inputs(scene, [("-o", out)])
-    rt = Runtime.get(args.device)
-    renderer = Renderer(rt, scene)
-    check_output_path(str(out.with_suffix(".png")), create=True)   # every input checked: make the folder
-    from .writer import remove_stale_temps, temp_name
-
-    remove_stale_temps(out)
-    tmp = temp_name(out)
-    progress = Progress(F, quiet=args.quiet)
-    codec, params = CODECS[ext]
-    enc = _Ffmpeg(imageio_ffmpeg.get_ffmpeg_exe(), tmp, (W, H), scene.fps, codec, params)
-    batch = renderer.batch_size(getattr(args, "batch", 0))
-    t0 = time.perf_counter()
-    interrupted = None
-    try:
-        with Interrupt() as stop:
-            for i in range(0, F, batch):
-                if stop.stopped:
-                    break
-                frames = np.arange(i, min(i + batch, F))
-                for f, img in zip(frames, renderer.render(frames, "srgb8")):
-                    enc.send(np.ascontiguousarray(_composite_on_black(img)), out)
-                    progress.saved(f"{out} frame {int(f)}")
-            interrupted = stop.signum
-        if interrupted is None:
-            enc.finish(out)
-            _verify_video(imageio_ffmpeg, tmp, out, F)
-            os.replace(tmp, out)
-    finally:
-        enc.kill()
-        if tmp.exists():
-            tmp.unlink()
-    elapsed = time.perf_counter() - t0
-    if interrupted is not None:
-        progress.message(f"stopped by signal {interrupted}; {out} was not written")
-        return 128 + int(interrupted)
-    progress.message(f"wrote {out}: frames 0-{F - 1} ({F / scene.fps:g} s loop) in {elapsed:.1f} s")
-    return 0
-
-
-class _Ffmpeg:
+class Ffmpeg:
     """ffmpeg reading raw RGB frames on stdin; its exit status and stderr are checked (issue 9:
     "Error writing trailer: No space left on device" was reported as success)."""
 
@@ -162,7 +97,7 @@ class _Ffmpeg:
         self.log.close()
 
 
-def _verify_video(imageio_ffmpeg, tmp: Path, out: Path, frames: int) -> None:
+def verify_video(imageio_ffmpeg, tmp: Path, out: Path, frames: int) -> None:
     """The loop file decodes as a container with every frame (read back without decoding pixels)."""
     if not tmp.exists() or tmp.stat().st_size == 0:
         raise DyntexError(f"encoding {out} failed: ffmpeg wrote nothing")

@@ -254,7 +254,9 @@ class Interrupt:
 
     def __exit__(self, *exc):
         for sig, old in self._old.items():
-            signal.signal(sig, old)
+            # Once stopped, the command only winds down (bounded work) and exits 128 + the first signal:
+            # a later signal is ignored, where the default SIGINT would raise out of that cleanup.
+            signal.signal(sig, old if self.signum is None else signal.SIG_IGN)
         return False
 
 

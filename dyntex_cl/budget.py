@@ -22,7 +22,7 @@ import os
 import re
 from dataclasses import dataclass, field
 
-from ..errors import InputError
+from .errors import InputError
 
 FRAME_BYTES_PER_PIXEL = 16 + 16 + 4   # float4 accumulation, float4/half4 resolve, uint8 output
 # Host bytes per wind node while WindField is built: g and h tables (float64), their irfft spectra
@@ -106,9 +106,9 @@ def estimate(scene, rig=None, *, texels=None, batch_frames: int = 8) -> Estimate
     batch_frames : int
         Frames rendered per device launch.
     """
-    from ..dynamics.motion import choose_substeps, plan_memory_bytes
-    from ..raster.rasterizer import TEXTURE_FLOAT_BUDGET_BYTES
-    from ..scene.rig import build_rig
+    from .dynamics.motion import choose_substeps, plan_memory_bytes
+    from .raster.rasterizer import TEXTURE_FLOAT_BUDGET_BYTES
+    from .scene.rig import build_rig
 
     rig = build_rig(scene) if rig is None else rig
     F = scene.loop_frames
