@@ -74,6 +74,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true")
     device_opt(s)
 
+    x = sub.add_parser("export", help="write the loop as a glTF 2.0 skinned, animated asset (.glb or .gltf)")
+    x.add_argument("scene")
+    x.add_argument("-o", "--output", required=True, help="LOOP.glb (binary) or LOOP.gltf (JSON + .bin + PNGs)")
+    x.add_argument("--frames", help="frames (default: one loop); a last key repeats the first after the range")
+    x.add_argument("--fps", type=float, default=None, help="keyframe rate (default: the scene's)")
+    x.add_argument("--quiet", action="store_true")
+    device_opt(x)
+
     d = sub.add_parser("demo", help="write a procedural demo scene (layer images + scene.toml) to DIR")
     d.add_argument("dir")
     d.add_argument("--skeletons", type=int, default=None, help="number of skeletons, 10 to 20000 [120]")
@@ -221,7 +229,13 @@ def cmd_simulate(args) -> int:
     return simulate_command(args)
 
 
-COMMANDS = {"render": cmd_render, "simulate": cmd_simulate, "demo": cmd_demo, "check": cmd_check,
+def cmd_export(args) -> int:
+    from .gltf_export import export_command
+
+    return export_command(args)
+
+
+COMMANDS = {"render": cmd_render, "simulate": cmd_simulate, "export": cmd_export, "demo": cmd_demo, "check": cmd_check,
             "devices": cmd_devices, "skeletonize": cmd_skeletonize}
 
 

@@ -1,0 +1,767 @@
+"""``dyntex export``: the loop as a glTF 2.0 skinned, animated asset (issue 13, CONTRACT.md "second round").
+
+Frame: 1 unit = 1 output pixel, x right, y up; output pixel (x, y) lies at glTF
+(x, H - y); layer k (back to front) at z = 0.01 k; the background, when the
+scene has one, is a still quad at z = -0.01; an orthographic camera "frame"
+shows exactly the W x H output frame.
+
+Skin. The skinning kernel (kernels/skin.cl) moves a vertex bound to segment j
+of a skeleton at arc length ``along`` and signed normal offset ``d`` to
+``C'(along) + d N'(along)``: ``C'`` rides rigidly on the deformed segment
+(the pose keeps segment lengths, pose.cl), and ``N'`` is the segment's normal
+except inside a joint window, where it is the normalised blend of the two
+neighbouring tangents. So
+
+* outside the windows a vertex follows one rigid transform per segment: one
+  joint per segment, at the segment's root, chained from the skeleton's root
+  (a child skeleton's root joint under its parent's segment joint), reproduces
+  it exactly;
+* the root fade and the blend of two skeletons are linear blends of rigid
+  transforms with the still root joint and with each other: exactly linear
+  blend skinning;
+* inside a window the map is not rigid. Each window side is first skinned as a
+  linear blend of the two segment joints (no extra joint); where that misses
+  the kernel by more than ``TOLERANCE_PX`` in some frame, the side is cut into
+  K bins of arc length, each bin a baked leaf joint (child of its segment
+  joint) that follows the kernel's frame C', N' at the bin's centre, K doubling
+  until the side is within tolerance.
+
+The result is checked as a client evaluates it (float32 node TRS through the
+hierarchy, joint matrix = global * inverse bind matrix, weighted sum) against
+the vertices of ``dyntex simulate --with-mesh`` for every frame; the maximum
+error is printed and the export fails (exit 1) above ``LIMIT_PX``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DyntexError, InputError
+
+TOLERANCE_PX = 0.3     # a window side is refined until its linear-blend error is below this (any frame)
+LIMIT_PX = 0.5         # the contract's fidelity bound; an export above it fails
+MAX_BINS = 64
+LAYER_DZ = 0.01
+FRAME_CHUNK = 24       # frames evaluated at once on the host
+
+
+# ---------------------------------------------------------------------------
+# small helpers
+
+
+def _png(rgba8: np.ndarray) -> bytes:
+    """A straight-alpha 8-bit RGBA PNG (sRGB chunk), byte-stable: zlib level 9, filter 0."""
+    h, w = rgba8.shape[:2]
+    raw = b"".join(b"\x00" + rgba8[y].tobytes() for y in range(h))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 6, 0, 0, 0))
+            + chunk(b"sRGB", b"\x00") + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+
+
+def _srgb8_straight(premul: np.ndarray) -> np.ndarray:
+    """Premultiplied linear RGBA float -> straight-alpha sRGB uint8 (what glTF textures hold)."""
+    from .images import linear_to_srgb
+
+    p = np.asarray(premul, np.float64)
+    a = np.clip(p[..., 3:4], 0.0, 1.0)
+    rgb = np.where(a > 0, p[..., :3] / np.maximum(a, 1e-12), 0.0)
+    out = np.concatenate([linear_to_srgb(np.clip(rgb, 0.0, 1.0)), a], axis=-1)
+    return np.ascontiguousarray(np.round(out * 255.0).astype(np.uint8))
+
+
+def _quat_z(angle):
+    """Unit quaternions (x, y, z, w) of rotations by ``angle`` about +z, kept in one hemisphere along axis 0."""
+    q = np.zeros(np.shape(angle) + (4,))
+    q[..., 2] = np.sin(0.5 * angle)
+    q[..., 3] = np.cos(0.5 * angle)
+    # neighbouring keys on one side of the sphere, so a slerp takes the short way
+    for n in range(1, q.shape[0]):
+        flip = np.sum(q[n] * q[n - 1], axis=-1) < 0
+        q[n][flip] *= -1
+    return q
+
+
+def _rot(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return c, s
+
+
+# ---------------------------------------------------------------------------
+# the skinning frame of kernels/skin.cl, on the host (float64)
+
+
+def _frames_at(pts, g, seg, nseg, along, seg_len, half):
+    """C and T of skin.cl's dt_frame for polylines ``pts`` (..., P, 2) at bindings (g, seg, along) (N,)."""
+    a, b = pts[..., g, :], pts[..., g + 1, :]
+    l = seg_len[g]
+    C = a + (along / l)[:, None] * (b - a)
+
+    def unit(v):
+        return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+
+    t = unit(b - a)
+    T = t.copy()
+    h0, h1 = half[g], half[np.minimum(g + 1, len(half) - 1)]
+    start = (seg > 0) & (along < h0)
+    end = ~start & (seg < nseg - 1) & (along > l - h1)
+    if start.any():
+        tp = unit(a[..., start, :] - pts[..., g[start] - 1, :])
+        beta = np.clip(0.5 + 0.5 * along[start] / h0[start], 0.0, 1.0)[:, None]
+        T[..., start, :] = unit((1 - beta) * tp + beta * t[..., start, :])
+    if end.any():
+        tn = unit(pts[..., g[end] + 2, :] - b[..., end, :])
+        beta = np.clip(0.5 * (along[end] - (l[end] - h1[end])) / h1[end], 0.0, 1.0)[:, None]
+        T[..., end, :] = unit((1 - beta) * t[..., end, :] + beta * tn)
+    return C, T
+
+
+# ---------------------------------------------------------------------------
+# the rig as joints
+
+
+class _Joints:
+    """Joints with their parent, rest frame and per-frame global rigid transforms (glTF coordinates).
+
+    A rigid transform is (angle, tx, ty): rotation about +z then translation.
+    """
+
+    def __init__(self, F):
+        self.F = F
+        self.names, self.parent = ["root"], [-1]
+        self.rest = [np.zeros(3)]
+        self.glob = [np.zeros((F, 3))]
+        self.baked = [False]
+
+    def add(self, name, parent, rest, glob, baked=False) -> int:
+        self.baked.append(baked)
+        self.names.append(name)
+        self.parent.append(parent)
+        self.rest.append(np.asarray(rest, np.float64))
+        self.glob.append(np.asarray(glob, np.float64))
+        return len(self.names) - 1
+
+    def arrays(self):
+        return np.array(self.parent), np.stack(self.rest), np.stack(self.glob, axis=1)   # (J,), (J,3), (F,J,3)
+
+
+def _gl(p, H):
+    p = np.asarray(p, np.float64)
+    return np.stack([p[..., 0], H - p[..., 1]], axis=-1)
+
+
+def _apply(tr, v):
+    """Rigid transforms tr (..., 3) applied to points v (..., 2)."""
+    c, s = _rot(tr[..., 0])
+    return np.stack([c * v[..., 0] - s * v[..., 1] + tr[..., 1], s * v[..., 0] + c * v[..., 1] + tr[..., 2]], -1)
+
+
+def _inverse_apply(tr, v):
+    c, s = _rot(tr[..., 0])
+    x, y = v[..., 0] - tr[..., 1], v[..., 1] - tr[..., 2]
+    return np.stack([c * x + s * y, -s * x + c * y], -1)
+
+
+class Plan:
+    """Joints, per-vertex influences and the keyframes of one export (everything but the file)."""
+
+    def __init__(self, scene, rig, meshes, points, vertices, *, log=print):
+        from .mesh import skeleton_geometry
+
+        self.scene, self.rig, self.meshes = scene, rig, meshes
+        H = float(scene.height)
+        self.H = H
+        F = points.shape[0]
+        self.F = F
+        self.target = _gl(vertices, H)                           # (F, V, 2) the kernel's vertices, glTF xy
+        rest_v = np.concatenate([m.rest.astype(np.float32) + np.asarray(m.offset, np.float32) for m in meshes]) \
+            if meshes else np.zeros((0, 2), np.float32)
+        self.rest_px = rest_v.astype(np.float64)
+        self.rest_gl = _gl(self.rest_px, H)
+        J = _Joints(F)
+        self.J = J
+        self.seg_joint = {}
+        self.geom = geom = skeleton_geometry(rig) if rig.count else None
+        if rig.count:
+            rp_gl = _gl(geom.points, H)
+            dp_gl = _gl(points, H)                               # (F, P, 2)
+            for level in rig.levels:
+                for s in level.tolist():
+                    a, b = int(rig.offsets[s]), int(rig.offsets[s + 1])
+                    for j in range(b - a - 1):
+                        g = a + j
+                        e0 = rp_gl[g + 1] - rp_gl[g]
+                        e1 = dp_gl[:, g + 1] - dp_gl[:, g]
+                        rest = np.array([np.arctan2(e0[1], e0[0]), *rp_gl[g]])
+                        ang = np.unwrap(np.arctan2(e1[:, 1], e1[:, 0]))
+                        glob = np.column_stack([ang, dp_gl[:, g]])
+                        if j > 0:
+                            parent = self.seg_joint[(s, j - 1)]
+                        elif rig.parent[s] >= 0:
+                            parent = self.seg_joint[(int(rig.parent[s]), int(rig.attach_segment[s]))]
+                        else:
+                            parent = 0
+                        self.seg_joint[(s, j)] = J.add(f"{rig.names[s]}/{j}", parent, rest, glob)
+        self.dp_px = points.astype(np.float64)
+        self._bindings()
+        self.bins = {}                                           # window side -> K
+        self._refine(log)
+
+    # -- bindings -----------------------------------------------------------
+
+    def _bindings(self):
+        """Flat list of the kernel's bindings: vertex, skeleton, segment, along, weight, fade, window side."""
+        ms = self.meshes
+        if not ms:
+            self.bind = {k: np.zeros(0, np.int64) for k in ("v", "s", "j", "g")}
+            self.bind.update(a=np.zeros(0), w=np.zeros(0), side=np.zeros(0, np.int64))
+            return
+        skel = np.concatenate([m.skeleton for m in ms])
+        seg = np.concatenate([m.segment for m in ms])
+        along = np.concatenate([m.along_px for m in ms]).astype(np.float32)
+        weight = np.concatenate([m.weight for m in ms]).astype(np.float32)
+        vv, kk = np.nonzero(skel >= 0)
+        s, j = skel[vv, kk].astype(np.int64), seg[vv, kk].astype(np.int64)
+        a = along[vv, kk].astype(np.float64)
+        w = weight[vv, kk].astype(np.float64)
+        geom = self.geom
+        if geom is None:
+            s = s[:0]
+        g = np.asarray(geom.offsets)[s] + j if geom is not None else s
+        nseg = (np.asarray(geom.offsets)[s + 1] - np.asarray(geom.offsets)[s] - 1) if geom is not None else s
+        fade_w = geom.root_fade_px.astype(np.float32).astype(np.float64)[s] if geom is not None else np.zeros(0)
+        fade = np.ones_like(a)
+        m = (j == 0) & (a < 0) & (fade_w > 0)
+        fade[m] = np.clip(1.0 + a[m] / fade_w[m], 0.0, 1.0)
+        side = np.zeros_like(s)                                   # 0 none, 1 start window, 2 end window
+        if geom is not None and len(s):
+            sl = geom.seg_len.astype(np.float32).astype(np.float64)
+            hw = geom.half_window.astype(np.float32).astype(np.float64)
+            start = (j > 0) & (a < hw[g])
+            end = ~start & (j < nseg - 1) & (a > sl[g] - hw[np.minimum(g + 1, len(hw) - 1)])
+            side[start], side[end] = 1, 2
+        self.bind = dict(v=vv[: len(s)], s=s, j=j, g=g, nseg=nseg, a=a, w=w, fade=fade, side=side)
+
+    # -- influences ---------------------------------------------------------
+
+    def _influences(self):
+        """(V, n) joint indices and weights for the current bins (adds the bin joints it needs)."""
+        B = self.bind
+        V = len(self.rest_gl)
+        rows, joints, weights = [], [], []
+        n = len(B["s"])
+        geom = self.geom
+        if n:
+            seg_j = np.array([self.seg_joint[(int(s), int(j))] for s, j in zip(B["s"], B["j"])], np.int64)
+            wf = B["w"] * B["fade"]
+            plain = B["side"] == 0
+            rows.append(B["v"][plain]); joints.append(seg_j[plain]); weights.append(wf[plain])
+            sl = geom.seg_len.astype(np.float32).astype(np.float64)
+            hw = geom.half_window.astype(np.float32).astype(np.float64)
+            for key in sorted(set(zip(B["s"][~plain].tolist(), B["j"][~plain].tolist(), B["side"][~plain].tolist()))):
+                s, j, sd = key
+                idx = np.flatnonzero((B["s"] == s) & (B["j"] == j) & (B["side"] == sd))
+                K = self.bins.get(key, 0)
+                a, g = B["a"][idx], B["g"][idx]
+                if K == 0:
+                    if sd == 1:
+                        beta = np.clip(0.5 + 0.5 * a / hw[g], 0.0, 1.0)
+                        other = self.seg_joint[(s, j - 1)]
+                        pairs = ((other, 1 - beta), (self.seg_joint[(s, j)], beta))
+                    else:
+                        h1 = hw[g + 1]
+                        beta = np.clip(0.5 * (a - (sl[g] - h1)) / h1, 0.0, 1.0)
+                        pairs = ((self.seg_joint[(s, j)], 1 - beta), (self.seg_joint[(s, j + 1)], beta))
+                    for jt, bw in pairs:
+                        rows.append(B["v"][idx]); joints.append(np.full(idx.size, jt)); weights.append(wf[idx] * bw)
+                    continue
+                lo, hi = float(a.min()), float(a.max())
+                width = max(hi - lo, 1e-9)
+                b = np.clip(np.floor((a - lo) / width * K).astype(np.int64), 0, K - 1)
+                for bb in np.unique(b).tolist():
+                    jt = self._bin_joint(s, j, sd, K, bb, lo + (bb + 0.5) * width / K, int(g[0]))
+                    sel = idx[b == bb]
+                    rows.append(B["v"][sel]); joints.append(np.full(sel.size, jt)); weights.append(wf[sel])
+        rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+        joints = np.concatenate(joints) if joints else np.zeros(0, np.int64)
+        weights = np.concatenate(weights) if weights else np.zeros(0)
+        # the still root joint takes what the skeletons leave (root fade, vertices no skeleton owns)
+        owned = np.bincount(rows, weights=weights, minlength=V)
+        rows = np.concatenate([rows, np.arange(V)])
+        joints = np.concatenate([joints, np.zeros(V, np.int64)])
+        weights = np.concatenate([weights, np.clip(1.0 - owned, 0.0, None)])
+        # merge duplicates, drop zeros, pad per vertex
+        key = rows * (len(self.J.names) + 1) + joints
+        uk, inv = np.unique(key, return_inverse=True)
+        w = np.bincount(inv, weights=weights)
+        r, jt = uk // (len(self.J.names) + 1), uk % (len(self.J.names) + 1)
+        keep = w > 1e-7
+        r, jt, w = r[keep], jt[keep], w[keep]
+        order = np.lexsort((-w, r))
+        r, jt, w = r[order], jt[order], w[order]
+        counts = np.bincount(r, minlength=V)
+        width = max(4, -(-int(counts.max(initial=1)) // 4) * 4)
+        pos = np.arange(r.size) - np.repeat(np.cumsum(counts) - counts, counts)
+        JI = np.zeros((V, width), np.int64)
+        JW = np.zeros((V, width))
+        JI[r, pos], JW[r, pos] = jt, w
+        JW /= np.maximum(JW.sum(axis=1, keepdims=True), 1e-300)
+        return JI, JW
+
+    def _bin_joint(self, s, j, sd, K, b, a_c, g):
+        name = f"{self.rig.names[s]}/{j}/{'in' if sd == 1 else 'out'}{K}.{b}"
+        if name in self._bin_index:
+            return self._bin_index[name]
+        geom = self.geom
+        sl = geom.seg_len.astype(np.float32).astype(np.float64)
+        hw = geom.half_window.astype(np.float32).astype(np.float64)
+        nseg = int(geom.offsets[s + 1] - geom.offsets[s] - 1)
+        args = (np.array([g]), np.array([j]), np.array([nseg]), np.array([a_c]), sl, hw)
+        C0, T0 = _frames_at(geom.points.astype(np.float32).astype(np.float64), *args)
+        C1, T1 = _frames_at(self.dp_px, *args)
+        C0, C1 = _gl(C0[0], self.H), _gl(C1[:, 0], self.H)
+        T0 = np.array([T0[0, 0], -T0[0, 1]])
+        T1 = np.stack([T1[:, 0, 0], -T1[:, 0, 1]], -1)
+        rest = np.array([np.arctan2(T0[1], T0[0]), *C0])
+        glob = np.column_stack([np.unwrap(np.arctan2(T1[:, 1], T1[:, 0])), C1])
+        jt = self.J.add(name, self.seg_joint[(s, j)], rest, glob, baked=True)
+        self._bin_index[name] = jt
+        return jt
+
+    # -- refinement ---------------------------------------------------------
+
+    def _skin(self, JI, JW, glob, rest):
+        """Linear blend skinning with host float64 rigid transforms: (F, V, 2)."""
+        out = np.zeros((glob.shape[0], len(JI), 2))
+        local = _inverse_apply(rest[JI], self.rest_gl[:, None, :])          # (V, n, 2) in each joint's rest frame
+        for k in range(JI.shape[1]):
+            m = JW[:, k] > 0
+            if not m.any():
+                continue
+            out[:, m] += JW[m, k][None, :, None] * _apply(glob[:, JI[m, k]], local[None, m, k])
+        return out
+
+    def _refine(self, log):
+        self._bin_index = {}
+        B = self.bind
+        sides = B["side"] > 0
+        for _ in range(8):
+            self.JI, self.JW = self._influences()
+            parent, rest, glob = self.J.arrays()
+            err = np.zeros(len(self.rest_gl))
+            for i in range(0, self.F, FRAME_CHUNK):
+                pos = self._skin(self.JI, self.JW, glob[i:i + FRAME_CHUNK], rest)
+                err = np.maximum(err, np.linalg.norm(pos - self.target[i:i + FRAME_CHUNK], axis=-1).max(axis=0))
+            bad_v = err > TOLERANCE_PX
+            if not bad_v.any() or not sides.any():
+                break
+            hit = sides & bad_v[B["v"]]
+            keys = set(zip(B["s"][hit].tolist(), B["j"][hit].tolist(), B["side"][hit].tolist()))
+            keys = {k for k in keys if self.bins.get(k, 0) < MAX_BINS}
+            if not keys:
+                break
+            for k in keys:
+                self.bins[k] = 1 if self.bins.get(k, 0) == 0 else 2 * self.bins[k]
+            self._drop_unused_bins()
+        self.host_error = float(err.max(initial=0.0))
+
+    def _drop_unused_bins(self):
+        """Forget the bin joints of a coarser K: they are rebuilt on demand for the new one."""
+        keep = [i for i, b in enumerate(self.J.baked) if not b]
+        remap = {old: new for new, old in enumerate(keep)}
+        J = self.J
+        J.names = [J.names[i] for i in keep]
+        J.parent = [J.parent[i] if J.parent[i] < 0 else remap[J.parent[i]] for i in keep]
+        J.rest = [J.rest[i] for i in keep]
+        J.glob = [J.glob[i] for i in keep]
+        J.baked = [False] * len(keep)
+        self.seg_joint = {k: remap[v] for k, v in self.seg_joint.items()}
+        self._bin_index = {}
+
+
+# ---------------------------------------------------------------------------
+# client-side evaluation (the glTF 2.0 spec's skinning) of what is written
+
+
+def _trs_matrices(t, q):
+    """4x4 matrices T * R from translations (..., 3) and unit quaternions (..., 4) (x, y, z, w)."""
+    x, y, z, w = (q[..., i] for i in range(4))
+    M = np.zeros(q.shape[:-1] + (4, 4))
+    M[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    M[..., 0, 1] = 2 * (x * y - z * w)
+    M[..., 0, 2] = 2 * (x * z + y * w)
+    M[..., 1, 0] = 2 * (x * y + z * w)
+    M[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    M[..., 1, 2] = 2 * (y * z - x * w)
+    M[..., 2, 0] = 2 * (x * z - y * w)
+    M[..., 2, 1] = 2 * (y * z + x * w)
+    M[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    M[..., :3, 3] = t
+    M[..., 3, 3] = 1
+    return M
+
+
+def evaluate_keys(parent, local_t, local_q, ibm, JI, JW, rest_pos):
+    """Skinned positions (F, V, 3) per the glTF 2.0 spec at the keyframes.
+
+    parent (J,) with parents before children; local_t (F, J, 3), local_q (F, J, 4) node TRS at each key;
+    ibm (J, 4, 4) inverse bind matrices; JI/JW (V, n) joints and weights; rest_pos (V, 3).
+    """
+    L = _trs_matrices(local_t.astype(np.float64), local_q.astype(np.float64))
+    G = np.empty_like(L)
+    for i, p in enumerate(parent):
+        G[:, i] = L[:, i] if p < 0 else G[:, p] @ L[:, i]
+    Mj = G @ ibm.astype(np.float64)[None]
+    v = np.concatenate([rest_pos.astype(np.float64), np.ones((len(rest_pos), 1))], axis=1)
+    out = np.zeros((L.shape[0], len(rest_pos), 3))
+    for k in range(JI.shape[1]):
+        m = JW[:, k] > 0
+        if m.any():
+            out[:, m] += JW[m, k].astype(np.float64)[None, :, None] * np.einsum(
+                "fvij,vj->fvi", Mj[:, JI[m, k], :3, :], v[m])
+    return out
+
+
+# ---------------------------------------------------------------------------
+# the command
+
+
+def _keyframes(frames, loop):
+    """Absolute frames of the keys: the range, then the frame after its last, so the clip closes."""
+    frames = np.asarray(frames, np.int64)
+    step = int(frames[-1] - frames[-2]) if frames.size > 1 else 1
+    return np.concatenate([frames, [frames[-1] + step]])
+
+
+def _inputs_of(scene):
+    out = {Path(scene.path).resolve()}
+    for layer in scene.layers:
+        out.add(Path(layer.image).resolve())
+    if isinstance(scene.background, Path):
+        out.add(Path(str(scene.background).split("#")[0]).resolve())
+    return out
+
+
+def export_command(args) -> int:
+    """``dyntex export SCENE -o LOOP.glb|LOOP.gltf [--frames RANGE] [--fps N]``."""
+    import dataclasses
+
+    from .dynamics import Motion
+    from .frames import parse_frames
+    from .images import read_image
+    from .mesh import build_meshes
+    from .rig import build_rig
+    from .runtime import Runtime
+    from .scene import load_scene
+    from .skin import Skinner
+
+    t0 = time.perf_counter()
+    out = Path(args.output)
+    ext = out.suffix.lower()
+    if ext not in (".glb", ".gltf"):
+        raise InputError(f"-o: '{out}' has extension '{out.suffix}'; expected .glb (binary glTF) or .gltf "
+                         "(JSON glTF with a .bin and the textures beside it)")
+    scene = load_scene(args.scene)
+    if args.fps is not None:
+        if not (args.fps > 0 and np.isfinite(args.fps)):
+            raise InputError(f"--fps: got {args.fps:g}; expected a frame rate > 0")
+        scene = dataclasses.replace(scene, fps=float(args.fps))
+        if scene.loop_frames < 1:
+            raise InputError(f"--fps: {args.fps:g} gives a loop of 0 frames for a period of {scene.period_s:g} s")
+    frames = parse_frames(args.frames, scene.loop_frames)
+    folder = out.parent if str(out.parent) else Path(".")
+    probe = folder
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InputError(f"-o: '{probe}' is a file, so the folder '{folder}' cannot be made")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise InputError(f"-o: the folder '{probe}' is not writable")
+    stem = out.stem
+    layer_names = [layer.name for layer in scene.layers]
+    targets = [out] + ([out.with_suffix(".bin")] if ext == ".gltf" else [])
+    inputs = _inputs_of(scene)
+    for tpath in targets:
+        if tpath.resolve() in inputs:
+            raise InputError(f"-o: '{tpath}' is an input of the scene; choose another output name")
+
+    rt = Runtime.get(args.device)
+    rig = build_rig(scene)
+    motion = Motion(rt, scene, rig)
+    textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+    meshes = build_meshes(scene, rig, textures)
+    keys = _keyframes(frames, scene.loop_frames)
+    skinner = Skinner(rt, rig, meshes)
+    pts = motion.points(keys).astype(np.float64) if rig.count else np.zeros((keys.size, 0, 2))
+    # exactly what `simulate --with-mesh` computes: the skinning kernel on Motion.points_dev
+    if rig.count:
+        verts = np.concatenate([skinner.vertices(*motion.points_dev(keys[i:i + 64]))
+                                for i in range(0, keys.size, 64)]).astype(np.float64)
+    else:
+        verts = np.repeat(skinner.vertex_rest[None].astype(np.float64), keys.size, axis=0)
+    say = (lambda *a: None) if args.quiet else print
+    plan = Plan(scene, rig, meshes, pts, verts, log=say)
+    background = None
+    if isinstance(scene.background, Path):
+        from .raster import load_background
+
+        background = ("image", load_background(scene))
+    elif scene.background[3] > 0:
+        background = ("colour", scene.background)
+    doc, blob, images, max_err = _build(scene, plan, textures, keys, background, animate=rig.count > 0)
+    if max_err > LIMIT_PX:
+        raise DyntexError(f"export: skinned vertices lie up to {max_err:.3f} px from the kernel's "
+                          f"(limit {LIMIT_PX} px); nothing written")
+    sizes = _write(out, doc, blob, images, stem, layer_names, inputs)
+    if not args.quiet:
+        nj = len(plan.J.names)
+        nbins = sum(plan.J.baked)
+        print(f"wrote {out}: {sum(sizes.values())} bytes ({', '.join(f'{p.name} {n}' for p, n in sizes.items())}); "
+              f"{sum(1 for m in meshes if m.vertex_count)} meshes, {nj} joints ({nbins} baked in joint windows), "
+              f"{keys.size} keyframes at {scene.fps:g} fps ({(keys.size - 1) / scene.fps:g} s); "
+              f"max skinning error {max_err:.4f} px; in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _build(scene, plan, textures, keys, background, *, animate):
+    import pygltflib as g
+
+    W, H = scene.width, scene.height
+    fps = float(scene.fps)
+    blob = bytearray()
+    doc = g.GLTF2(asset=g.Asset(version="2.0", generator="dyntex-cl export"))
+    doc.extensionsUsed = ["KHR_materials_unlit"]
+    images = []      # (image index, name, png bytes)
+
+    def view(data: bytes, target=None):
+        while len(blob) % 4:
+            blob.append(0)
+        doc.bufferViews.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target))
+        blob.extend(data)
+        return len(doc.bufferViews) - 1
+
+    def accessor(a, ctype, atype, target=None, minmax=False, normalized=False):
+        a = np.ascontiguousarray(a)
+        bv = view(a.tobytes(), target)
+        kw = {}
+        if minmax:
+            flat = a.reshape(len(a), -1)
+            kw = dict(min=flat.min(axis=0).tolist(), max=flat.max(axis=0).tolist())
+        doc.accessors.append(g.Accessor(bufferView=bv, componentType=ctype, count=len(a), type=atype,
+                                        normalized=normalized or None, **kw))
+        return len(doc.accessors) - 1
+
+    def texture(name, rgba8):
+        png = _png(rgba8)
+        images.append((len(doc.images), name, png))
+        doc.images.append(g.Image(name=name, mimeType="image/png"))
+        if not doc.samplers:
+            doc.samplers.append(g.Sampler(magFilter=9729, minFilter=9729, wrapS=33071, wrapT=33071))
+        doc.textures.append(g.Texture(sampler=0, source=len(doc.images) - 1))
+        return len(doc.textures) - 1
+
+    def material(name, factor, tex=None):
+        pbr = g.PbrMetallicRoughness(baseColorFactor=[float(c) for c in factor], metallicFactor=0.0,
+                                     roughnessFactor=1.0,
+                                     baseColorTexture=g.TextureInfo(index=tex) if tex is not None else None)
+        doc.materials.append(g.Material(name=name, pbrMetallicRoughness=pbr, alphaMode="BLEND", doubleSided=True,
+                                        extensions={"KHR_materials_unlit": {}}))
+        return len(doc.materials) - 1
+
+    scene_nodes = []
+    U16, U32, F32, U8 = 5123, 5125, 5126, 5121
+    if background is not None:
+        quad = np.array([[0, 0, -LAYER_DZ], [W, 0, -LAYER_DZ], [W, H, -LAYER_DZ], [0, H, -LAYER_DZ]], np.float32)
+        uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
+        if background[0] == "image":
+            mat = material("background", [1, 1, 1, 1], texture("background", _srgb8_straight(background[1])))
+        else:
+            r, gg, b, a = background[1]
+            mat = material("background", [r / a, gg / a, b / a, a])       # straight linear, as glTF's factor is
+        attrs = g.Attributes(POSITION=accessor(quad, F32, "VEC3", 34962, minmax=True),
+                             TEXCOORD_0=accessor(uv, F32, "VEC2", 34962))
+        idx = accessor(np.array([0, 1, 2, 0, 2, 3], np.uint16), U16, "SCALAR", 34963)
+        doc.meshes.append(g.Mesh(name="background", primitives=[g.Primitive(attributes=attrs, indices=idx,
+                                                                            material=mat)]))
+        doc.nodes.append(g.Node(name="background", mesh=len(doc.meshes) - 1))
+        scene_nodes.append(len(doc.nodes) - 1)
+
+    # joints: nodes with local TRS at key 0 (the rest of the keys go to the animation)
+    parent, rest, glob = plan.J.arrays()
+    Jn = len(parent)
+    p_glob = glob                                      # (F, J, 3)
+    loc_ang = p_glob[..., 0].copy()
+    loc_t = p_glob[..., 1:].copy()
+    for i, p in enumerate(parent):
+        if p >= 0:
+            loc_ang[:, i] = p_glob[:, i, 0] - p_glob[:, p, 0]
+            loc_t[:, i] = _inverse_apply(p_glob[:, p], p_glob[:, i, 1:])
+    q = _quat_z(loc_ang).astype(np.float32)
+    q /= np.linalg.norm(q.astype(np.float64), axis=-1, keepdims=True).astype(np.float32)
+    t3 = np.concatenate([loc_t, np.zeros(loc_t.shape[:-1] + (1,))], axis=-1).astype(np.float32)
+    ibm = np.zeros((Jn, 4, 4))
+    for i in range(Jn):
+        c, s = np.cos(rest[i, 0]), np.sin(rest[i, 0])
+        ibm[i] = [[c, s, 0, -(c * rest[i, 1] + s * rest[i, 2])], [-s, c, 0, -(-s * rest[i, 1] + c * rest[i, 2])],
+                  [0, 0, 1, 0], [0, 0, 0, 1]]
+    ibm = ibm.astype(np.float32)
+    first_joint = len(doc.nodes)
+    children = [[] for _ in range(Jn)]
+    for i, p in enumerate(parent):
+        if p >= 0:
+            children[p].append(first_joint + i)
+    skinned = plan.J.glob and len(plan.JI) > 0 and animate
+    if skinned:
+        for i in range(Jn):
+            doc.nodes.append(g.Node(name=plan.J.names[i], translation=t3[0, i].tolist(), rotation=q[0, i].tolist(),
+                                    children=children[i] or None))
+        scene_nodes.append(first_joint)
+        doc.skins.append(g.Skin(name="rig", joints=list(range(first_joint, first_joint + Jn)), skeleton=first_joint,
+                                inverseBindMatrices=accessor(np.transpose(ibm, (0, 2, 1)).reshape(Jn, 16), F32,
+                                                             "MAT4")))
+
+    # meshes
+    start = 0
+    max_err = 0.0
+    rest_all = []
+    for li, (layer, m, tex) in enumerate(zip(scene.layers, plan.meshes, textures)):
+        V = m.vertex_count
+        if V == 0:
+            start += V
+            continue
+        sl = slice(start, start + V)
+        pos = np.column_stack([plan.rest_gl[sl], np.full(V, LAYER_DZ * li)]).astype(np.float32)
+        rest_all.append(pos)
+        h, w = tex.shape[:2]
+        uv = (m.rest.astype(np.float64) / np.array([w, h], np.float64)).astype(np.float32)
+        mat = material(layer.name, [1, 1, 1, 1], texture(layer.name, _srgb8_straight(tex)))
+        attrs = dict(POSITION=accessor(pos, F32, "VEC3", 34962, minmax=True),
+                     TEXCOORD_0=accessor(uv, F32, "VEC2", 34962))
+        if skinned:
+            JI, JW = plan.JI[sl], plan.JW[sl].astype(np.float32)
+            JW /= JW.sum(axis=1, keepdims=True)
+            jtype, jdt = (U8, np.uint8) if Jn <= 256 else ((U16, np.uint16) if Jn <= 65536 else (None, None))
+            if jtype is None:
+                raise DyntexError(f"export: {Jn} joints; glTF joint indices stop at 65535")
+            for k in range(JI.shape[1] // 4):
+                attrs[f"JOINTS_{k}"] = accessor(JI[:, 4 * k:4 * k + 4].astype(jdt), jtype, "VEC4", 34962)
+                attrs[f"WEIGHTS_{k}"] = accessor(JW[:, 4 * k:4 * k + 4], F32, "VEC4", 34962)
+        tri = m.triangles[:, ::-1]          # y flips: keep counter-clockwise front faces
+        itype, idt = (U16, np.uint16) if V <= 65535 else (U32, np.uint32)
+        idx = accessor(tri.reshape(-1).astype(idt), itype, "SCALAR", 34963)
+        a = g.Attributes(**attrs)
+        doc.meshes.append(g.Mesh(name=layer.name, primitives=[g.Primitive(attributes=a, indices=idx, material=mat)]))
+        doc.nodes.append(g.Node(name=layer.name, mesh=len(doc.meshes) - 1, skin=0 if skinned else None))
+        scene_nodes.append(len(doc.nodes) - 1)
+        if skinned:
+            got = evaluate_keys(parent, t3, q, ibm, JI, JW, pos)
+            want = plan.target[:, sl]
+            err = np.linalg.norm(got[..., :2] - want, axis=-1)
+            max_err = max(max_err, float(err.max(initial=0.0)))
+            max_err = max(max_err, float(np.abs(got[..., 2] - pos[None, :, 2]).max(initial=0.0)))
+        else:
+            max_err = max(max_err, float(np.abs(plan.target[:, sl] - plan.rest_gl[None, sl]).max(initial=0.0)))
+        start += V
+
+    # camera "frame": orthographic, exactly the W x H frame, above every layer, looking down -z
+    zc = LAYER_DZ * len(scene.layers) + 10.0
+    doc.cameras.append(g.Camera(name="frame", type="orthographic",
+                                orthographic=g.Orthographic(xmag=W / 2, ymag=H / 2, znear=1.0, zfar=zc + 10.0)))
+    doc.nodes.append(g.Node(name="frame", camera=0, translation=[W / 2, H / 2, zc]))
+    scene_nodes.append(len(doc.nodes) - 1)
+
+    # animation "loop": one shared time accessor, one accessor per channel, no channel for a still joint
+    if skinned:
+        times = (np.arange(keys.size, dtype=np.float64) / fps).astype(np.float32)
+        samplers, channels = [], []
+        t_acc = None
+        for i in range(Jn):
+            for path, vals in (("translation", t3[:, i]), ("rotation", q[:, i])):
+                if np.all(vals == vals[0]):
+                    continue
+                if t_acc is None:
+                    t_acc = accessor(times, F32, "SCALAR", minmax=True)
+                out_acc = accessor(vals, F32, "VEC3" if path == "translation" else "VEC4")
+                samplers.append(g.AnimationSampler(input=t_acc, output=out_acc, interpolation="LINEAR"))
+                channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
+                                                   target=g.AnimationChannelTarget(node=first_joint + i, path=path)))
+        if channels:
+            doc.animations.append(g.Animation(name="loop", samplers=samplers, channels=channels))
+    doc.scenes.append(g.Scene(name=scene.path.stem, nodes=scene_nodes))
+    doc.scene = 0
+    doc.buffers.append(g.Buffer(byteLength=len(blob)))
+    return doc, blob, images, max_err
+
+
+def _write(out: Path, doc, blob, images, stem, layer_names, inputs) -> dict:
+    """Write the asset under temporary names in its folder, verify each file, then rename into place."""
+    import pygltflib as g
+
+    folder = out.parent if str(out.parent) else Path(".")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"-o: cannot create the output folder '{folder}': {exc}") from exc
+    tag = f".partial-{os.getpid()}"
+    tmps = {}                                          # final path -> temp path
+    try:
+        if out.suffix.lower() == ".glb":
+            blob = bytearray(blob)
+            for idx, _, png in images:
+                while len(blob) % 4:
+                    blob.append(0)
+                doc.bufferViews.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(png)))
+                blob.extend(png)
+                doc.images[idx].bufferView = len(doc.bufferViews) - 1
+            while len(blob) % 4:
+                blob.append(0)
+            doc.buffers[0].byteLength = len(blob)
+            doc.set_binary_blob(bytes(blob))
+            tmp = folder / f".{out.name}{tag}"
+            tmps[out] = tmp
+            data = b"".join(doc.save_to_bytes())
+            tmp.write_bytes(data)
+            back = g.GLTF2.load_binary(str(tmp))
+            if back.binary_blob() is None or len(back.binary_blob()) < len(blob) or len(back.nodes) != len(doc.nodes):
+                raise DyntexError(f"export: {tmp} did not read back whole")
+        else:
+            bin_path = out.with_suffix(".bin")
+            doc.buffers[0].uri = bin_path.name
+            files = {bin_path: bytes(blob)}
+            for idx, name, png in images:
+                safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
+                p = folder / f"{stem}_{idx}_{safe}.png"
+                doc.images[idx].uri = p.name
+                doc.images[idx].mimeType = None
+                files[p] = png
+            for p in files:
+                if p.resolve() in inputs:
+                    raise InputError(f"-o: '{p}' would overwrite an input of the scene; choose another output name")
+            text = json.dumps(json.loads(doc.to_json()), separators=(",", ":"), sort_keys=True)
+            files[out] = text.encode()
+            for p, data in files.items():
+                tmp = folder / f".{p.name}{tag}"
+                tmps[p] = tmp
+                tmp.write_bytes(data)
+                if tmp.read_bytes() != data:
+                    raise DyntexError(f"export: {tmp} did not read back whole")
+            g.GLTF2.from_json(tmps[out].read_text())
+        sizes = {}
+        # the .gltf last: when it appears, everything it names is already in place
+        for p in sorted(tmps, key=lambda p: p == out):
+            os.replace(tmps[p], p)
+            sizes[p] = p.stat().st_size
+        return sizes
+    except BaseException:
+        for tmp in tmps.values():
+            Path(tmp).unlink(missing_ok=True)
+        raise
