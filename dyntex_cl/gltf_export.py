@@ -48,6 +48,8 @@ from .errors import DyntexError, InputError
 TOLERANCE_PX = 0.3     # a window side is refined until its linear-blend error is below this (any frame)
 LIMIT_PX = 0.5         # the contract's fidelity bound; an export above it fails
 MAX_BINS = 64
+STILL_TRANSLATION_PX = 1e-3   # a local translation that moves less than this is written without a channel
+STILL_ROTATION = 1e-7         # quaternion components, likewise
 LAYER_DZ = 0.01
 FRAME_CHUNK = 24       # frames evaluated at once on the host
 
@@ -608,6 +610,13 @@ def _build(scene, plan, textures, keys, background, *, animate):
     q = _quat_z(loc_ang).astype(np.float32)
     q /= np.linalg.norm(q.astype(np.float64), axis=-1, keepdims=True).astype(np.float32)
     t3 = np.concatenate([loc_t, np.zeros(loc_t.shape[:-1] + (1,))], axis=-1).astype(np.float32)
+    # A joint whose local translation (or rotation) moves by less than STILL_* over the loop is written
+    # still, at its first key: a chain joint's offset from its parent is a rest segment, constant but for
+    # float32 rounding of the posed points. The self-check below evaluates exactly what is written.
+    moving = {"translation": np.abs(t3 - t3[:1]).max(axis=(0, 2), initial=0.0) > STILL_TRANSLATION_PX,
+              "rotation": np.abs(q - q[:1]).max(axis=(0, 2), initial=0.0) > STILL_ROTATION}
+    t3[:, ~moving["translation"]] = t3[:1, ~moving["translation"]]
+    q[:, ~moving["rotation"]] = q[:1, ~moving["rotation"]]
     ibm = np.zeros((Jn, 4, 4))
     for i in range(Jn):
         c, s = np.cos(rest[i, 0]), np.sin(rest[i, 0])
@@ -686,7 +695,7 @@ def _build(scene, plan, textures, keys, background, *, animate):
         t_acc = None
         for i in range(Jn):
             for path, vals in (("translation", t3[:, i]), ("rotation", q[:, i])):
-                if np.all(vals == vals[0]):
+                if not moving[path][i]:
                     continue
                 if t_acc is None:
                     t_acc = accessor(times, F32, "SCALAR", minmax=True)
