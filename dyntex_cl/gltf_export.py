@@ -263,15 +263,24 @@ class Plan:
         n = len(B["s"])
         geom = self.geom
         if n:
-            seg_j = np.array([self.seg_joint[(int(s), int(j))] for s, j in zip(B["s"], B["j"])], np.int64)
+            # a skeleton's segment joints are consecutive: joint (s, j) = base[s] + j
+            base = np.zeros(self.rig.count, np.int64)
+            for (s_, j_), jt in self.seg_joint.items():
+                if j_ == 0:
+                    base[s_] = jt
+            seg_j = base[B["s"]] + B["j"]
             wf = B["w"] * B["fade"]
             plain = B["side"] == 0
             rows.append(B["v"][plain]); joints.append(seg_j[plain]); weights.append(wf[plain])
             sl = geom.seg_len.astype(np.float32).astype(np.float64)
             hw = geom.half_window.astype(np.float32).astype(np.float64)
-            for key in sorted(set(zip(B["s"][~plain].tolist(), B["j"][~plain].tolist(), B["side"][~plain].tolist()))):
-                s, j, sd = key
-                idx = np.flatnonzero((B["s"] == s) & (B["j"] == j) & (B["side"] == sd))
+            win = np.flatnonzero(~plain)
+            code = (B["s"][win] * (int(B["j"].max(initial=0)) + 2) + B["j"][win]) * 3 + B["side"][win]
+            order = np.argsort(code, kind="stable")
+            ucode, first = np.unique(code[order], return_index=True)
+            for u, idx in zip(ucode, np.split(win[order], first[1:])):
+                s, j, sd = int(B["s"][idx[0]]), int(B["j"][idx[0]]), int(B["side"][idx[0]])
+                key = (s, j, sd)
                 K = self.bins.get(key, 0)
                 a, g = B["a"][idx], B["g"][idx]
                 if K == 0:
@@ -412,24 +421,29 @@ def _trs_matrices(t, q):
     return M
 
 
-def evaluate_keys(parent, local_t, local_q, ibm, JI, JW, rest_pos):
-    """Skinned positions (F, V, 3) per the glTF 2.0 spec at the keyframes.
+def joint_matrices(parent, local_t, local_q, ibm):
+    """Joint matrices global(joint) * inverseBindMatrix (F, J, 4, 4) from node TRS at each key.
 
-    parent (J,) with parents before children; local_t (F, J, 3), local_q (F, J, 4) node TRS at each key;
-    ibm (J, 4, 4) inverse bind matrices; JI/JW (V, n) joints and weights; rest_pos (V, 3).
+    parent (J,) with parents before children; local_t (F, J, 3), local_q (F, J, 4); ibm (J, 4, 4).
     """
     L = _trs_matrices(local_t.astype(np.float64), local_q.astype(np.float64))
     G = np.empty_like(L)
     for i, p in enumerate(parent):
         G[:, i] = L[:, i] if p < 0 else G[:, p] @ L[:, i]
-    Mj = G @ ibm.astype(np.float64)[None]
+    return G @ ibm.astype(np.float64)[None]
+
+
+def evaluate_keys(Mj, JI, JW, rest_pos):
+    """Skinned positions (F, V, 3) per the glTF 2.0 spec at the keyframes: sum_k w_k Mj[j_k] v."""
     v = np.concatenate([rest_pos.astype(np.float64), np.ones((len(rest_pos), 1))], axis=1)
-    out = np.zeros((L.shape[0], len(rest_pos), 3))
-    for k in range(JI.shape[1]):
-        m = JW[:, k] > 0
-        if m.any():
-            out[:, m] += JW[m, k].astype(np.float64)[None, :, None] * np.einsum(
-                "fvij,vj->fvi", Mj[:, JI[m, k], :3, :], v[m])
+    out = np.zeros((Mj.shape[0], len(rest_pos), 3))
+    for i in range(0, Mj.shape[0], FRAME_CHUNK):
+        M = Mj[i:i + FRAME_CHUNK, :, :3, :]
+        for k in range(JI.shape[1]):
+            m = np.flatnonzero(JW[:, k] > 0)
+            if m.size:
+                out[i:i + FRAME_CHUNK, m] += JW[m, k].astype(np.float64)[None, :, None] * np.einsum(
+                    "fvij,vj->fvi", M[:, JI[m, k]], v[m])
     return out
 
 
@@ -639,6 +653,7 @@ def _build(scene, plan, textures, keys, background, *, animate):
                                                              "MAT4")))
 
     # meshes
+    Mj = joint_matrices(parent, t3, q, ibm) if skinned else None
     start = 0
     max_err = 0.0
     rest_all = []
@@ -672,7 +687,7 @@ def _build(scene, plan, textures, keys, background, *, animate):
         doc.nodes.append(g.Node(name=layer.name, mesh=len(doc.meshes) - 1, skin=0 if skinned else None))
         scene_nodes.append(len(doc.nodes) - 1)
         if skinned:
-            got = evaluate_keys(parent, t3, q, ibm, JI, JW, pos)
+            got = evaluate_keys(Mj, JI, JW, pos)
             want = plan.target[:, sl]
             err = np.linalg.norm(got[..., :2] - want, axis=-1)
             max_err = max(max_err, float(err.max(initial=0.0)))
