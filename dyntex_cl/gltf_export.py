@@ -467,6 +467,45 @@ def _inputs_of(scene):
     return out
 
 
+def _key_motion(rt, scene, motion, skinner, keys, loop, key_fps, chunk=64):
+    """Deformed polylines (n, P, 2) and the skinning kernel's vertices (n, V, 2) of the keys, float64.
+
+    At the scene's rate a key is a frame: exactly what ``simulate --with-mesh`` computes (the kernel on
+    ``Motion.points_dev``). At another rate key n shows the loop at time n / key_fps: the modal
+    coordinates of the loop's frames are a periodic, band-limited sequence (every mode's frequency is
+    below the scene's Nyquist rate, mechanics.check_frequencies), so their trigonometric interpolation
+    gives the motion between frames (and the frames themselves where a key falls on one); the pose
+    and skinning kernels then run on those modal rows.
+    """
+    import pyopencl as cl
+
+    same_rate = abs(key_fps - float(scene.fps)) < 1e-9
+    if not same_rate:
+        F = scene.loop_frames
+        q = motion.modal(np.arange(F)).astype(np.float64)               # (F, S, R)
+        X = np.fft.rfft(q, axis=0)
+        k = np.arange(X.shape[0])
+        amp = np.where((k == 0) | ((F % 2 == 0) & (k == F // 2)), 1.0, 2.0) / F
+    pts_out, verts_out = [], []
+    for i in range(0, keys.size, chunk):
+        part = keys[i:i + chunk]
+        if same_rate:
+            points_dev, n = motion.points_dev(part)
+        else:
+            u = np.mod(part, loop) * (float(scene.fps) / key_fps)       # time in scene frames
+            phase = np.exp(2j * np.pi * np.outer(u, k) / F)              # (n, K)
+            rows = np.einsum("nk,ksr->nsr", phase * amp, X).real.astype(np.float32)
+            modal_dev = cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                  hostbuf=np.ascontiguousarray(rows))
+            points_dev, _ = motion.poser.pose_dev(modal_dev, np.arange(part.size))
+            n = part.size
+        host = np.empty((n, skinner.point_count, 2), np.float32)
+        cl.enqueue_copy(rt.queue, host, points_dev)
+        pts_out.append(host.astype(np.float64))
+        verts_out.append(skinner.vertices(points_dev, n).astype(np.float64))
+    return np.concatenate(pts_out), np.concatenate(verts_out)
+
+
 def export_command(args) -> int:
     """``dyntex export SCENE -o LOOP.glb|LOOP.gltf [--frames RANGE] [--fps N]``."""
     import dataclasses
@@ -487,13 +526,20 @@ def export_command(args) -> int:
         raise InputError(f"-o: '{out}' has extension '{out.suffix}'; expected .glb (binary glTF) or .gltf "
                          "(JSON glTF with a .bin and the textures beside it)")
     scene = load_scene(args.scene)
+    loop = scene.loop_frames
+    key_fps = float(scene.fps)
     if args.fps is not None:
         if not (args.fps > 0 and np.isfinite(args.fps)):
-            raise InputError(f"--fps: got {args.fps:g}; expected a frame rate > 0")
-        scene = dataclasses.replace(scene, fps=float(args.fps))
-        if scene.loop_frames < 1:
-            raise InputError(f"--fps: {args.fps:g} gives a loop of 0 frames for a period of {scene.period_s:g} s")
-    frames = parse_frames(args.frames, scene.loop_frames)
+            raise InputError(f"--fps: got {args.fps:g}; expected a keyframe rate > 0")
+        key_fps = float(args.fps)
+        # the clip must close on the loop: period x rate keys exactly
+        per_loop = loop / scene.fps * key_fps
+        if abs(per_loop - round(per_loop)) > 1e-6 * max(1.0, per_loop) or round(per_loop) < 1:
+            raise InputError(f"--fps: {args.fps:g} keys/s over the loop of {loop / scene.fps:g} s gives "
+                             f"{per_loop:g} keys; expected a rate that gives a whole number of keys per loop "
+                             f"(e.g. {scene.fps:g}, {2 * scene.fps:g})")
+        loop = int(round(per_loop))
+    frames = parse_frames(args.frames, loop)
     folder = out.parent if str(out.parent) else Path(".")
     probe = folder
     while not probe.exists():
@@ -515,14 +561,12 @@ def export_command(args) -> int:
     motion = Motion(rt, scene, rig)
     textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
     meshes = build_meshes(scene, rig, textures)
-    keys = _keyframes(frames, scene.loop_frames)
+    keys = _keyframes(frames, loop)
     skinner = Skinner(rt, rig, meshes)
-    pts = motion.points(keys).astype(np.float64) if rig.count else np.zeros((keys.size, 0, 2))
-    # exactly what `simulate --with-mesh` computes: the skinning kernel on Motion.points_dev
     if rig.count:
-        verts = np.concatenate([skinner.vertices(*motion.points_dev(keys[i:i + 64]))
-                                for i in range(0, keys.size, 64)]).astype(np.float64)
+        pts, verts = _key_motion(rt, scene, motion, skinner, keys, loop, key_fps)
     else:
+        pts = np.zeros((keys.size, 0, 2))
         verts = np.repeat(skinner.vertex_rest[None].astype(np.float64), keys.size, axis=0)
     say = (lambda *a: None) if args.quiet else print
     plan = Plan(scene, rig, meshes, pts, verts, log=say)
@@ -533,7 +577,7 @@ def export_command(args) -> int:
         background = ("image", load_background(scene))
     elif scene.background[3] > 0:
         background = ("colour", scene.background)
-    doc, blob, images, max_err = _build(scene, plan, textures, keys, background, animate=rig.count > 0)
+    doc, blob, images, max_err = _build(scene, plan, textures, keys, key_fps, background, animate=rig.count > 0)
     if max_err > LIMIT_PX:
         raise DyntexError(f"export: skinned vertices lie up to {max_err:.3f} px from the kernel's "
                           f"(limit {LIMIT_PX} px); nothing written")
@@ -543,16 +587,15 @@ def export_command(args) -> int:
         nbins = sum(plan.J.baked)
         print(f"wrote {out}: {sum(sizes.values())} bytes ({', '.join(f'{p.name} {n}' for p, n in sizes.items())}); "
               f"{sum(1 for m in meshes if m.vertex_count)} meshes, {nj} joints ({nbins} baked in joint windows), "
-              f"{keys.size} keyframes at {scene.fps:g} fps ({(keys.size - 1) / scene.fps:g} s); "
+              f"{keys.size} keyframes at {key_fps:g} fps ({(keys.size - 1) / key_fps:g} s); "
               f"max skinning error {max_err:.4f} px; in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
-def _build(scene, plan, textures, keys, background, *, animate):
+def _build(scene, plan, textures, keys, fps, background, *, animate):
     import pygltflib as g
 
     W, H = scene.width, scene.height
-    fps = float(scene.fps)
     blob = bytearray()
     doc = g.GLTF2(asset=g.Asset(version="2.0", generator="dyntex-cl export"))
     doc.extensionsUsed = ["KHR_materials_unlit"]
@@ -672,7 +715,8 @@ def _build(scene, plan, textures, keys, background, *, animate):
                      TEXCOORD_0=accessor(uv, F32, "VEC2", 34962))
         if skinned:
             JI, JW = plan.JI[sl], plan.JW[sl].astype(np.float32)
-            JW /= JW.sum(axis=1, keepdims=True)
+            # sum exactly 1 as far as float32 goes: the rounding residue onto the largest (first) weight
+            JW[:, 0] = (1.0 - JW[:, 1:].astype(np.float64).sum(axis=1)).astype(np.float32)
             jtype, jdt = (U8, np.uint8) if Jn <= 256 else ((U16, np.uint16) if Jn <= 65536 else (None, None))
             if jtype is None:
                 raise DyntexError(f"export: {Jn} joints; glTF joint indices stop at 65535")

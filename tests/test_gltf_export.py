@@ -401,6 +401,17 @@ def test_frames_and_fps_options(tmp_path, tiny):
     asset = Asset(out)
     times = asset.accessor(asset.doc["animations"][0]["samplers"][0]["input"]).ravel()
     np.testing.assert_allclose(times, np.arange(25) / 24, atol=1e-6)    # period 1 s at 24 keys/s
+    # key n shows the loop at time n / 24: the even keys are the scene's frames
+    sc, layers = _scene_facts(scene)
+    nodes = _mesh_nodes(asset)
+    for i, layer in enumerate(layers):
+        for n in range(0, 25, 2):
+            got = skinned_positions(asset, nodes[layer["name"]], n / 24)
+            want = npz[f"mesh{i}_vertices"][(n // 2) % 12]
+            assert np.hypot(got[:, 0] - want[:, 0], got[:, 1] - (sc["height"] - want[:, 1])).max() < 0.5
+    p = run_cli("export", scene, "-o", tmp_path / "odd.glb", "--fps", "7.5")
+    assert p.returncode == 2 and "--fps" in p.stderr and "whole number" in p.stderr
+    assert not (tmp_path / "odd.glb").exists()
 
 
 def test_baked_window_joints_when_the_blend_is_not_enough(tmp_path, tiny):
