@@ -549,7 +549,6 @@ def export_command(args) -> int:
     if not os.access(probe, os.W_OK | os.X_OK):
         raise InputError(f"-o: the folder '{probe}' is not writable")
     stem = out.stem
-    layer_names = [layer.name for layer in scene.layers]
     targets = [out] + ([out.with_suffix(".bin")] if ext == ".gltf" else [])
     inputs = _inputs_of(scene)
     for tpath in targets:
@@ -581,7 +580,7 @@ def export_command(args) -> int:
     if max_err > LIMIT_PX:
         raise DyntexError(f"export: skinned vertices lie up to {max_err:.3f} px from the kernel's "
                           f"(limit {LIMIT_PX} px); nothing written")
-    sizes = _write(out, doc, blob, images, stem, layer_names, inputs)
+    sizes = _write(out, doc, blob, images, stem, inputs)
     if not args.quiet:
         nj = len(plan.J.names)
         nbins = sum(plan.J.baked)
@@ -770,11 +769,25 @@ def _build(scene, plan, textures, keys, fps, background, *, animate):
     return doc, blob, images, max_err
 
 
-def _write(out: Path, doc, blob, images, stem, layer_names, inputs) -> dict:
+def _write(out: Path, doc, blob, images, stem, inputs) -> dict:
     """Write the asset under temporary names in its folder, verify each file, then rename into place."""
     import pygltflib as g
 
     folder = out.parent if str(out.parent) else Path(".")
+    files = {}
+    if out.suffix.lower() == ".gltf":
+        bin_path = out.with_suffix(".bin")
+        doc.buffers[0].uri = bin_path.name
+        files[bin_path] = bytes(blob)
+        for idx, name, png in images:
+            safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
+            p = folder / f"{stem}_{idx}_{safe}.png"
+            doc.images[idx].uri = p.name
+            doc.images[idx].mimeType = None
+            files[p] = png
+        for p in files:
+            if p.resolve() in inputs:
+                raise InputError(f"-o: '{p}' would overwrite an input of the scene; choose another output name")
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -798,22 +811,12 @@ def _write(out: Path, doc, blob, images, stem, layer_names, inputs) -> dict:
             tmps[out] = tmp
             data = b"".join(doc.save_to_bytes())
             tmp.write_bytes(data)
+            if tmp.read_bytes() != data:
+                raise DyntexError(f"export: {tmp} did not read back whole")
             back = g.GLTF2.load_binary(str(tmp))
             if back.binary_blob() is None or len(back.binary_blob()) < len(blob) or len(back.nodes) != len(doc.nodes):
                 raise DyntexError(f"export: {tmp} did not read back whole")
         else:
-            bin_path = out.with_suffix(".bin")
-            doc.buffers[0].uri = bin_path.name
-            files = {bin_path: bytes(blob)}
-            for idx, name, png in images:
-                safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
-                p = folder / f"{stem}_{idx}_{safe}.png"
-                doc.images[idx].uri = p.name
-                doc.images[idx].mimeType = None
-                files[p] = png
-            for p in files:
-                if p.resolve() in inputs:
-                    raise InputError(f"-o: '{p}' would overwrite an input of the scene; choose another output name")
             text = json.dumps(json.loads(doc.to_json()), separators=(",", ":"), sort_keys=True)
             files[out] = text.encode()
             for p, data in files.items():

@@ -545,7 +545,10 @@ def _blender_frames(path, fps, frames, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["glb", "gltf"])
 def test_blender_imports_and_plays_the_loop(demo, kind, tmp_path):
-    pytest.importorskip("bpy")
+    import importlib.util
+
+    if importlib.util.find_spec("bpy") is None:          # found, not imported: bpy runs in its own process
+        pytest.skip("Blender as a Python module (bpy, Python 3.11) is not installed")
     from scipy.spatial import cKDTree
 
     sc, layers = _scene_facts(demo["scene"])
@@ -576,3 +579,10 @@ def test_blender_imports_and_plays_the_loop(demo, kind, tmp_path):
             checked += 1
     assert checked >= 3
     assert "background" in res["meshes"]
+
+
+def test_export_is_byte_stable(tiny, tmp_path):
+    scene, glb, _ = tiny
+    again = tmp_path / "again.glb"
+    run_cli("export", scene, "-o", again, "--quiet", check=True)
+    assert again.read_bytes() == glb.read_bytes()
