@@ -105,8 +105,8 @@ def _rot(angle):
 def _frames_at(pts, g, seg, nseg, along, seg_len, half):
     """C and T of skin.cl's dt_frame for polylines ``pts`` (..., P, 2) at bindings (g, seg, along) (N,)."""
     a, b = pts[..., g, :], pts[..., g + 1, :]
-    l = seg_len[g]
-    C = a + (along / l)[:, None] * (b - a)
+    length = seg_len[g]
+    C = a + (along / length)[:, None] * (b - a)
 
     def unit(v):
         return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
@@ -115,14 +115,14 @@ def _frames_at(pts, g, seg, nseg, along, seg_len, half):
     T = t.copy()
     h0, h1 = half[g], half[np.minimum(g + 1, len(half) - 1)]
     start = (seg > 0) & (along < h0)
-    end = ~start & (seg < nseg - 1) & (along > l - h1)
+    end = ~start & (seg < nseg - 1) & (along > length - h1)
     if start.any():
         tp = unit(a[..., start, :] - pts[..., g[start] - 1, :])
         beta = np.clip(0.5 + 0.5 * along[start] / h0[start], 0.0, 1.0)[:, None]
         T[..., start, :] = unit((1 - beta) * tp + beta * t[..., start, :])
     if end.any():
         tn = unit(pts[..., g[end] + 2, :] - b[..., end, :])
-        beta = np.clip(0.5 * (along[end] - (l[end] - h1[end])) / h1[end], 0.0, 1.0)[:, None]
+        beta = np.clip(0.5 * (along[end] - (length[end] - h1[end])) / h1[end], 0.0, 1.0)[:, None]
         T[..., end, :] = unit((1 - beta) * t[..., end, :] + beta * tn)
     return C, T
 
@@ -176,7 +176,7 @@ def _inverse_apply(tr, v):
 class Plan:
     """Joints, per-vertex influences and the keyframes of one export (everything but the file)."""
 
-    def __init__(self, scene, rig, meshes, points, vertices, *, log=print):
+    def __init__(self, scene, rig, meshes, points, vertices):
         from .mesh import skeleton_geometry
 
         self.scene, self.rig, self.meshes = scene, rig, meshes
@@ -216,7 +216,7 @@ class Plan:
         self.dp_px = points.astype(np.float64)
         self._bindings()
         self.bins = {}                                           # window side -> K
-        self._refine(log)
+        self._refine()
 
     # -- bindings -----------------------------------------------------------
 
@@ -260,6 +260,12 @@ class Plan:
         B = self.bind
         V = len(self.rest_gl)
         rows, joints, weights = [], [], []
+
+        def add(r, jt, w):
+            rows.append(r)
+            joints.append(np.broadcast_to(jt, np.shape(r)))
+            weights.append(w)
+
         n = len(B["s"])
         geom = self.geom
         if n:
@@ -271,14 +277,14 @@ class Plan:
             seg_j = base[B["s"]] + B["j"]
             wf = B["w"] * B["fade"]
             plain = B["side"] == 0
-            rows.append(B["v"][plain]); joints.append(seg_j[plain]); weights.append(wf[plain])
+            add(B["v"][plain], seg_j[plain], wf[plain])
             sl = geom.seg_len.astype(np.float32).astype(np.float64)
             hw = geom.half_window.astype(np.float32).astype(np.float64)
             win = np.flatnonzero(~plain)
             code = (B["s"][win] * (int(B["j"].max(initial=0)) + 2) + B["j"][win]) * 3 + B["side"][win]
             order = np.argsort(code, kind="stable")
             ucode, first = np.unique(code[order], return_index=True)
-            for u, idx in zip(ucode, np.split(win[order], first[1:])):
+            for idx in np.split(win[order], first[1:]) if win.size else []:
                 s, j, sd = int(B["s"][idx[0]]), int(B["j"][idx[0]]), int(B["side"][idx[0]])
                 key = (s, j, sd)
                 K = self.bins.get(key, 0)
@@ -293,7 +299,7 @@ class Plan:
                         beta = np.clip(0.5 * (a - (sl[g] - h1)) / h1, 0.0, 1.0)
                         pairs = ((self.seg_joint[(s, j)], 1 - beta), (self.seg_joint[(s, j + 1)], beta))
                     for jt, bw in pairs:
-                        rows.append(B["v"][idx]); joints.append(np.full(idx.size, jt)); weights.append(wf[idx] * bw)
+                        add(B["v"][idx], jt, wf[idx] * bw)
                     continue
                 lo, hi = float(a.min()), float(a.max())
                 width = max(hi - lo, 1e-9)
@@ -301,7 +307,7 @@ class Plan:
                 for bb in np.unique(b).tolist():
                     jt = self._bin_joint(s, j, sd, K, bb, lo + (bb + 0.5) * width / K, int(g[0]))
                     sel = idx[b == bb]
-                    rows.append(B["v"][sel]); joints.append(np.full(sel.size, jt)); weights.append(wf[sel])
+                    add(B["v"][sel], jt, wf[sel])
         rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
         joints = np.concatenate(joints) if joints else np.zeros(0, np.int64)
         weights = np.concatenate(weights) if weights else np.zeros(0)
@@ -361,7 +367,7 @@ class Plan:
             out[:, m] += JW[m, k][None, :, None] * _apply(glob[:, JI[m, k]], local[None, m, k])
         return out
 
-    def _refine(self, log):
+    def _refine(self):
         self._bin_index = {}
         B = self.bind
         sides = B["side"] > 0
@@ -508,8 +514,6 @@ def _key_motion(rt, scene, motion, skinner, keys, loop, key_fps, chunk=64):
 
 def export_command(args) -> int:
     """``dyntex export SCENE -o LOOP.glb|LOOP.gltf [--frames RANGE] [--fps N]``."""
-    import dataclasses
-
     from .dynamics import Motion
     from .frames import parse_frames
     from .images import read_image
@@ -567,8 +571,7 @@ def export_command(args) -> int:
     else:
         pts = np.zeros((keys.size, 0, 2))
         verts = np.repeat(skinner.vertex_rest[None].astype(np.float64), keys.size, axis=0)
-    say = (lambda *a: None) if args.quiet else print
-    plan = Plan(scene, rig, meshes, pts, verts, log=say)
+    plan = Plan(scene, rig, meshes, pts, verts)
     background = None
     if isinstance(scene.background, Path):
         from .raster import load_background
@@ -761,8 +764,15 @@ def _build(scene, plan, textures, keys, fps, background, *, animate):
                 samplers.append(g.AnimationSampler(input=t_acc, output=out_acc, interpolation="LINEAR"))
                 channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
                                                    target=g.AnimationChannelTarget(node=first_joint + i, path=path)))
-        if channels:
-            doc.animations.append(g.Animation(name="loop", samplers=samplers, channels=channels))
+        if not channels:
+            # a rig that never moves (wind strength 0): the clip still exists and lasts F / fps, through one
+            # constant channel on the still root joint (glTF wants at least one channel per animation)
+            t_acc = accessor(times, F32, "SCALAR", minmax=True)
+            samplers.append(g.AnimationSampler(input=t_acc, output=accessor(q[:, 0], F32, "VEC4"),
+                                               interpolation="LINEAR"))
+            channels.append(g.AnimationChannel(sampler=0, target=g.AnimationChannelTarget(node=first_joint,
+                                                                                          path="rotation")))
+        doc.animations.append(g.Animation(name="loop", samplers=samplers, channels=channels))
     doc.scenes.append(g.Scene(name=scene.path.stem, nodes=scene_nodes))
     doc.scene = 0
     doc.buffers.append(g.Buffer(byteLength=len(blob)))

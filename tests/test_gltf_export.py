@@ -586,3 +586,17 @@ def test_export_is_byte_stable(tiny, tmp_path):
     again = tmp_path / "again.glb"
     run_cli("export", scene, "-o", again, "--quiet", check=True)
     assert again.read_bytes() == glb.read_bytes()
+
+
+def test_still_rig_keeps_the_loop_clip(tmp_path):
+    """Wind strength 0: nothing moves, yet the clip "loop" is there and lasts F / fps."""
+    scene = write_tiny_scene(tmp_path / "s", strength=0.0)
+    out = tmp_path / "still.glb"
+    run_cli("export", scene, "-o", out, check=True)
+    asset = Asset(out)
+    (anim,) = asset.doc["animations"]
+    assert anim["name"] == "loop" and len(anim["channels"]) == 1
+    times = asset.accessor(anim["samplers"][0]["input"]).ravel()
+    assert times[-1] == np.float32(12 / 12) and len(times) == 13
+    node = _mesh_nodes(asset)["front"]
+    np.testing.assert_allclose(skinned_positions(asset, node, 0.3), skinned_positions(asset, node, 0.0), atol=1e-4)
