@@ -223,35 +223,37 @@ class Plan:
     def _bindings(self):
         """Flat list of the kernel's bindings: vertex, skeleton, segment, along, weight, fade, window side."""
         ms = self.meshes
-        if not ms:
-            self.bind = {k: np.zeros(0, np.int64) for k in ("v", "s", "j", "g")}
-            self.bind.update(a=np.zeros(0), w=np.zeros(0), side=np.zeros(0, np.int64))
-            return
+        geom = self.geom
+        empty_i, empty_f = np.zeros(0, np.int64), np.zeros(0)
+        self.bind = dict(v=empty_i, s=empty_i, j=empty_i, g=empty_i, nseg=empty_i, a=empty_f, w=empty_f,
+                         fade=empty_f, side=empty_i)
+        if not ms or geom is None:
+            return                                                # nothing is bound: every vertex is still
         skel = np.concatenate([m.skeleton for m in ms])
         seg = np.concatenate([m.segment for m in ms])
         along = np.concatenate([m.along_px for m in ms]).astype(np.float32)
         weight = np.concatenate([m.weight for m in ms]).astype(np.float32)
         vv, kk = np.nonzero(skel >= 0)
+        if vv.size == 0:
+            return
         s, j = skel[vv, kk].astype(np.int64), seg[vv, kk].astype(np.int64)
+        # the kernel's inputs are float32: evaluate its conditions on the same numbers
         a = along[vv, kk].astype(np.float64)
         w = weight[vv, kk].astype(np.float64)
-        geom = self.geom
-        if geom is None:
-            s = s[:0]
-        g = np.asarray(geom.offsets)[s] + j if geom is not None else s
-        nseg = (np.asarray(geom.offsets)[s + 1] - np.asarray(geom.offsets)[s] - 1) if geom is not None else s
-        fade_w = geom.root_fade_px.astype(np.float32).astype(np.float64)[s] if geom is not None else np.zeros(0)
+        offsets = np.asarray(geom.offsets)
+        g = offsets[s] + j
+        nseg = offsets[s + 1] - offsets[s] - 1
+        fade_w = geom.root_fade_px.astype(np.float32).astype(np.float64)[s]
         fade = np.ones_like(a)
         m = (j == 0) & (a < 0) & (fade_w > 0)
         fade[m] = np.clip(1.0 + a[m] / fade_w[m], 0.0, 1.0)
         side = np.zeros_like(s)                                   # 0 none, 1 start window, 2 end window
-        if geom is not None and len(s):
-            sl = geom.seg_len.astype(np.float32).astype(np.float64)
-            hw = geom.half_window.astype(np.float32).astype(np.float64)
-            start = (j > 0) & (a < hw[g])
-            end = ~start & (j < nseg - 1) & (a > sl[g] - hw[np.minimum(g + 1, len(hw) - 1)])
-            side[start], side[end] = 1, 2
-        self.bind = dict(v=vv[: len(s)], s=s, j=j, g=g, nseg=nseg, a=a, w=w, fade=fade, side=side)
+        sl = geom.seg_len.astype(np.float32).astype(np.float64)
+        hw = geom.half_window.astype(np.float32).astype(np.float64)
+        start = (j > 0) & (a < hw[g])
+        end = ~start & (j < nseg - 1) & (a > sl[g] - hw[np.minimum(g + 1, len(hw) - 1)])
+        side[start], side[end] = 1, 2
+        self.bind = dict(v=vv, s=s, j=j, g=g, nseg=nseg, a=a, w=w, fade=fade, side=side)
 
     # -- influences ---------------------------------------------------------
 
@@ -368,10 +370,15 @@ class Plan:
         return out
 
     def _refine(self):
+        """Bin the window sides whose linear blend misses the kernel, doubling K until all are within tolerance.
+
+        Ends with the influences of the last binning evaluated (K stops at MAX_BINS; the export's own check
+        then decides against LIMIT_PX).
+        """
         self._bin_index = {}
         B = self.bind
         sides = B["side"] > 0
-        for _ in range(8):
+        while True:
             self.JI, self.JW = self._influences()
             parent, rest, glob = self.J.arrays()
             err = np.zeros(len(self.rest_gl))
@@ -379,8 +386,6 @@ class Plan:
                 pos = self._skin(self.JI, self.JW, glob[i:i + FRAME_CHUNK], rest)
                 err = np.maximum(err, np.linalg.norm(pos - self.target[i:i + FRAME_CHUNK], axis=-1).max(axis=0))
             bad_v = err > TOLERANCE_PX
-            if not bad_v.any() or not sides.any():
-                break
             hit = sides & bad_v[B["v"]]
             keys = set(zip(B["s"][hit].tolist(), B["j"][hit].tolist(), B["side"][hit].tolist()))
             keys = {k for k in keys if self.bins.get(k, 0) < MAX_BINS}
@@ -725,7 +730,9 @@ def _build(scene, plan, textures, keys, fps, background, *, animate):
             for k in range(JI.shape[1] // 4):
                 attrs[f"JOINTS_{k}"] = accessor(JI[:, 4 * k:4 * k + 4].astype(jdt), jtype, "VEC4", 34962)
                 attrs[f"WEIGHTS_{k}"] = accessor(JW[:, 4 * k:4 * k + 4], F32, "VEC4", 34962)
-        tri = m.triangles[:, ::-1]          # y flips: keep counter-clockwise front faces
+        # simulate's triangles (a, b, c) written (c, b, a): flipping y turns them clockwise, and glTF's front
+        # faces are counter-clockwise (engines that cull back faces despite doubleSided still show them)
+        tri = m.triangles[:, ::-1]
         itype, idt = (U16, np.uint16) if V <= 65535 else (U32, np.uint32)
         idx = accessor(tri.reshape(-1).astype(idt), itype, "SCALAR", 34963)
         a = g.Attributes(**attrs)
