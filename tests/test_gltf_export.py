@@ -600,3 +600,17 @@ def test_still_rig_keeps_the_loop_clip(tmp_path):
     assert times[-1] == np.float32(12 / 12) and len(times) == 13
     node = _mesh_nodes(asset)["front"]
     np.testing.assert_allclose(skinned_positions(asset, node, 0.3), skinned_positions(asset, node, 0.0), atol=1e-4)
+
+
+def test_triangles_are_simulates_facing_the_camera(tiny):
+    scene, glb, npz = tiny
+    asset = Asset(glb)
+    _, layers = _scene_facts(scene)
+    nodes = _mesh_nodes(asset)
+    for i, layer in enumerate(layers):
+        prim = asset.doc["meshes"][asset.doc["nodes"][nodes[layer["name"]]]["mesh"]]["primitives"][0]
+        tri = asset.accessor(prim["indices"]).reshape(-1, 3).astype(np.int64)
+        np.testing.assert_array_equal(tri, npz[f"mesh{i}_triangles"][:, ::-1])
+        p = asset.accessor(prim["attributes"]["POSITION"]).astype(np.float64)
+        a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
+        assert (np.cross(b - a, c - a)[:, 2] > 0).all()            # counter-clockwise seen from +z
