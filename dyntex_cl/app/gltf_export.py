@@ -43,7 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DyntexError, InputError
+from ..device.arrays import to_device
+from ..errors import DyntexError, InputError
 
 TOLERANCE_PX = 0.3     # a window side is refined until its linear-blend error is below this (any frame)
 LIMIT_PX = 0.5         # the contract's fidelity bound; an export above it fails
@@ -72,7 +73,7 @@ def _png(rgba8: np.ndarray) -> bytes:
 
 def _srgb8_straight(premul: np.ndarray) -> np.ndarray:
     """Premultiplied linear RGBA float -> straight-alpha sRGB uint8 (what glTF textures hold)."""
-    from .images import linear_to_srgb
+    from ..io.images import linear_to_srgb
 
     p = np.asarray(premul, np.float64)
     a = np.clip(p[..., 3:4], 0.0, 1.0)
@@ -177,7 +178,7 @@ class Plan:
     """Joints, per-vertex influences and the keyframes of one export (everything but the file)."""
 
     def __init__(self, scene, rig, meshes, points, vertices):
-        from .mesh import skeleton_geometry
+        from ..mesh.meshes import skeleton_geometry
 
         self.scene, self.rig, self.meshes = scene, rig, meshes
         H = float(scene.height)
@@ -488,8 +489,6 @@ def _key_motion(rt, scene, motion, skinner, keys, loop, key_fps, chunk=64):
     gives the motion between frames (and the frames themselves where a key falls on one); the pose
     and skinning kernels then run on those modal rows.
     """
-    import pyopencl as cl
-
     same_rate = abs(key_fps - float(scene.fps)) < 1e-9
     if not same_rate:
         F = scene.loop_frames
@@ -501,32 +500,27 @@ def _key_motion(rt, scene, motion, skinner, keys, loop, key_fps, chunk=64):
     for i in range(0, keys.size, chunk):
         part = keys[i:i + chunk]
         if same_rate:
-            points_dev, n = motion.points_dev(part)
+            points = motion.points_dev(part)
         else:
             u = np.mod(part, loop) * (float(scene.fps) / key_fps)       # time in scene frames
             phase = np.exp(2j * np.pi * np.outer(u, k) / F)              # (n, K)
             rows = np.einsum("nk,ksr->nsr", phase * amp, X).real.astype(np.float32)
-            modal_dev = cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                                  hostbuf=np.ascontiguousarray(rows))
-            points_dev, _ = motion.poser.pose_dev(modal_dev, np.arange(part.size))
-            n = part.size
-        host = np.empty((n, skinner.point_count, 2), np.float32)
-        cl.enqueue_copy(rt.queue, host, points_dev)
-        pts_out.append(host.astype(np.float64))
-        verts_out.append(skinner.vertices(points_dev, n).astype(np.float64))
+            points, _ = motion.poser.pose(to_device(rt, rows), np.arange(part.size))
+        pts_out.append(points.get().astype(np.float64))
+        verts_out.append(skinner.vertices(points).astype(np.float64))
     return np.concatenate(pts_out), np.concatenate(verts_out)
 
 
 def export_command(args) -> int:
     """``dyntex export SCENE -o LOOP.glb|LOOP.gltf [--frames RANGE] [--fps N]``."""
-    from .dynamics import Motion
-    from .frames import parse_frames
-    from .images import read_image
-    from .mesh import build_meshes
-    from .rig import build_rig
-    from .runtime import Runtime
-    from .scene import load_scene
-    from .skin import Skinner
+    from ..dynamics.motion import Motion
+    from ..io.frames import parse_frames
+    from ..io.images import read_image
+    from ..mesh.meshes import build_meshes
+    from ..scene.rig import build_rig
+    from ..device.runtime import Runtime
+    from ..scene.parse import load_scene
+    from ..mesh.skin import Skinner
 
     t0 = time.perf_counter()
     out = Path(args.output)
@@ -579,7 +573,7 @@ def export_command(args) -> int:
     plan = Plan(scene, rig, meshes, pts, verts)
     background = None
     if isinstance(scene.background, Path):
-        from .raster import load_background
+        from ..raster.rasterizer import load_background
 
         background = ("image", load_background(scene))
     elif scene.background[3] > 0:
