@@ -1,8 +1,8 @@
-"""The render pipeline: scene -> rig -> dynamics -> pose -> skin -> raster -> files.
+"""``dyntex render`` and ``dyntex simulate``: check the request, run the pipeline, write and report.
 
-:class:`Renderer` holds every stage for one scene on one device and renders
-batches of frames; :func:`render_command` and :func:`simulate_command` are the
-``dyntex render`` and ``dyntex simulate`` commands built on it.
+Every option and path is checked (exit 2) before any work (:func:`plan_render`); the frames are then
+rendered by :class:`dyntex_cl.pipeline.Renderer` on this machine or by a Dask cluster, written by the
+safe frame writer (``io/writer.py``) and reported.
 """
 
 from __future__ import annotations
@@ -13,17 +13,19 @@ import os
 import platform
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .._version import __version__
 from ..pipeline import Renderer
+from .progress import Progress
 from ..errors import InputError
-from ..device.arrays import data
+from ..raster.rasterizer import encoding_for
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
 from ..io.images import read_image
-from ..io.writer import (EXR_COMPRESSIONS, EXR_LEVELLED, TIFF_COMPRESSIONS, FrameWriter, Interrupt, Progress,
+from ..io.writer import (EXR_COMPRESSIONS, EXR_LEVELLED, TIFF_COMPRESSIONS, FrameWriter, Interrupt,
                      check_compression, check_output_path, format_options, frame_file_ok, refuse_folder,
                      refuse_inputs, write_bytes_atomic)
 from ..scene.rig import build_rig
@@ -46,27 +48,38 @@ def scene_hash(scene: Scene) -> str:
     return h.hexdigest()
 
 
-def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap=None) -> int:
-    """``dyntex render``: validate everything, then render, write and report.
+@dataclass
+class RenderJob:
+    """A checked ``dyntex render`` request: everything decided before any work starts."""
 
-    ``renderer`` reuses stages already built for the same scene (benchmarks, tests);
-    ``wrap`` (e.g. the rig overlay) wraps the renderer built here, after every check passed.
-    """
-    from ..raster.rasterizer import encoding_for
-    from ..device.runtime import Runtime
+    scene: Scene
+    frames: np.ndarray                 # every frame asked for
+    pattern: str
+    todo: list                         # (frame, path) pairs still to write
+    skipped: int                       # frames left alone by --skip-existing
+    encoding: str                      # raster encoding: float, half or srgb8
+    options: dict                      # OpenImageIO attributes of the format
+    report: Path | None
+    dask_address: str | None
 
-    from ..budget import check, check_scene
 
-    scene = renderer.scene if renderer is not None else load_scene(scene_path)
-    F = scene.loop_frames
-    frames = parse_frames(args.frames, F)
-    max_memory = getattr(args, "max_memory", None)
-    est = check_scene(scene, max_memory=max_memory) if renderer is None else None   # issue 9: before any work
+@dataclass
+class RenderResult:
+    written: list
+    hashes: dict
+    interrupted: int | None
+    device_text: str
+    timings: dict
+    batch: int
+    workers: int
+    encode_s: float
+    elapsed_s: float
+
+
+def plan_render(scene: Scene, args) -> RenderJob:
+    """Check every option and path of ``dyntex render`` (exit 2 on any of them) before any work."""
+    frames = parse_frames(args.frames, scene.loop_frames)
     pattern = str(args.output)
-    if pattern.lower().endswith(VIDEO_FORMATS):
-        from .loopfile import render_video
-
-        return render_video(scene, args)
     check_pattern(pattern, frames)
     if not 0 <= args.png_level <= 9:
         raise InputError(f"--png-level: got {args.png_level}; expected 0 to 9")
@@ -82,112 +95,149 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         from .farm import check_dask_address
 
         check_dask_address(dask_address)
-    if args.report:
-        refuse_folder("--report", args.report)
-        check_output_path(str(Path(args.report).with_suffix(".exr")), option="--report")
+        if args.chunk < 1:
+            raise InputError(f"--chunk: got {args.chunk}; expected at least 1 frame per task")
+    report = Path(args.report) if args.report else None
+    if report is not None:
+        refuse_folder("--report", report)
+        check_output_path(str(report.with_suffix(".exr")), option="--report")
     paths = [Path(expand_pattern(pattern, int(f))) for f in frames]
-    refuse_inputs(scene, [("--report", args.report)] if args.report else [], frames=paths)
+    refuse_inputs(scene, [("--report", report)] if report else [], frames=paths)
     # --skip-existing leaves only frames that look whole: a 0-byte or undecodable file is rendered again
     todo = [(int(f), p) for f, p in zip(frames, paths)
             if not (args.skip_existing and p.exists() and frame_file_ok(p, scene.width, scene.height))]
-    skipped = len(frames) - len(todo)
-
-    progress = Progress(len(todo), quiet=args.quiet)
-    t_start = time.perf_counter()
     ext = Path(pattern).suffix.lower()
     encoding = encoding_for(pattern)
-    options = format_options(ext, exr_compression=args.exr_compression, png_level=args.png_level,
-                             jpeg_quality=args.jpeg_quality, tiff_compression=args.tiff_compression)
     if ext == ".exr" and not args.exr_float:
         encoding = "half"   # converted on the device: half the bytes to copy back and to compress
-    unassociated = encoding == "srgb8"
-    if skipped and not args.quiet:
-        progress.message(f"skipping {skipped} existing frame(s)")
-    interrupted = None
-    hashes: dict = {}
-    created: list = []
-    if dask_address:
-        from .farm import render_on_dask
+    options = format_options(ext, exr_compression=args.exr_compression, png_level=args.png_level,
+                             jpeg_quality=args.jpeg_quality, tiff_compression=args.tiff_compression)
+    return RenderJob(scene=scene, frames=frames, pattern=pattern, todo=todo, skipped=len(frames) - len(todo),
+                     encoding=encoding, options=options, report=report, dask_address=dask_address)
 
-        if args.chunk < 1:
-            raise InputError(f"--chunk: got {args.chunk}; expected at least 1 frame per task")
-        t_render = time.perf_counter()
-        with Interrupt() as stop:
-            try:
-                # the folders are made once the scheduler answered: a failed connection leaves nothing
-                written = render_on_dask(dask_address, scene, todo, encoding=encoding, unassociated=unassociated,
-                                         options=options, device=args.device, batch=args.batch,
-                                         chunk=args.chunk, progress=progress, stop=stop, hashes=hashes,
-                                         on_connected=lambda: created.extend(_make_folders(paths)))
-            except BaseException:
-                _remove_empty_folders(created)
-                raise
-            interrupted = stop.signum
-        device_text, timings, workers, batch = f"Dask cluster {dask_address}", {}, 0, args.batch
-        encode_s = 0.0
+
+def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap=None) -> int:
+    """``dyntex render``: validate everything, then render, write and report.
+
+    ``renderer`` reuses stages already built for the same scene (benchmarks, tests);
+    ``wrap`` (e.g. the rig overlay) wraps the renderer built here, after every check passed.
+    """
+    from ..budget import check_scene
+
+    scene = renderer.scene if renderer is not None else load_scene(scene_path)
+    max_memory = getattr(args, "max_memory", None)
+    estimate = check_scene(scene, max_memory=max_memory) if renderer is None else None   # issue 9: before work
+    if str(args.output).lower().endswith(VIDEO_FORMATS):
+        parse_frames(args.frames, scene.loop_frames)
+        from .loopfile import render_video
+
+        return render_video(scene, args)
+    job = plan_render(scene, args)
+    progress = Progress(len(job.todo), quiet=args.quiet)
+    t_start = time.perf_counter()
+    if job.skipped and not args.quiet:
+        progress.message(f"skipping {job.skipped} existing frame(s)")
+    if job.dask_address:
+        result = _render_on_dask(job, args, progress)
     else:
-        rt = renderer.runtime if renderer is not None else Runtime.get(args.device)
-        if est is not None:
-            check(est, max_memory, rt.memory_bytes())
-        renderer = renderer or Renderer(rt, scene)
-        if wrap is not None:
-            renderer = wrap(renderer)
-        created = _make_folders(paths)
-        for note in renderer.motion.notes:
-            progress.message(f"note: {note}")
-        writer = FrameWriter(workers=args.workers or None, progress=progress)
-        batch = renderer.batch_size(args.batch)
-        t_render = time.perf_counter()
-        with Interrupt() as stop:
-            ok = False
-            try:
-                for i in range(0, len(todo), batch):
-                    if stop.stopped:
-                        break
-                    chunk = todo[i:i + batch]
-                    images = renderer.render([f for f, _ in chunk], encoding)
-                    for (f, path), img in zip(chunk, images):
-                        if stop.stopped:     # between frames too: never queue the rest of a batch
-                            break
-                        writer.submit(path, img, unassociated=unassociated, options=options)
-                ok = True
-            finally:
-                try:
-                    # stopped or failed: drop the queued encodes, finish only those in flight
-                    writer.close(cancel=not ok or stop.stopped)
-                finally:
-                    if not writer.written:
-                        _remove_empty_folders(created)
-            interrupted = stop.signum
-        written = writer.written
-        hashes = writer.hashes
-        device_text, timings, workers = rt.description, renderer.timings, writer.workers
-        encode_s = writer.encode_seconds
-    elapsed = time.perf_counter() - t_render
-    done = len(written)
-    if interrupted is not None:
-        progress.message(f"stopped by signal {interrupted} after {done} of {len(todo)} frames; "
+        result = _render_here(job, args, progress, renderer, wrap, estimate, max_memory)
+    done = len(result.written)
+    if result.interrupted is not None:
+        progress.message(f"stopped by signal {result.interrupted} after {done} of {len(job.todo)} frames; "
                          "rerun with --skip-existing to resume")
     elif not args.quiet:
-        progress.message(f"rendered {done} frames in {elapsed:.2f} s: {done / max(elapsed, 1e-9):.1f} frames/s "
-                         f"end to end on {device_text}")
-    if args.report:
-        report = {
-            "dyntex_cl": __version__, "python": sys.version.split()[0], "platform": platform.platform(),
-            "device": device_text, "scene": str(scene.path), "scene_sha256": scene_hash(scene),
-            "frames_requested": len(frames), "frames_written": done, "frames_skipped": skipped,
-            "interrupted_by_signal": interrupted, "seconds_total": time.perf_counter() - t_start,
-            "seconds_render_and_write": elapsed, "seconds_encoding_threads": encode_s,
-            "frames_per_second": done / max(elapsed, 1e-9), "stages": timings,
-            "output": pattern, "batch_frames": batch, "encoder_workers": workers,
-            # sha256 of each file's bytes as written (issue 11: a farm checks a re-rendered frame by hash)
-            "frames": [{"frame": f, "path": str(p), "sha256": hashes.get(str(p))} for f, p in todo
-                       if str(p) in hashes],
-        }
-        _write_json_atomic(Path(args.report), report)
-    if interrupted is not None:
-        return 128 + int(interrupted)
-    return 0
+        rate = done / max(result.elapsed_s, 1e-9)
+        progress.message(f"rendered {done} frames in {result.elapsed_s:.2f} s: {rate:.1f} frames/s "
+                         f"end to end on {result.device_text}")
+    if job.report is not None:
+        _write_json_atomic(job.report, _report(job, result, time.perf_counter() - t_start))
+    return 0 if result.interrupted is None else 128 + int(result.interrupted)
+
+
+def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_memory) -> RenderResult:
+    """Render on this machine's device, encoding on a pool of threads while the device renders on."""
+    from ..budget import check
+    from ..device.runtime import Runtime
+
+    rt = renderer.runtime if renderer is not None else Runtime.get(args.device)
+    if estimate is not None:
+        check(estimate, max_memory, rt.memory_bytes())
+    renderer = renderer or Renderer(rt, job.scene)
+    if wrap is not None:
+        renderer = wrap(renderer)
+    created = _make_folders([p for _, p in job.todo])
+    for note in renderer.motion.notes:
+        progress.message(f"note: {note}")
+    writer = FrameWriter(workers=args.workers or None, progress=progress)
+    batch = renderer.batch_size(args.batch)
+    unassociated = job.encoding == "srgb8"
+    t_render = time.perf_counter()
+    with Interrupt() as stop:
+        ok = False
+        try:
+            for i in range(0, len(job.todo), batch):
+                if stop.stopped:
+                    break
+                chunk = job.todo[i:i + batch]
+                images = renderer.render([f for f, _ in chunk], job.encoding)
+                for (f, path), img in zip(chunk, images):
+                    if stop.stopped:     # between frames too: never queue the rest of a batch
+                        break
+                    writer.submit(path, img, unassociated=unassociated, options=job.options)
+            ok = True
+        finally:
+            try:
+                # stopped or failed: drop the queued encodes, finish only those in flight
+                writer.close(cancel=not ok or stop.stopped)
+            finally:
+                if not writer.written:
+                    _remove_empty_folders(created)
+        interrupted = stop.signum
+    return RenderResult(written=writer.written, hashes=writer.hashes, interrupted=interrupted,
+                        device_text=rt.description, timings=renderer.timings, batch=batch,
+                        workers=writer.workers, encode_s=writer.encode_seconds,
+                        elapsed_s=time.perf_counter() - t_render)
+
+
+def _render_on_dask(job: RenderJob, args, progress) -> RenderResult:
+    """Send chunks of frames to a Dask cluster; its workers render and write them."""
+    from .farm import render_on_dask
+
+    hashes: dict = {}
+    created: list = []
+    t_render = time.perf_counter()
+    with Interrupt() as stop:
+        try:
+            # the folders are made once the scheduler answered: a failed connection leaves nothing
+            written = render_on_dask(job.dask_address, job.scene, job.todo, encoding=job.encoding,
+                                     unassociated=job.encoding == "srgb8", options=job.options,
+                                     device=args.device, batch=args.batch, chunk=args.chunk, progress=progress,
+                                     stop=stop, hashes=hashes,
+                                     on_connected=lambda: created.extend(_make_folders([p for _, p in job.todo])))
+        except BaseException:
+            _remove_empty_folders(created)
+            raise
+        interrupted = stop.signum
+    return RenderResult(written=written, hashes=hashes, interrupted=interrupted,
+                        device_text=f"Dask cluster {job.dask_address}", timings={}, batch=args.batch, workers=0,
+                        encode_s=0.0, elapsed_s=time.perf_counter() - t_render)
+
+
+def _report(job: RenderJob, result: RenderResult, total_s: float) -> dict:
+    """The ``--report`` JSON: what ran where, how long each stage took, and each frame's sha256."""
+    done = len(result.written)
+    return {
+        "dyntex_cl": __version__, "python": sys.version.split()[0], "platform": platform.platform(),
+        "device": result.device_text, "scene": str(job.scene.path), "scene_sha256": scene_hash(job.scene),
+        "frames_requested": len(job.frames), "frames_written": done, "frames_skipped": job.skipped,
+        "interrupted_by_signal": result.interrupted, "seconds_total": total_s,
+        "seconds_render_and_write": result.elapsed_s, "seconds_encoding_threads": result.encode_s,
+        "frames_per_second": done / max(result.elapsed_s, 1e-9), "stages": result.timings,
+        "output": job.pattern, "batch_frames": result.batch, "encoder_workers": result.workers,
+        # sha256 of each file's bytes as written (issue 11: a farm checks a re-rendered frame by hash)
+        "frames": [{"frame": f, "path": str(p), "sha256": result.hashes.get(str(p))} for f, p in job.todo
+                   if str(p) in result.hashes],
+    }
 
 
 def _make_folders(paths) -> list:

@@ -11,9 +11,10 @@ import numpy as np
 from ..device.runtime import Runtime
 from ..errors import InputError
 from ..io.video import CODECS, Ffmpeg, composite_on_black, verify_video
-from ..io.writer import (Interrupt, Progress, check_output_path, refuse_folder, refuse_inputs, remove_stale_temps,
+from ..io.writer import (Interrupt, check_output_path, refuse_folder, refuse_inputs, remove_stale_temps,
                          temp_name)
 from ..pipeline import Renderer
+from .progress import Progress
 
 
 def render_video(scene, args) -> int:

@@ -1,4 +1,4 @@
-"""Frame files: safe writes, a pool of encoders, interruption, progress.
+"""Frame files: safe writes, a pool of encoders, interruption.
 
 A frame file appears only when it is complete and verified (issue 9): each
 frame is encoded into memory (a scratch file on /dev/shm), its header read
@@ -260,53 +260,10 @@ class Interrupt:
         return False
 
 
-class Progress:
-    """A bar on a terminal; elsewhere ``Saved: PATH`` and ``openjd_progress: NN`` lines."""
-
-    def __init__(self, total: int, *, quiet: bool = False, stream=None):
-        self.total = max(int(total), 1)
-        self.done = 0
-        self.quiet = quiet
-        self.stream = stream or sys.stdout
-        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty() and not os.environ.get("CI")
-        self.t0 = time.perf_counter()
-        self._last_pct = -1
-        self._lock = threading.Lock()
-
-    def saved(self, path) -> None:
-        with self._lock:
-            self.done += 1
-            if self.quiet:
-                return
-            pct = int(100 * self.done / self.total)
-            if self.tty:
-                width = 30
-                fill = int(width * self.done / self.total)
-                rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
-                self.stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} "
-                                  f"{rate:5.1f} fps")
-                if self.done == self.total:
-                    self.stream.write("\n")
-            else:
-                self.stream.write(f"Saved: {path}\n")
-                if pct != self._last_pct:
-                    self.stream.write(f"openjd_progress: {pct}\n")
-                    self._last_pct = pct
-            self.stream.flush()
-
-    def message(self, text: str) -> None:
-        if not self.quiet:
-            with self._lock:
-                if self.tty and 0 < self.done < self.total:
-                    self.stream.write("\n")
-                self.stream.write(text + "\n")
-                self.stream.flush()
-
-
 class FrameWriter:
     """Encode and write frames on a pool of threads, a bounded number in flight."""
 
-    def __init__(self, *, workers: int | None = None, max_pending: int | None = None, progress: Progress):
+    def __init__(self, *, workers: int | None = None, max_pending: int | None = None, progress):
         self.workers = workers or max(1, min(4, (os.cpu_count() or 2)))
         self.pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="dyntex-encode")
         self.max_pending = max_pending or 2 * self.workers
