@@ -13,6 +13,7 @@ Examples
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,11 +21,52 @@ from .budget import FRAME_BYTES_PER_PIXEL
 from .device.arrays import data
 from .dynamics.motion import Motion
 from .io.images import read_image
-from .mesh.meshes import build_meshes
+from .mesh.meshes import LayerMesh, build_meshes
 from .mesh.skin import Skinner
 from .raster.rasterizer import Rasterizer
 from .scene.parse import Scene
-from .scene.rig import build_rig
+from .scene.rig import Rig, build_rig
+
+
+@dataclass(frozen=True)
+class PreparedRig:
+    """Everything a render derives from the scene that does not depend on the frame (issue 11).
+
+    A plain value: frozen dataclasses, NumPy arrays and plain fields, no OpenCL object, so that
+    ``io/prepared.py`` can store it and a later process can load it (memory-mapped) instead of parsing
+    the scene, reading the layers and building the meshes again.
+
+    Attributes
+    ----------
+    scene : Scene
+        The validated scene.
+    rig : Rig
+        Every skeleton packed flat.
+    textures : tuple of ndarray
+        Per layer, (h, w, 4) float32 premultiplied linear RGBA as ``io.images.read_image`` returns.
+    meshes : tuple of LayerMesh
+        Per layer, the triangle mesh and its skinning bindings.
+    """
+
+    scene: Scene
+    rig: Rig
+    textures: tuple
+    meshes: tuple
+
+    #: the dataclasses a stored prepared rig may hold (``io.prepared.unflatten``)
+    @staticmethod
+    def classes() -> dict:
+        from .scene.parse import Layer, Skeleton, Wind
+
+        return {c.__name__: c for c in (PreparedRig, Scene, Layer, Skeleton, Wind, Rig, LayerMesh)}
+
+
+def prepare(scene: Scene) -> PreparedRig:
+    """Parse-independent preparation of ``scene``: rig, layer textures, meshes and bindings."""
+    rig = build_rig(scene)
+    textures = tuple(read_image(layer.image, layer.subimage) for layer in scene.layers)
+    meshes = tuple(build_meshes(scene, rig, list(textures)))
+    return PreparedRig(scene=scene, rig=rig, textures=textures, meshes=meshes)
 
 
 class Renderer:
@@ -33,24 +75,26 @@ class Renderer:
     Parameters
     ----------
     runtime : dyntex_cl.device.runtime.Runtime
-    scene : Scene
+    scene : Scene or PreparedRig
+        A scene is prepared here; a prepared rig (e.g. from the store) is used as it is.
     """
 
-    def __init__(self, runtime, scene: Scene):
+    def __init__(self, runtime, scene):
         self.runtime = runtime
-        self.scene = scene
-        self.timings: dict = {}
         t0 = time.perf_counter()
-        self.rig = build_rig(scene)
-        self.textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+        prepared = scene if isinstance(scene, PreparedRig) else prepare(scene)
         t1 = time.perf_counter()
-        self.motion = Motion(runtime, scene, self.rig)
+        self.prepared = prepared
+        self.scene = prepared.scene
+        self.rig = prepared.rig
+        self.textures = list(prepared.textures)
+        self.meshes = list(prepared.meshes)
+        self.motion = Motion(runtime, self.scene, self.rig)
         t2 = time.perf_counter()
-        self.meshes = build_meshes(scene, self.rig, self.textures)
         self.skinner = Skinner(runtime, self.rig, self.meshes)
-        self.raster = Rasterizer(runtime, scene, self.textures, self.meshes)
+        self.raster = Rasterizer(runtime, self.scene, self.textures, self.meshes)
         t3 = time.perf_counter()
-        self.timings = {"load_s": t1 - t0, "plan_dynamics_s": t2 - t1, "build_meshes_s": t3 - t2,
+        self.timings = {"prepare_s": t1 - t0, "plan_dynamics_s": t2 - t1, "device_setup_s": t3 - t2,
                         "dynamics_s": 0.0, "skin_s": 0.0, "raster_s": 0.0}
 
     def render(self, frames, encoding: str = "float") -> list:

@@ -94,6 +94,18 @@ def write_tiny_scene(folder: Path, *, width=96, height=64, fps=12, period=1.0, s
     return scene
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_prepared_rig_store(tmp_path_factory):
+    """Every test's renders share one prepared-rig store in a temporary folder, never the user's."""
+    old = os.environ.get("DYNTEX_CACHE")
+    os.environ["DYNTEX_CACHE"] = str(tmp_path_factory.mktemp("rig-store"))
+    yield
+    if old is None:
+        os.environ.pop("DYNTEX_CACHE", None)
+    else:
+        os.environ["DYNTEX_CACHE"] = old
+
+
 @pytest.fixture
 def tiny_scene(tmp_path) -> Path:
     return write_tiny_scene(tmp_path / "scene")

@@ -183,6 +183,12 @@ def test_openjd_template_runs_in_chunks(tiny_scene, tmp_path):
     if not shutil.which("dyntex"):
         pytest.skip("the dyntex console script is not on PATH")
     params += ["-p", f"DyntexCommand={dyntex}"]
-    p = subprocess.run([openjd, "run", str(template), *params], capture_output=True, text=True, timeout=600)
+    store = tmp_path / "store"
+    params += ["-p", f"CacheDir={store}"]
+    p = subprocess.run([openjd, "run", str(template), "--step", "Render", "--run-dependencies", *params],
+                       capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout + p.stderr
     assert sorted(f.name for f in out.iterdir()) == [f"f.{i:04d}.png" for i in range(6)]
+    # the Prepare step stored the prepared rig once; every render task loaded it
+    assert len(list((store / "rigs").iterdir())) == 1
+    assert "stored:" in p.stdout and p.stdout.count("loaded from") == 2, p.stdout

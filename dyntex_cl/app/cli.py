@@ -41,6 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--max-memory", metavar="SIZE", help="memory budget, e.g. 8G or 512M, for the host and "
                         "the device (default: half the physical memory; the device's memory)")
 
+    def cache_opt(sp):     # issue 11: prepared rigs kept, keyed by content (app/rigcache.py)
+        sp.add_argument("--cache", metavar="DIR", help="prepared-rig store (default: DYNTEX_CACHE, else the "
+                        "user cache folder); shared farm storage is fine")
+        sp.add_argument("--no-cache", action="store_true", help="neither read nor write the prepared-rig store")
+
     def device_opt(sp):
         sp.add_argument("--device", help="OpenCL device: 'PLATFORM:DEVICE' indices or part of its name "
                         "(default: PYOPENCL_CTX, else the first GPU, else the first CPU)")
@@ -70,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "skeletons (coloured by depth) and roots, to check a rig at a glance")
     device_opt(r)
     memory_opt(r)
+    cache_opt(r)
 
     s = sub.add_parser("simulate", help="write the motion cache (.npz) of a scene")
     s.add_argument("scene")
@@ -79,6 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true")
     device_opt(s)
     memory_opt(s)
+    cache_opt(s)
 
     x = sub.add_parser("export", help="write the loop as a glTF 2.0 skinned, animated asset (.glb or .gltf)")
     x.add_argument("scene")
@@ -87,6 +94,24 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--fps", type=float, default=None, help="keyframe rate (default: the scene's)")
     x.add_argument("--quiet", action="store_true")
     device_opt(x)
+    cache_opt(x)
+
+    pr = sub.add_parser("prepare", help="build and store the prepared rig of a scene (everything "
+                        "frame-independent), keyed by content; prints its size")
+    pr.add_argument("scene")
+    pr.add_argument("--quiet", action="store_true")
+    device_opt(pr)
+    memory_opt(pr)
+    cache_opt(pr)
+
+    ca = sub.add_parser("cache", help="manage the prepared-rig store")
+    ca_sub = ca.add_subparsers(dest="cache_command", metavar="ACTION", required=True)
+    cp = ca_sub.add_parser("prune", help="remove least recently used prepared rigs")
+    cp.add_argument("--max-size", metavar="SIZE", help="keep at most SIZE (e.g. 5G) [DYNTEX_CACHE_MAX or 20G]")
+    cp.add_argument("--older-than", metavar="DAYS", type=float, help="remove entries unused for DAYS days")
+    cp.add_argument("--cache", metavar="DIR", help="the store (default: DYNTEX_CACHE, else the user cache folder)")
+    ci = ca_sub.add_parser("info", help="where the store is, its entries and size")
+    ci.add_argument("--cache", metavar="DIR", help="the store (default: DYNTEX_CACHE, else the user cache folder)")
 
     d = sub.add_parser("demo", help="write a procedural demo scene (layer images + scene.toml) to DIR")
     d.add_argument("dir")
@@ -274,8 +299,20 @@ def cmd_export(args) -> int:
     return export_command(args)
 
 
+def cmd_prepare(args) -> int:
+    from .commands import prepare_command
+
+    return prepare_command(args)
+
+
+def cmd_cache(args) -> int:
+    from .commands import cache_command
+
+    return cache_command(args)
+
+
 COMMANDS = {"render": cmd_render, "simulate": cmd_simulate, "export": cmd_export, "demo": cmd_demo, "check": cmd_check,
-            "devices": cmd_devices, "skeletonize": cmd_skeletonize}
+            "devices": cmd_devices, "skeletonize": cmd_skeletonize, "prepare": cmd_prepare, "cache": cmd_cache}
 
 
 def main(argv=None) -> int:

@@ -21,7 +21,8 @@ import numpy as np
 from .._version import __version__
 from ..pipeline import Renderer
 from .progress import Progress
-from ..errors import InputError
+from .rigcache import describe, open_scene, prepared_rig, print_note
+from ..errors import DyntexError, InputError
 from ..raster.rasterizer import encoding_for
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
 from ..io.images import read_image
@@ -124,7 +125,10 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     """
     from ..budget import check_scene
 
-    scene = renderer.scene if renderer is not None else load_scene(scene_path)
+    if renderer is not None:
+        scene, prepared, cache = renderer.scene, renderer.prepared, None
+    else:
+        scene, prepared, cache = open_scene(scene_path, args)
     max_memory = getattr(args, "max_memory", None)
     estimate = check_scene(scene, max_memory=max_memory) if renderer is None else None   # issue 9: before work
     if str(args.output).lower().endswith(VIDEO_FORMATS):
@@ -138,9 +142,9 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     if job.skipped and not args.quiet:
         progress.message(f"skipping {job.skipped} existing frame(s)")
     if job.dask_address:
-        result = _render_on_dask(job, args, progress)
+        result = _render_on_dask(job, args, progress, prepared, cache)
     else:
-        result = _render_here(job, args, progress, renderer, wrap, estimate, max_memory)
+        result = _render_here(job, args, progress, renderer, wrap, estimate, max_memory, prepared, cache)
     done = len(result.written)
     if result.interrupted is not None:
         progress.message(f"stopped by signal {result.interrupted} after {done} of {len(job.todo)} frames; "
@@ -154,7 +158,8 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     return 0 if result.interrupted is None else 128 + int(result.interrupted)
 
 
-def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_memory) -> RenderResult:
+def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_memory, prepared,
+                 cache) -> RenderResult:
     """Render on this machine's device, encoding on a pool of threads while the device renders on."""
     from ..budget import check
     from ..device.runtime import Runtime
@@ -162,7 +167,11 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
     rt = renderer.runtime if renderer is not None else Runtime.get(args.device)
     if estimate is not None:
         check(estimate, max_memory, rt.memory_bytes())
-    renderer = renderer or Renderer(rt, job.scene)
+    if renderer is None:
+        renderer = Renderer(rt, prepared_rig(job.scene, prepared, cache))
+        print_note(cache, args.quiet)
+        if not args.quiet:
+            progress.message(describe(cache))
     if wrap is not None:
         renderer = wrap(renderer)
     created = _make_folders([p for _, p in job.todo])
@@ -199,9 +208,18 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
                         elapsed_s=time.perf_counter() - t_render)
 
 
-def _render_on_dask(job: RenderJob, args, progress) -> RenderResult:
-    """Send chunks of frames to a Dask cluster; its workers render and write them."""
+def _render_on_dask(job: RenderJob, args, progress, prepared, cache) -> RenderResult:
+    """Send chunks of frames to a Dask cluster; its workers render and write them.
+
+    The prepared rig is made once, here, into the store the workers read (``--cache`` on shared
+    storage); a worker with another device, or with no access to the store, prepares its own.
+    """
     from .farm import render_on_dask
+
+    if cache is not None and cache.store is not None:
+        prepared_rig(job.scene, prepared, cache)
+        print_note(cache, args.quiet)
+    cache_dir = str(cache.store.root) if cache is not None and cache.store is not None else None
 
     hashes: dict = {}
     created: list = []
@@ -212,7 +230,7 @@ def _render_on_dask(job: RenderJob, args, progress) -> RenderResult:
             written = render_on_dask(job.dask_address, job.scene, job.todo, encoding=job.encoding,
                                      unassociated=job.encoding == "srgb8", options=job.options,
                                      device=args.device, batch=args.batch, chunk=args.chunk, progress=progress,
-                                     stop=stop, hashes=hashes,
+                                     stop=stop, hashes=hashes, cache_dir=cache_dir,
                                      on_connected=lambda: created.extend(_make_folders([p for _, p in job.todo])))
         except BaseException:
             _remove_empty_folders(created)
@@ -274,14 +292,15 @@ def _write_json_atomic(path: Path, data: dict) -> None:
 
 
 def simulate_command(args) -> int:
-    """``dyntex simulate``: write the motion cache of CONTRACT.md."""
+    """``dyntex simulate``: write the motion cache of docs/CONTRACT.md."""
+    from ..budget import check, check_scene
+    from ..device.runtime import Runtime
     from ..dynamics.motion import Motion
     from ..io.motion_cache import write_motion_cache
-    from ..device.runtime import Runtime
+    from ..mesh.meshes import mesh_arrays
+    from ..mesh.skin import Skinner
 
-    from ..budget import check, check_scene
-
-    scene = load_scene(args.scene)
+    scene, prepared, cache = open_scene(args.scene, args)
     frames = parse_frames(args.frames, scene.loop_frames)
     est = check_scene(scene, max_memory=getattr(args, "max_memory", None))   # issue 9: before any work
     out = Path(args.output)
@@ -292,23 +311,68 @@ def simulate_command(args) -> int:
     refuse_inputs(scene, [("-o", out)])
     rt = Runtime.get(args.device)
     check(est, getattr(args, "max_memory", None), rt.memory_bytes())
-    rig = build_rig(scene)
     t0 = time.perf_counter()
+    prepared = prepared_rig(scene, prepared, cache)
+    print_note(cache, args.quiet)
+    rig = prepared.rig
     motion = Motion(rt, scene, rig)
     if not args.quiet:
         for note in motion.notes:
             print(f"note: {note}")
     extra = None
     if args.with_mesh:
-        from ..mesh.meshes import build_meshes, mesh_arrays
-        from ..mesh.skin import Skinner
-
-        textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
-        meshes = build_meshes(scene, rig, textures)
+        meshes = list(prepared.meshes)
         skinner = Skinner(rt, rig, meshes)
         extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(motion.points_dev(chunk)))  # noqa: E731
     _make_folders([out])
     write_motion_cache(out, scene, rig, motion, frames, extra_arrays=extra)
     if not args.quiet:
         print(f"wrote {out}: {len(frames)} frames, {rig.count} skeletons in {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def prepare_command(args) -> int:
+    """``dyntex prepare``: build and store the prepared rig; print where and how big."""
+    from ..budget import check_scene
+
+    if getattr(args, "no_cache", False):
+        raise InputError("--no-cache: 'dyntex prepare' stores the prepared rig; drop --no-cache")
+    t0 = time.perf_counter()
+    scene, prepared, cache = open_scene(args.scene, args)
+    check_scene(scene, max_memory=getattr(args, "max_memory", None))
+    was_stored = prepared is not None
+    prepared_rig(scene, prepared, cache)
+    if cache.note:
+        raise DyntexError(cache.note)
+    if not args.quiet:
+        state = "already stored" if was_stored else "stored"
+        print(f"{state}: {describe(cache)}; {prepared_summary(scene)} in {time.perf_counter() - t0:.2f} s")
+        print(f"size: {cache.entry_bytes} bytes")
+    return 0
+
+
+def prepared_summary(scene: Scene) -> str:
+    return f"{len(scene.skeletons)} skeletons, {len(scene.layers)} layers, {scene.width}x{scene.height}"
+
+
+def cache_command(args) -> int:
+    """``dyntex cache prune`` / ``dyntex cache info``."""
+    from ..budget import parse_size
+    from ..io.prepared import RigStore
+    from .rigcache import cache_root, max_bytes
+
+    store = RigStore(cache_root(args))
+    if args.cache_command == "info":
+        entries = store.entries()
+        total = sum(e[1] for e in entries)
+        print(f"{store.root}: {len(entries)} prepared rig(s), {total / 2**20:.1f} MiB")
+        for key, size, _ in entries:
+            print(f"  {key[:16]}  {size / 2**20:9.1f} MiB")
+        return 0
+    limit = parse_size(args.max_size, "--max-size") if args.max_size else max_bytes()
+    if args.older_than is not None and not args.older_than >= 0:
+        raise InputError(f"--older-than: got {args.older_than:g}; expected days >= 0")
+    older = None if args.older_than is None else args.older_than * 86400.0
+    removed, freed = store.prune(max_bytes=limit, older_than_s=older)
+    print(f"{store.root}: removed {removed} prepared rig(s), {freed / 2**20:.1f} MiB freed")
     return 0

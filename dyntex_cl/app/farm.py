@@ -22,29 +22,36 @@ _worker_lock = threading.Lock()
 _worker_cache: dict = {}
 
 
-def _renderer_for(scene_path: str, device: str | None):
-    """The worker process's Renderer for a scene (built once per scene file version)."""
-    from ..pipeline import Renderer
-    from ..device.runtime import Runtime
-    from ..scene.parse import load_scene
+def _renderer_for(scene_path: str, device: str | None, cache_dir: str | None = None):
+    """The worker process's Renderer for a scene (built once per scene file version).
 
-    key = (scene_path, os.stat(scene_path).st_mtime_ns, device)
+    With ``cache_dir`` the prepared rig comes from that store (the coordinator made it), so a worker
+    does not parse the scene or build meshes again.
+    """
+    from types import SimpleNamespace
+
+    from ..device.runtime import Runtime
+    from ..pipeline import Renderer
+    from .rigcache import open_scene, prepared_rig
+
+    key = (scene_path, os.stat(scene_path).st_mtime_ns, device, cache_dir)
     with _worker_lock:
         r = _worker_cache.get(key)
         if r is None:
-            scene = load_scene(scene_path)
-            r = Renderer(Runtime.get(device), scene)
+            opts = SimpleNamespace(cache=cache_dir, no_cache=cache_dir is None, device=device)
+            scene, prepared, cache = open_scene(scene_path, opts)
+            r = Renderer(Runtime.get(device), prepared_rig(scene, prepared, cache))
             _worker_cache.clear()
             _worker_cache[key] = r
         return r
 
 
 def render_chunk(scene_path: str, frames: list, paths: list, encoding: str, unassociated: bool,
-                 options: dict, device: str | None, batch: int) -> list:
-    """Render ``frames`` into ``paths`` on this worker; return the paths written."""
+                 options: dict, device: str | None, batch: int, cache_dir: str | None = None) -> list:
+    """Render ``frames`` into ``paths`` on this worker; return ``(path, sha256)`` of each file written."""
     from ..io.writer import write_frame_file
 
-    renderer = _renderer_for(scene_path, device)
+    renderer = _renderer_for(scene_path, device, cache_dir)
     written = []
     with _worker_lock:  # one chunk at a time per process: the context and its queue are shared
         step = renderer.batch_size(batch)
@@ -71,7 +78,7 @@ def check_dask_address(address: str) -> None:
 
 def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociated: bool, options: dict,
                    device: str | None, batch: int, chunk: int, progress, stop, hashes: dict | None = None,
-                   on_connected=None) -> list:
+                   on_connected=None, cache_dir: str | None = None) -> list:
     """Send ``todo`` [(frame, path)] to the cluster at ``address`` in chunks; return paths written.
 
     ``hashes`` (path -> SHA-256 of the bytes written) is filled in as chunks come back;
@@ -95,7 +102,7 @@ def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociat
             part = todo[i:i + chunk]
             futures.append(client.submit(
                 render_chunk, str(scene.path), [f for f, _ in part], [str(p) for _, p in part], encoding,
-                unassociated, options, device, batch, pure=False, retries=1))
+                unassociated, options, device, batch, cache_dir, pure=False, retries=1))
         for fut in as_completed(futures):
             if stop.stopped:
                 for other in futures:

@@ -515,12 +515,9 @@ def export_command(args) -> int:
     """``dyntex export SCENE -o LOOP.glb|LOOP.gltf [--frames RANGE] [--fps N]``."""
     from ..dynamics.motion import Motion
     from ..io.frames import parse_frames
-    from ..io.images import read_image
-    from ..mesh.meshes import build_meshes
-    from ..scene.rig import build_rig
     from ..device.runtime import Runtime
-    from ..scene.parse import load_scene
     from ..mesh.skin import Skinner
+    from .rigcache import open_scene, prepared_rig, print_note
 
     t0 = time.perf_counter()
     out = Path(args.output)
@@ -528,7 +525,7 @@ def export_command(args) -> int:
     if ext not in (".glb", ".gltf"):
         raise InputError(f"-o: '{out}' has extension '{out.suffix}'; expected .glb (binary glTF) or .gltf "
                          "(JSON glTF with a .bin and the textures beside it)")
-    scene = load_scene(args.scene)
+    scene, prepared, cache = open_scene(args.scene, args)
     loop = scene.loop_frames
     key_fps = float(scene.fps)
     if args.fps is not None:
@@ -559,10 +556,12 @@ def export_command(args) -> int:
             raise InputError(f"-o: '{tpath}' is an input of the scene; choose another output name")
 
     rt = Runtime.get(args.device)
-    rig = build_rig(scene)
+    prepared = prepared_rig(scene, prepared, cache)
+    print_note(cache, args.quiet)
+    rig = prepared.rig
     motion = Motion(rt, scene, rig)
-    textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
-    meshes = build_meshes(scene, rig, textures)
+    textures = list(prepared.textures)
+    meshes = list(prepared.meshes)
     keys = _keyframes(frames, loop)
     skinner = Skinner(rt, rig, meshes)
     if rig.count:

@@ -3,8 +3,11 @@
 #   openjd run farm/openjd/dyntex-render.yaml \
 #     -p SceneFile=$PWD/scene.toml -p OutputPattern=$PWD/out/frame.####.exr -p Frames=0-239 -p ChunkSize=24
 #
-# Each task renders one contiguous chunk of frames with --skip-existing, so a requeued or
-# interrupted task resumes where it stopped; frames appear only when complete.
+# The Prepare step builds the prepared rig once (scene parsed, layers read, meshes built, keyed by
+# content) into CacheDir, shared storage the render nodes see; every Render task then starts from it
+# instead of preparing again (issue 11). Each task renders one contiguous chunk of frames with
+# --skip-existing, so a requeued or interrupted task resumes where it stopped; frames appear only when
+# complete. An empty CacheDir means each node's DYNTEX_CACHE, else its user cache folder.
 specificationVersion: jobtemplate-2023-09
 extensions:
   - TASK_CHUNKING
@@ -28,12 +31,28 @@ parameterDefinitions:
     default: 24
     minValue: 1
     description: Frames per task.
+  - name: CacheDir
+    type: STRING
+    default: ""
+    description: Prepared-rig store shared by the nodes (empty = DYNTEX_CACHE, else the user cache folder).
   - name: DyntexCommand
     type: STRING
     default: dyntex
     description: The dyntex executable (a full path if it is not on PATH).
 steps:
+  - name: Prepare
+    script:
+      actions:
+        onRun:
+          command: "{{Param.DyntexCommand}}"
+          args:
+            - prepare
+            - "{{Param.SceneFile}}"
+            - --cache
+            - "{{Param.CacheDir}}"
   - name: Render
+    dependencies:
+      - dependsOn: Prepare
     parameterSpace:
       taskParameterDefinitions:
         - name: Frame
@@ -54,6 +73,8 @@ steps:
             - --frames
             - "{{Task.Param.Frame}}"
             - --skip-existing
+            - --cache
+            - "{{Param.CacheDir}}"
           cancelation:
             mode: NOTIFY_THEN_TERMINATE
             notifyPeriodInSeconds: 30

@@ -1,0 +1,172 @@
+"""The prepared-rig store (issue 11): keyed by content, safe under races, corruption detected, and
+frames from a stored rig bit-identical to frames without one."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import run_cli, write_tiny_scene
+from dyntex_cl.io.prepared import CorruptEntry, RigStore, flatten, unflatten
+from dyntex_cl.pipeline import PreparedRig, prepare
+from dyntex_cl.scene.parse import load_scene
+
+
+def frames_of(folder: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(folder.glob("f.*"))}
+
+
+def render(scene, out, store, *extra):
+    proc = run_cli("render", scene, "-o", out / "f.####.exr", "--frames", "0-3", "--exr-float", "--cache", store,
+                   *extra)
+    assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def entries(store: Path) -> list:
+    return sorted(p.name for p in (store / "rigs").iterdir()) if (store / "rigs").is_dir() else []
+
+
+def test_flatten_round_trip_is_exact(tiny_scene):
+    prepared = prepare(load_scene(tiny_scene))
+    tree, arrays = flatten(prepared)
+    json.dumps(tree)                                       # plain JSON, no pickle
+    back = unflatten(json.loads(json.dumps(tree)), arrays, PreparedRig.classes())
+    assert back.scene == prepared.scene
+    for a, b in zip(back.meshes, prepared.meshes):
+        np.testing.assert_array_equal(a.rest, b.rest)
+        np.testing.assert_array_equal(a.weight, b.weight)
+    for a, b in zip(back.textures, prepared.textures):
+        assert a.dtype == b.dtype and np.array_equal(a.view(np.uint32), b.view(np.uint32))
+    np.testing.assert_array_equal(back.rig.rest_points, prepared.rig.rest_points)
+    with pytest.raises(CorruptEntry, match="unknown class"):
+        unflatten(tree, arrays, {})
+
+
+def test_warm_render_uses_the_store_and_gives_the_same_bits(tiny_scene, tmp_path):
+    store = tmp_path / "store"
+    cold = render(tiny_scene, tmp_path / "a", store)
+    assert "stored in" in cold.stdout and len(entries(store)) == 1
+    warm = render(tiny_scene, tmp_path / "b", store)
+    assert "loaded from" in warm.stdout
+    plain = render(tiny_scene, tmp_path / "c", store, "--no-cache")
+    assert "--no-cache" in plain.stdout
+    assert frames_of(tmp_path / "a") == frames_of(tmp_path / "b") == frames_of(tmp_path / "c")
+    assert len(frames_of(tmp_path / "a")) == 4
+
+
+def test_the_key_follows_the_content(tiny_scene, tmp_path):
+    store = tmp_path / "store"
+    render(tiny_scene, tmp_path / "o", store)
+    assert len(entries(store)) == 1
+    # a render option that does not change the prepared rig: reused
+    proc = run_cli("render", tiny_scene, "-o", tmp_path / "o2" / "f.####.png", "--frames", "0", "--png-level", "9",
+                   "--cache", store)
+    assert proc.returncode == 0 and "loaded from" in proc.stdout and len(entries(store)) == 1
+    # the scene edited: a new entry
+    text = tiny_scene.read_text()
+    tiny_scene.write_text(text.replace("frequency = 1.2", "frequency = 1.3"))
+    assert "stored in" in render(tiny_scene, tmp_path / "o3", store).stdout
+    assert len(entries(store)) == 2
+    # a layer image's bytes changed, the scene file not: a new entry again
+    img = tiny_scene.parent / "back.png"
+    from dyntex_cl.io.images import write_image
+    from conftest import paint_bar
+
+    write_image(img, paint_bar(96, 64, 16, 24, 6, 62, (90, 160, 60)), unassociated=True)
+    assert "stored in" in render(tiny_scene, tmp_path / "o4", store).stdout
+    assert len(entries(store)) == 3
+    # and back to the first bytes of both: the first entry is found again
+    tiny_scene.write_text(text)
+    write_tiny_scene(tiny_scene.parent)
+    assert "loaded from" in render(tiny_scene, tmp_path / "o5", store).stdout
+    assert len(entries(store)) == 3
+
+
+@pytest.mark.parametrize("damage", ["truncate", "bitflip", "manifest", "foreign"])
+def test_a_damaged_entry_is_rebuilt_never_used(tiny_scene, tmp_path, damage):
+    store = tmp_path / "store"
+    render(tiny_scene, tmp_path / "a", store)
+    (key,) = entries(store)
+    folder = store / "rigs" / key
+    biggest = max(folder.glob("*.npy"), key=lambda p: p.stat().st_size)
+    if damage == "truncate":
+        biggest.write_bytes(biggest.read_bytes()[:-100])
+    elif damage == "bitflip":
+        blob = bytearray(biggest.read_bytes())
+        blob[len(blob) // 2] ^= 0x10
+        biggest.write_bytes(bytes(blob))
+    elif damage == "manifest":
+        m = folder / "manifest.json"
+        m.write_text(m.read_text().replace('"float32"', '"float64"', 1) + " ")
+    else:   # a valid entry written by another version of dyntex-cl
+        m = json.loads((folder / "manifest.json").read_text())
+        m["dyntex_cl"] = "0.0.0-other"
+        blob = json.dumps(m, sort_keys=True).encode()
+        (folder / "manifest.json").write_bytes(blob)
+        (folder / "manifest.sha256").write_text(hashlib.sha256(blob).hexdigest())
+    proc = render(tiny_scene, tmp_path / "b", store)
+    assert "stored in" in proc.stdout and "rebuilding" in proc.stderr, (proc.stdout, proc.stderr)
+    assert frames_of(tmp_path / "a") == frames_of(tmp_path / "b")
+    assert "loaded from" in render(tiny_scene, tmp_path / "c", store).stdout   # the rebuilt entry is whole
+
+
+@pytest.mark.parametrize("n", [2, 8])
+def test_racing_tasks_on_one_key(tiny_scene, tmp_path, n):
+    store = tmp_path / "store"
+    procs = [subprocess.Popen([sys.executable, "-m", "dyntex_cl", "render", str(tiny_scene), "-o",
+                               str(tmp_path / f"o{i}" / "f.####.exr"), "--frames", "0-1", "--exr-float",
+                               "--cache", str(store), "--quiet"], stderr=subprocess.PIPE, text=True)
+             for i in range(n)]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    assert len(entries(store)) == 1
+    assert not any((store / "tmp").iterdir()) if (store / "tmp").is_dir() else True
+    first = frames_of(tmp_path / "o0")
+    assert all(frames_of(tmp_path / f"o{i}") == first for i in range(n))
+    RigStore(store).load(entries(store)[0])         # the surviving entry verifies
+
+
+def test_prepare_command_prints_the_size_and_prune_removes(tiny_scene, tmp_path):
+    store = tmp_path / "store"
+    proc = run_cli("prepare", tiny_scene, "--cache", store)
+    assert proc.returncode == 0, proc.stderr
+    (key,) = entries(store)
+    size = RigStore.size_of(store / "rigs" / key)
+    assert f"size: {size} bytes" in proc.stdout
+    again = run_cli("prepare", tiny_scene, "--cache", store)
+    assert "already stored" in again.stdout
+    info = run_cli("cache", "info", "--cache", store)
+    assert key[:16] in info.stdout
+    pruned = run_cli("cache", "prune", "--max-size", "1", "--cache", store)
+    assert pruned.returncode == 0 and "removed 1" in pruned.stdout
+    assert entries(store) == []
+    bad = run_cli("prepare", tiny_scene, "--no-cache")
+    assert bad.returncode == 2
+
+
+def test_prune_keeps_the_most_recently_used(tmp_path):
+    store = RigStore(tmp_path / "s")
+    for i, key in enumerate(["k1", "k2", "k3"]):
+        store.save(key, {"i": i}, {"a": np.full(1000, i, np.float64)})
+        os.utime(store.entry_dir(key) / "manifest.json", (1000 + i, 1000 + i))
+    store.load("k1")                                    # k1 used last
+    size = RigStore.size_of(store.entry_dir("k1"))
+    removed, _ = store.prune(max_bytes=size)
+    assert removed == 2 and [e[0] for e in store.entries()] == ["k1"]
+
+
+def test_an_unwritable_store_costs_a_note_not_the_render(tiny_scene, tmp_path):
+    store = tmp_path / "store-file"
+    store.write_text("not a folder")
+    proc = run_cli("render", tiny_scene, "-o", tmp_path / "o" / "f.####.png", "--frames", "0", "--cache", store)
+    assert proc.returncode == 0, proc.stderr
+    assert "not stored" in proc.stderr and (tmp_path / "o" / "f.0000.png").is_file()
