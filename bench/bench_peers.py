@@ -245,8 +245,7 @@ def time_ours(renderer, frames: np.ndarray, encoding: str, repeats: int):
 
 
 def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: int):
-    from dyntex_cl.io.images import read_image
-    from dyntex_cl.raster.rasterizer import load_background
+    from dyntex_cl.io.images import load_background, read_image
     from dyntex_cl.pipeline import Renderer
     from dyntex_cl.scene.parse import load_scene
 

@@ -67,9 +67,10 @@ class Case:
 
     def __init__(self, rt, folder: Path, skeletons: int, size, frames: int):
         from dyntex_cl.app.demo import write_demo
-        from dyntex_cl.io.images import read_image
+        from dyntex_cl.io.images import load_background, read_image
         from dyntex_cl.mesh.meshes import build_meshes
-        from dyntex_cl.raster.rasterizer import Rasterizer, load_background
+        from dyntex_cl.raster.atlas import build_atlas
+        from dyntex_cl.raster.rasterizer import Rasterizer
         from dyntex_cl.scene.rig import build_rig
         from dyntex_cl.scene.parse import load_scene
         from dyntex_cl.mesh.skin import Skinner
@@ -82,11 +83,12 @@ class Case:
         self.meshes = build_meshes(self.scene, self.rig, self.textures)
         self.mesh_s = time.perf_counter() - t0
         self.skinner = Skinner(rt, self.rig, self.meshes)
-        self.raster = Rasterizer(rt, self.scene, self.textures, self.meshes)
+        bg = load_background(self.scene)
+        atlas = build_atlas(self.scene, self.textures, self.meshes, memory_bytes=rt.memory_bytes())
+        self.raster = Rasterizer(rt, self.scene, atlas, self.meshes, bg)
         self.poses = sway_poses(self.rig, frames)
         self.vertices = self.skinner.vertices(self.poses).astype(np.float64)
         self._pose_bufs = {}
-        bg = load_background(self.scene)
         self.background = (np.broadcast_to(np.float32(self.scene.background), (size[1], size[0], 4)).copy()
                            if bg is None else bg.astype(np.float32))
         self.triangles = sum(m.triangle_count for m in self.meshes)
@@ -113,7 +115,7 @@ def time_dyntex(case, encoding: str, batch: int, repeats: int):
     for r in range(repeats + 1):                         # the first run is the warm-up
         t0 = time.perf_counter()
         for f0 in range(0, nframes - batch + 1, batch):
-            vd = case.skinner.vertices_dev(case.points_dev(f0, batch)).data
+            vd = case.skinner.vertices_dev(case.points_dev(f0, batch))
             case.raster.render(vd, batch, encoding)
         if r:
             runs.append((time.perf_counter() - t0) / (nframes // batch * batch))
@@ -121,23 +123,21 @@ def time_dyntex(case, encoding: str, batch: int, repeats: int):
 
 
 def time_bare(case, repeats: int):
-    import pyopencl as cl
+    from dyntex_cl.device.arrays import empty
 
     ra = case.raster
-    frame = cl.Buffer(case.rt.ctx, cl.mem_flags.READ_WRITE, 16 * ra.width * ra.height)
-    enc = cl.Buffer(case.rt.ctx, cl.mem_flags.READ_WRITE, 4 * ra.width * ra.height)
+    frame = empty(case.rt, (ra.height, ra.width, 4), np.float32)
+    enc = empty(case.rt, (ra.width * ra.height, 4), np.uint8)
     runs = []
     for r in range(repeats + 1):
         t0 = time.perf_counter()
         ra.bare(frame)
-        ra.encode(frame, ra.width * ra.height, "srgb8", enc)
+        ra.encoder.encode(frame, ra.width * ra.height, "srgb8", enc)
         ra.download(enc, 1, "srgb8")
         if r:
             runs.append(time.perf_counter() - t0)
-    out = np.empty((ra.height, ra.width, 4), np.float32)
     ra.bare(frame)
-    cl.enqueue_copy(case.rt.queue, out, frame)
-    return statistics.median(runs), out
+    return statistics.median(runs), frame.get()
 
 
 def render_opencv(case, f) -> np.ndarray:
@@ -228,8 +228,7 @@ def main():
     ap.add_argument("--device", default=None)
     args = ap.parse_args()
 
-    import pyopencl as cl
-
+    from dyntex_cl.device.arrays import to_device
     from dyntex_cl.device.runtime import Runtime
 
     rt = Runtime.get(args.device)
@@ -251,12 +250,11 @@ def main():
                   f"{1.0:9.2f} {'':>9s}")
             print(f"{label:28s} {device:28s} {'dyntex float':18s} {tf * 1e3:10.2f} {1 / tf:9.1f} {reps:4d} "
                   f"{tf / t8:9.2f} {'':>9s}")
-            ref = case.raster.render(case.skinner.vertices_dev(case.points_dev(0, 1)).data, 1, "float")[0]
+            ref = case.raster.render(case.skinner.vertices_dev(case.points_dev(0, 1)), 1, "float")[0]
             for name in baselines:
                 if name == "bare":
                     tb, bare = time_bare(case, args.repeats)
-                    rest_v = cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                                       hostbuf=case.raster.rest_vertices())
+                    rest_v = to_device(rt, case.raster.rest_vertices()[None], np.float32)
                     rest_ref = case.raster.render(rest_v, 1, "float")[0]
                     diff = float(np.abs(bare - rest_ref).mean())
                     print(f"{label:28s} {device:28s} {'bare-pass':18s} {tb * 1e3:10.2f} {1 / tb:9.1f} "
@@ -274,7 +272,7 @@ def main():
                       f"{tb / t8:9.1f} {diff:9.2e}")
             print(f"{'':28s} ({case.triangles} triangles, {case.skinner.vertex_count} vertices, "
                   f"{len(case.scene.layers)} layers, meshes built in {case.mesh_s:.1f} s, "
-                  f"{case.raster.texture_bytes / 2**20:.1f} MiB of {case.raster.texture_precision} textures)", flush=True)
+                  f"{case.raster.atlas.texture_bytes / 2**20:.1f} MiB of {case.raster.atlas.precision} textures)", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -73,12 +73,14 @@ def make_runtime(spec: str):
 
 def make_renderer(rt, scene, force_gpu_layout: bool):
     """``Renderer`` on ``rt``; on a CPU device with ``force_gpu_layout``, a pixel per work item."""
+    from dyntex_cl.io.images import load_background
     from dyntex_cl.raster.rasterizer import Rasterizer
     from dyntex_cl.pipeline import Renderer
 
     renderer = Renderer(rt, scene)
     if force_gpu_layout and renderer.raster.item_w != 1:
-        renderer.raster = Rasterizer(rt, scene, renderer.textures, renderer.meshes, item_px=1)
+        renderer.raster = Rasterizer(rt, scene, renderer.raster.atlas, renderer.meshes, load_background(scene),
+                                     item_px=1)
     return renderer
 
 
@@ -111,9 +113,11 @@ def time_raster(rt, scene_folder: Path, skeletons, size, frames, repeats, force_
 
     case = bench_raster.Case(rt, scene_folder, skeletons, size, frames)
     if force_gpu_layout and case.raster.item_w != 1:
+        from dyntex_cl.io.images import load_background
         from dyntex_cl.raster.rasterizer import Rasterizer
 
-        case.raster = Rasterizer(rt, case.scene, case.textures, case.meshes, item_px=1)
+        case.raster = Rasterizer(rt, case.scene, case.raster.atlas, case.meshes, load_background(case.scene),
+                                 item_px=1)
     batch = max(1, min(case.raster.batch_frames, frames))
     return bench_raster.time_dyntex(case, "srgb8", batch, repeats), case.triangles
 

@@ -107,7 +107,7 @@ def estimate(scene, rig=None, *, texels=None, batch_frames: int = 8) -> Estimate
         Frames rendered per device launch.
     """
     from .dynamics.motion import choose_substeps, plan_memory_bytes
-    from .raster.rasterizer import TEXTURE_FLOAT_BUDGET_BYTES
+    from .raster.atlas import TEXTURE_FLOAT_BUDGET_BYTES
     from .scene.rig import build_rig
 
     rig = build_rig(scene) if rig is None else rig

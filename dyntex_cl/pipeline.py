@@ -16,12 +16,11 @@ import time
 
 import numpy as np
 
-from .budget import FRAME_BYTES_PER_PIXEL
-from .device.arrays import data
 from .dynamics.motion import Motion
-from .io.images import read_image
+from .io.images import load_background, read_image
 from .mesh.meshes import build_meshes
 from .mesh.skin import Skinner
+from .raster.atlas import build_atlas
 from .raster.rasterizer import Rasterizer
 from .scene.parse import Scene
 from .scene.rig import build_rig
@@ -48,7 +47,8 @@ class Renderer:
         t2 = time.perf_counter()
         self.meshes = build_meshes(scene, self.rig, self.textures)
         self.skinner = Skinner(runtime, self.rig, self.meshes)
-        self.raster = Rasterizer(runtime, scene, self.textures, self.meshes)
+        atlas = build_atlas(scene, self.textures, self.meshes, memory_bytes=runtime.memory_bytes())
+        self.raster = Rasterizer(runtime, scene, atlas, self.meshes, load_background(scene))
         t3 = time.perf_counter()
         self.timings = {"load_s": t1 - t0, "plan_dynamics_s": t2 - t1, "build_meshes_s": t3 - t2,
                         "dynamics_s": 0.0, "skin_s": 0.0, "raster_s": 0.0}
@@ -65,7 +65,7 @@ class Renderer:
         t1 = time.perf_counter()
         vertices = self.skinner.vertices_dev(points)
         t2 = time.perf_counter()
-        out = self.raster.render(data(vertices), len(frames), encoding)
+        out = self.raster.render(vertices, len(frames), encoding)
         t3 = time.perf_counter()
         self.timings["dynamics_s"] += t1 - t0
         self.timings["skin_s"] += t2 - t1
@@ -73,8 +73,8 @@ class Renderer:
         return out
 
     def batch_size(self, requested: int = 0) -> int:
+        """Frames per :meth:`render` call: ``requested``, or what an eighth of the device (at most
+        512 MiB) holds by the rasterizer's per-frame figure (``Rasterizer.batch_frames_for``)."""
         if requested > 0:
             return requested
-        per_frame = self.scene.width * self.scene.height * FRAME_BYTES_PER_PIXEL
-        budget = min(self.runtime.memory_bytes() // 8, 512 * 2**20)
-        return int(max(1, min(16, budget // max(per_frame, 1))))
+        return self.raster.batch_frames_for(min(self.runtime.memory_bytes() // 8, 512 * 2**20))

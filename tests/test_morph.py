@@ -14,10 +14,12 @@ import numpy as np
 import pytest
 
 from dyntex_cl.mesh.meshes import build_meshes, mesh_arrays, polyline_distance
-from dyntex_cl.raster.rasterizer import Rasterizer, composite_reference
+from dyntex_cl.io.images import load_background
+from dyntex_cl.raster.atlas import build_atlas
+from dyntex_cl.raster.rasterizer import Rasterizer
+from dyntex_cl.raster.reference import composite_reference
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
-from dyntex_cl.device.arrays import data
 from dyntex_cl.mesh.skin import Skinner
 from test_mesh import make_scene, over, stroke
 from test_skin import bend
@@ -36,10 +38,11 @@ def pipeline(rt, scene, textures, points, encoding="float", cell_px=8):
     rig = build_rig(scene)
     meshes = build_meshes(scene, rig, textures, cell_px=cell_px)
     sk = Skinner(rt, rig, meshes)
-    ra = Rasterizer(rt, scene, textures, meshes)
+    ra = Rasterizer(rt, scene, build_atlas(scene, textures, meshes, memory_bytes=rt.memory_bytes()), meshes,
+                    load_background(scene))
     points = np.ascontiguousarray(points, np.float32)
     F = len(points)
-    frames = ra.render(data(sk.vertices_dev(points)), F, encoding)
+    frames = ra.render(sk.vertices_dev(points), F, encoding)
     arrays = mesh_arrays(meshes, sk.vertices(points))
     return frames, arrays, rig
 

@@ -14,10 +14,15 @@ import numpy as np
 import pytest
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import encode_for_file, linear_to_srgb, write_image
+from dyntex_cl.color import code_buckets, code_tables
+from dyntex_cl.device.arrays import data, empty, to_device
+from dyntex_cl.io.images import encode_for_file, linear_to_srgb, load_background, write_image
 from dyntex_cl.mesh.meshes import LayerMesh, build_meshes
-from dyntex_cl.raster.rasterizer import (CODE_BUCKETS, Rasterizer, code_tables, composite_reference, encoding_for,
-                              support_box)
+from dyntex_cl.raster.atlas import TextureAtlas, build_atlas, support_box
+from dyntex_cl.raster.encode import encoding_for
+from dyntex_cl.raster.params import CODE_SHIFT, PARAMS_DTYPE, raster_defines
+from dyntex_cl.raster.rasterizer import Rasterizer
+from dyntex_cl.raster.reference import composite_reference
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
 from dyntex_cl.scene.parse import Layer, Scene, Wind
@@ -82,11 +87,17 @@ def blob_texture(rng, h, w, n=3):
     return tex.astype(np.float32)
 
 
+def make_rasterizer(rt, scene, textures, meshes, *, texture_precision="auto", **kwargs):
+    """The rasterizer of ``scene`` as the pipeline builds it: its atlas, its background loaded."""
+    atlas = build_atlas(scene, textures, meshes, precision=texture_precision, memory_bytes=rt.memory_bytes())
+    return Rasterizer(rt, scene, atlas, meshes, load_background(scene), **kwargs)
+
+
 def half_rasterizer(*args, **kwargs):
     """The rasterizer with half-float textures (the compact storage for scenes past the float
     budget): these tests compare it with references built from half-rounded textures."""
     kwargs.setdefault("texture_precision", "half")
-    return Rasterizer(*args, **kwargs)
+    return make_rasterizer(*args, **kwargs)
 
 
 def as_half(textures):
@@ -94,21 +105,19 @@ def as_half(textures):
 
 
 def upload(rt, array):
-    return cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
-                     hostbuf=np.ascontiguousarray(array, np.float32))
+    return to_device(rt, array, np.float32)
 
 
 def run_stages(ra, vertices_dev, nframes, encoding="float"):
     """setup -> bin -> tile into a batch whose outputs are pre-filled with NaN / sentinels."""
     batch = ra.new_batch(nframes)
     q = ra.queue
-    for buf, nbytes in ((batch.frame, 16 * ra.width * ra.height * nframes),
-                        (batch.tri_map, 32 * max(ra.tri_count, 1) * nframes)):
-        cl.enqueue_fill_buffer(q, buf, np.float32(np.nan), 0, nbytes)
-    for buf, nbytes in ((batch.tri_edge, 32 * max(ra.tri_count, 1) * nframes),
-                        (batch.tri_c, 32 * max(ra.tri_count, 1) * nframes),
-                        (batch.tri_bbox, 16 * max(ra.tri_count, 1) * nframes)):
-        cl.enqueue_fill_buffer(q, buf, np.int32(-0x55555556), 0, nbytes)
+    for arr in (batch.frame, batch.tri_map):
+        if arr.size:
+            cl.enqueue_fill_buffer(q, data(arr), np.float32(np.nan), 0, arr.nbytes)
+    for arr in (batch.tri_edge, batch.tri_c, batch.tri_bbox):
+        if arr.size:
+            cl.enqueue_fill_buffer(q, data(arr), np.int32(-0x55555556), 0, arr.nbytes)
     ra.setup(batch, vertices_dev, 0, nframes)
     ra.bin(batch, nframes)
     ra.tile(batch, nframes, encoding)
@@ -258,7 +267,7 @@ def test_setup_records_match_numpy(rt):
     mp = np.empty((T, 8), np.float32)
     box = np.empty((T, 4), np.int32)
     for host, dev in ((edge, batch.tri_edge), (cc, batch.tri_c), (mp, batch.tri_map), (box, batch.tri_bbox)):
-        cl.enqueue_copy(ra.queue, host, dev)
+        cl.enqueue_copy(ra.queue, host, dev.data)
     q = snap(v)
     assert 0 < T <= len(tris)
     for t, (i0, i1, i2) in enumerate(ra.triangles[:, :3]):     # the triangles that can draw, in order
@@ -309,11 +318,11 @@ def test_bins_hold_every_overlapping_triangle_sorted_and_overflow_is_retried(rt)
     ra = half_rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)])
     batch, out_ok = run_stages(ra, upload(rt, frames), 2)
     counts = np.empty((2, ra.tile_count), np.int32)
-    bins = np.empty((2, ra.bin_total), np.int32)
+    bins = np.empty((2, ra.binner.total), np.int32)
     box = np.empty((2, ra.tri_count, 4), np.int32)
-    cl.enqueue_copy(ra.queue, counts, batch.bin_count)
-    cl.enqueue_copy(ra.queue, bins, batch.bins)
-    cl.enqueue_copy(ra.queue, box, batch.tri_bbox)
+    cl.enqueue_copy(ra.queue, counts, batch.bin_count.data)
+    cl.enqueue_copy(ra.queue, bins, batch.bins.data)
+    cl.enqueue_copy(ra.queue, box, batch.tri_bbox.data)
     ts = ra.tile_size
     for f in range(2):
         for tile in range(ra.tile_count):
@@ -321,13 +330,12 @@ def test_bins_hold_every_overlapping_triangle_sorted_and_overflow_is_retried(rt)
             b = box[f]
             hit = ((b[:, 0] <= b[:, 2]) & (b[:, 1] <= b[:, 3]) & (b[:, 0] // ts <= tx) & (b[:, 2] // ts >= tx)
                    & (b[:, 1] // ts <= ty) & (b[:, 3] // ts >= ty))
-            got = bins[f, ra.bin_offset[tile]:ra.bin_offset[tile] + counts[f, tile]]
+            got = bins[f, ra.binner.offsets[tile]:ra.binner.offsets[tile] + counts[f, tile]]
             assert got.tolist() == np.flatnonzero(hit).tolist(), f"frame {f} tile {tile}"
-    ra.bin_capacity = np.ones(ra.tile_count, np.int64)           # force an overflow
-    ra._set_bin_offsets()
-    retries = ra.retries
+    ra.binner.set_capacity(np.ones(ra.tile_count, np.int64))     # force an overflow
+    retries = ra.binner.retries
     _, out_retry = run_stages(ra, upload(rt, frames), 2)
-    assert ra.retries > retries, "a bin overflow went unnoticed"
+    assert ra.binner.retries > retries, "a bin overflow went unnoticed"
     np.testing.assert_array_equal(out_retry, out_ok)
 
 
@@ -408,7 +416,7 @@ def test_background_image_and_its_size_check(rt, tmp_path):
     meshes = build_meshes(scene_img, rig, textures)
     ra = half_rasterizer(rt, scene_img, textures, meshes)
     _, out = run_stages(ra, upload(rt, ra.rest_vertices()[None]), 1)
-    ref = composite_reference(scene_img, as_half(textures))
+    ref = composite_reference(scene_img, as_half(textures), load_background(scene_img))
     err = np.abs(out[0] - ref).max()
     assert err < 1e-5, f"max error {err:.3g} / tolerance 1e-5"
     wrong = make_scene(57, 44, [lay.offset for lay in scene.layers], background=tmp_path / "bg.png")
@@ -442,7 +450,7 @@ def test_resolve_srgb8_matches_encode_for_file(rt):
     """resolve_srgb8 on awkward pixels: alpha 0, above 1 and negative, colour above alpha, values on the
     decision thresholds and one float either side of them."""
     rng = np.random.default_rng(2)
-    lut, thr = code_tables()
+    lut, thr = code_tables(CODE_SHIFT)
     a = rng.uniform(0, 1, 4000)
     a[:50] = 0.0
     a[50:100] = 1.0
@@ -456,34 +464,31 @@ def test_resolve_srgb8_matches_encode_for_file(rt):
     scene = make_scene(8, 8, [])
     ra = half_rasterizer(rt, scene, [], [])
     src = upload(rt, px)
-    dst = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE, px.shape[0] * 4)
-    cl.enqueue_fill_buffer(rt.queue, dst, np.uint8(0xAB), 0, px.shape[0] * 4)
-    ra.encode(src, len(px), "srgb8", dst)
-    out = np.empty((len(px), 4), np.uint8)
-    cl.enqueue_copy(rt.queue, out, dst)
+    dst = empty(rt, (len(px), 4), np.uint8, fill=0xAB)
+    ra.encoder.encode(src, len(px), "srgb8", dst)
+    out = dst.get()
     bad = srgb8_mismatches_explained(out[None], px.astype(np.float64)[None])[0]
     assert not bad.any(), f"{bad.sum()} mismatches, first pixel {px[np.argwhere(bad)[0][0]].tolist()}"
     # Pixels exactly on a threshold (alpha 1: no division) match exactly.
     ref8, _ = encode_for_file(px[None], "x.png")
     np.testing.assert_array_equal(out[-len(edge):], ref8[0, -len(edge):])
-    assert lut.shape == (2 * CODE_BUCKETS,)
+    assert lut.shape == (2 * code_buckets(CODE_SHIFT),)
 
 
 def test_resolve_half_rounds_to_nearest(rt):
     px = np.random.default_rng(1).normal(0, 3, (999, 4)).astype(np.float32)
     ra = half_rasterizer(rt, make_scene(8, 8, []), [], [])
-    dst = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE, px.size * 2)
-    cl.enqueue_fill_buffer(rt.queue, dst, np.uint16(0x7e00), 0, px.size * 2)   # half NaN sentinel
-    ra.encode(upload(rt, px), len(px), "half", dst)
-    out = np.empty(px.shape, np.float16)
-    cl.enqueue_copy(rt.queue, out, dst)
+    dst = empty(rt, px.shape, np.float16)
+    cl.enqueue_fill_buffer(rt.queue, dst.data, np.uint16(0x7e00), 0, dst.nbytes)   # half NaN sentinel
+    ra.encoder.encode(upload(rt, px), len(px), "half", dst)
+    out = dst.get()
     np.testing.assert_array_equal(out, px.astype(np.float16))
 
 
 def test_empty_scene_renders_the_background(rt):
     scene = make_scene(20, 17, [(0, 0)], background=(0.1, 0.2, 0.3, 0.5))
     ra = half_rasterizer(rt, scene, [np.zeros((4, 4, 4), np.float32)], [plain_mesh(0, np.zeros((0, 2)), [])])
-    out = ra.render(cl.Buffer(rt.ctx, cl.mem_flags.READ_ONLY, 16), 2, "float")
+    out = ra.render(empty(rt, (2, 0, 2), np.float32), 2, "float")
     np.testing.assert_array_equal(out, np.broadcast_to(np.float32([0.1, 0.2, 0.3, 0.5]), out.shape))
 
 
@@ -492,7 +497,7 @@ def test_support_windows_bound_the_texels_a_triangle_can_sample():
     box widened by the bilinear reach: one texel before, none after), or -1 when there are none.
     That skipping the pixels outside it is exact is checked by the reference comparisons above
     (test_deformed_layers_match_the_plain_reference_rasterizer draws every pixel of every triangle)."""
-    from dyntex_cl.raster.rasterizer import support_windows
+    from dyntex_cl.raster.atlas import support_windows
 
     tex = np.zeros((20, 20, 4), np.float32)
     tex[10, 10, 3] = 1.0                                        # texel [10, 11) x [10, 11)
@@ -532,8 +537,8 @@ def test_float_textures_reproduce_the_still_composite_exactly(rt, item_px):
         rest, tris = grid_mesh(-1, -1, 8, 6, 6)
         meshes.append(plain_mesh(li, rest, tris))
         verts.append(rest + np.asarray(off))
-    ra = Rasterizer(rt, scene, textures, meshes, item_px=item_px, texture_precision="float")
-    assert ra.texture_precision == "float" and ra.texture_bytes == 16 * ra.texel_count
+    ra = make_rasterizer(rt, scene, textures, meshes, item_px=item_px, texture_precision="float")
+    assert ra.atlas.precision == "float" and ra.atlas.texture_bytes == 16 * ra.atlas.texel_count
     ref = composite_reference(scene, textures)
     _, out = run_stages(ra, upload(rt, np.concatenate(verts)[None]), 1)
     err = np.abs(out[0] - ref).max()
@@ -544,18 +549,86 @@ def test_float_textures_reproduce_the_still_composite_exactly(rt, item_px):
 
 
 def test_texture_precision_auto_picks_float_within_budget(rt):
-    import dyntex_cl.raster.rasterizer as raster
+    import dyntex_cl.raster.atlas as raster
 
     rng = np.random.default_rng(3)
     scene = make_scene(20, 20, [(0, 0)])
     rest, tris = grid_mesh(-1, -1, 4, 4, 6)
     args = (rt, scene, [blob_texture(rng, 20, 20)], [plain_mesh(0, rest, tris)])
-    assert Rasterizer(*args).texture_precision == "float"
+    assert make_rasterizer(*args).atlas.precision == "float"
     old = raster.TEXTURE_FLOAT_BUDGET_BYTES
     try:
         raster.TEXTURE_FLOAT_BUDGET_BYTES = 16
-        assert Rasterizer(*args).texture_precision == "half"
+        assert make_rasterizer(*args).atlas.precision == "half"
     finally:
         raster.TEXTURE_FLOAT_BUDGET_BYTES = old
     with pytest.raises(ValueError, match="texture_precision"):
-        Rasterizer(*args, texture_precision="double")
+        make_rasterizer(*args, texture_precision="double")
+
+
+def test_launch_params_struct_matches_its_numpy_dtype(rt):
+    """raster.h's dt_raster_params and params.PARAMS_DTYPE agree field for field: a tiny kernel
+    including raster.h writes sizeof and every offsetof, compared with the dtype's."""
+    names = PARAMS_DTYPE.names
+    body = "\n".join(f"    out[{i + 1}] = (int)offsetof(dt_raster_params, {n});" for i, n in enumerate(names))
+    src = ('#include "raster.h"\n#define offsetof(t, f) ((size_t)&(((t *)0)->f))\n'
+           "__kernel void layout(__global int *out) {\n"
+           f"    out[0] = (int)sizeof(dt_raster_params);\n{body}\n}}\n")
+    from dyntex_cl.device.runtime import DEVICE_DIR, PACKAGE_DIR
+
+    defs = dict(rt.tunables.defines())
+    defs.update(raster_defines(DT_TEX_FLOAT=1))
+    opts = [f"-I{DEVICE_DIR}", f"-I{PACKAGE_DIR / 'raster'}"] + [f"-D{k}={v}" for k, v in defs.items()]
+    prg = cl.Program(rt.ctx, src).build(options=opts)
+    out = empty(rt, (len(names) + 1,), np.int32, fill=-1)
+    prg.layout(rt.queue, (1,), None, out.data)
+    got = out.get()
+    assert got[0] == PARAMS_DTYPE.itemsize, f"sizeof {got[0]} vs dtype itemsize {PARAMS_DTYPE.itemsize}"
+    for i, n in enumerate(names):
+        assert got[i + 1] == PARAMS_DTYPE.fields[n][1], f"offsetof {n}: {got[i + 1]} vs {PARAMS_DTYPE.fields[n][1]}"
+
+
+def test_raster_h_refuses_a_build_without_a_shared_constant(rt):
+    from dyntex_cl.device.runtime import DEVICE_DIR, PACKAGE_DIR
+
+    defs = dict(rt.tunables.defines())
+    defs.update(raster_defines(DT_TEX_FLOAT=1))
+    del defs["DT_CODE_SHIFT"]
+    opts = [f"-I{DEVICE_DIR}", f"-I{PACKAGE_DIR / 'raster'}"] + [f"-D{k}={v}" for k, v in defs.items()]
+    with pytest.raises(cl.RuntimeError, match="DT_CODE_SHIFT"):
+        cl.Program(rt.ctx, '#include "raster.h"\n__kernel void k(void) {}\n').build(options=opts)
+
+
+@pytest.mark.parametrize("precision", ["auto", "half"])
+def test_atlas_stored_and_memory_mapped_gives_identical_frames(rt, tmp_path, precision):
+    """TextureAtlas.to_arrays / from_arrays through .npy files loaded memory-mapped: the same frames,
+    bit for bit, as the atlas built in memory (8-bit, float and half texels)."""
+    scene, textures = still_scene(rt)
+    textures.append(np.round(blob_texture(np.random.default_rng(8), 16, 16) * 255) / 255)   # not 8-bit sRGB
+    scene = make_scene(56, 44, [lay.offset for lay in scene.layers] + [(3, 4)], background=scene.background)
+    meshes = build_meshes(scene, build_rig(scene), textures)
+    atlas = build_atlas(scene, textures, meshes, precision=precision)
+    arrays, fields = atlas.to_arrays()
+    for name, arr in arrays.items():
+        np.save(tmp_path / f"{name}.npy", arr)
+    loaded = TextureAtlas.from_arrays({n: np.load(tmp_path / f"{n}.npy", mmap_mode="r") for n in arrays}, fields)
+    assert isinstance(loaded.texels, np.memmap) or loaded.texels.size == 0
+    a = Rasterizer(rt, scene, atlas, meshes)
+    b = Rasterizer(rt, scene, loaded, meshes)
+    rest = a.rest_vertices()
+    frames = upload(rt, np.stack([rest, rest + 0.3]))
+    for enc in ("float", "srgb8"):
+        np.testing.assert_array_equal(a.render(frames, 2, enc), b.render(frames, 2, enc))
+
+
+def test_rasterizer_is_handed_its_background(rt):
+    """An image background must come as pixels (the rasterizer reads no file); a colour or a size works."""
+    scene = make_scene(8, 6, [], background=Path("/nonexistent/bg.png"))
+    atlas = build_atlas(scene, [], [])
+    with pytest.raises(ValueError, match="reads no file"):
+        Rasterizer(rt, scene, atlas, [])
+    px = np.random.default_rng(0).uniform(0, 1, (6, 8, 4)).astype(np.float32)
+    out = Rasterizer(rt, scene, atlas, [], px).render(empty(rt, (1, 0, 2), np.float32), 1)
+    np.testing.assert_array_equal(out[0], px)
+    out = Rasterizer(rt, (8, 6), atlas, [], (0.5, 0.25, 0.0, 1.0)).render(empty(rt, (1, 0, 2), np.float32), 1)
+    np.testing.assert_array_equal(out[0], np.broadcast_to(np.float32([0.5, 0.25, 0.0, 1.0]), (6, 8, 4)))

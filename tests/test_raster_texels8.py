@@ -8,10 +8,11 @@ import pyopencl as cl
 import pytest
 
 from dyntex_cl.io.images import read_image, write_image
-from dyntex_cl.raster.rasterizer import LUT8_ALPHA, Rasterizer, new_lut8, srgb8_texels
+from dyntex_cl.raster.atlas import new_lut8, srgb8_texels
+from dyntex_cl.raster.params import LUT8_ALPHA
 from dyntex_cl.device.runtime import Runtime
 
-from test_raster import blob_texture, grid_mesh, make_scene, plain_mesh, upload
+from test_raster import blob_texture, grid_mesh, make_rasterizer, make_scene, plain_mesh, upload
 
 
 @pytest.fixture(scope="module")
@@ -68,11 +69,11 @@ def test_8bit_texels_render_the_same_bits_as_float_texels(rt, tmp_path, item_px)
         moved = rest + scene.layers[i].offset + rng.normal(0, 0.8, rest.shape)
         verts.append(moved)
     vd = upload(rt, np.concatenate(verts)[None])
-    auto = Rasterizer(rt, scene, textures, meshes, item_px=item_px)
-    ref = Rasterizer(rt, scene, textures, meshes, item_px=item_px, texture_precision="float")
-    assert auto.layer_texels == ["srgb8", "float", "srgb8"]
-    assert ref.layer_texels == ["float"] * 3
-    assert auto.texture_bytes < ref.texture_bytes
+    auto = make_rasterizer(rt, scene, textures, meshes, item_px=item_px)
+    ref = make_rasterizer(rt, scene, textures, meshes, item_px=item_px, texture_precision="float")
+    assert auto.atlas.layer_texels == ["srgb8", "float", "srgb8"]
+    assert ref.atlas.layer_texels == ["float"] * 3
+    assert auto.atlas.texture_bytes < ref.atlas.texture_bytes
     for enc in ("float", "srgb8"):
         a, b = auto.render(vd, 1, enc), ref.render(vd, 1, enc)
         assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), enc

@@ -166,7 +166,7 @@ def cmd_check(args) -> int:
         print(f"  [{i}] {layer.name}: {layer.image.name}{sub} {layer.width}x{layer.height} at "
               f"({layer.offset[0]:g}, {layer.offset[1]:g}), {len(layer.skeletons)} skeletons")
     from ..io.images import read_image
-    from ..raster.rasterizer import texel_report
+    from ..raster.atlas import texel_report
 
     print(f"texels    {texel_report([read_image(layer.image, layer.subimage) for layer in scene.layers])}")
     sk = scene.skeletons

@@ -52,7 +52,7 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     ``renderer`` reuses stages already built for the same scene (benchmarks, tests);
     ``wrap`` (e.g. the rig overlay) wraps the renderer built here, after every check passed.
     """
-    from ..raster.rasterizer import encoding_for
+    from ..raster.encode import encoding_for
     from ..device.runtime import Runtime
 
     from ..budget import check, check_scene

@@ -49,7 +49,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io.images import linear_to_srgb, srgb_to_linear, write_image
+from ..color import encode_srgb8_levels, srgb_to_linear
+from ..io.images import write_image
 
 DEMO_DEFAULT_SKELETONS = 120
 DEMO_DEFAULT_SIZE = (1280, 720)
@@ -84,21 +85,13 @@ def _lin(rgb):
     return srgb_to_linear(np.asarray(rgb, np.float64))
 
 
-# 8-bit sRGB code of each of 65536 straight linear levels: encoding by table look-up is
-# several times faster than pow(), and the level step is under 0.05 of a code.
-_SRGB8_LEVELS = 65535
-_SRGB8_TABLE = np.round(np.clip(linear_to_srgb(np.linspace(0.0, 1.0, _SRGB8_LEVELS + 1)), 0, 1) * 255).astype(np.uint8)
-
-
 def _encode_srgb8(rgba_premul) -> np.ndarray:
-    """Premultiplied linear RGBA (..., 4) -> straight sRGB uint8 RGBA, as PNG stores it."""
-    a = np.clip(rgba_premul[..., 3], 0.0, 1.0)
-    safe = np.where(a > 0, a, 1.0)[..., None]
-    straight = np.clip(rgba_premul[..., :3] / safe, 0.0, 1.0)
-    out = np.empty(rgba_premul.shape, np.uint8)
-    out[..., :3] = _SRGB8_TABLE[np.rint(straight * _SRGB8_LEVELS).astype(np.int32)]
-    out[..., 3] = np.rint(a * 255.0).astype(np.uint8)
-    return out
+    """Premultiplied linear RGBA (..., 4) -> straight sRGB uint8 RGBA, as PNG stores it.
+
+    Through 65,536 linear levels (:func:`dyntex_cl.color.encode_srgb8_levels`), several times faster
+    than the exact rule; the demo scenes' pixels were painted with it.
+    """
+    return encode_srgb8_levels(rgba_premul)
 
 
 # --------------------------------------------------------------------------
@@ -269,6 +262,8 @@ class _Sprite:
     @classmethod
     def from_canvas(cls, canvas: _Canvas, skeletons, depth):
         pixels = _encode_srgb8(canvas.rgba)
+        # The alpha code of straight 8-bit pixels: alpha 0 reads back as all-zero premultiplied
+        # texels, so this is color.visible_texels' rule on what the layer file will hold.
         mask = pixels[..., 3] > 0
         return cls(canvas.x0, canvas.y0, pixels, mask, canvas.field > -0.5 - _GAP_PX, list(skeletons), depth)
 

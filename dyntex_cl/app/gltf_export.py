@@ -43,8 +43,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..color import encode_srgb8
 from ..device.arrays import to_device
 from ..errors import DyntexError, InputError
+from ..io.images import load_background
 
 TOLERANCE_PX = 0.3     # a window side is refined until its linear-blend error is below this (any frame)
 LIMIT_PX = 0.5         # the contract's fidelity bound; an export above it fails
@@ -73,13 +75,7 @@ def _png(rgba8: np.ndarray) -> bytes:
 
 def _srgb8_straight(premul: np.ndarray) -> np.ndarray:
     """Premultiplied linear RGBA float -> straight-alpha sRGB uint8 (what glTF textures hold)."""
-    from ..io.images import linear_to_srgb
-
-    p = np.asarray(premul, np.float64)
-    a = np.clip(p[..., 3:4], 0.0, 1.0)
-    rgb = np.where(a > 0, p[..., :3] / np.maximum(a, 1e-12), 0.0)
-    out = np.concatenate([linear_to_srgb(np.clip(rgb, 0.0, 1.0)), a], axis=-1)
-    return np.ascontiguousarray(np.round(out * 255.0).astype(np.uint8))
+    return np.ascontiguousarray(encode_srgb8(np.asarray(premul, np.float64)))
 
 
 def _quat_z(angle):
@@ -573,8 +569,6 @@ def export_command(args) -> int:
     plan = Plan(scene, rig, meshes, pts, verts)
     background = None
     if isinstance(scene.background, Path):
-        from ..raster.rasterizer import load_background
-
         background = ("image", load_background(scene))
     elif scene.background[3] > 0:
         background = ("colour", scene.background)

@@ -92,7 +92,7 @@ def _blend(image: np.ndarray, rows, cols, rgb, alpha: float) -> None:
         image[r, c, :3] = np.round(np.clip(rgb_out, 0, 1) * 255.0).astype(np.uint8)
         image[r, c, 3] = np.round(np.clip(a_out[:, 0], 0, 1) * 255.0).astype(np.uint8)
     else:
-        from ..io.images import srgb_to_linear
+        from ..color import srgb_to_linear
 
         lin = srgb_to_linear(colour)
         image[r, c, :3] = (lin * alpha + px[:, :3] * (1.0 - alpha)).astype(image.dtype)

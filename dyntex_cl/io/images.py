@@ -21,21 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..color import encode_srgb8, linear_to_srgb, srgb_to_linear  # noqa: F401  (re-exported)
 from ..errors import InputError
 
 FLOAT_FORMATS = {".exr", ".hdr", ".pfm"}
-
-
-def srgb_to_linear(c):
-    """IEC 61966-2-1 decoding, float64 or float32 arrays in [0, 1]."""
-    c = np.asarray(c)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(c):
-    """IEC 61966-2-1 encoding."""
-    c = np.clip(np.asarray(c), 0.0, None)
-    return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
 
 
 def _oiio():
@@ -238,7 +227,12 @@ def _box(nz: np.ndarray, y0: int):
 
 
 def _store_box(out: np.ndarray, y0: int, band: np.ndarray):
-    """Copy the box of ``band``'s texels that are not bit-for-bit +0.0 into ``out`` at row ``y0``; return it."""
+    """Copy the box of ``band``'s texels that are not bit-for-bit +0.0 into ``out`` at row ``y0``; return it.
+
+    Not :func:`dyntex_cl.color.visible_texels`: this box is about storage, not drawing. ``out`` starts
+    as +0.0, so a texel outside the box must be +0.0 bit for bit for the stored texture to equal a
+    whole-file read; a -0.0 texel draws nothing but is kept.
+    """
     b = _box(np.any(band.view(np.uint32) != 0, axis=-1), y0)            # -0.0 is kept as it is
     if b is not None:
         x0, ya, x1, yb = b
@@ -290,11 +284,7 @@ def encode_for_file(rgba_premul: np.ndarray, path) -> tuple:
     ext = format_of(path)
     if ext in FLOAT_FORMATS:
         return np.ascontiguousarray(rgba_premul, dtype=np.float32), False
-    a = np.clip(rgba_premul[..., 3:4].astype(np.float64), 0.0, 1.0)
-    rgb = np.where(a > 0, rgba_premul[..., :3] / np.where(a > 0, a, 1.0), 0.0)
-    out = np.empty(rgba_premul.shape, np.uint8)
-    out[..., :3] = np.round(np.clip(linear_to_srgb(np.clip(rgb, 0, 1)), 0, 1) * 255.0)
-    out[..., 3:] = np.round(a * 255.0)
+    out = encode_srgb8(rgba_premul)
     return out, True
 
 
@@ -474,3 +464,24 @@ def write_image(path, pixels: np.ndarray, *, unassociated: bool, options: dict |
     data = encode_image(pixels, path.suffix, unassociated=unassociated, options=options)
     write_bytes_atomic(path, data)
     return hashlib.sha256(data).hexdigest()
+
+
+def load_background(scene) -> np.ndarray | None:
+    """The background image of ``scene`` as float32 (H, W, 4) premultiplied linear, or None for a colour.
+
+    Raises
+    ------
+    InputError
+        When the image is not ``scene.width`` x ``scene.height`` (no resizing is done).
+    """
+    bg = scene.background
+    if not isinstance(bg, Path):
+        return None
+    # "art.psd#2": layer 2 of art.psd (scene.parse.split_image_ref; io does not import scene)
+    ref = str(bg)
+    base, sub = ref.rsplit("#", 1) if "#" in ref else (ref, None)
+    img = read_image(base, sub)
+    if img.shape[:2] != (scene.height, scene.width):
+        raise InputError(f"{scene.path}: scene.background: image {bg} is {img.shape[1]}x{img.shape[0]} pixels; "
+                         f"expected the output size {scene.width}x{scene.height} (backgrounds are not resized)")
+    return img

@@ -52,6 +52,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..color import visible_texels
+
 JOINT_WINDOW = 0.5        # half-window at a joint, as a fraction of the shorter adjacent segment (<= 0.5)
 ROOT_FADE_PX = 8.0        # root skeletons: displacement fades out this far below the root
 DEFAULT_CELL_PX = 8
@@ -505,9 +507,7 @@ def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom
     if cell_px < 1 or margin_px < 1:
         raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
     texture = np.asarray(texture)
-    mask = texture[..., 0] != 0            # any channel non-zero; a channel loop beats any(axis=-1) ~4x
-    for ch in range(1, texture.shape[-1]):
-        mask |= texture[..., ch] != 0
+    mask = visible_texels(texture)
     if not mask.any():
         return _empty_mesh(index, offset, cell_px, margin_px)
     h, w = mask.shape

@@ -34,7 +34,7 @@
  * rounding error 2^-11); layer l is described by tex_info[l] = int8
  *   (base texel index, crop x0, crop y0, crop width, crop height, 0, 0, 0)
  * with the crop in layer pixels. A layer whose texels are all exactly 8-bit
- * values (raster.py, srgb8_texels) lives in the uchar4 buffer tex8 instead,
+ * values (raster/atlas.py, srgb8_texels) lives in the uchar4 buffer tex8 instead,
  * flagged by tex_info[l].s5 = 1 (s0 then indexes tex8): colour codes x, y, z
  * and an alpha code w, decoded by lut8[(w << 8) + code] (premultiplied linear
  * colour) and lut8[DT_LUT8_ALPHA + w] (alpha), the float32 values the host
@@ -53,7 +53,38 @@
  * multiply-add would break. */
 #pragma OPENCL FP_CONTRACT OFF
 
-#define DT_SUBPIXEL_LOG2 8
+/* Constants shared with the host: dyntex_cl/raster/params.py is their one source and passes them
+ * with -D (raster_defines); a build without one fails here, never falls back to a default. */
+#ifndef DT_SUBPIXEL_LOG2
+#error "DT_SUBPIXEL_LOG2 must be defined by the host (raster/params.py)"
+#endif
+#ifndef DT_TEX_BORDER
+#error "DT_TEX_BORDER must be defined by the host (raster/params.py)"
+#endif
+#ifndef DT_CODE_SHIFT
+#error "DT_CODE_SHIFT must be defined by the host (raster/params.py)"
+#endif
+#ifndef DT_LUT8_ALPHA
+#error "DT_LUT8_ALPHA must be defined by the host (raster/params.py)"
+#endif
+#if !defined(DT_OUT_FLOAT) || !defined(DT_OUT_SRGB8) || !defined(DT_OUT_HALF)
+#error "DT_OUT_FLOAT, DT_OUT_SRGB8 and DT_OUT_HALF must be defined by the host (raster/params.py)"
+#endif
+
+/* Launch constants of the raster kernels, passed by value to each of them (as cudaraster's
+ * CRParams); mirrored by raster/params.py PARAMS_DTYPE, field for field (tests/test_raster.py
+ * checks the layout). bg_colour: premultiplied linear background colour when the background is
+ * not an image; bin_total: entries of one frame's bins; frame0: first frame of the launch in the
+ * vertex array. */
+typedef struct {
+    float4 bg_colour;
+    int width, height;
+    int tiles_x, tiles_y, tile_count;
+    int tri_count, vertex_count, layer_count;
+    int bin_total;
+    int frame0;
+} dt_raster_params;
+
 #define DT_SUBPIXEL (1 << DT_SUBPIXEL_LOG2)
 #define DT_HALF_SUBPIXEL (DT_SUBPIXEL >> 1)
 
@@ -63,8 +94,6 @@
  * a deformation gone far outside any frame (at most 16384 px wide) does it. */
 #define DT_COORD_LIMIT_LOG2 23
 #define DT_COORD_LIMIT ((float)(1 << DT_COORD_LIMIT_LOG2))
-
-#define DT_TEX_BORDER 1
 
 #ifndef DT_TEX_FLOAT
 #error "DT_TEX_FLOAT must be defined by the host (1: float4 texels, 0: half4 texels)"
@@ -89,7 +118,6 @@
 /* 8-bit encoding (dt_encode_srgb8): a value x in [0, 1] falls in bucket
  * as_uint(x) >> DT_CODE_SHIFT; the host builds the tables so that a bucket
  * holds at most one decision threshold. */
-#define DT_CODE_SHIFT 15
 #define DT_CODE_BUCKETS ((0x3F800000 >> DT_CODE_SHIFT) + 1)
 
 #define DT_TILES_X(width) (((width) + DT_TILE_SIZE - 1) >> DT_TILE_LOG2)
@@ -112,8 +140,6 @@ DT_INLINE float4 dt_over(float4 src, float4 dst) { return src + (1.0f - src.w) *
  * spares clamping each tap. floor() is written as truncation plus a
  * correction: PoCL's floor is a library call, several times slower here. The lerps are written out instead of mix(), whose precision OpenCL
  * leaves to the implementation. */
-#define DT_LUT8_ALPHA 65536
-
 /* The exact float texel of an 8-bit texel (see the layout above). */
 DT_INLINE float4 dt_texel8(__global const uchar4 *tex8, __global const float *lut8, int i) {
     const uchar4 t = tex8[i];
@@ -156,7 +182,7 @@ DT_INLINE float4 dt_sample(__global const DT_TEX_T *tex, __global const uchar4 *
  * lut[bucket] codes the bucket's first value, and the one threshold the
  * bucket may hold decides between that code and the next. thr[k] (k = 1..255)
  * is the smallest float whose code is >= k, thr[256] = +inf. Exact for every
- * float input (raster.py, code_tables). */
+ * float input (dyntex_cl/color.py, code_tables). */
 DT_INLINE uint dt_code8(__global const uchar *lut, __global const float *thr, const float v) {
     const float x = v > 0.0f ? DT_MIN(v, 1.0f) : 0.0f;     /* also maps -0 and NaN to +0 */
     const uint k = lut[as_uint(x) >> DT_CODE_SHIFT];
@@ -164,7 +190,7 @@ DT_INLINE uint dt_code8(__global const uchar *lut, __global const float *thr, co
 }
 
 /* Premultiplied linear RGBA -> straight sRGB RGBA, 8 bits, as
- * dyntex_cl/images.py encode_for_file: colour divided by the alpha clamped to
+ * dyntex_cl/color.py encode_srgb8: colour divided by the alpha clamped to
  * [0, 1], then round(255 * srgb(c)) and round(255 * a). The tables are
  * (srgb, alpha) concatenated: lut 2 x DT_CODE_BUCKETS, thr 2 x 257. */
 DT_INLINE uchar4 dt_encode_srgb8(const float4 v, __global const uchar *lut, __global const float *thr) {

@@ -21,10 +21,11 @@
  */
 #include "raster.h"
 
-__kernel void bin_triangles(__global const int4 *tri_bbox, const int tri_count, const int tiles_x,
-                            const int tile_count, __global const int *bin_offset, const int bin_total,
-                            __global int *bin_count, __global int *bins, __global int *overflow)
+__kernel void bin_triangles(const dt_raster_params P, __global const int4 *tri_bbox,
+                            __global const int *bin_offset, __global int *bin_count, __global int *bins,
+                            __global int *overflow)
 {
+    const int tri_count = P.tri_count, tiles_x = P.tiles_x, tile_count = P.tile_count, bin_total = P.bin_total;
     const int t = get_global_id(0);
     const int f = get_global_id(1);
     if (t >= tri_count)

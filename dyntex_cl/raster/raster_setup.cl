@@ -1,11 +1,5 @@
 /* raster_setup.cl: first stage of the rasterizer (METHOD.md sections 7 and 8).
  *
- * pack_layer: copies the crop window of one layer image (float4 premultiplied
- *   linear RGBA, row-major H x W) into the packed texture buffer (float4 or half4, raster.h DT_TEX_FLOAT) that the
- *   tile stage samples, zero outside the image (that gives the transparent
- *   border of raster.h). Half floats keep 11 significant bits: a relative
- *   rounding error of at most 2^-11, at half the memory of float4.
- *
  * setup_triangles: per triangle and frame, snaps the deformed vertices to
  *   fixed point, orients the triangle, and writes
  *   - the three edge functions with the top-left fill rule folded into C,
@@ -26,19 +20,6 @@
  *   rest       float2 (V): rest vertex positions in their layer's pixels
  */
 #include "raster.h"
-
-__kernel void pack_layer(__global const float4 *image, const int image_w, const int image_h,
-                         const int crop_x0, const int crop_y0, const int crop_w, const int crop_h,
-                         __global DT_TEX_T *packed, const int base)
-{
-    const int i = get_global_id(0), j = get_global_id(1);
-    if (i >= crop_w || j >= crop_h)
-        return;
-    const int sx = crop_x0 + i, sy = crop_y0 + j;
-    const bool inside = sx >= 0 && sx < image_w && sy >= 0 && sy < image_h;
-    const float4 v = inside ? image[sy * image_w + sx] : (float4)(0.0f);
-    DT_TEX_STORE(v, base + j * crop_w + i, packed);
-}
 
 /* Top-left rule for the edge a -> b of a triangle with positive area (y down):
  * a pixel centre exactly on the edge is covered when the edge is a top edge
@@ -61,12 +42,13 @@ DT_INLINE int dt_snap(const float x) {
     const int A##i = -((by) - (ay)), B##i = (bx) - (ax);                        \
     const long C##i = -((long)A##i * (ax) + (long)B##i * (ay)) + dt_edge_bias(B##i, -A##i)
 
-__kernel void setup_triangles(__global const float2 *vertices, const int vertex_count, const int frame0,
-                              __global const int4 *triangles, const int tri_count,
-                              __global const float2 *rest, const int width, const int height,
+__kernel void setup_triangles(const dt_raster_params P, __global const float2 *vertices,
+                              __global const int4 *triangles, __global const float2 *rest,
                               __global int8 *tri_edge, __global long4 *tri_c,
                               __global float8 *tri_map, __global int4 *tri_bbox)
 {
+    const int vertex_count = P.vertex_count, frame0 = P.frame0, tri_count = P.tri_count;
+    const int width = P.width, height = P.height;
     const int t = get_global_id(0);
     const int f = get_global_id(1);
     if (t >= tri_count)

@@ -19,7 +19,7 @@
  *   pose without geometry, the floor against which bench/bench_raster.py
  *   measures the rasterizer, and a second reference for the still composite.
  *
- * Compile-time constants (from dyntex_cl/raster.py):
+ * Compile-time constants (from dyntex_cl/raster/rasterizer.py; params.py for the shared ones):
  *   DT_RASTER_ITEM_W, DT_RASTER_ITEM_H  pixel block of one work item, dividing
  *       DT_TILE_SIZE: the whole tile on a CPU (one item walks each triangle's
  *       box once), one pixel on a GPU (one item per pixel).
@@ -27,9 +27,9 @@
  *       premultiplied linear), 0 for the constant colour bg_colour.
  *   DT_OUTPUT    what raster_tiles writes, encoded as each tile is done (the
  *       encodings of resolve.cl, so no float frame is stored for nothing):
- *       0 float4 premultiplied linear RGBA, 1 uchar4 straight sRGB RGBA
- *       (dt_encode_srgb8 with the code_lut / code_thr tables), 2 half4
- *       premultiplied linear RGBA.
+ *       DT_OUT_FLOAT float4 premultiplied linear RGBA, DT_OUT_SRGB8 uchar4
+ *       straight sRGB RGBA (dt_encode_srgb8 with the code_lut / code_thr
+ *       tables), DT_OUT_HALF half4 premultiplied linear RGBA.
  *
  * Buffers: the setup records and textures of raster.h; tri_window float4 (T)
  * (u_x0, u_y0, u_x1, u_y1) per triangle, the rest positions in layer pixels
@@ -52,20 +52,20 @@
 #error "DT_RASTER_ITEM_W and DT_RASTER_ITEM_H must divide DT_TILE_SIZE"
 #endif
 #ifndef DT_OUTPUT
-#error "DT_OUTPUT must be defined by the host (0 float4, 1 uchar4 sRGB, 2 half4)"
+#error "DT_OUTPUT must be defined by the host (DT_OUT_FLOAT, DT_OUT_SRGB8 or DT_OUT_HALF)"
 #endif
 
-#if DT_OUTPUT == 0
+#if DT_OUTPUT == DT_OUT_FLOAT
 #define DT_OUT_T float4
 #define DT_STORE(frames, i, v) ((frames)[i] = (v))
-#elif DT_OUTPUT == 1
+#elif DT_OUTPUT == DT_OUT_SRGB8
 #define DT_OUT_T uchar4
 #define DT_STORE(frames, i, v) ((frames)[i] = dt_encode_srgb8((v), code_lut, code_thr))
-#elif DT_OUTPUT == 2
+#elif DT_OUTPUT == DT_OUT_HALF
 #define DT_OUT_T half
 #define DT_STORE(frames, i, v) vstore_half4_rte((v), (i), (frames))
 #else
-#error "DT_OUTPUT must be 0, 1 or 2"
+#error "DT_OUTPUT must be DT_OUT_FLOAT, DT_OUT_SRGB8 or DT_OUT_HALF"
 #endif
 
 #define DT_ITEMS_X (DT_TILE_SIZE / DT_RASTER_ITEM_W)
@@ -104,7 +104,7 @@ DT_INLINE void dt_span(const long e, const long s, const int xa, const int xb, i
 
 /* Narrow [*lo, *hi] to the pixels x of a row whose rest coordinate
  * u = a px + b (px = x + 1/2) lies in [wlo, whi]: the triangle's sample
- * window (raster.py support_windows), outside which its samples are exactly
+ * window (raster/atlas.py support_windows), outside which its samples are exactly
  * zero. inv_a = 1 / a (0 when a = 0) is hoisted out of the rows.
  * Conservative: DT_WINDOW_SLACK pixels either side absorb the rounding of
  * this computation against the u the sample computes. */
@@ -128,17 +128,18 @@ DT_INLINE void dt_window(const float a, const float inv_a, const float b, const 
 }
 
 __kernel __attribute__((reqd_work_group_size(DT_ITEMS_PER_TILE, 1, 1)))
-void raster_tiles(__global const int8 *tri_edge, __global const long4 *tri_c,
+void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __global const long4 *tri_c,
                   __global const float8 *tri_map, __global const int4 *tri_bbox,
-                  __global const float4 *tri_window, const int tri_count,
-                  __global int *bins, __global const int *bin_offset, const int bin_total,
-                  __global const int *bin_count, const int tiles_x, const int tile_count,
+                  __global const float4 *tri_window,
+                  __global int *bins, __global const int *bin_offset, __global const int *bin_count,
                   __global const DT_TEX_T *tex, __global const int8 *tex_info,
                   __global const uchar4 *tex8, __global const float *lut8,
-                  const float4 bg_colour, __global const float4 *bg_image,
-                  const int width, const int height, __global const uchar *code_lut,
+                  __global const float4 *bg_image, __global const uchar *code_lut,
                   __global const float *code_thr, __global DT_OUT_T *frames)
 {
+    const int tri_count = P.tri_count, bin_total = P.bin_total, tiles_x = P.tiles_x, tile_count = P.tile_count;
+    const int width = P.width, height = P.height;
+    const float4 bg_colour = P.bg_colour;
     const int tile = get_group_id(0);
     const int f = get_global_id(1);
     const int lid = get_local_id(0);
@@ -222,12 +223,13 @@ void raster_tiles(__global const int8 *tri_edge, __global const long4 *tri_c,
             DT_STORE(frames, frame0 + (size_t)y * width + x, acc[(y - ry0) * DT_RASTER_ITEM_W + (x - rx0)]);
 }
 
-__kernel void composite_bare(__global const DT_TEX_T *tex, __global const int8 *tex_info,
-                             __global const uchar4 *tex8, __global const float *lut8,
-                             __global const float2 *layer_offset, const int layer_count,
-                             const float4 bg_colour, __global const float4 *bg_image,
-                             const int width, const int height, __global float4 *frame)
+__kernel void composite_bare(const dt_raster_params P, __global const DT_TEX_T *tex,
+                             __global const int8 *tex_info, __global const uchar4 *tex8,
+                             __global const float *lut8, __global const float2 *layer_offset,
+                             __global const float4 *bg_image, __global float4 *frame)
 {
+    const int layer_count = P.layer_count, width = P.width, height = P.height;
+    const float4 bg_colour = P.bg_colour;
     const int x = get_global_id(0), y = get_global_id(1);
     if (x >= width || y >= height)
         return;

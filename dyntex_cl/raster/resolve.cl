@@ -1,7 +1,7 @@
 /* resolve.cl: last stage of the rasterizer: frames in the working format
  * (float4 premultiplied linear RGBA) encoded for the file format on the
  * device, so the host only writes files. The host reference is
- * dyntex_cl/images.py encode_for_file.
+ * dyntex_cl/color.py encode_srgb8.
  *
  * raster_tile.cl applies the same encodings (raster.h) as it writes each
  * tile, so a render never stores float frames it does not need; these kernels
@@ -27,7 +27,7 @@
  */
 #include "raster.h"
 
-__kernel void resolve_srgb8(__global const float4 *src, __global uchar4 *dst, const int count,
+__kernel void resolve_srgb8(const int count, __global const float4 *src, __global uchar4 *dst,
                             __global const uchar *code_lut, __global const float *code_thr)
 {
     const int i = get_global_id(0);
@@ -36,7 +36,7 @@ __kernel void resolve_srgb8(__global const float4 *src, __global uchar4 *dst, co
     dst[i] = dt_encode_srgb8(src[i], code_lut, code_thr);
 }
 
-__kernel void resolve_half(__global const float4 *src, __global half *dst, const int count)
+__kernel void resolve_half(const int count, __global const float4 *src, __global half *dst)
 {
     const int i = get_global_id(0);
     if (i >= count)

@@ -1,0 +1,401 @@
+"""The texture atlas: every layer's texels, cropped and packed as the rasterizer samples them.
+
+A plain data object of NumPy arrays and fields (no OpenCL objects): :func:`build_atlas` makes it
+from the layer textures and meshes once, :meth:`TextureAtlas.to_arrays` / ``from_arrays`` store and
+load it (arrays may be memory-mapped), and the rasterizer uploads it to the device.
+
+Each layer is cropped to the box of its non-transparent texels plus a ``TEX_BORDER``-texel
+transparent border (raster.h). A layer whose texels are exactly 8-bit values (an 8-bit file) stays
+8-bit: uchar4 codes decoded by a shared table into the very float32 texels the reader gives, before
+filtering (:func:`srgb8_texels`): the same frames, bit for bit, at a quarter of the bytes. The other
+layers are premultiplied linear float4 (exact: a still frame reproduces the float64 composite to
+float32 rounding) while they fit ``TEXTURE_FLOAT_BUDGET_BYTES`` and a quarter of the device, else
+half floats, which halve memory and bandwidth for a relative rounding error of at most 2^-11 per
+texel (the still-composite tests check both, each with its tolerance).
+
+The atlas also holds the drawing list: every layer's triangles in one global order (layer, then
+triangle), less those that can only sample transparent texels, each with the window of rest
+positions where its samples can be non-zero (:func:`support_windows`).
+
+Examples
+--------
+>>> atlas = build_atlas(scene, textures, meshes)              # doctest: +SKIP
+>>> arrays, fields = atlas.to_arrays()                        # doctest: +SKIP
+>>> TextureAtlas.from_arrays(arrays, fields).precision        # doctest: +SKIP
+'float'
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields as dataclass_fields
+
+import numpy as np
+
+from ..color import srgb8_code, visible_texels
+from .params import LUT8_ALPHA, TEX_BORDER
+
+TEXTURE_FLOAT_BUDGET_BYTES = 1 << 30   # float4 textures up to 1 GiB (and a quarter of the device)
+WINDOW_EPS = 1.0 / 64.0          # px of slack around a triangle's sample window (rounding of u is ~1e-4)
+PRECISIONS = ("auto", "float", "half")
+
+
+def support_box(texture: np.ndarray):
+    """Box of the non-transparent texels of a premultiplied RGBA texture.
+
+    Non-transparent: :func:`dyntex_cl.color.visible_texels` (any premultiplied channel non-zero).
+
+    Parameters
+    ----------
+    texture : ndarray (H, W, 4)
+
+    Returns
+    -------
+    tuple or None
+        ``(x0, y0, x1, y1)`` with exclusive ends, or None when every texel is zero.
+    """
+    mask = visible_texels(texture)
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+
+
+
+
+def new_lut8() -> tuple[np.ndarray, np.ndarray]:
+    """An empty decode table of 8-bit texels (raster.h dt_texel8) and its filled-entry mask.
+
+    Code 0 is set to zero from the start: the transparent border of a crop is all zeros, so a
+    texture whose alpha-0 texels carry light (premultiplied colour) cannot be stored 8-bit.
+    """
+    lut, filled = np.zeros(LUT8_ALPHA + 256, np.float32), np.zeros(LUT8_ALPHA + 256, bool)
+    filled[[0, LUT8_ALPHA]] = True
+    return lut, filled
+
+
+def srgb8_texels(texture: np.ndarray, lut: np.ndarray, filled: np.ndarray) -> np.ndarray | None:
+    """The texture as 8-bit texels decoded exactly by ``lut``, or None when it is not 8-bit.
+
+    An 8-bit sRGB layer file read by ``images.read_image`` gives, for alpha code ``a`` and
+    colour code ``c``, one float32 alpha per ``a`` and one premultiplied linear colour per
+    ``(a, c)``. The codes are recovered from the floats (``a = round(255 alpha)``, ``c`` the sRGB
+    code of the straight colour) and the table entries ``lut[256 a + c]`` and
+    ``lut[LUT8_ALPHA + a]`` set to the floats; the texture is 8-bit when every texel's floats are
+    the table's, bit for bit, also against entries other layers filled (one table for all). So the
+    decoded texels, and every frame sampled from them, are those of float4 texels exactly; a layer
+    that fails (a float or 16-bit file, a PSD layer's opacity) is left to float texels.
+
+    Parameters
+    ----------
+    texture : ndarray (h, w, 4) float32
+        Premultiplied linear RGBA.
+    lut, filled : ndarray (LUT8_ALPHA + 256,)
+        The shared table and which entries are set (:func:`new_lut8`); updated only on success.
+
+    Returns
+    -------
+    ndarray (h, w, 4) uint8 or None
+        ``(c_r, c_g, c_b, a)`` per texel.
+    """
+    tex = np.asarray(texture)
+    if tex.dtype != np.float32 or tex.ndim != 3 or tex.shape[-1] != 4:
+        return None
+    alpha = tex[..., 3].astype(np.float64)
+    if not np.all((alpha >= 0) & (alpha <= 1)):
+        return None
+    a = np.round(alpha * 255.0).astype(np.int64)
+    safe = np.where(a > 0, alpha, 1.0)[..., None]
+    straight = np.where(a[..., None] > 0, tex[..., :3] / safe, 0.0)
+    c = srgb8_code(straight).astype(np.int64)
+    c[a == 0] = 0
+    keys = np.concatenate([(a[..., None] << 8) + c, LUT8_ALPHA + a[..., None]], axis=-1).ravel()
+    vals = tex.reshape(-1).view(np.uint32)
+    # Every key must have one value: sort by key, compare neighbours, and agree with the table.
+    order = np.argsort(keys, kind="stable")
+    ks, vs = keys[order], vals[order]
+    same = ks[1:] == ks[:-1]
+    if np.any(vs[1:][same] != vs[:-1][same]):
+        return None
+    first = np.concatenate([[True], ~same])
+    uk, uv = ks[first], vs[first]
+    known = filled[uk]
+    if np.any(lut.view(np.uint32)[uk[known]] != uv[known]):
+        return None
+    lut.view(np.uint32)[uk] = uv
+    filled[uk] = True
+    return np.concatenate([c, a[..., None]], axis=-1).astype(np.uint8)
+
+
+def texel_report(textures) -> str:
+    """How :func:`build_atlas` (precision "auto") stores each layer, for ``dyntex check``.
+
+    8-bit layers (:func:`srgb8_texels`) as uchar4; the others as float4 while they fit
+    ``TEXTURE_FLOAT_BUDGET_BYTES`` (a device with less than 4x that memory may still pick half4).
+    """
+    lut, filled = new_lut8()
+    kinds, other = [], 0
+    for tex in textures:
+        box = support_box(tex)
+        if box is None:
+            kinds.append("empty")
+            continue
+        x0, y0, x1, y1 = box
+        if srgb8_texels(np.asarray(tex)[y0:y1, x0:x1], lut, filled) is not None:
+            kinds.append("8-bit sRGB (uchar4, exact)")
+        else:
+            kinds.append(None)
+            other += (x1 - x0 + 2 * TEX_BORDER) * (y1 - y0 + 2 * TEX_BORDER)
+    rest = "float4 (exact)" if 16 * other <= TEXTURE_FLOAT_BUDGET_BYTES else "half4"
+    kinds = [k or rest for k in kinds]
+    groups = {}
+    for i, k in enumerate(kinds):
+        groups.setdefault(k, []).append(i)
+    return "; ".join(f"{k}: {_index_ranges(v)}" for k, v in groups.items()) or "no layers"
+
+
+def _index_ranges(idx) -> str:
+    """[0, 1, 2, 5] -> '[0-2, 5]'."""
+    runs, start = [], None
+    for a, b in zip(idx, list(idx[1:]) + [None]):
+        start = a if start is None else start
+        if b != a + 1:
+            runs.append(f"{start}" if start == a else f"{start}-{a}")
+            start = None
+    return "[" + ", ".join(runs) + "]"
+
+
+def support_windows(rest, triangles, texture) -> np.ndarray:
+    """Per triangle, the box of the non-zero texels its pixels can sample.
+
+    A covered pixel samples the rest position ``u`` inside its triangle, whose bilinear taps are
+    the texels ``floor(u - 1/2)`` and ``+ 1`` on each axis: within ``[x0 - 1, x1]`` for a rest box
+    ``[x0, x1]``. The returned box is the tight box of the non-zero texels in that footprint; a
+    sample can only be non-zero for ``u`` in ``(sx0 - 1/2, sx1 + 3/2) x (sy0 - 1/2, sy1 + 3/2)``,
+    however the mesh deforms (the map still sends the triangle's pixels into its rest triangle).
+    The rasterizer skips the pixels outside that window (they would composite zero, a no-op) and
+    the triangles without any (the outer ring of the mesh margin): about 40% of the samples of a
+    meadow of thin blades.
+
+    Parameters
+    ----------
+    rest : ndarray (V, 2)
+        Rest vertex positions, layer pixels.
+    triangles : ndarray (T, 3) int
+    texture : ndarray (h, w, 4)
+        Premultiplied RGBA (non-zero texels: :func:`dyntex_cl.color.visible_texels`).
+
+    Returns
+    -------
+    ndarray (T, 4) int64
+        ``(sx0, sy0, sx1, sy1)`` inclusive texel indices, or ``-1`` everywhere for a triangle
+        that samples only transparent texels.
+    """
+    triangles = np.asarray(triangles, np.int64).reshape(-1, 3)
+    T = len(triangles)
+    out = np.full((T, 4), -1, np.int64)
+    mask = visible_texels(texture)
+    h, w = mask.shape
+    if T == 0 or not mask.any():
+        return out
+    cols = np.arange(w)
+    # Per row: the first non-zero column at or after x, and the last at or before x.
+    nxt = np.minimum.accumulate(np.where(mask, cols, w)[:, ::-1], axis=1)[:, ::-1]
+    prv = np.maximum.accumulate(np.where(mask, cols, -1), axis=1)
+    r = np.asarray(rest, np.float64)[triangles]                   # (T, 3, 2)
+    bx0 = np.floor(r[..., 0].min(axis=1)).astype(np.int64) - 1
+    by0 = np.floor(r[..., 1].min(axis=1)).astype(np.int64) - 1
+    bx1 = np.floor(r[..., 0].max(axis=1)).astype(np.int64)
+    by1 = np.floor(r[..., 1].max(axis=1)).astype(np.int64)
+    bx0, by0 = np.maximum(bx0, 0), np.maximum(by0, 0)
+    bx1, by1 = np.minimum(bx1, w - 1), np.minimum(by1, h - 1)
+    valid = (bx0 <= bx1) & (by0 <= by1)
+    big = np.iinfo(np.int64).max
+    sx0 = np.full(T, big)
+    sy0 = np.full(T, big)
+    sx1 = np.full(T, -1)
+    sy1 = np.full(T, -1)
+    heights = np.where(valid, by1 - by0 + 1, 0)
+    for k in range(int(heights.max(initial=0))):
+        sel = np.flatnonzero(heights > k)
+        y = by0[sel] + k
+        left, right = nxt[y, bx0[sel]], prv[y, bx1[sel]]
+        has = left <= bx1[sel]
+        hit = sel[has]
+        sx0[hit] = np.minimum(sx0[hit], left[has])
+        sx1[hit] = np.maximum(sx1[hit], right[has])
+        sy0[hit] = np.minimum(sy0[hit], y[has])
+        sy1[hit] = np.maximum(sy1[hit], y[has])
+    found = sx1 >= 0
+    out[found] = np.column_stack([sx0, sy0, sx1, sy1])[found]
+    return out
+
+
+
+
+@dataclass
+class TextureAtlas:
+    """The packed layer textures and the drawing list of one scene, as host arrays (see the module).
+
+    Attributes
+    ----------
+    layer_offset : ndarray (L, 2) float64
+        Each layer's offset in the output frame, pixels.
+    tex_info : ndarray (max(L, 1), 8) int32
+        Per layer ``(base texel, crop x0, crop y0, crop width, crop height, is_8bit, 0, 0)`` (raster.h).
+    texels : ndarray (N, 4) float32 or float16
+        The packed crops of the layers not kept 8-bit, premultiplied linear RGBA, in ``precision``.
+    texels8 : ndarray (M, 4) uint8
+        The packed crops of the 8-bit layers, decoded by ``lut8``.
+    lut8 : ndarray (LUT8_ALPHA + 256,) float32
+        The exact decode table of the 8-bit texels (:func:`srgb8_texels`).
+    triangles : ndarray (T, 4) int32
+        The drawing list: ``(i0, i1, i2, layer)``, global vertex indices (layers' vertices
+        concatenated in layer order), in drawing order.
+    tri_window : ndarray (T, 4) float32
+        Per drawn triangle, the rest positions ``(u_x0, u_y0, u_x1, u_y1)`` outside which its
+        samples are zero.
+    precision : str
+        ``"float"`` or ``"half"``: the texels of the layers not kept 8-bit.
+    layer_texels : list of str
+        Per layer ``"srgb8"``, ``"float"``, ``"half"`` or ``"empty"``.
+    """
+
+    layer_offset: np.ndarray
+    tex_info: np.ndarray
+    texels: np.ndarray
+    texels8: np.ndarray
+    lut8: np.ndarray
+    triangles: np.ndarray
+    tri_window: np.ndarray
+    precision: str
+    layer_texels: list
+
+    _FIELDS = ("precision", "layer_texels")
+
+    @property
+    def layer_count(self) -> int:
+        return len(self.layer_offset)
+
+    @property
+    def texel_count(self) -> int:
+        return len(self.texels) + len(self.texels8)
+
+    @property
+    def texture_bytes(self) -> int:
+        return int(self.texels.nbytes + self.texels8.nbytes)
+
+    def to_arrays(self) -> tuple[dict, dict]:
+        """``(arrays, fields)``: every array by name, and the plain fields (JSON-friendly)."""
+        arrays = {f.name: getattr(self, f.name) for f in dataclass_fields(self) if f.name not in self._FIELDS}
+        return arrays, {"precision": self.precision, "layer_texels": list(self.layer_texels)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, fields: dict) -> "TextureAtlas":
+        """The atlas of :meth:`to_arrays`' output; arrays are used as given (memory-mapped ones stay so)."""
+        if fields["precision"] not in ("float", "half"):
+            raise ValueError(f"atlas precision {fields['precision']!r}; expected 'float' or 'half'")
+        return cls(precision=fields["precision"], layer_texels=list(fields["layer_texels"]),
+                   **{k: arrays[k] for k in arrays})
+
+
+def _crop(tex: np.ndarray, cx0: int, cy0: int, cw: int, ch: int) -> np.ndarray:
+    """The window ``[cx0, cx0 + cw) x [cy0, cy0 + ch)`` of ``tex`` as float32 texels, zero outside it."""
+    out = np.zeros((ch, cw, 4), np.float32)
+    h, w = tex.shape[:2]
+    xa, ya, xb, yb = max(cx0, 0), max(cy0, 0), min(cx0 + cw, w), min(cy0 + ch, h)
+    if xa < xb and ya < yb:
+        out[ya - cy0:yb - cy0, xa - cx0:xb - cx0] = tex[ya:yb, xa:xb]
+    return out
+
+
+def _pack_layers(textures, precision: str, float_budget: int):
+    """Crop and pack every layer; return ``(tex_info, texels, texels8, lut8, precision, layer_texels)``."""
+    tex_info = np.zeros((max(len(textures), 1), 8), np.int32)
+    lut8, filled = new_lut8()
+    crops, texels8, kinds = [], [], []
+    base = base8 = 0
+    for i, tex in enumerate(textures):
+        box = support_box(tex)
+        if box is None:
+            kinds.append("empty")
+            tex_info[i] = (base, 0, 0, 0, 0, 0, 0, 0)
+            continue
+        x0, y0, x1, y1 = box
+        cx0, cy0 = x0 - TEX_BORDER, y0 - TEX_BORDER
+        cw, ch = x1 - x0 + 2 * TEX_BORDER, y1 - y0 + 2 * TEX_BORDER
+        codes = srgb8_texels(np.asarray(tex)[y0:y1, x0:x1], lut8, filled) if precision == "auto" else None
+        if codes is not None:
+            crop = np.zeros((ch, cw, 4), np.uint8)           # the border decodes to zero (lut8[0] = 0)
+            crop[TEX_BORDER:TEX_BORDER + y1 - y0, TEX_BORDER:TEX_BORDER + x1 - x0] = codes
+            texels8.append(crop.reshape(-1, 4))
+            kinds.append("srgb8")
+            tex_info[i] = (base8, cx0, cy0, cw, ch, 1, 0, 0)
+            base8 += cw * ch
+            continue
+        crops.append(_crop(np.asarray(tex, np.float32), cx0, cy0, cw, ch).reshape(-1, 4))
+        kinds.append(None)
+        tex_info[i] = (base, cx0, cy0, cw, ch, 0, 0, 0)
+        base += cw * ch
+    if precision == "auto":
+        precision = "float" if 16 * base <= float_budget else "half"
+    texels = np.concatenate(crops) if crops else np.zeros((0, 4), np.float32)
+    if precision == "half":
+        texels = texels.astype(np.float16)     # round to nearest even, as vstore_half4_rte
+    texels8 = np.concatenate(texels8) if texels8 else np.zeros((0, 4), np.uint8)
+    return tex_info, texels, texels8, lut8, precision, [k or precision for k in kinds]
+
+
+def _drawing_list(meshes, textures):
+    """Every layer's triangles that can draw something, in drawing order, with their sample windows."""
+    offsets = np.concatenate([[0], np.cumsum([len(m.rest) for m in meshes], dtype=np.int64)])
+    tris, windows = [], []
+    for i, (m, tex) in enumerate(zip(meshes, textures)):
+        box = support_windows(m.rest, m.triangles, tex)
+        keep = box[:, 0] >= 0
+        tris.append(np.column_stack([np.asarray(m.triangles)[keep].astype(np.int64) + offsets[i],
+                                     np.full(int(keep.sum()), i, np.int64)]).reshape(-1, 4))
+        # The rest-position window in which a sample can be non-zero, widened by 1/64 px so
+        # float rounding of u can never cut off a pixel that samples a non-zero texel.
+        b = box[keep].astype(np.float64)
+        windows.append(np.column_stack([b[:, :2] - 0.5, b[:, 2:] + 1.5]) + [-WINDOW_EPS, -WINDOW_EPS,
+                                                                             WINDOW_EPS, WINDOW_EPS])
+    triangles = np.ascontiguousarray(np.concatenate(tris) if tris else np.zeros((0, 4)), np.int32)
+    window = np.ascontiguousarray(np.concatenate(windows) if windows else np.zeros((0, 4)), np.float32)
+    return triangles, window.reshape(-1, 4)
+
+
+def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_bytes: int | None = None) -> TextureAtlas:
+    """The texture atlas of ``scene``'s layers.
+
+    Parameters
+    ----------
+    scene : Scene
+        Layer offsets.
+    textures : list of ndarray (h, w, 4) float32
+        Premultiplied linear RGBA per layer, as ``images.read_image`` returns them.
+    meshes : list of mesh.LayerMesh
+        One per layer (``mesh.build_meshes``).
+    precision : {"auto", "float", "half"}
+        "auto": layers whose texels are exactly 8-bit values stay 8-bit (uchar4 and an exact decode
+        table); the others are float4 (exact) while they fit the budget, else half4. "float" /
+        "half": every layer so.
+    memory_bytes : int, optional
+        The device's memory: "auto" keeps float4 textures within a quarter of it, too.
+
+    Returns
+    -------
+    TextureAtlas
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"texture_precision must be 'auto', 'float' or 'half', not {precision!r}")
+    if len(textures) != len(scene.layers) or len(meshes) != len(scene.layers):
+        raise ValueError(f"need one texture and one mesh per layer: {len(scene.layers)} layers, "
+                         f"{len(textures)} textures, {len(meshes)} meshes")
+    budget = TEXTURE_FLOAT_BUDGET_BYTES if memory_bytes is None else min(memory_bytes // 4, TEXTURE_FLOAT_BUDGET_BYTES)
+    tex_info, texels, texels8, lut8, precision, kinds = _pack_layers(textures, precision, budget)
+    triangles, tri_window = _drawing_list(meshes, textures)
+    return TextureAtlas(
+        layer_offset=np.array([layer.offset for layer in scene.layers], np.float64).reshape(-1, 2),
+        tex_info=tex_info, texels=texels, texels8=texels8, lut8=lut8, triangles=triangles,
+        tri_window=tri_window, precision=precision, layer_texels=kinds)
