@@ -17,12 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .budget import FRAME_BYTES_PER_PIXEL
-from .device.arrays import data
 from .dynamics.motion import Motion
-from .io.images import read_image
+from .io.images import load_background, read_image
 from .mesh.meshes import LayerMesh, build_meshes
 from .mesh.skin import Skinner
+from .raster.atlas import TextureAtlas, build_atlas
 from .raster.rasterizer import Rasterizer
 from .scene.parse import Scene
 from .scene.rig import Rig, build_rig
@@ -42,31 +41,38 @@ class PreparedRig:
         The validated scene.
     rig : Rig
         Every skeleton packed flat.
-    textures : tuple of ndarray
-        Per layer, (h, w, 4) float32 premultiplied linear RGBA as ``io.images.read_image`` returns.
     meshes : tuple of LayerMesh
         Per layer, the triangle mesh and its skinning bindings.
+    atlas : TextureAtlas
+        The layer textures cropped and packed as the rasterizer reads them, and the drawing list.
+    background : ndarray or None
+        (H, W, 4) float32 premultiplied linear background image; None for a colour (in the scene).
     """
 
     scene: Scene
     rig: Rig
-    textures: tuple
     meshes: tuple
+    atlas: TextureAtlas
+    background: np.ndarray | None
 
     #: the dataclasses a stored prepared rig may hold (``io.prepared.unflatten``)
     @staticmethod
     def classes() -> dict:
         from .scene.parse import Layer, Skeleton, Wind
 
-        return {c.__name__: c for c in (PreparedRig, Scene, Layer, Skeleton, Wind, Rig, LayerMesh)}
+        return {c.__name__: c for c in (PreparedRig, Scene, Layer, Skeleton, Wind, Rig, LayerMesh, TextureAtlas)}
 
 
-def prepare(scene: Scene) -> PreparedRig:
-    """Parse-independent preparation of ``scene``: rig, layer textures, meshes and bindings."""
+def prepare(scene: Scene, *, memory_bytes: int | None = None) -> PreparedRig:
+    """Everything frame-independent of ``scene``: rig, meshes and bindings, texture atlas, background.
+
+    ``memory_bytes`` (the device's memory) decides whether float textures fit as float or as half.
+    """
     rig = build_rig(scene)
-    textures = tuple(read_image(layer.image, layer.subimage) for layer in scene.layers)
-    meshes = tuple(build_meshes(scene, rig, list(textures)))
-    return PreparedRig(scene=scene, rig=rig, textures=textures, meshes=meshes)
+    textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+    meshes = tuple(build_meshes(scene, rig, textures))
+    atlas = build_atlas(scene, textures, list(meshes), memory_bytes=memory_bytes)
+    return PreparedRig(scene=scene, rig=rig, meshes=meshes, atlas=atlas, background=load_background(scene))
 
 
 class Renderer:
@@ -82,17 +88,16 @@ class Renderer:
     def __init__(self, runtime, scene):
         self.runtime = runtime
         t0 = time.perf_counter()
-        prepared = scene if isinstance(scene, PreparedRig) else prepare(scene)
+        prepared = scene if isinstance(scene, PreparedRig) else prepare(scene, memory_bytes=runtime.memory_bytes())
         t1 = time.perf_counter()
         self.prepared = prepared
         self.scene = prepared.scene
         self.rig = prepared.rig
-        self.textures = list(prepared.textures)
         self.meshes = list(prepared.meshes)
         self.motion = Motion(runtime, self.scene, self.rig)
         t2 = time.perf_counter()
         self.skinner = Skinner(runtime, self.rig, self.meshes)
-        self.raster = Rasterizer(runtime, self.scene, self.textures, self.meshes)
+        self.raster = Rasterizer(runtime, self.scene, prepared.atlas, self.meshes, prepared.background)
         t3 = time.perf_counter()
         self.timings = {"prepare_s": t1 - t0, "plan_dynamics_s": t2 - t1, "device_setup_s": t3 - t2,
                         "dynamics_s": 0.0, "skin_s": 0.0, "raster_s": 0.0}
@@ -109,7 +114,7 @@ class Renderer:
         t1 = time.perf_counter()
         vertices = self.skinner.vertices_dev(points)
         t2 = time.perf_counter()
-        out = self.raster.render(data(vertices), len(frames), encoding)
+        out = self.raster.render(vertices, len(frames), encoding)
         t3 = time.perf_counter()
         self.timings["dynamics_s"] += t1 - t0
         self.timings["skin_s"] += t2 - t1
@@ -117,8 +122,8 @@ class Renderer:
         return out
 
     def batch_size(self, requested: int = 0) -> int:
+        """Frames per :meth:`render` call: ``requested``, or what an eighth of the device (at most
+        512 MiB) holds by the rasterizer's per-frame figure (``Rasterizer.batch_frames_for``)."""
         if requested > 0:
             return requested
-        per_frame = self.scene.width * self.scene.height * FRAME_BYTES_PER_PIXEL
-        budget = min(self.runtime.memory_bytes() // 8, 512 * 2**20)
-        return int(max(1, min(16, budget // max(per_frame, 1))))
+        return self.raster.batch_frames_for(min(self.runtime.memory_bytes() // 8, 512 * 2**20))

@@ -43,8 +43,10 @@ def test_flatten_round_trip_is_exact(tiny_scene):
     for a, b in zip(back.meshes, prepared.meshes):
         np.testing.assert_array_equal(a.rest, b.rest)
         np.testing.assert_array_equal(a.weight, b.weight)
-    for a, b in zip(back.textures, prepared.textures):
-        assert a.dtype == b.dtype and np.array_equal(a.view(np.uint32), b.view(np.uint32))
+    for name in ("texels", "texels8", "lut8", "triangles", "tri_window", "tex_info"):
+        a, b = getattr(back.atlas, name), getattr(prepared.atlas, name)
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
+    assert back.atlas.layer_texels == prepared.atlas.layer_texels
     np.testing.assert_array_equal(back.rig.rest_points, prepared.rig.rest_points)
     with pytest.raises(CorruptEntry, match="unknown class"):
         unflatten(tree, arrays, {})

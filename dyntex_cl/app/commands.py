@@ -23,7 +23,7 @@ from ..pipeline import Renderer
 from .progress import Progress
 from .rigcache import describe, open_scene, prepared_rig, print_note
 from ..errors import DyntexError, InputError
-from ..raster.rasterizer import encoding_for
+from ..raster.encode import encoding_for
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
 from ..io.images import read_image
 from ..io.writer import (EXR_COMPRESSIONS, EXR_LEVELLED, TIFF_COMPRESSIONS, FrameWriter, Interrupt,

@@ -37,6 +37,7 @@ class CacheContext:
     scene_file: Path
     index_id: str
     device_id: str
+    device_spec: str | None = None
     hit: bool = False
     key: str = ""
     entry_bytes: int = 0
@@ -94,15 +95,16 @@ def open_scene(scene_path, args) -> tuple:
     """``(scene, prepared or None, context)``: from a valid store entry when there is one, else parsed."""
     root = cache_root(args)
     scene_file = _scene_file(scene_path)
+    spec = getattr(args, "device", None)
     if root is None:
-        return load_scene(scene_path), None, CacheContext(None, scene_file, "", "")
+        return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)
     try:
         scene_bytes = scene_file.read_bytes()
     except (OSError, ValueError):
-        return load_scene(scene_path), None, CacheContext(None, scene_file, "", "")   # load_scene says why
-    device_id = device_identity(getattr(args, "device", None))
+        return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)   # load_scene says why
+    device_id = device_identity(spec)
     ctx = CacheContext(RigStore(root), scene_file, _digest(FORMAT, __version__, device_id, scene_file,
-                                                           scene_bytes), device_id)
+                                                           scene_bytes), device_id, spec)
     prepared = _warm(ctx)
     if prepared is not None:
         return prepared.scene, prepared, ctx
@@ -145,7 +147,9 @@ def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext) -> Prep
     """
     if prepared is not None:
         return prepared
-    prepared = prepare(scene)
+    from ..device.runtime import Runtime
+
+    prepared = prepare(scene, memory_bytes=Runtime.get(ctx.device_spec).memory_bytes())
     if ctx.store is None:
         return prepared
     try:
