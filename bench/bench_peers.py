@@ -245,7 +245,7 @@ def time_ours(renderer, frames: np.ndarray, encoding: str, repeats: int):
 
 
 def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: int):
-    from dyntex_cl.io.images import read_image
+    from dyntex_cl.io.layered import read_layer
     from dyntex_cl.raster.rasterizer import load_background
     from dyntex_cl.pipeline import Renderer
     from dyntex_cl.scene.parse import load_scene
@@ -258,7 +258,7 @@ def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: in
     subprocess.run(py + ["simulate", str(folder / "scene.toml"), "-o", str(cache_path), "--with-mesh",
                          "--frames", f"0-{nframes - 1}", "--quiet"], check=True)
     scene = load_scene(folder / "scene.toml")
-    textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+    textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]
     bg = load_background(scene)
     background = (np.broadcast_to(np.float32(scene.background), (size[1], size[0], 4)).copy()
                   if bg is None else bg.astype(np.float32))

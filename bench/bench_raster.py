@@ -67,7 +67,7 @@ class Case:
 
     def __init__(self, rt, folder: Path, skeletons: int, size, frames: int):
         from dyntex_cl.app.demo import write_demo
-        from dyntex_cl.io.images import read_image
+        from dyntex_cl.io.layered import read_layer
         from dyntex_cl.mesh.meshes import build_meshes
         from dyntex_cl.raster.rasterizer import Rasterizer, load_background
         from dyntex_cl.scene.rig import build_rig
@@ -77,7 +77,7 @@ class Case:
         path = write_demo(folder / f"demo-{skeletons}", skeletons=skeletons, size=size, seed=1)
         self.scene = load_scene(path)
         self.rig = build_rig(self.scene)
-        self.textures = [read_image(layer.image, layer.subimage) for layer in self.scene.layers]
+        self.textures = [read_layer(layer.image, layer.subimage) for layer in self.scene.layers]
         t0 = time.perf_counter()
         self.meshes = build_meshes(self.scene, self.rig, self.textures)
         self.mesh_s = time.perf_counter() - t0

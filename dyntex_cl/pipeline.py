@@ -19,7 +19,7 @@ import numpy as np
 from .budget import FRAME_BYTES_PER_PIXEL
 from .device.arrays import data
 from .dynamics.motion import Motion
-from .io.images import read_image
+from .io.layered import read_layer
 from .mesh.meshes import build_meshes
 from .mesh.skin import Skinner
 from .raster.rasterizer import Rasterizer
@@ -42,7 +42,7 @@ class Renderer:
         self.timings: dict = {}
         t0 = time.perf_counter()
         self.rig = build_rig(scene)
-        self.textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+        self.textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]
         t1 = time.perf_counter()
         self.motion = Motion(runtime, scene, self.rig)
         t2 = time.perf_counter()

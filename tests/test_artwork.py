@@ -3,7 +3,7 @@ layers, offsets, order, opacity and visibility that the test wrote.
 
 Files are written here: PSD with psd-tools (OpenImageIO cannot write PSD), TIFF and EXR with
 OpenImageIO, OpenRaster with zipfile. The pixel reference is float64 NumPy: decode straight sRGB
-(IEC 61966-2-1), premultiply, multiply by the layer's opacity. read_image returns float32 of values
+(IEC 61966-2-1), premultiply, multiply by the layer's opacity. read_layer returns float32 of values
 in [0, 1], so 2e-6 absolute is ~10x the float32 rounding; 8-bit opacities are exact in psd-tools'
 byte (opacity = byte / 255).
 """
@@ -19,7 +19,8 @@ import pytest
 
 from dyntex_cl.io import layered as artwork
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import read_image, write_image
+from dyntex_cl.io.images import write_image
+from dyntex_cl.io.layered import read_layer
 from dyntex_cl.scene.parse import load_scene
 
 from conftest import run_cli
@@ -154,9 +155,9 @@ def test_psd_layers_come_back_with_names_offsets_order_opacity_visibility(psd_fi
     # the group's opacity multiplies the layer's; psd-tools stores bytes
     assert doc.layers[1].opacity == pytest.approx(200 / 255 * 128 / 255, abs=1e-12)
     for name, op in (("Bamboo", 1.0), ("Leaf", 200 / 255 * 128 / 255)):
-        assert_close(read_image(path, name), layer_ref(pix[name], op), what=f"art.psd#{name}")
+        assert_close(read_layer(path, name), layer_ref(pix[name], op), what=f"art.psd#{name}")
     # by index, the same layer
-    assert_close(read_image(path, "2"), layer_ref(pix["Leaf"], 200 / 255 * 128 / 255), what="art.psd#2")
+    assert_close(read_layer(path, "2"), layer_ref(pix["Leaf"], 200 / 255 * 128 / 255), what="art.psd#2")
 
 
 def test_scene_layers_from_psd_file_and_by_name(psd_file, tmp_path):
@@ -231,7 +232,7 @@ def test_multipart_exr_parts_are_layers_with_names_and_data_windows(tmp_path):
     assert [(l.name, l.ref, l.offset, (l.width, l.height)) for l in doc.layers] == \
         [("back", "0", (0, 0), (8, 6)), ("front", "1", (3, 2), (4, 3))]
     assert doc.canvas == (16, 12)
-    assert_close(read_image(tmp_path / "m.exr", "front"), front.astype(np.float64), what="m.exr#front")
+    assert_close(read_layer(tmp_path / "m.exr", "front"), front.astype(np.float64), what="m.exr#front")
     (tmp_path / "s.toml").write_text('layers = "m.exr"\n[scene]\nfps = 24\nperiod = 1.0\n')
     sc = load_scene(tmp_path / "s.toml")
     assert [(l.name, l.offset) for l in sc.layers] == [("back", (0.0, 0.0)), ("front", (3.0, 2.0))]
@@ -244,7 +245,7 @@ def test_multipage_tiff_pages_are_layers_by_index(tmp_path):
     doc = artwork.list_layers(tmp_path / "m.tif")
     assert [(l.ref, l.offset, (l.width, l.height)) for l in doc.layers] == [("0", (0, 0), (5, 4)),
                                                                            ("1", (2, 1), (3, 2))]
-    assert_close(read_image(tmp_path / "m.tif", "1"), layer_ref(p1), what="m.tif#1")
+    assert_close(read_layer(tmp_path / "m.tif", "1"), layer_ref(p1), what="m.tif#1")
     (tmp_path / "s.toml").write_text('[scene]\nwidth = 16\nheight = 12\nfps = 24\nperiod = 1.0\n'
                                      '[[layers]]\nimage = "m.tif#1"\n')
     assert load_scene(tmp_path / "s.toml").layers[0].offset == (2.0, 1.0)
@@ -281,9 +282,9 @@ def test_ora_order_offsets_opacity_visibility(ora_file):
                    ("Twig", "4", (12, 5), True)]
     assert [l.opacity for l in doc.layers] == pytest.approx([1.0, 1.0, 0.5, 0.4], abs=1e-12)
     for name, op in (("Sky", 1.0), ("Grass", 0.5), ("Twig", 0.4)):
-        assert_close(read_image(path, name), layer_ref(pix[name], op), what=f"art.ora#{name}")
-    assert_close(read_image(path, "4"), layer_ref(pix["Twig"], 0.4), what="art.ora#4")
-    assert_close(read_image(path, "0"), layer_ref(pix["merged"]), what="art.ora#0 (mergedimage.png)")
+        assert_close(read_layer(path, name), layer_ref(pix[name], op), what=f"art.ora#{name}")
+    assert_close(read_layer(path, "4"), layer_ref(pix["Twig"], 0.4), what="art.ora#4")
+    assert_close(read_layer(path, "0"), layer_ref(pix["merged"]), what="art.ora#0 (mergedimage.png)")
 
 
 def test_scene_takes_every_visible_ora_layer(ora_file, tmp_path):
@@ -335,7 +336,7 @@ def test_bad_ora_files_give_clear_exit_2(tmp_path, case, message):
 def test_layer_references_that_do_not_exist(ora_file, tmp_path):
     path, _ = ora_file
     with pytest.raises(InputError, match=r"no layer 'Gras'.*did you mean 'Grass'"):
-        read_image(path, "Gras")
+        read_layer(path, "Gras")
     (tmp_path / "s.toml").write_text('layers = "art.ora"\n[scene]\nfps = 24\nperiod = 1.0\n'
                                      '[rig.layers.Skye]\nskeletons = []\n')
     with pytest.raises(InputError, match=r"rig\.layers\.Skye: 'Skye' is not a visible layer.*did you mean 'Sky'"):

@@ -165,10 +165,10 @@ def cmd_check(args) -> int:
         sub = f"#{layer.subimage}" if layer.subimage is not None else ""
         print(f"  [{i}] {layer.name}: {layer.image.name}{sub} {layer.width}x{layer.height} at "
               f"({layer.offset[0]:g}, {layer.offset[1]:g}), {len(layer.skeletons)} skeletons")
-    from ..io.images import read_image
+    from ..io.layered import read_layer
     from ..raster.rasterizer import texel_report
 
-    print(f"texels    {texel_report([read_image(layer.image, layer.subimage) for layer in scene.layers])}")
+    print(f"texels    {texel_report([read_layer(layer.image, layer.subimage) for layer in scene.layers])}")
     sk = scene.skeletons
     levels = depth_order(scene)
     print(f"skeletons {len(sk)} ({sum(s.modes for s in sk)} modes; {len(levels)} level(s) of parents)")
@@ -179,7 +179,7 @@ def cmd_check(args) -> int:
               f"{max(s.damping_time_s for s in sk):g} s")
     from ..budget import budgets, check, estimate, gib
     from ..dynamics.motion import check_plan
-    from ..io.images import texture_boxes
+    from ..io.layered import texture_boxes
 
     check_plan(scene)                    # the periodic solution exists for every mode (issue 9)
     est = estimate(scene, texels=texture_boxes(scene))

@@ -22,7 +22,7 @@ from ..pipeline import Renderer
 from ..errors import InputError
 from ..device.arrays import data
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
-from ..io.images import read_image
+from ..io.layered import read_layer
 from ..io.writer import (EXR_COMPRESSIONS, EXR_LEVELLED, TIFF_COMPRESSIONS, FrameWriter, Interrupt, Progress,
                      check_compression, check_output_path, format_options, frame_file_ok, refuse_folder,
                      refuse_inputs, write_bytes_atomic)
@@ -253,7 +253,7 @@ def simulate_command(args) -> int:
         from ..mesh.meshes import build_meshes, mesh_arrays
         from ..mesh.skin import Skinner
 
-        textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+        textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]
         meshes = build_meshes(scene, rig, textures)
         skinner = Skinner(rt, rig, meshes)
         extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(motion.points_dev(chunk)))  # noqa: E731

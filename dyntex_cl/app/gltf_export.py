@@ -515,7 +515,7 @@ def export_command(args) -> int:
     """``dyntex export SCENE -o LOOP.glb|LOOP.gltf [--frames RANGE] [--fps N]``."""
     from ..dynamics.motion import Motion
     from ..io.frames import parse_frames
-    from ..io.images import read_image
+    from ..io.layered import read_layer
     from ..mesh.meshes import build_meshes
     from ..scene.rig import build_rig
     from ..device.runtime import Runtime
@@ -561,7 +561,7 @@ def export_command(args) -> int:
     rt = Runtime.get(args.device)
     rig = build_rig(scene)
     motion = Motion(rt, scene, rig)
-    textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+    textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]
     meshes = build_meshes(scene, rig, textures)
     keys = _keyframes(frames, loop)
     skinner = Skinner(rt, rig, meshes)

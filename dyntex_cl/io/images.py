@@ -116,12 +116,10 @@ def _open(path: Path, subimage: str | None):
 
 
 def probe(path: Path, subimage: str | None = None):
-    """(width, height, channels) of an image, reading its header only."""
-    if Path(path).suffix.lower() == ".ora":
-        # OpenRaster is a zip of PNGs that OpenImageIO cannot open (issue 6)
-        from .layered import probe_layer
+    """(width, height, channels) of an image that OpenImageIO reads, from its header only.
 
-        return probe_layer(path, "0" if subimage is None else subimage)
+    A layer of any layered file, OpenRaster included: :func:`dyntex_cl.io.layered.probe_layer`.
+    """
     inp = _open(path, subimage)
     spec = inp.spec()
     inp.close()
@@ -143,25 +141,22 @@ READ_BAND_BYTES = 32 << 20   # float32 scanlines read at once: a band, never the
 
 
 def read_image(path, subimage: str | None = None) -> np.ndarray:
+    """An image file (or one subimage) as float32 (H, W, 4) premultiplied linear RGBA, as stored.
+
+    A scene layer (a PSD layer with its opacity, an OpenRaster layer) is read by
+    :func:`dyntex_cl.io.layered.read_layer`, which calls this module and not the other way round.
+    """
     return read_image_box(path, subimage)[0]
 
 
-def texture_boxes(scene) -> list:
-    """Per layer of ``scene``, the texels of its box of non-zero texels, as read (budget.estimate)."""
-    out = []
-    for layer in scene.layers:
-        _, box = read_image_box(layer.image, layer.subimage)
-        out.append(0 if box is None else (box[2] - box[0]) * (box[3] - box[1]))
-    return out
-
-
-def read_image_box(path, subimage: str | None = None) -> tuple:
+def read_image_box(path, subimage: str | None = None, *, opacity_of=None) -> tuple:
     """Read an image as float32 (H, W, 4) premultiplied linear RGBA, and its box ``(x0, y0, x1, y1)`` of
     texels that are not +0.0 (None if there are none).
 
     Grey, grey+alpha and RGB inputs are expanded; missing alpha means opaque.
-    A PSD layer or an OpenRaster (``.ora``) layer comes with its opacity
-    multiplied in (see :mod:`dyntex_cl.io.layered`).
+    ``opacity_of(index)``, when given, is the opacity (0..1) to multiply into
+    subimage ``index > 0``: :mod:`dyntex_cl.io.layered` passes a PSD layer's, which
+    OpenImageIO does not apply (issue 6).
 
     Scanline files are read in bands of ``READ_BAND_BYTES`` (issue 9): each band
     is converted on its own (every conversion is per texel, so the values are
@@ -172,11 +167,6 @@ def read_image_box(path, subimage: str | None = None) -> tuple:
     """
     oiio = _oiio()
     path = Path(path)
-    if path.suffix.lower() == ".ora":
-        from .layered import read_layer
-
-        tex = read_layer(path, subimage)
-        return tex, _box(np.any(tex.view(np.uint32) != 0, axis=-1), 0)
     inp = _open(path, subimage)
     index = inp.current_subimage()
     spec = inp.spec()
@@ -186,11 +176,8 @@ def read_image_box(path, subimage: str | None = None) -> tuple:
     is_float = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
     associated = not bool(spec.get_int_attribute("oiio:UnassociatedAlpha", 0))
     opacity = None
-    if path.suffix.lower() in (".psd", ".psb") and index > 0:
-        # OpenImageIO ignores a PSD layer's opacity; a layer should look as it does in Photoshop (issue 6)
-        from .layered import layer_opacity
-
-        opacity = np.float32(layer_opacity(path, index))
+    if opacity_of is not None and index > 0:
+        opacity = np.float32(opacity_of(index))
     W, H, nch = spec.width, spec.height, spec.nchannels
     # np.zeros maps zero pages lazily: rows and columns never written cost no memory
     out = np.zeros((H, W, 4), np.float32)

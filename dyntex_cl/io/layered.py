@@ -3,8 +3,10 @@
 Artists paint in Photoshop, Krita or GIMP and save one file with many layers.
 :func:`list_layers` tells what a file holds, back to front; :func:`read_layer`
 reads one layer as float32 premultiplied linear RGBA with the layer's opacity
-multiplied in (``images.read_image`` calls it for ``.ora`` files and for PSD
-layers, so ``image = "art.psd#Bamboo"`` looks as it does in Photoshop).
+multiplied in, so that ``image = "art.psd#Bamboo"`` looks as it does in Photoshop.
+Every reader of a scene layer goes through :func:`read_layer` (or :func:`read_layer_box`,
+:func:`probe_layer`); this module uses :mod:`dyntex_cl.io.images` for the pixels of one
+file, and that module never imports this one.
 
 Formats
 -------
@@ -44,6 +46,7 @@ from __future__ import annotations
 
 import struct
 import tempfile
+from functools import partial
 import xml.etree.ElementTree as ET
 import zipfile
 from dataclasses import dataclass
@@ -51,7 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, did_you_mean
+from .images import _box, _open, check_input_file, probe, read_image, read_image_box
 
 LAYERED_SUFFIXES = (".psd", ".psb", ".ora", ".tif", ".tiff", ".exr")
 _OIIO_MULTI = (".tif", ".tiff", ".exr")
@@ -236,8 +240,6 @@ def _psd_effective(records) -> list:
 
 
 def _oiio_specs(path: Path) -> list:
-    from .images import _open
-
     inp = _open(path, None)
     specs = []
     k = 0
@@ -290,8 +292,6 @@ def _list_oiio(path: Path) -> ArtDocument:
 
 
 def _ora_zip(path: Path) -> zipfile.ZipFile:
-    from .images import check_input_file
-
     check_input_file(path)
     try:
         return zipfile.ZipFile(path)
@@ -418,8 +418,6 @@ def list_layers(path) -> ArtDocument:
     InputError
         If the file is missing, damaged or not what its extension says.
     """
-    from .images import check_input_file
-
     path = check_input_file(Path(path))     # a FIFO would block the zip or PSD reader forever
     try:
         st = path.stat()
@@ -443,8 +441,6 @@ def find_layer(doc: ArtDocument, ref: str) -> ArtLayer:
     InputError
         If no layer, or several layers, answer to ``ref``.
     """
-    from ..errors import did_you_mean
-
     by_ref = [l for l in doc.layers if l.ref == ref]
     if by_ref:
         return by_ref[0]
@@ -469,7 +465,7 @@ def check_blend(doc: ArtDocument, layer: ArtLayer) -> None:
                          "down or hide it")
 
 
-def probe_layer(path, ref: str) -> tuple:
+def _probe_ora(path, ref: str) -> tuple:
     """(width, height, channels) of one layer of an OpenRaster file, without decoding pixels."""
     path = Path(path)
     doc = list_layers(path)
@@ -488,8 +484,6 @@ def probe_layer(path, ref: str) -> tuple:
 
 
 def _read_ora(path: Path, ref: str | None) -> np.ndarray:
-    from .images import read_image
-
     doc = list_layers(path)
     if ref is None or ref == "0":
         src, opacity, where = "mergedimage.png", 1.0, f"{path}#0"
@@ -531,8 +525,22 @@ def layer_opacity(path, subimage_index: int) -> float:
     return doc.layers[subimage_index - 1].opacity
 
 
-def read_layer(path, ref: str | None) -> np.ndarray:
+def read_layer_box(path, ref: str | None = None) -> tuple:
+    """:func:`read_layer` and its box ``(x0, y0, x1, y1)`` of texels that are not +0.0 (None if none)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".ora":
+        tex = _read_ora(path, ref)
+        return tex, _box(np.any(tex.view(np.uint32) != 0, axis=-1), 0)
+    # OpenImageIO ignores a PSD layer's opacity; a layer should look as it does in Photoshop (issue 6)
+    return read_image_box(path, ref, opacity_of=partial(layer_opacity, path) if suffix in _PSD else None)
+
+
+def read_layer(path, ref: str | None = None) -> np.ndarray:
     """One layer as float32 (H, W, 4) premultiplied linear RGBA, its opacity multiplied in.
+
+    Every image a scene names (a layer, a background) is read here: a plain image file, one
+    subimage of it, or a layer of a layered file (PSD with its opacity, OpenRaster).
 
     Parameters
     ----------
@@ -541,12 +549,24 @@ def read_layer(path, ref: str | None) -> np.ndarray:
         A layer name or index (see the module docstring); None: the composite
         (PSD, OpenRaster ``mergedimage.png``) or the first subimage.
     """
-    from .images import read_image
+    return read_layer_box(path, ref)[0]
 
-    path = Path(path)
-    if path.suffix.lower() == ".ora":
-        return _read_ora(path, ref)
-    return read_image(path, ref)
+
+def probe_layer(path, ref: str | None = None) -> tuple:
+    """(width, height, channels) of what :func:`read_layer` reads, from headers only."""
+    if Path(path).suffix.lower() == ".ora":
+        # OpenRaster is a zip of PNGs that OpenImageIO cannot open (issue 6)
+        return _probe_ora(path, "0" if ref is None else ref)
+    return probe(path, ref)
+
+
+def texture_boxes(scene) -> list:
+    """Per layer of ``scene``, the texels of its box of non-zero texels, as read (budget.estimate)."""
+    out = []
+    for layer in scene.layers:
+        _, box = read_layer_box(layer.image, layer.subimage)
+        out.append(0 if box is None else (box[2] - box[0]) * (box[3] - box[1]))
+    return out
 
 
 # ---------------------------------------------------------------------------

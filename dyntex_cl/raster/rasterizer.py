@@ -50,7 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io.images import FLOAT_FORMATS, linear_to_srgb, read_image
+from ..io.images import FLOAT_FORMATS, linear_to_srgb
+from ..io.layered import read_layer
 from ..scene.parse import split_image_ref
 
 TEXTURE_FLOAT_BUDGET_BYTES = 1 << 30   # float4 textures up to 1 GiB (and a quarter of the device)
@@ -357,7 +358,7 @@ def load_background(scene) -> np.ndarray | None:
     if not isinstance(bg, Path):
         return None
     base, sub = split_image_ref(str(bg))
-    img = read_image(base, sub)
+    img = read_layer(base, sub)
     if img.shape[:2] != (scene.height, scene.width):
         raise InputError(f"{scene.path}: scene.background: image {bg} is {img.shape[1]}x{img.shape[0]} pixels; "
                          f"expected the output size {scene.width}x{scene.height} (backgrounds are not resized)")

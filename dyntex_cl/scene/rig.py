@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .parse import Scene, depth_order
+from .model import Scene, depth_order
 
 
 @dataclass(frozen=True)
