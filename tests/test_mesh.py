@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dyntex_cl.mesh.meshes import (DEFAULT_BLEND_PX, blend_weights, build_meshes, mesh_arrays, polyline_distance,
-                            skeleton_geometry)
+from dyntex_cl.geometry import polyline_distance
+from dyntex_cl.mesh.meshes import (DEFAULT_BLEND_PX, blend_weights, build_meshes, mesh_arrays,
+                                   skeleton_geometry)
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.scene.parse import Layer, Scene, Skeleton, Wind
 
@@ -281,7 +282,7 @@ def test_mesh_arrays_split_vertices_per_layer():
 
 
 def _resample_loop_reference(poly, spacing):
-    """The per-segment loop that ``mesh._resample_many`` vectorises (float64, obviously correct)."""
+    """The per-segment loop that ``geometry.resample_polylines`` vectorises (float64, obviously correct)."""
     poly = np.asarray(poly, np.float64)
     out = [poly[:1]]
     for a, b in zip(poly[:-1], poly[1:]):
@@ -295,12 +296,13 @@ def test_vectorised_helpers_match_their_loop_and_scipy_references_exactly():
     the per-segment loop, and the separable square dilation equals scipy's, exactly."""
     from scipy import ndimage
 
-    from dyntex_cl.mesh.meshes import _dilate_square, _resample_many
+    from dyntex_cl.geometry import resample_polylines
+    from dyntex_cl.mesh.meshes import _dilate_square
 
     rng = np.random.default_rng(7)
     polys = [rng.uniform(-50, 500, (int(rng.integers(2, 7)), 2)) for _ in range(40)] + [np.array([[3.0, 4.0]])]
     for spacing in (0.5, 1.0):
-        samples, owner = _resample_many(polys, spacing)
+        samples, owner = resample_polylines(polys, spacing)
         for k, poly in enumerate(polys):
             ref = _resample_loop_reference(poly, spacing)
             got = samples[owner == k]

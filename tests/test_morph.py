@@ -13,7 +13,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dyntex_cl.mesh.meshes import build_meshes, mesh_arrays, polyline_distance
+from dyntex_cl.geometry import polyline_distance
+from dyntex_cl.mesh.meshes import build_meshes, mesh_arrays
 from dyntex_cl.raster.rasterizer import Rasterizer, composite_reference
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime

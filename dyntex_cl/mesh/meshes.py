@@ -52,6 +52,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import polyline_distance, resample_polylines
+
 JOINT_WINDOW = 0.5        # half-window at a joint, as a fraction of the shorter adjacent segment (<= 0.5)
 ROOT_FADE_PX = 8.0        # root skeletons: displacement fades out this far below the root
 DEFAULT_CELL_PX = 8
@@ -324,19 +326,6 @@ def invert_frames(geom: SkeletonGeometry, skel, v, iterations: int = 52):
 # ownership
 
 
-def polyline_distance(points, poly) -> np.ndarray:
-    """Euclidean distance from each of ``points`` (N, 2) to the polyline ``poly`` (n, 2)."""
-    points = np.asarray(points, np.float64).reshape(-1, 2)
-    poly = np.asarray(poly, np.float64).reshape(-1, 2)
-    best = np.full(len(points), np.inf)
-    for a, b in zip(poly[:-1], poly[1:]):
-        d = b - a
-        t = np.clip(((points - a) @ d) / max(d @ d, 1e-300), 0.0, 1.0)
-        q = a + t[:, None] * d
-        best = np.minimum(best, np.hypot(*(points - q).T))
-    return best
-
-
 def _smoothstep(x):
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -375,7 +364,7 @@ def _three_nearest(points, polys):
         # Candidates from densely resampled polylines (spacing <= 1 px); exact distances below.
         from scipy.spatial import cKDTree
 
-        samples, owner = _resample_many(polys, 1.0)
+        samples, owner = resample_polylines(polys, 1.0)
         kq = min(len(samples), 64)
         _, nn = cKDTree(samples).query(points, k=kq)
         nn = nn.reshape(N, kq)
@@ -397,51 +386,6 @@ def _three_nearest(points, polys):
         d = np.concatenate([d, np.full((N, pad), np.inf)], axis=1)
     idx = np.where(np.isfinite(d), idx, -1)
     return idx, d
-
-
-def _resample_many(polys, spacing):
-    """Polylines resampled at spacing <= ``spacing``, concatenated, and the polyline of each sample.
-
-    Each polyline contributes its first point, then for every segment ``a -> b`` split into
-    ``n = max(1, ceil(|b - a| / spacing))`` parts the points ``a + (k / n) (b - a)``, k = 1..n.
-    All polylines at once: one array expression instead of a Python loop per segment.
-
-    Returns
-    -------
-    samples : ndarray (M, 2) float64
-    owner : ndarray (M,) int64
-        Index into ``polys`` of each sample.
-    """
-    polys = [np.asarray(p, np.float64).reshape(-1, 2) for p in polys]
-    npts = np.array([len(p) for p in polys], np.int64)
-    if len(polys) == 0:
-        return np.zeros((0, 2)), np.zeros(0, np.int64)
-    pts = np.concatenate(polys)
-    ends = np.cumsum(npts)
-    starts = ends - npts
-    # Segments a -> b: every point but the last of its polyline starts one.
-    is_seg = np.ones(len(pts), bool)
-    is_seg[ends[npts > 0] - 1] = False
-    seg_a = np.flatnonzero(is_seg)
-    a = pts[seg_a]
-    d = pts[seg_a + 1] - a
-    n = np.maximum(1, np.ceil(np.hypot(d[:, 0], d[:, 1]) / spacing).astype(np.int64))
-    seg_poly = np.repeat(np.arange(len(polys)), np.maximum(npts - 1, 0))
-    # Output layout per polyline: its first point, then its segments' samples in order.
-    per_poly = np.bincount(seg_poly, weights=n, minlength=len(polys)).astype(np.int64) + (npts > 0)
-    out_start = np.cumsum(per_poly) - per_poly
-    total = int(per_poly.sum())
-    samples = np.empty((total, 2))
-    first = npts > 0
-    samples[out_start[first]] = pts[starts[first]]
-    k = np.arange(1, int(n.sum()) + 1) - np.repeat(np.cumsum(n) - n, n)     # 1..n within each segment
-    s_id = np.repeat(np.arange(len(n)), n)
-    t = (k / n[s_id])[:, None]
-    is_sample = np.ones(total, bool)
-    is_sample[out_start[first]] = False
-    samples[is_sample] = a[s_id] + t * d[s_id]
-    owner = np.repeat(np.arange(len(polys)), per_poly)
-    return samples, owner
 
 
 def _dilate_square(a, r):
@@ -578,7 +522,7 @@ def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom
 
     # The sprite of each skeleton: the one most of its resampled polyline lies on (or nearest to).
     # All skeletons in one query; the label counted most often per skeleton, the smallest on a tie.
-    samples, owner = _resample_many(skeleton_points, 0.5)
+    samples, owner = resample_polylines(skeleton_points, 0.5)
     skel_sprite = np.zeros(len(skeleton_points), np.int64)
     if len(samples):
         lab = nearest_sprite(samples, ((0, 0),)).astype(np.int64)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import nearest_on_polyline
 from .model import Scene, depth_order
 
 
@@ -53,18 +54,6 @@ class Rig:
         return self.rest_points[self.offsets[s]:self.offsets[s + 1]]
 
 
-def nearest_on_polyline(poly: np.ndarray, p) -> tuple:
-    """(segment index, t in [0, 1], distance) of the point of ``poly`` nearest to ``p``."""
-    a = poly[:-1]
-    d = poly[1:] - a
-    len2 = np.einsum("ij,ij->i", d, d)
-    t = np.clip(np.einsum("ij,ij->i", np.asarray(p)[None, :] - a, d) / np.maximum(len2, 1e-300), 0.0, 1.0)
-    q = a + t[:, None] * d
-    dist = np.hypot(*(q - np.asarray(p)[None, :]).T)
-    j = int(np.argmin(dist))
-    return j, float(t[j]), float(dist[j])
-
-
 def build_rig(scene: Scene) -> Rig:
     """Pack the skeletons of ``scene`` into a :class:`Rig`."""
     skels = scene.skeletons
@@ -83,8 +72,8 @@ def build_rig(scene: Scene) -> Rig:
     for i in range(S):
         if parent[i] >= 0:
             pp = pts[offsets[parent[i]]:offsets[parent[i] + 1]]
-            j, t, _ = nearest_on_polyline(pp, pts[offsets[i]])
-            att_seg[i], att_t[i] = j, t
+            hit = nearest_on_polyline(pp, pts[offsets[i]])
+            att_seg[i], att_t[i] = hit.segment, hit.t
     lengths = np.array([np.hypot(*np.diff(pts[offsets[i]:offsets[i + 1]], axis=0).T).sum() for i in range(S)])
     f = lambda attr, dt=np.float64: np.array([getattr(s, attr) for s in skels], dt)  # noqa: E731
     return Rig(

@@ -58,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .svgrig import simplify_polyline
+from ..geometry import nearest_on_polyline, simplify_polyline
 
 SPUR_WIDTHS = 2.0          # an end branch shorter than this many half-widths at its junction is a spur
 MAX_FREQ_FRACTION = 0.45   # derived frequencies stay below this fraction of the frame rate (Nyquist is 0.5)
@@ -170,14 +170,6 @@ def _prune_spurs(n, ei, ej, ew, radius, min_length_px):
             nbrs[v] = {}
 
 
-def _nearest_on(poly: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """The point of polyline ``poly`` nearest to ``p``."""
-    a, d = poly[:-1], np.diff(poly, axis=0)
-    t = np.clip(np.einsum("ij,ij->i", p - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
-    q = a + t[:, None] * d
-    return q[int(np.argmin(np.hypot(*(q - p).T)))]
-
-
 def _root_on_parent(parent: np.ndarray, pts: np.ndarray, along_px: float, reach_px: float) -> np.ndarray:
     """Where a child branch ``pts`` (past its fork) meets its parent's polyline.
 
@@ -203,7 +195,7 @@ def _root_on_parent(parent: np.ndarray, pts: np.ndarray, along_px: float, reach_
         hit = ok & (s_ >= 0) & (s_ <= reach_px) & (t_ >= 0) & (t_ <= 1)
         if hit.any():
             return pts[0] + d * float(s_[hit].min())
-    return _nearest_on(parent, pts[0])
+    return nearest_on_polyline(parent, pts[0]).point
 
 
 def _smooth(pts: np.ndarray) -> np.ndarray:

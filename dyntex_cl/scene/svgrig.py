@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, did_you_mean
+from ..geometry import simplify_polyline
 
 FLATTEN_TOL_PX = 0.2      # curves are flattened to within this distance, in pixels
 _MAX_SAMPLES = 4096       # per curve segment
@@ -437,42 +438,6 @@ def parse_path(d: str, m: np.ndarray = None, where: str = "path") -> list:
     if len(cur) > 1:
         subpaths.append(np.array(cur))
     return subpaths
-
-
-# ---------------------------------------------------------------------------
-# simplification (shared with skeletonize)
-
-
-def simplify_polyline(points: np.ndarray, tol_px: float) -> np.ndarray:
-    """Ramer-Douglas-Peucker: the fewest points within ``tol_px`` of the polyline; ends kept, duplicates dropped."""
-    pts = np.asarray(points, np.float64)
-    if len(pts) > 1:
-        keep_d = np.ones(len(pts), bool)
-        keep_d[1:] = np.any(np.diff(pts, axis=0) != 0, axis=1)
-        pts = pts[keep_d]
-    if len(pts) <= 2:
-        return pts
-    keep = np.zeros(len(pts), bool)
-    keep[0] = keep[-1] = True
-    stack = [(0, len(pts) - 1)]
-    while stack:
-        a, b = stack.pop()
-        if b <= a + 1:
-            continue
-        seg = pts[b] - pts[a]
-        rel = pts[a + 1:b] - pts[a]
-        L = math.hypot(*seg)
-        if L == 0:
-            dist = np.hypot(rel[:, 0], rel[:, 1])
-        else:
-            dist = np.abs(seg[0] * rel[:, 1] - seg[1] * rel[:, 0]) / L
-        k = int(np.argmax(dist))
-        if dist[k] > tol_px:
-            j = a + 1 + k
-            keep[j] = True
-            stack.append((a, j))
-            stack.append((j, b))
-    return pts[keep]
 
 
 # ---------------------------------------------------------------------------
