@@ -417,6 +417,177 @@ def _empty_mesh(index, offset, cell_px, margin_px) -> LayerMesh:
                      weight=z2f, cell_px=cell_px, margin_px=margin_px)
 
 
+@dataclass(frozen=True)
+class _Grid:
+    """The cell grid over a layer's non-transparent texels, and the texels around it."""
+
+    x0: int                 # grid origin, layer px
+    y0: int
+    ncx: int                # cells across and down
+    ncy: int
+    keep: np.ndarray        # (ncy, ncx) bool, the cells of the mesh
+    ex0: int                # origin of ``ext``, layer px: the grid extent plus a margin on every side
+    ey0: int
+    ext: np.ndarray         # (eh, ew) bool, non-transparent texels over that extent
+
+
+def _opaque_mask(texture) -> np.ndarray:
+    """Texels with any channel non-zero; a channel loop beats ``any(axis=-1)`` about 4x."""
+    texture = np.asarray(texture)
+    mask = texture[..., 0] != 0
+    for ch in range(1, texture.shape[-1]):
+        mask |= texture[..., ch] != 0
+    return mask
+
+
+def _grid(mask: np.ndarray, cell_px: int, margin_px: int) -> _Grid:
+    """Cells aligned to texel corners, kept where their footprint dilated by the margin touches paint."""
+    h, w = mask.shape
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    gx0, gy0 = int(cols[0]) - margin_px, int(rows[0]) - margin_px          # grid origin, layer px
+    ncx = -(-(int(cols[-1]) + 1 + margin_px - gx0) // cell_px)
+    ncy = -(-(int(rows[-1]) + 1 + margin_px - gy0) // cell_px)
+
+    # The grid extent plus a margin on every side, in texels; ex0, ey0 = its origin.
+    ex0, ey0 = gx0 - margin_px, gy0 - margin_px
+    ew, eh = ncx * cell_px + 2 * margin_px, ncy * cell_px + 2 * margin_px
+    ext = np.zeros((eh, ew), bool)
+    sx0, sy0 = max(ex0, 0), max(ey0, 0)
+    sx1, sy1 = min(ex0 + ew, w), min(ey0 + eh, h)
+    ext[sy0 - ey0:sy1 - ey0, sx0 - ex0:sx1 - ex0] = mask[sy0:sy1, sx0:sx1]
+
+    # Keep a cell when its footprint dilated by the margin touches a non-transparent texel.
+    dil = _dilate_square(ext, margin_px)
+    cells = dil[margin_px:margin_px + ncy * cell_px, margin_px:margin_px + ncx * cell_px]
+    keep = cells.reshape(ncy, cell_px, ncx, cell_px).any(axis=(1, 3))
+    return _Grid(x0=gx0, y0=gy0, ncx=ncx, ncy=ncy, keep=keep, ex0=ex0, ey0=ey0, ext=ext)
+
+
+def _grid_triangles(grid: _Grid, cell_px: int) -> tuple:
+    """Rest vertices (V, 2) float64 on the kept cells' corners and two triangles (T, 3) int32 per cell.
+
+    Diagonals alternate in a checkerboard (module docstring).
+    """
+    keep = grid.keep
+    used = np.zeros((grid.ncy + 1, grid.ncx + 1), bool)
+    used[:-1, :-1] |= keep
+    used[:-1, 1:] |= keep
+    used[1:, :-1] |= keep
+    used[1:, 1:] |= keep
+    vid = np.full(used.shape, -1, np.int64)
+    vid[used] = np.arange(int(used.sum()))
+    cj, ci = np.nonzero(used)
+    rest = np.column_stack([grid.x0 + ci * cell_px, grid.y0 + cj * cell_px]).astype(np.float64)
+
+    kj, ki = np.nonzero(keep)
+    a, b = vid[kj, ki], vid[kj, ki + 1]
+    c, d = vid[kj + 1, ki + 1], vid[kj + 1, ki]
+    even = ((ki + kj) % 2 == 0)[:, None]
+    t1 = np.where(even, np.column_stack([a, b, c]), np.column_stack([a, b, d]))
+    t2 = np.where(even, np.column_stack([a, c, d]), np.column_stack([b, c, d]))
+    return rest, np.stack([t1, t2], axis=1).reshape(-1, 3).astype(np.int32)
+
+
+class _Sprites:
+    """Sprites of a layer (8-connected pieces of its paint) and the sprite of any point.
+
+    The sprite of a point is that of the non-transparent texel whose centre is nearest (a k-d tree
+    over the texel centres: exact for vertices on texel corners, and for skeleton points).
+    """
+
+    def __init__(self, grid: _Grid):
+        from scipy.spatial import cKDTree
+        from skimage.measure import label
+
+        self.grid = grid
+        self.labels = label(grid.ext, connectivity=2)
+        ty, tx = np.nonzero(self.labels)
+        self.tree = cKDTree(np.column_stack([tx + grid.ex0 + 0.5, ty + grid.ey0 + 0.5]))
+        self.texel_sprite = self.labels[ty, tx].astype(np.int32)
+
+    def of(self, p: np.ndarray, squares) -> np.ndarray:
+        """Sprite labels (N,) int32 of points ``p`` (N, 2), layer px, trying the texels ``squares`` first.
+
+        The k-d tree's nearest texel t to p and any non-transparent texel c whose closed square
+        contains p are both within sqrt(1/2) (+ rounding) of p, so their centres are at most
+        sqrt(2) apart: t and c are 8-neighbours (or equal), hence of one sprite. So c's label is
+        the tree's answer, whichever of several equidistant texels the tree picks; only points
+        with no such c are queried.
+        """
+        g, labels = self.grid, self.labels
+        eh, ew = labels.shape
+        out = np.zeros(len(p), np.int32)
+        ix0 = np.floor(p[:, 0]).astype(np.int64) - g.ex0
+        iy0 = np.floor(p[:, 1]).astype(np.int64) - g.ey0
+        for dx, dy in squares:
+            ix, iy = ix0 + dx, iy0 + dy
+            todo = np.flatnonzero((out == 0) & (ix >= 0) & (ix < ew) & (iy >= 0) & (iy < eh))
+            out[todo] = labels[iy[todo], ix[todo]]
+        todo = np.flatnonzero(out == 0)
+        if todo.size:
+            out[todo] = self.texel_sprite[self.tree.query(p[todo])[1]]
+        return out
+
+
+def _skeleton_sprites(sprites: _Sprites, skeleton_points) -> np.ndarray:
+    """The sprite of each skeleton: the one most of its resampled polyline lies on (or nearest to).
+
+    All skeletons in one query; the label counted most often per skeleton, the smallest on a tie.
+    """
+    samples, owner = resample_polylines(skeleton_points, 0.5)
+    skel_sprite = np.zeros(len(skeleton_points), np.int64)
+    if len(samples):
+        lab = sprites.of(samples, ((0, 0),)).astype(np.int64)
+        nlab = int(lab.max()) + 1
+        keys, counts = np.unique(owner * nlab + lab, return_counts=True)
+        k_skel, k_lab = keys // nlab, keys % nlab
+        order = np.lexsort((k_lab, -counts, k_skel))
+        best = order[np.r_[True, k_skel[order][1:] != k_skel[order][:-1]]]
+        skel_sprite[k_skel[best]] = k_lab[best]
+    return skel_sprite
+
+
+def _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px: float) -> tuple:
+    """Per vertex, its one or two skeletons (V, 2) int64 (-1: none) and their blend weights (V, 2)."""
+    V = len(rest)
+    bskel = np.full((V, 2), -1, np.int64)
+    bweight = np.zeros((V, 2))
+    for sp in np.unique(sprite):
+        members = np.flatnonzero(skel_sprite == sp)
+        verts = np.flatnonzero(sprite == sp)
+        if members.size == 0:
+            continue                                  # a sprite without skeletons stays still
+        if members.size == 1:
+            bskel[verts, 0] = skeleton_ids[members[0]]
+            bweight[verts, 0] = 1.0
+            continue
+        idx, dist = _three_nearest(rest[verts], [skeleton_points[m] for m in members])
+        w1, w2 = blend_weights(dist[:, 0], dist[:, 1], dist[:, 2], blend_px)
+        ids = np.asarray(skeleton_ids)[members]
+        bskel[verts, 0] = ids[idx[:, 0]]
+        second = (idx[:, 1] >= 0) & (w2 > 0)
+        bskel[verts[second], 1] = ids[idx[second, 1]]
+        bweight[verts, 0] = w1
+        bweight[verts[second], 1] = w2[second]
+    return bskel, bweight
+
+
+def _frame_bindings(geom: SkeletonGeometry | None, rest, offset, bskel) -> tuple:
+    """Segment, along and normal (each (V, 2)) of every binding in its skeleton's frame (zeros unbound)."""
+    V = len(rest)
+    seg = np.zeros((V, 2), np.int64)
+    along = np.zeros((V, 2))
+    normal = np.zeros((V, 2))
+    bound = bskel >= 0
+    if bound.any():
+        rows_b, cols_b = np.nonzero(bound)
+        v_out = rest[rows_b] + np.asarray(offset, np.float64)
+        sg, al, nm = invert_frames(geom, bskel[rows_b, cols_b], v_out)
+        seg[rows_b, cols_b], along[rows_b, cols_b], normal[rows_b, cols_b] = sg, al, nm
+    return seg, along, normal
+
+
 def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom: SkeletonGeometry | None, *,
                      cell_px: int = DEFAULT_CELL_PX, margin_px: int = DEFAULT_MARGIN_PX,
                      blend_px: float = DEFAULT_BLEND_PX) -> LayerMesh:
@@ -443,127 +614,19 @@ def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom
     -------
     LayerMesh
     """
-    from scipy.spatial import cKDTree
-    from skimage.measure import label
-
     if cell_px < 1 or margin_px < 1:
         raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
-    texture = np.asarray(texture)
-    mask = texture[..., 0] != 0            # any channel non-zero; a channel loop beats any(axis=-1) ~4x
-    for ch in range(1, texture.shape[-1]):
-        mask |= texture[..., ch] != 0
+    mask = _opaque_mask(texture)
     if not mask.any():
         return _empty_mesh(index, offset, cell_px, margin_px)
-    h, w = mask.shape
-    rows = np.flatnonzero(mask.any(axis=1))
-    cols = np.flatnonzero(mask.any(axis=0))
-    gx0, gy0 = int(cols[0]) - margin_px, int(rows[0]) - margin_px          # grid origin, layer px
-    ncx = -(-(int(cols[-1]) + 1 + margin_px - gx0) // cell_px)
-    ncy = -(-(int(rows[-1]) + 1 + margin_px - gy0) // cell_px)
-
-    # The grid extent plus a margin on every side, in texels; ex0, ey0 = its origin.
-    ex0, ey0 = gx0 - margin_px, gy0 - margin_px
-    ew, eh = ncx * cell_px + 2 * margin_px, ncy * cell_px + 2 * margin_px
-    ext = np.zeros((eh, ew), bool)
-    sx0, sy0 = max(ex0, 0), max(ey0, 0)
-    sx1, sy1 = min(ex0 + ew, w), min(ey0 + eh, h)
-    ext[sy0 - ey0:sy1 - ey0, sx0 - ex0:sx1 - ex0] = mask[sy0:sy1, sx0:sx1]
-
-    # Keep a cell when its footprint dilated by the margin touches a non-transparent texel.
-    dil = _dilate_square(ext, margin_px)
-    cells = dil[margin_px:margin_px + ncy * cell_px, margin_px:margin_px + ncx * cell_px]
-    keep = cells.reshape(ncy, cell_px, ncx, cell_px).any(axis=(1, 3))
-
-    used = np.zeros((ncy + 1, ncx + 1), bool)
-    used[:-1, :-1] |= keep
-    used[:-1, 1:] |= keep
-    used[1:, :-1] |= keep
-    used[1:, 1:] |= keep
-    vid = np.full(used.shape, -1, np.int64)
-    vid[used] = np.arange(int(used.sum()))
-    cj, ci = np.nonzero(used)
-    rest = np.column_stack([gx0 + ci * cell_px, gy0 + cj * cell_px]).astype(np.float64)
-
-    kj, ki = np.nonzero(keep)
-    a, b = vid[kj, ki], vid[kj, ki + 1]
-    c, d = vid[kj + 1, ki + 1], vid[kj + 1, ki]
-    even = ((ki + kj) % 2 == 0)[:, None]
-    t1 = np.where(even, np.column_stack([a, b, c]), np.column_stack([a, b, d]))
-    t2 = np.where(even, np.column_stack([a, c, d]), np.column_stack([b, c, d]))
-    triangles = np.stack([t1, t2], axis=1).reshape(-1, 3).astype(np.int32)
-
-    # Sprites, and the sprite of each vertex: that of the non-transparent texel whose centre is nearest
-    # (a k-d tree over the texel centres: exact for vertices on texel corners, and for skeleton points).
-    labels = label(ext, connectivity=2)
-    ty, tx = np.nonzero(labels)
-    tree = cKDTree(np.column_stack([tx + ex0 + 0.5, ty + ey0 + 0.5]))
-    texel_sprite = labels[ty, tx].astype(np.int32)
-
-    def nearest_sprite(p, squares):
-        # The k-d tree's nearest texel t to p and any non-transparent texel c whose closed square
-        # contains p are both within sqrt(1/2) (+ rounding) of p, so their centres are at most
-        # sqrt(2) apart: t and c are 8-neighbours (or equal), hence of one sprite. So c's label is
-        # the tree's answer, whichever of several equidistant texels the tree picks; only points
-        # with no such c are queried.
-        out = np.zeros(len(p), np.int32)
-        ix0 = np.floor(p[:, 0]).astype(np.int64) - ex0
-        iy0 = np.floor(p[:, 1]).astype(np.int64) - ey0
-        for dx, dy in squares:
-            ix, iy = ix0 + dx, iy0 + dy
-            todo = np.flatnonzero((out == 0) & (ix >= 0) & (ix < ew) & (iy >= 0) & (iy < eh))
-            out[todo] = labels[iy[todo], ix[todo]]
-        todo = np.flatnonzero(out == 0)
-        if todo.size:
-            out[todo] = texel_sprite[tree.query(p[todo])[1]]
-        return out
-
+    grid = _grid(mask, cell_px, margin_px)
+    rest, triangles = _grid_triangles(grid, cell_px)
+    sprites = _Sprites(grid)
     # Vertices lie on texel corners: the four texels around one contain it.
-    sprite = nearest_sprite(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
-
-    # The sprite of each skeleton: the one most of its resampled polyline lies on (or nearest to).
-    # All skeletons in one query; the label counted most often per skeleton, the smallest on a tie.
-    samples, owner = resample_polylines(skeleton_points, 0.5)
-    skel_sprite = np.zeros(len(skeleton_points), np.int64)
-    if len(samples):
-        lab = nearest_sprite(samples, ((0, 0),)).astype(np.int64)
-        nlab = int(lab.max()) + 1
-        keys, counts = np.unique(owner * nlab + lab, return_counts=True)
-        k_skel, k_lab = keys // nlab, keys % nlab
-        order = np.lexsort((k_lab, -counts, k_skel))
-        best = order[np.r_[True, k_skel[order][1:] != k_skel[order][:-1]]]
-        skel_sprite[k_skel[best]] = k_lab[best]
-
-    V = len(rest)
-    bskel = np.full((V, 2), -1, np.int64)
-    bweight = np.zeros((V, 2))
-    for sp in np.unique(sprite):
-        members = np.flatnonzero(skel_sprite == sp)
-        verts = np.flatnonzero(sprite == sp)
-        if members.size == 0:
-            continue                                  # a sprite without skeletons stays still
-        if members.size == 1:
-            bskel[verts, 0] = skeleton_ids[members[0]]
-            bweight[verts, 0] = 1.0
-            continue
-        idx, dist = _three_nearest(rest[verts], [skeleton_points[m] for m in members])
-        w1, w2 = blend_weights(dist[:, 0], dist[:, 1], dist[:, 2], blend_px)
-        ids = np.asarray(skeleton_ids)[members]
-        bskel[verts, 0] = ids[idx[:, 0]]
-        second = (idx[:, 1] >= 0) & (w2 > 0)
-        bskel[verts[second], 1] = ids[idx[second, 1]]
-        bweight[verts, 0] = w1
-        bweight[verts[second], 1] = w2[second]
-
-    seg = np.zeros((V, 2), np.int64)
-    along = np.zeros((V, 2))
-    normal = np.zeros((V, 2))
-    bound = bskel >= 0
-    if bound.any():
-        rows_b, cols_b = np.nonzero(bound)
-        v_out = rest[rows_b] + np.asarray(offset, np.float64)
-        sg, al, nm = invert_frames(geom, bskel[rows_b, cols_b], v_out)
-        seg[rows_b, cols_b], along[rows_b, cols_b], normal[rows_b, cols_b] = sg, al, nm
-
+    sprite = sprites.of(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
+    skel_sprite = _skeleton_sprites(sprites, skeleton_points)
+    bskel, bweight = _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px)
+    seg, along, normal = _frame_bindings(geom, rest, offset, bskel)
     return LayerMesh(layer_index=index, offset=tuple(float(o) for o in offset), triangles=triangles,
                      rest=rest.astype(np.float32), sprite=sprite, skeleton=bskel.astype(np.int32),
                      segment=seg.astype(np.int32), along_px=along.astype(np.float32),

@@ -246,6 +246,158 @@ def _extend(pts: np.ndarray, at_start: bool, mask: np.ndarray, limit_px: float, 
     return np.vstack([best[None], pts]) if at_start else np.vstack([pts, best[None]])
 
 
+@dataclass(frozen=True)
+class _MedialGraph:
+    """The pruned medial axis of a layer's shape as a graph (method steps 1 to 3)."""
+
+    mask: np.ndarray        # (H, W) bool, the shape
+    rows: np.ndarray        # (n,) pixel row of each node
+    cols: np.ndarray        # (n,) pixel column
+    radius: np.ndarray      # (n,) distance to the shape's boundary (local half-width)
+    sprite: np.ndarray      # (n,) sprite label
+    alive: np.ndarray       # (n,) bool, not removed as a spur
+    graph: object           # (n, n) scipy CSR matrix of the surviving edges, both directions
+
+
+def _medial_graph(alpha, alpha_threshold: float, min_length: float):
+    """Shape, sprites, medial axis and spur removal (method steps 1 to 3); None for no skeleton pixel."""
+    from scipy import ndimage
+    from scipy.sparse import coo_matrix
+    from skimage.morphology import skeletonize
+
+    mask = np.asarray(alpha, np.float64) >= alpha_threshold
+    labels, nsprites = ndimage.label(mask, structure=np.ones((3, 3), bool))
+    if nsprites == 0:
+        return None
+    skel = skeletonize(mask)
+    radius_img = ndimage.distance_transform_edt(mask)
+    rows, cols, ei, ej, ew = _graph(skel)
+    n = len(rows)
+    if n == 0:
+        return None
+    radius = radius_img[rows, cols]
+    alive = _prune_spurs(n, ei, ej, ew, radius, min_length)
+    keep = alive[ei] & alive[ej]
+    ei, ej, ew = ei[keep], ej[keep], ew[keep]
+    G = coo_matrix((np.r_[ew, ew], (np.r_[ei, ej], np.r_[ej, ei])), shape=(n, n)).tocsr()
+    return _MedialGraph(mask=mask, rows=rows, cols=cols, radius=radius, sprite=labels[rows, cols], alive=alive,
+                        graph=G)
+
+
+def _sprite_roots(mg: _MedialGraph, root: str) -> list:
+    """Per sprite, in label order, the end node furthest towards the ``root`` side (method step 4).
+
+    A sprite whose skeleton is a loop has no end: its node furthest that way. Ties go to the node
+    nearest the middle of the skeleton across that side.
+    """
+    rows, cols, lab = mg.rows, mg.cols, mg.sprite
+    key = {"bottom": rows, "top": -rows, "right": cols, "left": -cols}[root].astype(np.float64)
+    tie = -np.abs(cols - cols.mean()) if root in ("bottom", "top") else -np.abs(rows - rows.mean())
+
+    def last_per_sprite(cand):
+        # per sprite label, the candidate with the largest (key, tie)
+        order = cand[np.lexsort((tie[cand], key[cand], lab[cand]))]
+        last = np.r_[lab[order][1:] != lab[order][:-1], True]
+        return dict(zip(lab[order][last].tolist(), order[last].tolist()))
+
+    degree = np.diff(mg.graph.indptr)
+    ends = last_per_sprite(np.nonzero(mg.alive & (degree == 1))[0])
+    loops = last_per_sprite(np.nonzero(mg.alive)[0])
+    return [ends.get(s, loops[s]) for s in sorted(loops)]
+
+
+def _shortest_path_tree(mg: _MedialGraph, roots: list) -> tuple:
+    """Shortest paths from the roots make the graph a tree (method steps 4 and 5).
+
+    Returns
+    -------
+    dist : ndarray (n,)
+        Path length from the node's root (inf where unreached).
+    children : list of list of int
+        Per node, its children in the tree, farthest-reaching first.
+    best : ndarray (n,) int64
+        Per node, the child whose subtree reaches farthest from the root (-1 at a tip).
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    n = len(mg.rows)
+    dist, pred, _ = dijkstra(mg.graph, directed=False, indices=roots, min_only=True, return_predecessors=True)
+    # far[v]: the longest root distance in v's subtree, and the child that reaches it
+    reached = np.nonzero(np.isfinite(dist) & mg.alive)[0]
+    order = reached[np.argsort(-dist[reached], kind="stable")]
+    far = np.where(np.isfinite(dist), dist, -1.0)
+    best = np.full(n, -1, np.int64)
+    children = [[] for _ in range(n)]
+    for v in order.tolist():
+        p = int(pred[v])
+        if p >= 0:
+            children[p].append(v)
+            if best[p] < 0 or far[v] > far[p]:
+                far[p] = max(far[p], far[v])
+                best[p] = v
+    return dist, children, best
+
+
+def _branch_points(mg: _MedialGraph, chain: np.ndarray, parent_points, simplify: float) -> np.ndarray:
+    """The polyline of one branch, a chain of nodes root first (method steps 5 and 6).
+
+    Pixel centres, cut at the ends where thinning hooks them, smoothed and simplified, then
+    extended to the shape's boundary. A side branch (``parent_points`` given) starts past its fork,
+    rooted on its parent's polyline.
+    """
+    radius = mg.radius
+    pts = np.c_[mg.cols[chain] + 0.5, mg.rows[chain] + 0.5].astype(np.float64)
+    half = float(np.median(radius[chain]))              # the branch's half-width
+    trim, along = 1.5 * half, max(2.0 * half, 3.0)
+    pts, d_tip = _trim_end(pts, trim, along)
+    d_root = None
+    if parent_points is None:
+        rev, d_root = _trim_end(pts[::-1], trim, along)
+        pts = rev[::-1]
+    else:
+        # Around a fork the medial axis of the union is not that of either branch (it bridges
+        # across the fork): start the child past the fork, rooted on its parent's polyline.
+        fork = float(radius[chain[0]])
+        from_start = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
+        pts = pts[from_start >= min(2.0 * fork, from_start[-1] / 3.0)]
+        pts = np.vstack([_root_on_parent(parent_points, pts, along, 4.0 * fork + 3.0), pts])
+    pts = simplify_polyline(_smooth(pts), simplify)
+    pts = _extend(pts, False, mg.mask, trim + half + 3.0, d_tip)
+    pts = _extend(pts, True, mg.mask, trim + half + 3.0, d_root)
+    return simplify_polyline(pts, simplify)       # an extension in line with its segment adds no point
+
+
+def _trace_sprite(mg: _MedialGraph, tree: tuple, r: int, min_length: float, simplify: float, found: list) -> None:
+    """Append the skeletons of the sprite rooted at node ``r`` to ``found`` (method step 5).
+
+    From the root, follow the child whose subtree reaches farthest: the main skeleton. Every other
+    child starts a side branch, a child skeleton of the branch it leaves; short ones are dropped.
+    """
+    dist, children, best = tree
+    stack = [(r, -1, None)]              # (first node, parent skeleton, junction node)
+    while stack:
+        start, parent, junction = stack.pop()
+        chain = [] if junction is None else [junction]
+        v = start
+        while v >= 0:
+            chain.append(v)
+            for c in children[v]:
+                if c != best[v]:
+                    stack.append((c, len(found), v))
+            v = int(best[v])
+        chain = np.asarray(chain)
+        length = float(dist[chain[-1]] - dist[chain[0]])
+        if length < min_length:
+            # a short side branch, or a sprite too small for a skeleton; its own side
+            # branches (pushed above) are shorter still and are dropped in turn
+            stack = [t for t in stack if t[1] != len(found)]
+            continue
+        pts = _branch_points(mg, chain, found[parent].points if parent >= 0 else None, simplify)
+        seg = np.hypot(*np.diff(pts, axis=0).T)
+        found.append(FoundSkeleton(points=pts, parent=parent, sprite=int(mg.sprite[r]), length_px=float(seg.sum()),
+                                   width_px=float(2.0 * mg.radius[chain].mean())))
+
+
 def find_skeletons(alpha, *, root: str = "bottom", min_length: float = 8.0, simplify: float = 1.0,
                    alpha_threshold: float = 0.5) -> list:
     """Skeleton trees of every sprite of a layer (see the module docstring for the method).
@@ -275,104 +427,18 @@ def find_skeletons(alpha, *, root: str = "bottom", min_length: float = 8.0, simp
     >>> [s.points.round(1).tolist() for s in find_skeletons(a)]
     [[[4.5, 35.9], [4.5, 3.9]]]
     """
-    from scipy import ndimage
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
-    from skimage.morphology import skeletonize
-
     if root not in ROOT_SIDES:
         raise ValueError(f"root must be one of {ROOT_SIDES}, got {root!r}")
-    alpha = np.asarray(alpha, np.float64)
-    mask = alpha >= alpha_threshold
-    labels, nsprites = ndimage.label(mask, structure=np.ones((3, 3), bool))
-    if nsprites == 0:
+    mg = _medial_graph(alpha, alpha_threshold, min_length)           # steps 1-3
+    if mg is None:
         return []
-    skel = skeletonize(mask)
-    radius_img = ndimage.distance_transform_edt(mask)
-    rows, cols, ei, ej, ew = _graph(skel)
-    n = len(rows)
-    if n == 0:
-        return []
-    radius = radius_img[rows, cols]
-    alive = _prune_spurs(n, ei, ej, ew, radius, min_length)
-    keep = alive[ei] & alive[ej]
-    ei, ej, ew = ei[keep], ej[keep], ew[keep]
-    G = coo_matrix((np.r_[ew, ew], (np.r_[ei, ej], np.r_[ej, ei])), shape=(n, n)).tocsr()
-    degree = np.diff(G.indptr)
-    lab = labels[rows, cols]
-
-    # Root per sprite: the end pixel furthest towards the root side (or any pixel, for a loop).
-    key = {"bottom": rows, "top": -rows, "right": cols, "left": -cols}[root].astype(np.float64)
-    tie = -np.abs(cols - cols.mean()) if root in ("bottom", "top") else -np.abs(rows - rows.mean())
-    def last_per_sprite(cand):
-        # per sprite label, the candidate with the largest (key, tie)
-        order = cand[np.lexsort((tie[cand], key[cand], lab[cand]))]
-        last = np.r_[lab[order][1:] != lab[order][:-1], True]
-        return dict(zip(lab[order][last].tolist(), order[last].tolist()))
-
-    ends = last_per_sprite(np.nonzero(alive & (degree == 1))[0])
-    loops = last_per_sprite(np.nonzero(alive)[0])        # a sprite whose skeleton is a loop has no end
-    roots = [ends.get(s, loops[s]) for s in sorted(loops)]
+    roots = _sprite_roots(mg, root)                                   # step 4
     if not roots:
         return []
-    dist, pred, _ = dijkstra(G, directed=False, indices=roots, min_only=True, return_predecessors=True)
-
-    # far[v]: the longest root distance in v's subtree, and the child that reaches it
-    reached = np.nonzero(np.isfinite(dist) & alive)[0]
-    order = reached[np.argsort(-dist[reached], kind="stable")]
-    far = np.where(np.isfinite(dist), dist, -1.0)
-    best = np.full(n, -1, np.int64)
-    children = [[] for _ in range(n)]
-    for v in order.tolist():
-        p = int(pred[v])
-        if p >= 0:
-            children[p].append(v)
-            if best[p] < 0 or far[v] > far[p]:
-                far[p] = max(far[p], far[v])
-                best[p] = v
-
-    found = []
+    tree = _shortest_path_tree(mg, roots)                             # steps 4-5
+    found: list = []
     for r in roots:
-        stack = [(r, -1, None)]              # (first node, parent skeleton, junction node)
-        while stack:
-            start, parent, junction = stack.pop()
-            chain = [] if junction is None else [junction]
-            v = start
-            while v >= 0:
-                chain.append(v)
-                for c in children[v]:
-                    if c != best[v]:
-                        stack.append((c, len(found), v))
-                v = int(best[v])
-            chain = np.asarray(chain)
-            length = float(dist[chain[-1]] - dist[chain[0]])
-            if length < min_length:
-                # a short side branch, or a sprite too small for a skeleton; its own side
-                # branches (pushed above) are shorter still and are dropped in turn
-                stack = [t for t in stack if t[1] != len(found)]
-                continue
-            pts = np.c_[cols[chain] + 0.5, rows[chain] + 0.5].astype(np.float64)
-            half = float(np.median(radius[chain]))              # the branch's half-width
-            trim, along = 1.5 * half, max(2.0 * half, 3.0)
-            pts, d_tip = _trim_end(pts, trim, along)
-            d_root = None
-            if parent < 0:
-                rev, d_root = _trim_end(pts[::-1], trim, along)
-                pts = rev[::-1]
-            else:
-                # Around a fork the medial axis of the union is not that of either branch (it bridges
-                # across the fork): start the child past the fork, rooted on its parent's polyline.
-                fork = float(radius[chain[0]])
-                from_start = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
-                pts = pts[from_start >= min(2.0 * fork, from_start[-1] / 3.0)]
-                pts = np.vstack([_root_on_parent(found[parent].points, pts, along, 4.0 * fork + 3.0), pts])
-            pts = simplify_polyline(_smooth(pts), simplify)
-            pts = _extend(pts, False, mask, trim + half + 3.0, d_tip)
-            pts = _extend(pts, True, mask, trim + half + 3.0, d_root)
-            pts = simplify_polyline(pts, simplify)       # an extension in line with its segment adds no point
-            seg = np.hypot(*np.diff(pts, axis=0).T)
-            found.append(FoundSkeleton(points=pts, parent=parent, sprite=int(lab[r]), length_px=float(seg.sum()),
-                                       width_px=float(2.0 * radius[chain].mean())))
+        _trace_sprite(mg, tree, r, min_length, simplify, found)       # steps 5-6
     return found
 
 
