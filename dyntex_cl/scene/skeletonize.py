@@ -53,12 +53,15 @@ excitation are taken as given.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 
 from ..geometry import nearest_on_polyline, simplify_polyline
+from ..io.writer import write_bytes_atomic
 
 SPUR_WIDTHS = 2.0          # an end branch shorter than this many half-widths at its junction is a spur
 MAX_FREQ_FRACTION = 0.45   # derived frequencies stay below this fraction of the frame rate (Nyquist is 0.5)
@@ -469,36 +472,42 @@ def kinematics(length_px: float, defaults: dict, fps: float) -> dict:
 # writing a scene back (dyntex skeletonize)
 
 
-def _toml_str(s: str) -> str:
-    out = ['"']
-    for ch in str(s):
-        if ch in '"\\':
-            out.append("\\" + ch)
-        elif ch == "\n":
-            out.append("\\n")
-        elif ch == "\t":
-            out.append("\\t")
-        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
-            out.append(f"\\u{ord(ch):04x}")
-        else:
-            out.append(ch)
-    out.append('"')
-    return "".join(out)
-
-
-def _toml_num(v) -> str:
-    if isinstance(v, bool):
-        raise TypeError("booleans are not numbers here")
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    r = repr(float(v))                        # shortest repr: reads back to the same float
-    return r if ("." in r or "e" in r or "inf" in r or "nan" in r) else r + ".0"
-
-
 def _rel(path, folder: Path) -> str:
-    import os
-
     return Path(os.path.relpath(str(path), str(folder))).as_posix()
+
+
+def scene_document(scene, out_path) -> dict:
+    """``scene`` as the TOML document of a scene file (CONTRACT.md form), every skeleton written out.
+
+    Paths are made relative to the folder of ``out_path``; numbers are plain Python ints and floats,
+    which tomli-w writes in their shortest form that reads back to the same value.
+    """
+    folder = Path(out_path).resolve().parent
+    bg = scene.background
+    if isinstance(bg, Path):
+        background = _rel(bg, folder)
+    else:
+        a = bg[3]
+        background = [float(c / a if a > 0 else 0.0) for c in bg[:3]] + [float(a)]   # straight, as written
+    w = scene.wind
+    layers = []
+    for layer in scene.layers:
+        ref = _rel(layer.image, folder) + (f"#{layer.subimage}" if layer.subimage is not None else "")
+        skeletons = [{"name": s.name, "points": [[float(x), float(y)] for x, y in s.points],
+                      "frequency": float(s.freq_hz), "amplitude": float(s.amplitude_px),
+                      "damping_time": float(s.damping_time_s), "lean": float(s.lean_px), "modes": int(s.modes),
+                      "parent": s.parent, "base_excitation": float(s.base_excitation)} for s in layer.skeletons]
+        table = {"name": layer.name, "image": ref, "offset": [float(layer.offset[0]), float(layer.offset[1])]}
+        if skeletons:                  # a layer without any reads back without any
+            table["skeletons"] = skeletons
+        layers.append(table)
+    return {
+        "scene": {"width": int(scene.width), "height": int(scene.height), "fps": float(scene.fps),
+                  "period": float(scene.period_s), "background": background, "seed": int(scene.seed)},
+        "wind": {"speed": float(w.speed_px_s), "direction": float(w.direction_deg), "turbulence": float(w.turbulence),
+                 "gust_size": float(w.gust_size_px), "strength": float(w.strength)},
+        "layers": layers,
+    }
 
 
 def scene_toml(scene, out_path) -> str:
@@ -508,40 +517,12 @@ def scene_toml(scene, out_path) -> str:
     back with :func:`dyntex_cl.scene.parse.parse_scene` at ``out_path`` gives the same
     scene.
     """
-    folder = Path(out_path).resolve().parent
-    lines = [f"# Written by 'dyntex skeletonize' from {scene.path.name}: edit freely.", "", "[scene]",
-             f"width = {scene.width}", f"height = {scene.height}", f"fps = {_toml_num(scene.fps)}",
-             f"period = {_toml_num(scene.period_s)}"]
-    bg = scene.background
-    if isinstance(bg, Path):
-        lines.append(f"background = {_toml_str(_rel(bg, folder))}")
-    else:
-        a = bg[3]
-        straight = [c / a if a > 0 else 0.0 for c in bg[:3]] + [a]
-        lines.append(f"background = [{', '.join(_toml_num(c) for c in straight)}]")
-    lines += [f"seed = {scene.seed}", "", "[wind]"]
-    w = scene.wind
-    for key, v in (("speed", w.speed_px_s), ("direction", w.direction_deg), ("turbulence", w.turbulence),
-                   ("gust_size", w.gust_size_px), ("strength", w.strength)):
-        lines.append(f"{key} = {_toml_num(v)}")
-    for layer in scene.layers:
-        ref = _rel(layer.image, folder) + (f"#{layer.subimage}" if layer.subimage is not None else "")
-        lines += ["", "[[layers]]", f"name = {_toml_str(layer.name)}", f"image = {_toml_str(ref)}",
-                  f"offset = [{_toml_num(layer.offset[0])}, {_toml_num(layer.offset[1])}]"]
-        for s in layer.skeletons:
-            pts = ", ".join(f"[{_toml_num(x)}, {_toml_num(y)}]" for x, y in s.points)
-            lines += ["", "[[layers.skeletons]]", f"name = {_toml_str(s.name)}", f"points = [{pts}]",
-                      f"frequency = {_toml_num(s.freq_hz)}", f"amplitude = {_toml_num(s.amplitude_px)}",
-                      f"damping_time = {_toml_num(s.damping_time_s)}", f"lean = {_toml_num(s.lean_px)}",
-                      f"modes = {s.modes}", f"parent = {_toml_str(s.parent)}",
-                      f"base_excitation = {_toml_num(s.base_excitation)}"]
-    return "\n".join(lines) + "\n"
+    header = f"# Written by 'dyntex skeletonize' from {scene.path.name}: edit freely.\n\n"
+    return header + tomli_w.dumps(scene_document(scene, out_path))
 
 
 def write_scene(scene, out_path) -> None:
     """Write :func:`scene_toml` to ``out_path`` (a temporary name, then renamed)."""
-    from ..io.writer import write_bytes_atomic
-
     out_path = Path(out_path)
     # issue 9: a private temporary, every write checked, fsync, rename; removed on failure
     write_bytes_atomic(out_path, scene_toml(scene, out_path).encode("utf-8"))
