@@ -220,6 +220,7 @@ def test_svg_groups_pick_each_layers_skeletons_on_the_files_canvas(tmp_path):
 @pytest.mark.parametrize("body, message", [
     ('<rect width="5" height="5"/>', "holds no <path>, <polyline> or <line>"),
     ('<path id="p" d="M 1 1 X 4 4"/>', "path command 'X'"),
+    ('<path id="p" d="M 1 1 L 5 5 Z 3 3"/>', "command 'Z' takes no numbers"),   # once a hang
     ('<path id="p" d="M 1 1 L 5 5" data-frequncy="2"/>', "did you mean 'data-frequency'"),
     ('<path id="p" d="M 1 1 L 5 5" data-modes="two"/>', "expected an integer"),
     ('<path id="p" d="M 1 1 L 5 5" transform="spin(3)"/>', "not an SVG transform"),

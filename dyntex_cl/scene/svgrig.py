@@ -164,6 +164,10 @@ def _matrix(a, b, c, d, e, f) -> np.ndarray:
 def parse_transform(text: str | None, where: str = "transform") -> np.ndarray:
     """The 3x3 matrix of an SVG ``transform`` attribute (a list of transform functions, applied right to left).
 
+    Read here rather than by svgelements' ``Matrix``: that one takes an unknown function or
+    trailing junk as the identity where a rig drawn wrong must be refused, and composes a list
+    in another order of operations, which moves rig points in their last bits.
+
     >>> parse_transform("translate(10, 5) scale(2)") @ [1, 1, 1]
     array([12.,  7.,  1.])
     """
@@ -203,7 +207,11 @@ def parse_transform(text: str | None, where: str = "transform") -> np.ndarray:
 
 
 def _viewport(root, path) -> tuple:
-    """(matrix from user units to pixels, (width_px, height_px)) of the outermost <svg>."""
+    """(matrix from user units to pixels, (width_px, height_px)) of the outermost <svg>.
+
+    As a browser maps them (SVG 1.1, 7.8 and 7.10); written here for the checked lengths and the
+    messages of issue 9, and for the matrix of :func:`parse_transform`'s form.
+    """
     w = _length_px(root.get("width"), path, "width")
     h = _length_px(root.get("height"), path, "height")
     vb = root.get("viewBox")
@@ -331,8 +339,99 @@ def _arc_steps(rx: float, ry: float, sweep_rad: float, m: np.ndarray) -> int:
     return int(math.ceil(abs(sweep_rad) / step))
 
 
+class _Pen:
+    """The state of path data being drawn: subpaths done, the current one, the pen and its last curve."""
+
+    def __init__(self):
+        self.subpaths, self.cur = [], []
+        self.pos = np.zeros(2)
+        self.start = np.zeros(2)
+        self.last_ctrl, self.last_cmd = None, ""
+
+    def close(self):
+        """``Z``: back to the subpath's start, which ends it."""
+        if self.cur:
+            self.cur.append(self.start.copy())
+            self.subpaths.append(np.array(self.cur))
+            self.cur = []
+        self.pos = self.start.copy()
+        self.last_ctrl, self.last_cmd = None, "Z"
+
+    def move(self, p):
+        """``M``: a new subpath at ``p``; one of a single point draws nothing."""
+        if len(self.cur) > 1:
+            self.subpaths.append(np.array(self.cur))
+        self.pos = p
+        self.start = p.copy()
+        self.cur = [p.copy()]
+        self.last_ctrl, self.last_cmd = None, "M"
+
+    def finish(self) -> list:
+        if len(self.cur) > 1:
+            self.subpaths.append(np.array(self.cur))
+        return self.subpaths
+
+
+def _draw(pen: _Pen, up: str, rel: bool, a: list, m: np.ndarray) -> None:
+    """Draw one command ``up`` (L/H/V/C/S/Q/T/A) with its numbers ``a``; curves sampled for matrix ``m``."""
+    pos = pen.pos
+    base = pos if rel else np.zeros(2)
+    if not pen.cur:
+        pen.cur = [pos.copy()]
+    cur = pen.cur
+    last_ctrl, last_cmd = pen.last_ctrl, pen.last_cmd
+    if up == "L":
+        pos = base + a
+        cur.append(pos.copy())
+        last_ctrl = None
+    elif up == "H":
+        pos = np.array([(pos[0] if rel else 0.0) + a[0], pos[1]])
+        cur.append(pos.copy())
+        last_ctrl = None
+    elif up == "V":
+        pos = np.array([pos[0], (pos[1] if rel else 0.0) + a[0]])
+        cur.append(pos.copy())
+        last_ctrl = None
+    elif up in ("C", "S"):
+        if up == "C":
+            c1, c2, p = base + a[0:2], base + a[2:4], base + a[4:6]
+        else:
+            # SVG 1.1, 8.3.6: S reflects the last control point of a C or S only, else it is the pen
+            c1 = 2 * pos - last_ctrl if last_ctrl is not None and last_cmd in "CS" else pos.copy()
+            c2, p = base + a[0:2], base + a[2:4]
+        p0 = pos.copy()
+        cur.extend(_sample(lambda t: _cubic(p0, c1, c2, p, t), _cubic_steps(np.array([p0, c1, c2, p]), m)))
+        pos, last_ctrl = p, c2
+    elif up in ("Q", "T"):
+        if up == "Q":
+            q, p = base + a[0:2], base + a[2:4]
+        else:
+            # SVG 1.1, 8.3.7: T reflects the control point of a Q or T only, else it is the pen
+            q = 2 * pos - last_ctrl if last_ctrl is not None and last_cmd in "QT" else pos.copy()
+            p = base + a[0:2]
+        p0 = pos.copy()
+        c1, c2 = p0 + 2 / 3 * (q - p0), p + 2 / 3 * (q - p)   # the same curve as a cubic
+        cur.extend(_sample(lambda t: _cubic(p0, c1, c2, p, t), _cubic_steps(np.array([p0, c1, c2, p]), m)))
+        pos, last_ctrl = p, q
+    elif up == "A":
+        p = base + a[5:7]
+        p0 = pos.copy()
+        # the arc's own sweep sets the steps; radii are scaled up as in _arc_points when too small
+        chord = math.hypot(*(p - p0))
+        scale = max(1.0, chord / (2 * max(abs(a[0]), abs(a[1]), 1e-300)))
+        cur.extend(_sample(lambda t: _arc_points(p0, a[0], a[1], a[2], bool(a[3]), bool(a[4]), p, t),
+                           _arc_steps(a[0] * scale, a[1] * scale, 2 * math.pi, m)))
+        pos, last_ctrl = p, None
+    pen.pos, pen.last_ctrl, pen.last_cmd = pos, last_ctrl, up
+
+
 def parse_path(d: str, m: np.ndarray = None, where: str = "path") -> list:
     """Subpaths of SVG path data as point arrays in user units, curves sampled densely.
+
+    Read here rather than by svgelements, which reflects the control point of a smooth curve
+    that follows one of the other kind (``T`` after ``C``, ``S`` after ``Q``) against SVG 1.1
+    (8.3.6, 8.3.7), and reads malformed data silently up to its first error; a rig drawn wrong
+    is refused here with a message.
 
     Parameters
     ----------
@@ -349,10 +448,7 @@ def parse_path(d: str, m: np.ndarray = None, where: str = "path") -> list:
     """
     m = np.eye(3) if m is None else m
     tokens = _path_tokens(d, where)
-    subpaths, cur = [], []
-    pos = np.zeros(2)
-    start = np.zeros(2)
-    last_ctrl, last_cmd = None, ""
+    pen = _Pen()
     i = 0
     cmd = None
     while i < len(tokens):
@@ -362,16 +458,13 @@ def parse_path(d: str, m: np.ndarray = None, where: str = "path") -> list:
         elif cmd is None:
             raise InputError(f"{where}: path data starts with a number, not a command")
         up = cmd.upper()
-        rel = cmd.islower()
-        nargs = _ARGS[up]
         if up == "Z":
-            if cur:
-                cur.append(start.copy())
-                subpaths.append(np.array(cur))
-                cur = []
-            pos = start.copy()
-            last_ctrl, last_cmd = None, "Z"
+            if i < len(tokens) and not tokens[i].isalpha():
+                # a number after Z belongs to no command: refused (it once left this loop spinning forever)
+                raise InputError(f"{where}: command '{cmd}' takes no numbers; got '{tokens[i]}' after it")
+            pen.close()
             continue
+        nargs = _ARGS[up]
         if up == "A":
             # arc flags are single digits that may touch what follows ("a5 5 0 015 5")
             for f in (i + 3, i + 4):
@@ -381,63 +474,12 @@ def parse_path(d: str, m: np.ndarray = None, where: str = "path") -> list:
             raise InputError(f"{where}: command '{cmd}' needs {nargs} numbers")
         a = _bounded([float(t) for t in tokens[i:i + nargs]], f"{where}: command '{cmd}'")
         i += nargs
-        base = pos if rel else np.zeros(2)
         if up == "M":
-            if len(cur) > 1:
-                subpaths.append(np.array(cur))
-            pos = base + a
-            start = pos.copy()
-            cur = [pos.copy()]
-            cmd = "l" if rel else "L"            # further pairs after M are lines
-            last_ctrl = None
-            last_cmd = "M"
+            pen.move((pen.pos if cmd.islower() else np.zeros(2)) + a)
+            cmd = "l" if cmd.islower() else "L"            # further pairs after M are lines
             continue
-        if not cur:
-            cur = [pos.copy()]
-        if up == "L":
-            pos = base + a
-            cur.append(pos.copy())
-            last_ctrl = None
-        elif up == "H":
-            pos = np.array([(pos[0] if rel else 0.0) + a[0], pos[1]])
-            cur.append(pos.copy())
-            last_ctrl = None
-        elif up == "V":
-            pos = np.array([pos[0], (pos[1] if rel else 0.0) + a[0]])
-            cur.append(pos.copy())
-            last_ctrl = None
-        elif up in ("C", "S"):
-            if up == "C":
-                c1, c2, p = base + a[0:2], base + a[2:4], base + a[4:6]
-            else:
-                c1 = 2 * pos - last_ctrl if last_ctrl is not None and last_cmd in "CS" else pos.copy()
-                c2, p = base + a[0:2], base + a[2:4]
-            p0 = pos.copy()
-            cur.extend(_sample(lambda t: _cubic(p0, c1, c2, p, t), _cubic_steps(np.array([p0, c1, c2, p]), m)))
-            pos, last_ctrl = p, c2
-        elif up in ("Q", "T"):
-            if up == "Q":
-                q, p = base + a[0:2], base + a[2:4]
-            else:
-                q = 2 * pos - last_ctrl if last_ctrl is not None and last_cmd in "QT" else pos.copy()
-                p = base + a[0:2]
-            p0 = pos.copy()
-            c1, c2 = p0 + 2 / 3 * (q - p0), p + 2 / 3 * (q - p)   # the same curve as a cubic
-            cur.extend(_sample(lambda t: _cubic(p0, c1, c2, p, t), _cubic_steps(np.array([p0, c1, c2, p]), m)))
-            pos, last_ctrl = p, q
-        elif up == "A":
-            p = base + a[5:7]
-            p0 = pos.copy()
-            # the arc's own sweep sets the steps; radii are scaled up as in _arc_points when too small
-            chord = math.hypot(*(p - p0))
-            scale = max(1.0, chord / (2 * max(abs(a[0]), abs(a[1]), 1e-300)))
-            cur.extend(_sample(lambda t: _arc_points(p0, a[0], a[1], a[2], bool(a[3]), bool(a[4]), p, t),
-                               _arc_steps(a[0] * scale, a[1] * scale, 2 * math.pi, m)))
-            pos, last_ctrl = p, None
-        last_cmd = up
-    if len(cur) > 1:
-        subpaths.append(np.array(cur))
-    return subpaths
+        _draw(pen, up, cmd.islower(), a, m)
+    return pen.finish()
 
 
 # ---------------------------------------------------------------------------
