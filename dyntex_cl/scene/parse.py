@@ -72,14 +72,24 @@ def _check_keys(ctx: _Ctx, table: dict, key: str, allowed: dict):
             ctx.fail(where, f"unknown key{did_you_mean(k, allowed)}; expected one of: {', '.join(allowed)}")
 
 
-def _number(ctx, table, key, name, default=None, *, positive=False, nonneg=False, below=None, integer=False,
-            lo=None, hi=None, unit=""):
+_DEFAULT = object()     # a key left out that has a default
+
+
+def _given(ctx, table, key, name, default):
+    """(key path, value) of ``table[name]``: ``_DEFAULT`` when left out with a default, an error without."""
     where = f"{key}.{name}"
     if name not in table:
         if default is None:
             ctx.fail(where, "missing; this key is required")
+        return where, _DEFAULT
+    return where, table[name]
+
+
+def _number(ctx, table, key, name, default=None, *, positive=False, nonneg=False, below=None, integer=False,
+            lo=None, hi=None, unit=""):
+    where, v = _given(ctx, table, key, name, default)
+    if v is _DEFAULT:
         return default
-    v = table[name]
     if integer:
         if not isinstance(v, int) or isinstance(v, bool):
             ctx.fail(where, f"got {_fmt(v)}; expected an integer")
@@ -108,12 +118,9 @@ def _range_text(lo, hi, unit="") -> str:
 
 
 def _string(ctx, table, key, name, default=None, *, nonempty=False):
-    where = f"{key}.{name}"
-    if name not in table:
-        if default is None:
-            ctx.fail(where, "missing; this key is required")
+    where, v = _given(ctx, table, key, name, default)
+    if v is _DEFAULT:
         return default
-    v = table[name]
     if not isinstance(v, str):
         ctx.fail(where, f"got {_fmt(v)}; expected a string")
     if nonempty and not v.strip():
