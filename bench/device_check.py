@@ -73,7 +73,7 @@ def make_runtime(spec: str):
 
 def make_renderer(rt, scene, force_gpu_layout: bool):
     """``Renderer`` on ``rt``; on a CPU device with ``force_gpu_layout``, a pixel per work item."""
-    from dyntex_cl.io.images import load_background
+    from dyntex_cl.io.layered import load_background
     from dyntex_cl.raster.rasterizer import Rasterizer
     from dyntex_cl.pipeline import Renderer
 
@@ -113,7 +113,7 @@ def time_raster(rt, scene_folder: Path, skeletons, size, frames, repeats, force_
 
     case = bench_raster.Case(rt, scene_folder, skeletons, size, frames)
     if force_gpu_layout and case.raster.item_w != 1:
-        from dyntex_cl.io.images import load_background
+        from dyntex_cl.io.layered import load_background
         from dyntex_cl.raster.rasterizer import Rasterizer
 
         case.raster = Rasterizer(rt, case.scene, case.raster.atlas, case.meshes, load_background(case.scene),

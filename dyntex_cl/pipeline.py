@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .dynamics.motion import Motion
-from .io.images import load_background, read_image
+from .io.layered import load_background, read_layer
 from .mesh.meshes import LayerMesh, build_meshes
 from .mesh.skin import Skinner
 from .raster.atlas import TextureAtlas, build_atlas
@@ -69,7 +69,7 @@ def prepare(scene: Scene, *, memory_bytes: int | None = None) -> PreparedRig:
     ``memory_bytes`` (the device's memory) decides whether float textures fit as float or as half.
     """
     rig = build_rig(scene)
-    textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
+    textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]
     meshes = tuple(build_meshes(scene, rig, textures))
     atlas = build_atlas(scene, textures, list(meshes), memory_bytes=memory_bytes)
     return PreparedRig(scene=scene, rig=rig, meshes=meshes, atlas=atlas, background=load_background(scene))

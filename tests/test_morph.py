@@ -13,8 +13,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dyntex_cl.mesh.meshes import build_meshes, mesh_arrays, polyline_distance
-from dyntex_cl.io.images import load_background
+from dyntex_cl.geometry import polyline_distance
+from dyntex_cl.mesh.meshes import build_meshes, mesh_arrays
+from dyntex_cl.io.layered import load_background
 from dyntex_cl.raster.atlas import build_atlas
 from dyntex_cl.raster.rasterizer import Rasterizer
 from dyntex_cl.raster.reference import composite_reference

@@ -16,7 +16,8 @@ import pytest
 from dyntex_cl.errors import InputError
 from dyntex_cl.color import code_buckets, code_tables
 from dyntex_cl.device.arrays import data, empty, to_device
-from dyntex_cl.io.images import encode_for_file, linear_to_srgb, load_background, write_image
+from dyntex_cl.io.images import encode_for_file, linear_to_srgb, write_image
+from dyntex_cl.io.layered import load_background
 from dyntex_cl.mesh.meshes import LayerMesh, build_meshes
 from dyntex_cl.raster.atlas import TextureAtlas, build_atlas, support_box
 from dyntex_cl.raster.encode import encoding_for

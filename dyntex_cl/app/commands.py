@@ -25,7 +25,6 @@ from .rigcache import describe, open_scene, prepared_rig, print_note
 from ..errors import DyntexError, InputError
 from ..raster.encode import encoding_for
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
-from ..io.images import read_image
 from ..io.writer import (EXR_COMPRESSIONS, EXR_LEVELLED, TIFF_COMPRESSIONS, FrameWriter, Interrupt,
                      check_compression, check_output_path, format_options, frame_file_ok, refuse_folder,
                      refuse_inputs, write_bytes_atomic)

@@ -46,7 +46,7 @@ import numpy as np
 from ..color import encode_srgb8
 from ..device.arrays import to_device
 from ..errors import DyntexError, InputError
-from ..io.images import load_background
+from ..io.layered import load_background
 
 TOLERANCE_PX = 0.3     # a window side is refined until its linear-blend error is below this (any frame)
 LIMIT_PX = 0.5         # the contract's fidelity bound; an export above it fails
@@ -512,7 +512,7 @@ def export_command(args) -> int:
     from ..dynamics.motion import Motion
     from ..io.frames import parse_frames
     from ..device.runtime import Runtime
-    from ..io.images import read_image
+    from ..io.layered import read_layer
     from ..mesh.skin import Skinner
     from .rigcache import open_scene, prepared_rig, print_note
 
@@ -557,7 +557,7 @@ def export_command(args) -> int:
     print_note(cache, args.quiet)
     rig = prepared.rig
     motion = Motion(rt, scene, rig)
-    textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]   # embedded as PNGs
+    textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]   # embedded as PNGs
     meshes = list(prepared.meshes)
     keys = _keyframes(frames, loop)
     skinner = Skinner(rt, rig, meshes)

@@ -53,6 +53,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..color import visible_texels
+from ..geometry import polyline_distance, resample_polylines
 
 JOINT_WINDOW = 0.5        # half-window at a joint, as a fraction of the shorter adjacent segment (<= 0.5)
 ROOT_FADE_PX = 8.0        # root skeletons: displacement fades out this far below the root
@@ -326,19 +327,6 @@ def invert_frames(geom: SkeletonGeometry, skel, v, iterations: int = 52):
 # ownership
 
 
-def polyline_distance(points, poly) -> np.ndarray:
-    """Euclidean distance from each of ``points`` (N, 2) to the polyline ``poly`` (n, 2)."""
-    points = np.asarray(points, np.float64).reshape(-1, 2)
-    poly = np.asarray(poly, np.float64).reshape(-1, 2)
-    best = np.full(len(points), np.inf)
-    for a, b in zip(poly[:-1], poly[1:]):
-        d = b - a
-        t = np.clip(((points - a) @ d) / max(d @ d, 1e-300), 0.0, 1.0)
-        q = a + t[:, None] * d
-        best = np.minimum(best, np.hypot(*(points - q).T))
-    return best
-
-
 def _smoothstep(x):
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -377,7 +365,7 @@ def _three_nearest(points, polys):
         # Candidates from densely resampled polylines (spacing <= 1 px); exact distances below.
         from scipy.spatial import cKDTree
 
-        samples, owner = _resample_many(polys, 1.0)
+        samples, owner = resample_polylines(polys, 1.0)
         kq = min(len(samples), 64)
         _, nn = cKDTree(samples).query(points, k=kq)
         nn = nn.reshape(N, kq)
@@ -399,51 +387,6 @@ def _three_nearest(points, polys):
         d = np.concatenate([d, np.full((N, pad), np.inf)], axis=1)
     idx = np.where(np.isfinite(d), idx, -1)
     return idx, d
-
-
-def _resample_many(polys, spacing):
-    """Polylines resampled at spacing <= ``spacing``, concatenated, and the polyline of each sample.
-
-    Each polyline contributes its first point, then for every segment ``a -> b`` split into
-    ``n = max(1, ceil(|b - a| / spacing))`` parts the points ``a + (k / n) (b - a)``, k = 1..n.
-    All polylines at once: one array expression instead of a Python loop per segment.
-
-    Returns
-    -------
-    samples : ndarray (M, 2) float64
-    owner : ndarray (M,) int64
-        Index into ``polys`` of each sample.
-    """
-    polys = [np.asarray(p, np.float64).reshape(-1, 2) for p in polys]
-    npts = np.array([len(p) for p in polys], np.int64)
-    if len(polys) == 0:
-        return np.zeros((0, 2)), np.zeros(0, np.int64)
-    pts = np.concatenate(polys)
-    ends = np.cumsum(npts)
-    starts = ends - npts
-    # Segments a -> b: every point but the last of its polyline starts one.
-    is_seg = np.ones(len(pts), bool)
-    is_seg[ends[npts > 0] - 1] = False
-    seg_a = np.flatnonzero(is_seg)
-    a = pts[seg_a]
-    d = pts[seg_a + 1] - a
-    n = np.maximum(1, np.ceil(np.hypot(d[:, 0], d[:, 1]) / spacing).astype(np.int64))
-    seg_poly = np.repeat(np.arange(len(polys)), np.maximum(npts - 1, 0))
-    # Output layout per polyline: its first point, then its segments' samples in order.
-    per_poly = np.bincount(seg_poly, weights=n, minlength=len(polys)).astype(np.int64) + (npts > 0)
-    out_start = np.cumsum(per_poly) - per_poly
-    total = int(per_poly.sum())
-    samples = np.empty((total, 2))
-    first = npts > 0
-    samples[out_start[first]] = pts[starts[first]]
-    k = np.arange(1, int(n.sum()) + 1) - np.repeat(np.cumsum(n) - n, n)     # 1..n within each segment
-    s_id = np.repeat(np.arange(len(n)), n)
-    t = (k / n[s_id])[:, None]
-    is_sample = np.ones(total, bool)
-    is_sample[out_start[first]] = False
-    samples[is_sample] = a[s_id] + t * d[s_id]
-    owner = np.repeat(np.arange(len(polys)), per_poly)
-    return samples, owner
 
 
 def _dilate_square(a, r):
@@ -475,6 +418,177 @@ def _empty_mesh(index, offset, cell_px, margin_px) -> LayerMesh:
                      weight=z2f, cell_px=cell_px, margin_px=margin_px)
 
 
+@dataclass(frozen=True)
+class _Grid:
+    """The cell grid over a layer's non-transparent texels, and the texels around it."""
+
+    x0: int                 # grid origin, layer px
+    y0: int
+    ncx: int                # cells across and down
+    ncy: int
+    keep: np.ndarray        # (ncy, ncx) bool, the cells of the mesh
+    ex0: int                # origin of ``ext``, layer px: the grid extent plus a margin on every side
+    ey0: int
+    ext: np.ndarray         # (eh, ew) bool, non-transparent texels over that extent
+
+
+def _opaque_mask(texture) -> np.ndarray:
+    """Texels with any channel non-zero; a channel loop beats ``any(axis=-1)`` about 4x."""
+    texture = np.asarray(texture)
+    mask = texture[..., 0] != 0
+    for ch in range(1, texture.shape[-1]):
+        mask |= texture[..., ch] != 0
+    return mask
+
+
+def _grid(mask: np.ndarray, cell_px: int, margin_px: int) -> _Grid:
+    """Cells aligned to texel corners, kept where their footprint dilated by the margin touches paint."""
+    h, w = mask.shape
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    gx0, gy0 = int(cols[0]) - margin_px, int(rows[0]) - margin_px          # grid origin, layer px
+    ncx = -(-(int(cols[-1]) + 1 + margin_px - gx0) // cell_px)
+    ncy = -(-(int(rows[-1]) + 1 + margin_px - gy0) // cell_px)
+
+    # The grid extent plus a margin on every side, in texels; ex0, ey0 = its origin.
+    ex0, ey0 = gx0 - margin_px, gy0 - margin_px
+    ew, eh = ncx * cell_px + 2 * margin_px, ncy * cell_px + 2 * margin_px
+    ext = np.zeros((eh, ew), bool)
+    sx0, sy0 = max(ex0, 0), max(ey0, 0)
+    sx1, sy1 = min(ex0 + ew, w), min(ey0 + eh, h)
+    ext[sy0 - ey0:sy1 - ey0, sx0 - ex0:sx1 - ex0] = mask[sy0:sy1, sx0:sx1]
+
+    # Keep a cell when its footprint dilated by the margin touches a non-transparent texel.
+    dil = _dilate_square(ext, margin_px)
+    cells = dil[margin_px:margin_px + ncy * cell_px, margin_px:margin_px + ncx * cell_px]
+    keep = cells.reshape(ncy, cell_px, ncx, cell_px).any(axis=(1, 3))
+    return _Grid(x0=gx0, y0=gy0, ncx=ncx, ncy=ncy, keep=keep, ex0=ex0, ey0=ey0, ext=ext)
+
+
+def _grid_triangles(grid: _Grid, cell_px: int) -> tuple:
+    """Rest vertices (V, 2) float64 on the kept cells' corners and two triangles (T, 3) int32 per cell.
+
+    Diagonals alternate in a checkerboard (module docstring).
+    """
+    keep = grid.keep
+    used = np.zeros((grid.ncy + 1, grid.ncx + 1), bool)
+    used[:-1, :-1] |= keep
+    used[:-1, 1:] |= keep
+    used[1:, :-1] |= keep
+    used[1:, 1:] |= keep
+    vid = np.full(used.shape, -1, np.int64)
+    vid[used] = np.arange(int(used.sum()))
+    cj, ci = np.nonzero(used)
+    rest = np.column_stack([grid.x0 + ci * cell_px, grid.y0 + cj * cell_px]).astype(np.float64)
+
+    kj, ki = np.nonzero(keep)
+    a, b = vid[kj, ki], vid[kj, ki + 1]
+    c, d = vid[kj + 1, ki + 1], vid[kj + 1, ki]
+    even = ((ki + kj) % 2 == 0)[:, None]
+    t1 = np.where(even, np.column_stack([a, b, c]), np.column_stack([a, b, d]))
+    t2 = np.where(even, np.column_stack([a, c, d]), np.column_stack([b, c, d]))
+    return rest, np.stack([t1, t2], axis=1).reshape(-1, 3).astype(np.int32)
+
+
+class _Sprites:
+    """Sprites of a layer (8-connected pieces of its paint) and the sprite of any point.
+
+    The sprite of a point is that of the non-transparent texel whose centre is nearest (a k-d tree
+    over the texel centres: exact for vertices on texel corners, and for skeleton points).
+    """
+
+    def __init__(self, grid: _Grid):
+        from scipy.spatial import cKDTree
+        from skimage.measure import label
+
+        self.grid = grid
+        self.labels = label(grid.ext, connectivity=2)
+        ty, tx = np.nonzero(self.labels)
+        self.tree = cKDTree(np.column_stack([tx + grid.ex0 + 0.5, ty + grid.ey0 + 0.5]))
+        self.texel_sprite = self.labels[ty, tx].astype(np.int32)
+
+    def of(self, p: np.ndarray, squares) -> np.ndarray:
+        """Sprite labels (N,) int32 of points ``p`` (N, 2), layer px, trying the texels ``squares`` first.
+
+        The k-d tree's nearest texel t to p and any non-transparent texel c whose closed square
+        contains p are both within sqrt(1/2) (+ rounding) of p, so their centres are at most
+        sqrt(2) apart: t and c are 8-neighbours (or equal), hence of one sprite. So c's label is
+        the tree's answer, whichever of several equidistant texels the tree picks; only points
+        with no such c are queried.
+        """
+        g, labels = self.grid, self.labels
+        eh, ew = labels.shape
+        out = np.zeros(len(p), np.int32)
+        ix0 = np.floor(p[:, 0]).astype(np.int64) - g.ex0
+        iy0 = np.floor(p[:, 1]).astype(np.int64) - g.ey0
+        for dx, dy in squares:
+            ix, iy = ix0 + dx, iy0 + dy
+            todo = np.flatnonzero((out == 0) & (ix >= 0) & (ix < ew) & (iy >= 0) & (iy < eh))
+            out[todo] = labels[iy[todo], ix[todo]]
+        todo = np.flatnonzero(out == 0)
+        if todo.size:
+            out[todo] = self.texel_sprite[self.tree.query(p[todo])[1]]
+        return out
+
+
+def _skeleton_sprites(sprites: _Sprites, skeleton_points) -> np.ndarray:
+    """The sprite of each skeleton: the one most of its resampled polyline lies on (or nearest to).
+
+    All skeletons in one query; the label counted most often per skeleton, the smallest on a tie.
+    """
+    samples, owner = resample_polylines(skeleton_points, 0.5)
+    skel_sprite = np.zeros(len(skeleton_points), np.int64)
+    if len(samples):
+        lab = sprites.of(samples, ((0, 0),)).astype(np.int64)
+        nlab = int(lab.max()) + 1
+        keys, counts = np.unique(owner * nlab + lab, return_counts=True)
+        k_skel, k_lab = keys // nlab, keys % nlab
+        order = np.lexsort((k_lab, -counts, k_skel))
+        best = order[np.r_[True, k_skel[order][1:] != k_skel[order][:-1]]]
+        skel_sprite[k_skel[best]] = k_lab[best]
+    return skel_sprite
+
+
+def _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px: float) -> tuple:
+    """Per vertex, its one or two skeletons (V, 2) int64 (-1: none) and their blend weights (V, 2)."""
+    V = len(rest)
+    bskel = np.full((V, 2), -1, np.int64)
+    bweight = np.zeros((V, 2))
+    for sp in np.unique(sprite):
+        members = np.flatnonzero(skel_sprite == sp)
+        verts = np.flatnonzero(sprite == sp)
+        if members.size == 0:
+            continue                                  # a sprite without skeletons stays still
+        if members.size == 1:
+            bskel[verts, 0] = skeleton_ids[members[0]]
+            bweight[verts, 0] = 1.0
+            continue
+        idx, dist = _three_nearest(rest[verts], [skeleton_points[m] for m in members])
+        w1, w2 = blend_weights(dist[:, 0], dist[:, 1], dist[:, 2], blend_px)
+        ids = np.asarray(skeleton_ids)[members]
+        bskel[verts, 0] = ids[idx[:, 0]]
+        second = (idx[:, 1] >= 0) & (w2 > 0)
+        bskel[verts[second], 1] = ids[idx[second, 1]]
+        bweight[verts, 0] = w1
+        bweight[verts[second], 1] = w2[second]
+    return bskel, bweight
+
+
+def _frame_bindings(geom: SkeletonGeometry | None, rest, offset, bskel) -> tuple:
+    """Segment, along and normal (each (V, 2)) of every binding in its skeleton's frame (zeros unbound)."""
+    V = len(rest)
+    seg = np.zeros((V, 2), np.int64)
+    along = np.zeros((V, 2))
+    normal = np.zeros((V, 2))
+    bound = bskel >= 0
+    if bound.any():
+        rows_b, cols_b = np.nonzero(bound)
+        v_out = rest[rows_b] + np.asarray(offset, np.float64)
+        sg, al, nm = invert_frames(geom, bskel[rows_b, cols_b], v_out)
+        seg[rows_b, cols_b], along[rows_b, cols_b], normal[rows_b, cols_b] = sg, al, nm
+    return seg, along, normal
+
+
 def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom: SkeletonGeometry | None, *,
                      cell_px: int = DEFAULT_CELL_PX, margin_px: int = DEFAULT_MARGIN_PX,
                      blend_px: float = DEFAULT_BLEND_PX) -> LayerMesh:
@@ -501,125 +615,19 @@ def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom
     -------
     LayerMesh
     """
-    from scipy.spatial import cKDTree
-    from skimage.measure import label
-
     if cell_px < 1 or margin_px < 1:
         raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
-    texture = np.asarray(texture)
     mask = visible_texels(texture)
     if not mask.any():
         return _empty_mesh(index, offset, cell_px, margin_px)
-    h, w = mask.shape
-    rows = np.flatnonzero(mask.any(axis=1))
-    cols = np.flatnonzero(mask.any(axis=0))
-    gx0, gy0 = int(cols[0]) - margin_px, int(rows[0]) - margin_px          # grid origin, layer px
-    ncx = -(-(int(cols[-1]) + 1 + margin_px - gx0) // cell_px)
-    ncy = -(-(int(rows[-1]) + 1 + margin_px - gy0) // cell_px)
-
-    # The grid extent plus a margin on every side, in texels; ex0, ey0 = its origin.
-    ex0, ey0 = gx0 - margin_px, gy0 - margin_px
-    ew, eh = ncx * cell_px + 2 * margin_px, ncy * cell_px + 2 * margin_px
-    ext = np.zeros((eh, ew), bool)
-    sx0, sy0 = max(ex0, 0), max(ey0, 0)
-    sx1, sy1 = min(ex0 + ew, w), min(ey0 + eh, h)
-    ext[sy0 - ey0:sy1 - ey0, sx0 - ex0:sx1 - ex0] = mask[sy0:sy1, sx0:sx1]
-
-    # Keep a cell when its footprint dilated by the margin touches a non-transparent texel.
-    dil = _dilate_square(ext, margin_px)
-    cells = dil[margin_px:margin_px + ncy * cell_px, margin_px:margin_px + ncx * cell_px]
-    keep = cells.reshape(ncy, cell_px, ncx, cell_px).any(axis=(1, 3))
-
-    used = np.zeros((ncy + 1, ncx + 1), bool)
-    used[:-1, :-1] |= keep
-    used[:-1, 1:] |= keep
-    used[1:, :-1] |= keep
-    used[1:, 1:] |= keep
-    vid = np.full(used.shape, -1, np.int64)
-    vid[used] = np.arange(int(used.sum()))
-    cj, ci = np.nonzero(used)
-    rest = np.column_stack([gx0 + ci * cell_px, gy0 + cj * cell_px]).astype(np.float64)
-
-    kj, ki = np.nonzero(keep)
-    a, b = vid[kj, ki], vid[kj, ki + 1]
-    c, d = vid[kj + 1, ki + 1], vid[kj + 1, ki]
-    even = ((ki + kj) % 2 == 0)[:, None]
-    t1 = np.where(even, np.column_stack([a, b, c]), np.column_stack([a, b, d]))
-    t2 = np.where(even, np.column_stack([a, c, d]), np.column_stack([b, c, d]))
-    triangles = np.stack([t1, t2], axis=1).reshape(-1, 3).astype(np.int32)
-
-    # Sprites, and the sprite of each vertex: that of the non-transparent texel whose centre is nearest
-    # (a k-d tree over the texel centres: exact for vertices on texel corners, and for skeleton points).
-    labels = label(ext, connectivity=2)
-    ty, tx = np.nonzero(labels)
-    tree = cKDTree(np.column_stack([tx + ex0 + 0.5, ty + ey0 + 0.5]))
-    texel_sprite = labels[ty, tx].astype(np.int32)
-
-    def nearest_sprite(p, squares):
-        # The k-d tree's nearest texel t to p and any non-transparent texel c whose closed square
-        # contains p are both within sqrt(1/2) (+ rounding) of p, so their centres are at most
-        # sqrt(2) apart: t and c are 8-neighbours (or equal), hence of one sprite. So c's label is
-        # the tree's answer, whichever of several equidistant texels the tree picks; only points
-        # with no such c are queried.
-        out = np.zeros(len(p), np.int32)
-        ix0 = np.floor(p[:, 0]).astype(np.int64) - ex0
-        iy0 = np.floor(p[:, 1]).astype(np.int64) - ey0
-        for dx, dy in squares:
-            ix, iy = ix0 + dx, iy0 + dy
-            todo = np.flatnonzero((out == 0) & (ix >= 0) & (ix < ew) & (iy >= 0) & (iy < eh))
-            out[todo] = labels[iy[todo], ix[todo]]
-        todo = np.flatnonzero(out == 0)
-        if todo.size:
-            out[todo] = texel_sprite[tree.query(p[todo])[1]]
-        return out
-
+    grid = _grid(mask, cell_px, margin_px)
+    rest, triangles = _grid_triangles(grid, cell_px)
+    sprites = _Sprites(grid)
     # Vertices lie on texel corners: the four texels around one contain it.
-    sprite = nearest_sprite(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
-
-    # The sprite of each skeleton: the one most of its resampled polyline lies on (or nearest to).
-    # All skeletons in one query; the label counted most often per skeleton, the smallest on a tie.
-    samples, owner = _resample_many(skeleton_points, 0.5)
-    skel_sprite = np.zeros(len(skeleton_points), np.int64)
-    if len(samples):
-        lab = nearest_sprite(samples, ((0, 0),)).astype(np.int64)
-        nlab = int(lab.max()) + 1
-        keys, counts = np.unique(owner * nlab + lab, return_counts=True)
-        k_skel, k_lab = keys // nlab, keys % nlab
-        order = np.lexsort((k_lab, -counts, k_skel))
-        best = order[np.r_[True, k_skel[order][1:] != k_skel[order][:-1]]]
-        skel_sprite[k_skel[best]] = k_lab[best]
-
-    V = len(rest)
-    bskel = np.full((V, 2), -1, np.int64)
-    bweight = np.zeros((V, 2))
-    for sp in np.unique(sprite):
-        members = np.flatnonzero(skel_sprite == sp)
-        verts = np.flatnonzero(sprite == sp)
-        if members.size == 0:
-            continue                                  # a sprite without skeletons stays still
-        if members.size == 1:
-            bskel[verts, 0] = skeleton_ids[members[0]]
-            bweight[verts, 0] = 1.0
-            continue
-        idx, dist = _three_nearest(rest[verts], [skeleton_points[m] for m in members])
-        w1, w2 = blend_weights(dist[:, 0], dist[:, 1], dist[:, 2], blend_px)
-        ids = np.asarray(skeleton_ids)[members]
-        bskel[verts, 0] = ids[idx[:, 0]]
-        second = (idx[:, 1] >= 0) & (w2 > 0)
-        bskel[verts[second], 1] = ids[idx[second, 1]]
-        bweight[verts, 0] = w1
-        bweight[verts[second], 1] = w2[second]
-
-    seg = np.zeros((V, 2), np.int64)
-    along = np.zeros((V, 2))
-    normal = np.zeros((V, 2))
-    bound = bskel >= 0
-    if bound.any():
-        rows_b, cols_b = np.nonzero(bound)
-        v_out = rest[rows_b] + np.asarray(offset, np.float64)
-        sg, al, nm = invert_frames(geom, bskel[rows_b, cols_b], v_out)
-        seg[rows_b, cols_b], along[rows_b, cols_b], normal[rows_b, cols_b] = sg, al, nm
-
+    sprite = sprites.of(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
+    skel_sprite = _skeleton_sprites(sprites, skeleton_points)
+    bskel, bweight = _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px)
+    seg, along, normal = _frame_bindings(geom, rest, offset, bskel)
     return LayerMesh(layer_index=index, offset=tuple(float(o) for o in offset), triangles=triangles,
                      rest=rest.astype(np.float32), sprite=sprite, skeleton=bskel.astype(np.int32),
                      segment=seg.astype(np.int32), along_px=along.astype(np.float32),

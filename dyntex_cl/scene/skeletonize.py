@@ -53,13 +53,15 @@ excitation are taken as given.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 
-from ..errors import InputError, did_you_mean
-from .svgrig import simplify_polyline
+from ..geometry import nearest_on_polyline, simplify_polyline
+from ..io.writer import write_bytes_atomic
 
 SPUR_WIDTHS = 2.0          # an end branch shorter than this many half-widths at its junction is a spur
 MAX_FREQ_FRACTION = 0.45   # derived frequencies stay below this fraction of the frame rate (Nyquist is 0.5)
@@ -87,8 +89,6 @@ RIG_RANGES = {
     "lean": (-1e6, 1e6, " px"), "base_excitation": (0.0, 100.0, ""), "reference_length": (1e-3, 1e6, " px"),
     "length_exponent": (0.0, 4.0, ""), "min_length": (0.0, 1e6, " px"), "simplify": (1e-3, 1e6, " px"),
 }
-RIG_KEYS = {"skeletons": 0, **{k: 0 for k in RIG_DEFAULTS}, "layers": 0}
-_LAYER_OVERRIDE_KEYS = {"skeletons": 0, **{k: 0 for k in RIG_DEFAULTS}}
 
 
 @dataclass(frozen=True)
@@ -173,14 +173,6 @@ def _prune_spurs(n, ei, ej, ew, radius, min_length_px):
             nbrs[v] = {}
 
 
-def _nearest_on(poly: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """The point of polyline ``poly`` nearest to ``p``."""
-    a, d = poly[:-1], np.diff(poly, axis=0)
-    t = np.clip(np.einsum("ij,ij->i", p - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
-    q = a + t[:, None] * d
-    return q[int(np.argmin(np.hypot(*(q - p).T)))]
-
-
 def _root_on_parent(parent: np.ndarray, pts: np.ndarray, along_px: float, reach_px: float) -> np.ndarray:
     """Where a child branch ``pts`` (past its fork) meets its parent's polyline.
 
@@ -206,7 +198,7 @@ def _root_on_parent(parent: np.ndarray, pts: np.ndarray, along_px: float, reach_
         hit = ok & (s_ >= 0) & (s_ <= reach_px) & (t_ >= 0) & (t_ <= 1)
         if hit.any():
             return pts[0] + d * float(s_[hit].min())
-    return _nearest_on(parent, pts[0])
+    return nearest_on_polyline(parent, pts[0]).point
 
 
 def _smooth(pts: np.ndarray) -> np.ndarray:
@@ -257,6 +249,158 @@ def _extend(pts: np.ndarray, at_start: bool, mask: np.ndarray, limit_px: float, 
     return np.vstack([best[None], pts]) if at_start else np.vstack([pts, best[None]])
 
 
+@dataclass(frozen=True)
+class _MedialGraph:
+    """The pruned medial axis of a layer's shape as a graph (method steps 1 to 3)."""
+
+    mask: np.ndarray        # (H, W) bool, the shape
+    rows: np.ndarray        # (n,) pixel row of each node
+    cols: np.ndarray        # (n,) pixel column
+    radius: np.ndarray      # (n,) distance to the shape's boundary (local half-width)
+    sprite: np.ndarray      # (n,) sprite label
+    alive: np.ndarray       # (n,) bool, not removed as a spur
+    graph: object           # (n, n) scipy CSR matrix of the surviving edges, both directions
+
+
+def _medial_graph(alpha, alpha_threshold: float, min_length: float):
+    """Shape, sprites, medial axis and spur removal (method steps 1 to 3); None for no skeleton pixel."""
+    from scipy import ndimage
+    from scipy.sparse import coo_matrix
+    from skimage.morphology import skeletonize
+
+    mask = np.asarray(alpha, np.float64) >= alpha_threshold
+    labels, nsprites = ndimage.label(mask, structure=np.ones((3, 3), bool))
+    if nsprites == 0:
+        return None
+    skel = skeletonize(mask)
+    radius_img = ndimage.distance_transform_edt(mask)
+    rows, cols, ei, ej, ew = _graph(skel)
+    n = len(rows)
+    if n == 0:
+        return None
+    radius = radius_img[rows, cols]
+    alive = _prune_spurs(n, ei, ej, ew, radius, min_length)
+    keep = alive[ei] & alive[ej]
+    ei, ej, ew = ei[keep], ej[keep], ew[keep]
+    G = coo_matrix((np.r_[ew, ew], (np.r_[ei, ej], np.r_[ej, ei])), shape=(n, n)).tocsr()
+    return _MedialGraph(mask=mask, rows=rows, cols=cols, radius=radius, sprite=labels[rows, cols], alive=alive,
+                        graph=G)
+
+
+def _sprite_roots(mg: _MedialGraph, root: str) -> list:
+    """Per sprite, in label order, the end node furthest towards the ``root`` side (method step 4).
+
+    A sprite whose skeleton is a loop has no end: its node furthest that way. Ties go to the node
+    nearest the middle of the skeleton across that side.
+    """
+    rows, cols, lab = mg.rows, mg.cols, mg.sprite
+    key = {"bottom": rows, "top": -rows, "right": cols, "left": -cols}[root].astype(np.float64)
+    tie = -np.abs(cols - cols.mean()) if root in ("bottom", "top") else -np.abs(rows - rows.mean())
+
+    def last_per_sprite(cand):
+        # per sprite label, the candidate with the largest (key, tie)
+        order = cand[np.lexsort((tie[cand], key[cand], lab[cand]))]
+        last = np.r_[lab[order][1:] != lab[order][:-1], True]
+        return dict(zip(lab[order][last].tolist(), order[last].tolist()))
+
+    degree = np.diff(mg.graph.indptr)
+    ends = last_per_sprite(np.nonzero(mg.alive & (degree == 1))[0])
+    loops = last_per_sprite(np.nonzero(mg.alive)[0])
+    return [ends.get(s, loops[s]) for s in sorted(loops)]
+
+
+def _shortest_path_tree(mg: _MedialGraph, roots: list) -> tuple:
+    """Shortest paths from the roots make the graph a tree (method steps 4 and 5).
+
+    Returns
+    -------
+    dist : ndarray (n,)
+        Path length from the node's root (inf where unreached).
+    children : list of list of int
+        Per node, its children in the tree, farthest-reaching first.
+    best : ndarray (n,) int64
+        Per node, the child whose subtree reaches farthest from the root (-1 at a tip).
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    n = len(mg.rows)
+    dist, pred, _ = dijkstra(mg.graph, directed=False, indices=roots, min_only=True, return_predecessors=True)
+    # far[v]: the longest root distance in v's subtree, and the child that reaches it
+    reached = np.nonzero(np.isfinite(dist) & mg.alive)[0]
+    order = reached[np.argsort(-dist[reached], kind="stable")]
+    far = np.where(np.isfinite(dist), dist, -1.0)
+    best = np.full(n, -1, np.int64)
+    children = [[] for _ in range(n)]
+    for v in order.tolist():
+        p = int(pred[v])
+        if p >= 0:
+            children[p].append(v)
+            if best[p] < 0 or far[v] > far[p]:
+                far[p] = max(far[p], far[v])
+                best[p] = v
+    return dist, children, best
+
+
+def _branch_points(mg: _MedialGraph, chain: np.ndarray, parent_points, simplify: float) -> np.ndarray:
+    """The polyline of one branch, a chain of nodes root first (method steps 5 and 6).
+
+    Pixel centres, cut at the ends where thinning hooks them, smoothed and simplified, then
+    extended to the shape's boundary. A side branch (``parent_points`` given) starts past its fork,
+    rooted on its parent's polyline.
+    """
+    radius = mg.radius
+    pts = np.c_[mg.cols[chain] + 0.5, mg.rows[chain] + 0.5].astype(np.float64)
+    half = float(np.median(radius[chain]))              # the branch's half-width
+    trim, along = 1.5 * half, max(2.0 * half, 3.0)
+    pts, d_tip = _trim_end(pts, trim, along)
+    d_root = None
+    if parent_points is None:
+        rev, d_root = _trim_end(pts[::-1], trim, along)
+        pts = rev[::-1]
+    else:
+        # Around a fork the medial axis of the union is not that of either branch (it bridges
+        # across the fork): start the child past the fork, rooted on its parent's polyline.
+        fork = float(radius[chain[0]])
+        from_start = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
+        pts = pts[from_start >= min(2.0 * fork, from_start[-1] / 3.0)]
+        pts = np.vstack([_root_on_parent(parent_points, pts, along, 4.0 * fork + 3.0), pts])
+    pts = simplify_polyline(_smooth(pts), simplify)
+    pts = _extend(pts, False, mg.mask, trim + half + 3.0, d_tip)
+    pts = _extend(pts, True, mg.mask, trim + half + 3.0, d_root)
+    return simplify_polyline(pts, simplify)       # an extension in line with its segment adds no point
+
+
+def _trace_sprite(mg: _MedialGraph, tree: tuple, r: int, min_length: float, simplify: float, found: list) -> None:
+    """Append the skeletons of the sprite rooted at node ``r`` to ``found`` (method step 5).
+
+    From the root, follow the child whose subtree reaches farthest: the main skeleton. Every other
+    child starts a side branch, a child skeleton of the branch it leaves; short ones are dropped.
+    """
+    dist, children, best = tree
+    stack = [(r, -1, None)]              # (first node, parent skeleton, junction node)
+    while stack:
+        start, parent, junction = stack.pop()
+        chain = [] if junction is None else [junction]
+        v = start
+        while v >= 0:
+            chain.append(v)
+            for c in children[v]:
+                if c != best[v]:
+                    stack.append((c, len(found), v))
+            v = int(best[v])
+        chain = np.asarray(chain)
+        length = float(dist[chain[-1]] - dist[chain[0]])
+        if length < min_length:
+            # a short side branch, or a sprite too small for a skeleton; its own side
+            # branches (pushed above) are shorter still and are dropped in turn
+            stack = [t for t in stack if t[1] != len(found)]
+            continue
+        pts = _branch_points(mg, chain, found[parent].points if parent >= 0 else None, simplify)
+        seg = np.hypot(*np.diff(pts, axis=0).T)
+        found.append(FoundSkeleton(points=pts, parent=parent, sprite=int(mg.sprite[r]), length_px=float(seg.sum()),
+                                   width_px=float(2.0 * mg.radius[chain].mean())))
+
+
 def find_skeletons(alpha, *, root: str = "bottom", min_length: float = 8.0, simplify: float = 1.0,
                    alpha_threshold: float = 0.5) -> list:
     """Skeleton trees of every sprite of a layer (see the module docstring for the method).
@@ -286,104 +430,18 @@ def find_skeletons(alpha, *, root: str = "bottom", min_length: float = 8.0, simp
     >>> [s.points.round(1).tolist() for s in find_skeletons(a)]
     [[[4.5, 35.9], [4.5, 3.9]]]
     """
-    from scipy import ndimage
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
-    from skimage.morphology import skeletonize
-
     if root not in ROOT_SIDES:
         raise ValueError(f"root must be one of {ROOT_SIDES}, got {root!r}")
-    alpha = np.asarray(alpha, np.float64)
-    mask = alpha >= alpha_threshold
-    labels, nsprites = ndimage.label(mask, structure=np.ones((3, 3), bool))
-    if nsprites == 0:
+    mg = _medial_graph(alpha, alpha_threshold, min_length)           # steps 1-3
+    if mg is None:
         return []
-    skel = skeletonize(mask)
-    radius_img = ndimage.distance_transform_edt(mask)
-    rows, cols, ei, ej, ew = _graph(skel)
-    n = len(rows)
-    if n == 0:
-        return []
-    radius = radius_img[rows, cols]
-    alive = _prune_spurs(n, ei, ej, ew, radius, min_length)
-    keep = alive[ei] & alive[ej]
-    ei, ej, ew = ei[keep], ej[keep], ew[keep]
-    G = coo_matrix((np.r_[ew, ew], (np.r_[ei, ej], np.r_[ej, ei])), shape=(n, n)).tocsr()
-    degree = np.diff(G.indptr)
-    lab = labels[rows, cols]
-
-    # Root per sprite: the end pixel furthest towards the root side (or any pixel, for a loop).
-    key = {"bottom": rows, "top": -rows, "right": cols, "left": -cols}[root].astype(np.float64)
-    tie = -np.abs(cols - cols.mean()) if root in ("bottom", "top") else -np.abs(rows - rows.mean())
-    def last_per_sprite(cand):
-        # per sprite label, the candidate with the largest (key, tie)
-        order = cand[np.lexsort((tie[cand], key[cand], lab[cand]))]
-        last = np.r_[lab[order][1:] != lab[order][:-1], True]
-        return dict(zip(lab[order][last].tolist(), order[last].tolist()))
-
-    ends = last_per_sprite(np.nonzero(alive & (degree == 1))[0])
-    loops = last_per_sprite(np.nonzero(alive)[0])        # a sprite whose skeleton is a loop has no end
-    roots = [ends.get(s, loops[s]) for s in sorted(loops)]
+    roots = _sprite_roots(mg, root)                                   # step 4
     if not roots:
         return []
-    dist, pred, _ = dijkstra(G, directed=False, indices=roots, min_only=True, return_predecessors=True)
-
-    # far[v]: the longest root distance in v's subtree, and the child that reaches it
-    reached = np.nonzero(np.isfinite(dist) & alive)[0]
-    order = reached[np.argsort(-dist[reached], kind="stable")]
-    far = np.where(np.isfinite(dist), dist, -1.0)
-    best = np.full(n, -1, np.int64)
-    children = [[] for _ in range(n)]
-    for v in order.tolist():
-        p = int(pred[v])
-        if p >= 0:
-            children[p].append(v)
-            if best[p] < 0 or far[v] > far[p]:
-                far[p] = max(far[p], far[v])
-                best[p] = v
-
-    found = []
+    tree = _shortest_path_tree(mg, roots)                             # steps 4-5
+    found: list = []
     for r in roots:
-        stack = [(r, -1, None)]              # (first node, parent skeleton, junction node)
-        while stack:
-            start, parent, junction = stack.pop()
-            chain = [] if junction is None else [junction]
-            v = start
-            while v >= 0:
-                chain.append(v)
-                for c in children[v]:
-                    if c != best[v]:
-                        stack.append((c, len(found), v))
-                v = int(best[v])
-            chain = np.asarray(chain)
-            length = float(dist[chain[-1]] - dist[chain[0]])
-            if length < min_length:
-                # a short side branch, or a sprite too small for a skeleton; its own side
-                # branches (pushed above) are shorter still and are dropped in turn
-                stack = [t for t in stack if t[1] != len(found)]
-                continue
-            pts = np.c_[cols[chain] + 0.5, rows[chain] + 0.5].astype(np.float64)
-            half = float(np.median(radius[chain]))              # the branch's half-width
-            trim, along = 1.5 * half, max(2.0 * half, 3.0)
-            pts, d_tip = _trim_end(pts, trim, along)
-            d_root = None
-            if parent < 0:
-                rev, d_root = _trim_end(pts[::-1], trim, along)
-                pts = rev[::-1]
-            else:
-                # Around a fork the medial axis of the union is not that of either branch (it bridges
-                # across the fork): start the child past the fork, rooted on its parent's polyline.
-                fork = float(radius[chain[0]])
-                from_start = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
-                pts = pts[from_start >= min(2.0 * fork, from_start[-1] / 3.0)]
-                pts = np.vstack([_root_on_parent(found[parent].points, pts, along, 4.0 * fork + 3.0), pts])
-            pts = simplify_polyline(_smooth(pts), simplify)
-            pts = _extend(pts, False, mask, trim + half + 3.0, d_tip)
-            pts = _extend(pts, True, mask, trim + half + 3.0, d_root)
-            pts = simplify_polyline(pts, simplify)       # an extension in line with its segment adds no point
-            seg = np.hypot(*np.diff(pts, axis=0).T)
-            found.append(FoundSkeleton(points=pts, parent=parent, sprite=int(lab[r]), length_px=float(seg.sum()),
-                                       width_px=float(2.0 * radius[chain].mean())))
+        _trace_sprite(mg, tree, r, min_length, simplify, found)       # steps 5-6
     return found
 
 
@@ -406,124 +464,50 @@ def kinematics(length_px: float, defaults: dict, fps: float) -> dict:
     }
 
 
-def rig_defaults(fail, table: dict, key: str, base: dict | None = None) -> dict:
-    """Validate the rig keys of ``table`` (``[rig]`` or a layer table) over ``base``; return all of them.
-
-    ``fail(key, message)`` raises the scene's InputError.
-    """
-    out = dict(RIG_DEFAULTS if base is None else base)
-    for name in RIG_DEFAULTS:
-        if name not in table:
-            continue
-        v, where = table[name], f"{key}.{name}"
-        if name == "root":
-            if v not in ROOT_SIDES:
-                fail(where, f"got {v!r}; expected one of {', '.join(map(repr, ROOT_SIDES))}")
-        elif name == "modes":
-            if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 4:
-                fail(where, f"got {v!r}; expected an integer from 1 to 4")
-        else:
-            # an int past the float range: math.isfinite would raise OverflowError
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or \
-                    (isinstance(v, int) and abs(v) > 1e308) or not math.isfinite(v):
-                fail(where, f"got {str(v)[:40]}; expected a finite number")
-            positive = name in ("frequency", "damping_time", "reference_length", "simplify")
-            if positive and not v > 0:
-                fail(where, f"got {v!r}; expected a number > 0")
-            if name in ("amplitude", "base_excitation", "length_exponent", "min_length") and v < 0:
-                fail(where, f"got {v!r}; expected a number >= 0")
-            if name == "alpha_threshold" and not 0 < v <= 1:
-                fail(where, f"got {v!r}; expected a number in (0, 1]")
-            lo, hi, unit = RIG_RANGES.get(name, (None, None, ""))
-            if (lo is not None and v < lo) or (hi is not None and v > hi):
-                fail(where, f"got {v!r}; expected a number from {lo:g} to {hi:g}{unit}")
-        out[name] = v
-    return out
 
 
-def skeleton_source(fail, v, where: str):
-    """Check a ``skeletons`` value: an array of tables, ``"auto"``, or an ``.svg`` path."""
-    if isinstance(v, str):
-        if v != "auto" and not v.lower().endswith(".svg"):
-            fail(where, f"got {v!r}; expected \"auto\", the path of an .svg rig, or [[layers.skeletons]] tables")
-    elif not isinstance(v, list):
-        fail(where, f"got {v!r}; expected an array of [[layers.skeletons]] tables, \"auto\" or \"rig.svg\"")
-    return v
-
-
-def auto_skeleton_tables(fail, where: str, alpha: np.ndarray, image_ref: str, layer_name: str,
-                         defaults: dict, fps: float) -> list:
-    """Skeleton tables (scene keys) found in a layer's alpha; an empty alpha is an input error."""
-    alpha = np.asarray(alpha, np.float64)
-    peak = float(alpha.max()) if alpha.size else 0.0
-    if not peak > 0:
-        fail(where, f"\"auto\": {image_ref} is fully transparent (its alpha is empty), so no skeleton can "
-             "be found; paint the layer's shapes on a transparent background (with an alpha channel)")
-    # relative to the most opaque texel, so that a layer's opacity does not change its shape
-    found = find_skeletons(alpha / peak, root=defaults["root"], min_length=defaults["min_length"],
-                           simplify=defaults["simplify"], alpha_threshold=defaults["alpha_threshold"])
-    if not found:
-        fail(where, f"\"auto\": found no skeleton of at least min_length = {defaults['min_length']:g} px in "
-             f"{image_ref}; lower min_length or draw the skeletons")
-    tables = []
-    for k, sk in enumerate(found):
-        t = {"name": f"{layer_name}-{k}", "points": [[float(x), float(y)] for x, y in sk.points],
-             **kinematics(sk.length_px, defaults, fps)}
-        if sk.parent >= 0:
-            t["parent"] = f"{layer_name}-{sk.parent}"
-        tables.append(t)
-    return tables
-
-
-def svg_skeleton_tables(rig, layer_name: str, users, canvas_offset, defaults: dict, fps: float) -> list:
-    """Skeleton tables of layer ``layer_name`` from an :class:`svgrig.SvgRig` (layer pixels)."""
-    from .svgrig import skeletons_for_layer
-
-    tables = []
-    off = np.asarray(canvas_offset, np.float64)
-    for sk in skeletons_for_layer(rig, layer_name, users):
-        pts = sk.points - off
-        length = float(np.hypot(*np.diff(pts, axis=0).T).sum())
-        t = {"name": sk.name, "points": [[float(x), float(y)] for x, y in pts], **kinematics(length, defaults, fps)}
-        t.update(sk.params)                  # data-* attributes win over the layer's defaults
-        tables.append(t)
-    return tables
 
 
 # ---------------------------------------------------------------------------
 # writing a scene back (dyntex skeletonize)
 
 
-def _toml_str(s: str) -> str:
-    out = ['"']
-    for ch in str(s):
-        if ch in '"\\':
-            out.append("\\" + ch)
-        elif ch == "\n":
-            out.append("\\n")
-        elif ch == "\t":
-            out.append("\\t")
-        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
-            out.append(f"\\u{ord(ch):04x}")
-        else:
-            out.append(ch)
-    out.append('"')
-    return "".join(out)
-
-
-def _toml_num(v) -> str:
-    if isinstance(v, bool):
-        raise TypeError("booleans are not numbers here")
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    r = repr(float(v))                        # shortest repr: reads back to the same float
-    return r if ("." in r or "e" in r or "inf" in r or "nan" in r) else r + ".0"
-
-
 def _rel(path, folder: Path) -> str:
-    import os
-
     return Path(os.path.relpath(str(path), str(folder))).as_posix()
+
+
+def scene_document(scene, out_path) -> dict:
+    """``scene`` as the TOML document of a scene file (CONTRACT.md form), every skeleton written out.
+
+    Paths are made relative to the folder of ``out_path``; numbers are plain Python ints and floats,
+    which tomli-w writes in their shortest form that reads back to the same value.
+    """
+    folder = Path(out_path).resolve().parent
+    bg = scene.background
+    if isinstance(bg, Path):
+        background = _rel(bg, folder)
+    else:
+        a = bg[3]
+        background = [float(c / a if a > 0 else 0.0) for c in bg[:3]] + [float(a)]   # straight, as written
+    w = scene.wind
+    layers = []
+    for layer in scene.layers:
+        ref = _rel(layer.image, folder) + (f"#{layer.subimage}" if layer.subimage is not None else "")
+        skeletons = [{"name": s.name, "points": [[float(x), float(y)] for x, y in s.points],
+                      "frequency": float(s.freq_hz), "amplitude": float(s.amplitude_px),
+                      "damping_time": float(s.damping_time_s), "lean": float(s.lean_px), "modes": int(s.modes),
+                      "parent": s.parent, "base_excitation": float(s.base_excitation)} for s in layer.skeletons]
+        table = {"name": layer.name, "image": ref, "offset": [float(layer.offset[0]), float(layer.offset[1])]}
+        if skeletons:                  # a layer without any reads back without any
+            table["skeletons"] = skeletons
+        layers.append(table)
+    return {
+        "scene": {"width": int(scene.width), "height": int(scene.height), "fps": float(scene.fps),
+                  "period": float(scene.period_s), "background": background, "seed": int(scene.seed)},
+        "wind": {"speed": float(w.speed_px_s), "direction": float(w.direction_deg), "turbulence": float(w.turbulence),
+                 "gust_size": float(w.gust_size_px), "strength": float(w.strength)},
+        "layers": layers,
+    }
 
 
 def scene_toml(scene, out_path) -> str:
@@ -533,40 +517,12 @@ def scene_toml(scene, out_path) -> str:
     back with :func:`dyntex_cl.scene.parse.parse_scene` at ``out_path`` gives the same
     scene.
     """
-    folder = Path(out_path).resolve().parent
-    lines = [f"# Written by 'dyntex skeletonize' from {scene.path.name}: edit freely.", "", "[scene]",
-             f"width = {scene.width}", f"height = {scene.height}", f"fps = {_toml_num(scene.fps)}",
-             f"period = {_toml_num(scene.period_s)}"]
-    bg = scene.background
-    if isinstance(bg, Path):
-        lines.append(f"background = {_toml_str(_rel(bg, folder))}")
-    else:
-        a = bg[3]
-        straight = [c / a if a > 0 else 0.0 for c in bg[:3]] + [a]
-        lines.append(f"background = [{', '.join(_toml_num(c) for c in straight)}]")
-    lines += [f"seed = {scene.seed}", "", "[wind]"]
-    w = scene.wind
-    for key, v in (("speed", w.speed_px_s), ("direction", w.direction_deg), ("turbulence", w.turbulence),
-                   ("gust_size", w.gust_size_px), ("strength", w.strength)):
-        lines.append(f"{key} = {_toml_num(v)}")
-    for layer in scene.layers:
-        ref = _rel(layer.image, folder) + (f"#{layer.subimage}" if layer.subimage is not None else "")
-        lines += ["", "[[layers]]", f"name = {_toml_str(layer.name)}", f"image = {_toml_str(ref)}",
-                  f"offset = [{_toml_num(layer.offset[0])}, {_toml_num(layer.offset[1])}]"]
-        for s in layer.skeletons:
-            pts = ", ".join(f"[{_toml_num(x)}, {_toml_num(y)}]" for x, y in s.points)
-            lines += ["", "[[layers.skeletons]]", f"name = {_toml_str(s.name)}", f"points = [{pts}]",
-                      f"frequency = {_toml_num(s.freq_hz)}", f"amplitude = {_toml_num(s.amplitude_px)}",
-                      f"damping_time = {_toml_num(s.damping_time_s)}", f"lean = {_toml_num(s.lean_px)}",
-                      f"modes = {s.modes}", f"parent = {_toml_str(s.parent)}",
-                      f"base_excitation = {_toml_num(s.base_excitation)}"]
-    return "\n".join(lines) + "\n"
+    header = f"# Written by 'dyntex skeletonize' from {scene.path.name}: edit freely.\n\n"
+    return header + tomli_w.dumps(scene_document(scene, out_path))
 
 
 def write_scene(scene, out_path) -> None:
     """Write :func:`scene_toml` to ``out_path`` (a temporary name, then renamed)."""
-    from ..io.writer import write_bytes_atomic
-
     out_path = Path(out_path)
     # issue 9: a private temporary, every write checked, fsync, rename; removed on failure
     write_bytes_atomic(out_path, scene_toml(scene, out_path).encode("utf-8"))
@@ -585,96 +541,3 @@ def svg_layers(scene) -> list:
                           "parent": s.parent})
         out.append((layer.name, skels))
     return out
-
-
-# ---------------------------------------------------------------------------
-# scene hooks (scene.py calls these; ``fail(key, message)`` raises its InputError)
-
-
-def check_rig_table(fail, table: dict) -> None:
-    """Fail on unknown keys of ``[rig]``, or a ``skeletons`` that is not ``"auto"`` or an SVG path."""
-    for k in table:
-        if k not in RIG_KEYS:
-            fail(f"rig.{k}", f"unknown key{did_you_mean(k, RIG_KEYS)}; expected one of: {', '.join(RIG_KEYS)}")
-    if "skeletons" in table and not isinstance(table["skeletons"], str) and table["skeletons"] != []:
-        fail("rig.skeletons", f"got {table['skeletons']!r}; expected \"auto\", the path of an .svg rig, or [] "
-             "for none")
-    if isinstance(table.get("skeletons"), str):
-        skeleton_source(fail, table["skeletons"], "rig.skeletons")
-    per_layer = table.get("layers", {})
-    if not isinstance(per_layer, dict) or not all(isinstance(v, dict) for v in per_layer.values()):
-        fail("rig.layers", f"got {per_layer!r}; expected tables [rig.layers.NAME] of per-layer keys")
-    for name, t in per_layer.items():
-        for k in t:
-            if k not in _LAYER_OVERRIDE_KEYS:
-                fail(f"rig.layers.{name}.{k}", f"unknown key{did_you_mean(k, _LAYER_OVERRIDE_KEYS)}; expected "
-                     f"one of: {', '.join(_LAYER_OVERRIDE_KEYS)}")
-
-
-def layer_docs(fail, layered, layers_value, rig_doc: dict):
-    """The scene's layer tables: a layered file's, with ``[rig.layers.NAME]`` merged in, or the scene's own."""
-    per_layer = rig_doc.get("layers", {})
-    if layered is None:
-        if per_layer:
-            fail("rig.layers", "applies to layers = \"FILE\" only; with [[layers]] tables, give the keys on "
-                 "each layer's table")
-        return layers_value
-    names = [t["name"] for t in layered.tables]
-    for name in per_layer:
-        if name not in names:
-            fail(f"rig.layers.{name}", f"'{name}' is not a visible layer of {layers_value}"
-                 f"{did_you_mean(name, names)}; it has: {', '.join(map(repr, names))}")
-    return [{**t, **per_layer.get(t["name"], {})} for t in layered.tables]
-
-
-def svg_users_of(layers_doc, rig_doc: dict, scene_path: Path) -> dict:
-    """Resolved SVG path -> names of the layers whose skeletons come from it."""
-    users: dict = {}
-    for il, lt in enumerate(layers_doc):
-        if not isinstance(lt, dict):
-            continue
-        src = lt.get("skeletons", rig_doc.get("skeletons"))
-        if isinstance(src, str) and src.lower().endswith(".svg"):
-            users.setdefault((Path(scene_path).parent / src).resolve(), []).append(lt.get("name", f"layer{il}"))
-    return users
-
-
-def layer_skeletons(fail, lkey: str, table: dict, rig_doc: dict, rig: dict, scene_path: Path, image_path: Path,
-                    subimage, layer_name: str, canvas_offset, svg_users: dict, fps: float, svg_cache: dict):
-    """A layer's skeleton tables: its own array, or found (``"auto"``) or read from an SVG rig.
-
-    The layer's ``skeletons`` key wins over ``[rig]``'s. Tables are returned
-    unvalidated: the scene validates them as if the artist had typed them.
-    """
-    from .svgrig import read_svg_rig
-
-    own = "skeletons" in table
-    src = table["skeletons"] if own else rig_doc.get("skeletons", [])
-    where = f"{lkey}.skeletons" if own else "rig.skeletons"
-    if not isinstance(src, str):
-        for k in RIG_DEFAULTS:
-            if k in table:
-                fail(f"{lkey}.{k}", "sets how skeletons are made, which applies only with skeletons = \"auto\" "
-                     "or an .svg rig; give it on each [[layers.skeletons]] table instead")
-        return src
-    skeleton_source(fail, src, where)
-    defaults = rig_defaults(fail, table, lkey, base=rig)
-    if src == "auto":
-        from ..io.images import read_image
-
-        try:
-            rgba = read_image(image_path, subimage)
-        except InputError as exc:
-            fail(f"{lkey}.image", str(exc))
-        ref = image_path.name + (f"#{subimage}" if subimage is not None else "")
-        return auto_skeleton_tables(fail, where, rgba[..., 3], ref, layer_name, defaults, fps)
-    svg_path = (Path(scene_path).parent / src).resolve()
-    try:
-        if svg_path not in svg_cache:
-            svg_cache[svg_path] = read_svg_rig(svg_path)
-        return svg_skeleton_tables(svg_cache[svg_path], layer_name, svg_users.get(svg_path, [layer_name]),
-                                   canvas_offset, defaults, fps)
-    except InputError as exc:
-        fail(where, str(exc))
-
-
