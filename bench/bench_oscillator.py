@@ -11,7 +11,7 @@ S in 100, 1,000, 10,000 and 100,000:
   with a Python loop over the steps (drag from the same tables and delays);
   timed over the first ``NUMPY_STEPS`` steps and scaled to the loop, since a
   step costs the same whatever its index;
-* ``plan``: the whole planning of ``dynamics.Motion`` (both passes, periodic
+* ``plan``: the whole planning of ``dynamics.plan.plan_motion`` (both passes, periodic
   state, gains), the figure the 1 s target is about.
 
 Prints one line per case: device, median of N runs after a warm-up run that
@@ -29,7 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dyntex_cl.dynamics.motion import F_WRITE_STATE, Motion
+from dyntex_cl.device.arrays import empty, to_device
+from dyntex_cl.dynamics.motion import Motion
+from dyntex_cl.dynamics.oscillator import F_WRITE_STATE, drive_rows
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
 from dyntex_cl.scene.parse import Layer, Scene, Skeleton, Wind
@@ -61,10 +63,10 @@ def meadow(n: int, seed: int = 1) -> Scene:
 
 def numpy_pass(motion: Motion, steps: int) -> float:
     """The recurrence of oscillator.cl in float32 NumPy, over ``steps`` steps; returns seconds."""
-    lv = motion.levels[0]
+    lv = motion.plan.levels[0]
     wf = motion.windfield
-    R, sp, N = motion.r_max, lv.s_pad, motion.table_len
-    c = lv.coef_np.reshape(-1, R, sp)
+    R, sp, N = motion.r_max, lv.s_pad, wf.table_len
+    c = lv.coef.reshape(-1, R, sp)
     P00, P01, P10, P11, G00, G01, G10, G11 = (c[i] for i in range(8))
     skel = lv.skel
     pad = lambda a: np.r_[a, np.zeros(sp - skel.size)].astype(np.float32)  # noqa: E731
@@ -97,13 +99,13 @@ def numpy_pass(motion: Motion, steps: int) -> float:
 
 
 def opencl_pass(motion: Motion) -> float:
-    lv = motion.levels[0]
-    state_bytes = 2 * motion.r_max * lv.s_pad * 4
-    cur, nxt = motion._rw(state_bytes, 0.0), motion._rw(state_bytes)
-    drive = motion._drive(lv, 1.0, 0.0, 1.0)
+    lv = motion.plan.levels[0]
+    shape = (2, motion.r_max, lv.s_pad)
+    cur, nxt = empty(motion.rt, shape, np.float32, 0.0), empty(motion.rt, shape, np.float32)
+    drive = to_device(motion.rt, drive_rows(lv, motion.r_max, 1.0, 0.0, 1.0))
     t0 = time.perf_counter()
-    motion._run(lv, has_base=False, record_accel=False, jobs=[(0, motion.loop_frames, -1, 0)],
-                flags=F_WRITE_STATE, drive=drive, state_in=cur, state_out=nxt)
+    motion.bank.integrate(0, has_base=False, record_accel=False, jobs=[(0, motion.loop_frames, -1, 0)],
+                          flags=F_WRITE_STATE, drive=drive, state_in=cur, state_out=nxt)
     motion.rt.queue.finish()
     return time.perf_counter() - t0
 
@@ -132,19 +134,19 @@ def main():
     for n in [int(s) for s in args.sizes.split(",")]:
         sc = meadow(n)
         rig = build_rig(sc)
-        motion = Motion(rt, sc, rig)
+        motion = Motion.from_scene(rt, sc, rig)
         steps = motion.loop_frames * motion.substeps
         osc_steps = n * MODES * steps
         t_cl = median_of(lambda: opencl_pass(motion), args.repeat)
         t_np = median_of(lambda: numpy_pass(motion, NUMPY_STEPS), max(1, args.repeat // 2)) * steps / NUMPY_STEPS
-        t_plan = median_of(lambda: Motion(rt, sc, rig).timings["total"], max(1, args.repeat // 2))
+        t_plan = median_of(lambda: Motion.from_scene(rt, sc, rig).timings["total"], max(1, args.repeat // 2))
         rows.append((n, t_cl, t_np, t_plan))
         print(f"{f'{n} skel x {MODES} modes x {steps} st':<30} {device[:14]:<14} {t_cl:9.4f} "
               f"{osc_steps / t_cl:12.3g} {t_np:9.3f} {t_np / t_cl:6.1f}x {t_plan:8.3f}")
     print("\ncost growth (time ratio to the previous size, for 10x the skeletons):")
     for (n0, c0, p0, q0), (n1, c1, p1, q1) in zip(rows, rows[1:]):
         print(f"  {n0:>6} -> {n1:<6}  opencl pass {c1 / c0:6.2f}x   numpy {p1 / p0:6.2f}x   plan {q1 / q0:6.2f}x")
-    print(f"\nnumpy: float32, measured over {NUMPY_STEPS} steps and scaled to the loop; plan: dynamics.Motion "
+    print(f"\nnumpy: float32, measured over {NUMPY_STEPS} steps and scaled to the loop; plan: dynamics.plan_motion "
           "from rig to checkpoints (both passes, periodic state, gains).")
 
 

@@ -64,6 +64,7 @@ def write_scene(folder: Path, period: float) -> Path:
 
 def main():
     from dyntex_cl.dynamics.motion import Motion
+    from dyntex_cl.pose.pose import Poser
     from dyntex_cl.scene.rig import build_rig
     from dyntex_cl.device.runtime import Runtime
     from dyntex_cl.scene.parse import load_scene
@@ -96,14 +97,16 @@ def main():
 
         scene = load_scene(write_scene(tmp, 600.0))
         rt = Runtime.get()
-        motion = Motion(rt, scene, build_rig(scene))
+        rig = build_rig(scene)
+        motion = Motion.from_scene(rt, scene, rig)
+        poser = Poser(rt, rig, motion.r_max)
 
         def cost(frame):
-            motion.points(np.array([frame]))           # warm-up
+            poser.points(motion, np.array([frame]))           # warm-up
             ts = []
             for _ in range(20):
                 t0 = time.perf_counter()
-                motion.points(np.array([frame]))
+                poser.points(motion, np.array([frame]))
                 ts.append(time.perf_counter() - t0)
             return statistics.median(ts)
 

@@ -106,7 +106,7 @@ def estimate(scene, rig=None, *, texels=None, batch_frames: int = 8) -> Estimate
     batch_frames : int
         Frames rendered per device launch.
     """
-    from .dynamics.motion import choose_substeps, plan_memory_bytes
+    from .dynamics.plan import choose_substeps, plan_memory_bytes
     from .raster.rasterizer import TEXTURE_FLOAT_BUDGET_BYTES
     from .scene.rig import build_rig
 

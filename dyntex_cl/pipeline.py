@@ -19,9 +19,11 @@ import numpy as np
 from .budget import FRAME_BYTES_PER_PIXEL
 from .device.arrays import data
 from .dynamics.motion import Motion
+from .dynamics.plan import plan_motion
 from .io.images import read_image
 from .mesh.meshes import build_meshes
 from .mesh.skin import Skinner
+from .pose.pose import Poser
 from .raster.rasterizer import Rasterizer
 from .scene.parse import Scene
 from .scene.rig import build_rig
@@ -44,7 +46,9 @@ class Renderer:
         self.rig = build_rig(scene)
         self.textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
         t1 = time.perf_counter()
-        self.motion = Motion(runtime, scene, self.rig)
+        self.plan = plan_motion(runtime, scene, self.rig)
+        self.motion = Motion(runtime, self.rig, self.plan)
+        self.poser = Poser(runtime, self.rig, self.plan.r_max)
         t2 = time.perf_counter()
         self.meshes = build_meshes(scene, self.rig, self.textures)
         self.skinner = Skinner(runtime, self.rig, self.meshes)
@@ -61,7 +65,7 @@ class Renderer:
         """
         frames = np.asarray(frames, dtype=np.int64)
         t0 = time.perf_counter()
-        points = self.motion.points_dev(frames)
+        points = self.poser.points_dev(self.motion, frames)
         t1 = time.perf_counter()
         vertices = self.skinner.vertices_dev(points)
         t2 = time.perf_counter()

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dyntex_cl.dynamics.motion import check_plan
+from dyntex_cl.dynamics.plan import check_plan
 from dyntex_cl.errors import InputError
 from dyntex_cl.io.images import read_image, write_image
 from dyntex_cl.scene.rig import build_rig

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dyntex_cl import budget
-from dyntex_cl.dynamics.motion import check_plan
+from dyntex_cl.dynamics.plan import check_plan
 from dyntex_cl.errors import InputError
 from dyntex_cl.io.images import write_image
 from dyntex_cl.scene.rig import build_rig

@@ -18,14 +18,16 @@ import pyopencl as cl
 import pytest
 
 from dyntex_cl.dynamics import mechanics
-from dyntex_cl.dynamics.motion import MAX_SUBSTEPS, MIN_SUBSTEPS, choose_substeps
+from dyntex_cl.dynamics.oscillator import (BASE_PARAMS, F_RECORD_MODAL, F_WRITE_CKPT, F_WRITE_MOMENTS, F_WRITE_STATE,
+                                           INTEGRATE_PARAMS, STRUCTS, base_kernel, integrate_kernel, kernel_defines,
+                                           pack, shared_defines)
+from dyntex_cl.dynamics.plan import MAX_SUBSTEPS, MIN_SUBSTEPS, choose_substeps
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
 from dyntex_cl.scene.parse import parse_scene
 from dyntex_cl.dynamics.wind import WindField
 
 EPS32 = 2.0 ** -24
-F_WRITE_CKPT, F_WRITE_MOMENTS, F_RECORD_MODAL, F_WRITE_STATE = 1, 2, 4, 8
 
 
 @pytest.fixture(scope="module")
@@ -73,8 +75,7 @@ class Bank:
         if slots is not None:
             self.slot[:S] = slots
         self.n_slots = max(1, int(self.slot.max()) + 1)
-        self.knl = rt.kernel("dynamics/oscillator.cl", "integrate", R_MAX=R, SUBSTEPS=substeps, CKPT_FRAMES=ckpt_frames,
-                             HAS_BASE=int(has_base), RECORD_ACCEL=int(record_accel), DT_VEC_WIDTH=vec)
+        self.knl = integrate_kernel(rt, **kernel_defines(R, substeps, ckpt_frames, has_base, record_accel, vec))
         self.bufs = dict(coef=self.ro(self.coef), par=self.ro(par), shift=self.ro(shift),
                          tab=self.ro(self.table), skel=self.ro(np.r_[np.arange(S), -np.ones(self.s_pad - S)]
                                                                 .astype(np.int32)), slot=self.ro(self.slot))
@@ -121,14 +122,13 @@ class Bank:
         acc = self.nan_buffer(n_blocks * self.knodes * self.n_slots * self.R)
         base_dev = self.ro(np.zeros(1, np.float32) if base is None else np.asarray(base, np.float32))
         b = self.bufs
-        args = [np.int32(self.s_pad), np.int32(self.table_len), np.float32(self.turb), np.float32(self.turb_v),
-                np.int32(flags), b["coef"], b["par"], b["shift"], self.ro(np.asarray(drive, np.float32)), b["tab"],
+        params = pack(INTEGRATE_PARAMS, s_pad=self.s_pad, table_len=self.table_len, turb=self.turb,
+                      turb_v=self.turb_v, flags=flags, s_total=self.S, n_slots=self.n_slots)
+        bufs = [b["coef"], b["par"], b["shift"], self.ro(np.asarray(drive, np.float32)), b["tab"],
                 self.ro(jobs), self.ro(np.asarray(state_in, np.float32)), state_out, ckpt_dev, base_dev, moments,
-                self.ro(rec_off), self.ro(rec_list), modal, b["skel"], np.int32(self.S), acc, b["slot"],
-                np.int32(self.n_slots)]
-        self.knl.set_args(*args)
+                self.ro(rec_off), self.ro(rec_list), modal, b["skel"], acc, b["slot"]]     # alive until enqueued
         local = (1, 1) if self.rt.is_cpu else None
-        cl.enqueue_nd_range_kernel(self.rt.queue, self.knl, (self.s_pad // self.vec, nj), local)
+        self.knl(self.rt.queue, (self.s_pad // self.vec, nj), local, params, *bufs)
         out = {}
         for name, buf, shape in (("state", state_out, (2, self.R, self.s_pad)),
                                  ("ckpt", ckpt_dev, (max(n_ckpt, 1), 2, self.R, self.s_pad) if n_ckpt else None),
@@ -394,17 +394,16 @@ def test_base_excitation_kernel(rt):
     ngeo = 3 * R + 6
     geo = rng.normal(size=(ngeo, s_pad)).astype(np.float32)
     link = np.array([[0, 2, 1, 0, 2, 0, 0, 0], [-1, 3, 0, -1, 1, -1, -1, -1]], np.int32)
-    knl = rt.kernel("dynamics/oscillator.cl", "base_excitation", R_MAX=R, SUBSTEPS=M, CKPT_FRAMES=K, HAS_BASE=0, RECORD_ACCEL=0)
+    knl = base_kernel(rt, **kernel_defines(R, M, K))
     mf = cl.mem_flags
     ro = lambda a: cl.Buffer(rt.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))  # noqa: E731
     frame_out = cl.Buffer(rt.ctx, mf.READ_WRITE | mf.COPY_HOST_PTR,
                           hostbuf=np.full(nb * knodes * 3 * s_pad, np.nan, np.float32))
     base_out = cl.Buffer(rt.ctx, mf.READ_WRITE | mf.COPY_HOST_PTR,
                          hostbuf=np.full(nb * knodes * s_pad, np.nan, np.float32))
-    args = [np.int32(s_pad), np.int32(n_child), ro(acc), np.int32(n_slots), ro(frame_prev), np.int32(s_pad_prev),
-            ro(geo), ro(link), np.int32(1), frame_out, base_out]      # kept alive until enqueued
-    knl.set_args(*args)
-    cl.enqueue_nd_range_kernel(rt.queue, knl, (s_pad, knodes, nb), None)
+    params = pack(BASE_PARAMS, s_pad=s_pad, n_child=n_child, n_slots=n_slots, s_pad_prev=s_pad_prev, write_frame=1)
+    bufs = [ro(acc), ro(frame_prev), ro(geo), ro(link), frame_out, base_out]      # kept alive until enqueued
+    knl(rt.queue, (s_pad, knodes, nb), None, params, *bufs)
     fo = np.empty((nb, knodes, 3, s_pad), np.float32)
     bo = np.empty((nb, knodes, s_pad), np.float32)
     cl.enqueue_copy(rt.queue, fo, frame_out)
@@ -458,3 +457,44 @@ modes = {modes}
     assert choose_substeps(rig_of(10.0, 100.0, 4), 30.0, 4) == MAX_SUBSTEPS
     # heavily damped higher modes need nothing finer
     assert choose_substeps(rig_of(3.0, 0.05, 4), 30.0, 4) == MIN_SUBSTEPS
+
+
+# ---------------------------------------------------------------------------- the kernels' interface
+
+LAYOUT_SOURCE = """
+#include "dynamics.h"
+#define OFFSET(T, f) ((int)((__private char *)&x_##T.f - (__private char *)&x_##T))
+__kernel void layout(__global int *out)
+{
+%s
+}
+"""
+
+
+def test_launch_structs_match_their_numpy_dtypes(rt):
+    """sizeof and the offset of every field of dynamics.h's structs equal oscillator.py's dtypes."""
+    lines, expected = [], []
+    for name, dtype in STRUCTS.items():
+        lines.append(f"    {name} x_{name};")
+        lines.append(f"    out[{len(expected)}] = (int)sizeof({name});")
+        expected.append(dtype.itemsize)
+        for field in dtype.names:
+            lines.append(f"    out[{len(expected)}] = OFFSET({name}, {field});")
+            expected.append(dtype.fields[field][1])
+    folder = Path(__file__).resolve().parent.parent / "dyntex_cl" / "dynamics"
+    options = [f"-I{folder}"] + [f"-D{k}={v}" for k, v in shared_defines().items()]
+    prg = cl.Program(rt.ctx, LAYOUT_SOURCE % "\n".join(lines)).build(options=options)
+    out = cl.Buffer(rt.ctx, cl.mem_flags.WRITE_ONLY, 4 * len(expected))
+    prg.layout(rt.queue, (1,), None, out)
+    got = np.empty(len(expected), np.int32)
+    cl.enqueue_copy(rt.queue, got, out)
+    assert got.tolist() == expected
+
+
+def test_the_header_refuses_to_build_without_the_shared_constants(rt):
+    folder = Path(__file__).resolve().parent.parent / "dyntex_cl" / "dynamics"
+    defines = shared_defines()
+    del defines["NMOM"]
+    src = '#include "dynamics.h"\n__kernel void k(__global int *o) { o[0] = NCOEF; }\n'
+    with pytest.raises(cl.RuntimeError, match="NMOM"):
+        cl.Program(rt.ctx, src).build(options=[f"-I{folder}"] + [f"-D{k}={v}" for k, v in defines.items()])

@@ -16,6 +16,7 @@ import pytest
 
 from dyntex_cl.dynamics import mechanics
 from dyntex_cl.dynamics.motion import Motion
+from dyntex_cl.dynamics.oscillator import PERIODIC_PARAMS, pack, periodic_kernel
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
 from dyntex_cl.scene.parse import parse_scene
@@ -35,10 +36,10 @@ def run_periodic(rt, name, n, y_end, coef, n_shifts=None):
         return cl.Buffer(rt.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a, np.float32))
 
     out = cl.Buffer(rt.ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.full(2 * n, np.nan, np.float32))
-    knl = rt.kernel("dynamics/periodic.cl", name)
-    args = [np.int32(n)] + ([np.int32(n_shifts)] if n_shifts is not None else []) + [ro(coef), ro(y_end), out]
-    knl.set_args(*args)
-    cl.enqueue_nd_range_kernel(rt.queue, knl, (n,), None)
+    knl = periodic_kernel(rt, name)
+    params = pack(PERIODIC_PARAMS, n=n, n_shifts=n_shifts if n_shifts is not None else 0)
+    bufs = [ro(coef), ro(y_end), out]                 # kept alive until enqueued
+    knl(rt.queue, (n,), None, params, *bufs)
     host = np.empty(2 * n, np.float32)
     cl.enqueue_copy(rt.queue, host, out)
     return host.reshape(2, n)
@@ -132,7 +133,8 @@ def steady_state(force, w, z, beta, step_s, aliases=400):
 def test_periodic_solution_equals_frequency_domain_steady_state(rt, periodic):
     sc = parse_scene(SCENE.format(period=6.0, tau=6.0), Path("/tmp/periodic/scene.toml"), check_images=False)
     rig = build_rig(sc)
-    motion = Motion(rt, sc, rig, periodic=periodic, n_shifts=4000)
+    motion = Motion.from_scene(rt, sc, rig, periodic=periodic, n_shifts=4000)
+    plan = motion.plan
     F, M = sc.loop_frames, motion.substeps
     got = motion.modal(np.arange(F)).astype(np.float64)
     wf = WindField(sc, rig, M)
@@ -140,10 +142,10 @@ def test_periodic_solution_equals_frequency_domain_steady_state(rt, periodic):
     drag = wf.drag(nodes) + (wf.mean_drag - wf.mean_drag.astype(np.float32))   # the device's float32 mean
     for s in range(rig.count):
         for r in range(int(rig.modes[s])):
-            w, z, beta = motion.omega[s, r], motion.zeta[s, r], motion.beta[s, r]
-            q_unit = steady_state(drag[:, s], w, z, beta, motion.step_s)[::M]
-            ref = motion.gain[s] * q_unit + motion.qbar[s, r]
-            scale = np.abs(ref).max() + np.abs(motion.gain[s] * q_unit).max()
+            w, z, beta = plan.omega[s, r], plan.zeta[s, r], plan.beta[s, r]
+            q_unit = steady_state(drag[:, s], w, z, beta, plan.step_s)[::M]
+            ref = plan.gain[s] * q_unit + plan.qbar[s, r]
+            scale = np.abs(ref).max() + np.abs(plan.gain[s] * q_unit).max()
             # both passes and, for the truncated sum, its 4000 terms, at <= 4 roundings a step
             tol = (2 * F * M + (4000 if periodic == "truncated" else 0)) * 4 * EPS32 * scale
             err = np.abs(got[:, s, r] - ref).max()
@@ -152,7 +154,7 @@ def test_periodic_solution_equals_frequency_domain_steady_state(rt, periodic):
 
 def test_the_loop_closes_and_frame_F_is_frame_0(rt):
     sc = parse_scene(SCENE.format(period=4.0, tau=20.0), Path("/tmp/periodic/scene.toml"), check_images=False)
-    motion = Motion(rt, sc, build_rig(sc))
+    motion = Motion.from_scene(rt, sc, build_rig(sc))
     F = sc.loop_frames
     for x0, y_end in motion.period_closure():
         scale = np.abs(x0).max()

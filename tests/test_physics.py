@@ -32,7 +32,9 @@ import pytest
 
 from scipy.optimize import brentq
 
-from dyntex_cl.dynamics.motion import Motion, plan_memory_bytes
+from dyntex_cl.dynamics.motion import Motion
+from dyntex_cl.dynamics.plan import plan_memory_bytes
+from dyntex_cl.pose.pose import Poser
 from dyntex_cl.io.motion_cache import FrameArray, write_motion_cache
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
@@ -107,10 +109,10 @@ def simulate_with_notes(rt, tmp_path, text, frames=None, name="motion.npz", **mo
     """The motion cache of a scene, read back from its file, and the planner's notes."""
     sc = parse_scene(text, tmp_path / "scene.toml", check_images=False)
     rig = build_rig(sc)
-    motion = Motion(rt, sc, rig, **motion_args)
+    motion = Motion.from_scene(rt, sc, rig, **motion_args)
     frames = np.arange(sc.loop_frames) if frames is None else np.asarray(frames)
     path = tmp_path / name
-    write_motion_cache(path, sc, rig, motion, frames)
+    write_motion_cache(path, sc, rig, motion, Poser(rt, rig, motion.r_max), frames)
     with np.load(path) as z:
         return {k: z[k] for k in z.files}, list(motion.notes)
 
@@ -236,25 +238,26 @@ def test_cache_holds_the_contract_arrays(rt, tmp_path):
 def test_cache_write_is_atomic_and_takes_extra_arrays(rt, tmp_path):
     sc = parse_scene(scene_text([stem("a", 200.0)], period=1.0), tmp_path / "scene.toml", check_images=False)
     rig = build_rig(sc)
-    motion = Motion(rt, sc, rig)
+    motion = Motion.from_scene(rt, sc, rig)
+    poser = Poser(rt, rig, motion.r_max)
     frames = np.arange(5)
     extra = {"mesh0_triangles": np.array([[0, 1, 2]], np.int32),
              "mesh0_vertices": FrameArray((3, 2), np.float32, lambda f: np.repeat(f[:, None, None], 6, 1)
                                           .reshape(-1, 3, 2).astype(np.float32))}
     path = tmp_path / "m.npz"
-    write_motion_cache(path, sc, rig, motion, frames, extra, chunk_bytes=16)     # chunks of one frame
+    write_motion_cache(path, sc, rig, motion, poser, frames, extra, chunk_bytes=16)     # chunks of one frame
     with np.load(path) as z:
         assert np.array_equal(z["mesh0_triangles"], extra["mesh0_triangles"])
         assert np.array_equal(z["mesh0_vertices"][:, 0, 0], frames.astype(np.float32))
-        assert np.array_equal(z["points"], motion.points(frames))
+        assert np.array_equal(z["points"], poser.points(motion, frames))
     # a failure half way leaves neither a file nor a temporary one
     bad = {"mesh0_vertices": FrameArray((3, 2), np.float32, lambda f: np.zeros((len(f), 2, 2), np.float32))}
     with pytest.raises(ValueError, match="mesh0_vertices"):
-        write_motion_cache(tmp_path / "bad.npz", sc, rig, motion, frames, bad)
+        write_motion_cache(tmp_path / "bad.npz", sc, rig, motion, poser, frames, bad)
     assert not (tmp_path / "bad.npz").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.npz"]
     with pytest.raises(ValueError, match="points"):
-        write_motion_cache(tmp_path / "x.npz", sc, rig, motion, frames, {"points": np.zeros(1)})
+        write_motion_cache(tmp_path / "x.npz", sc, rig, motion, poser, frames, {"points": np.zeros(1)})
     # the callable form: one call per chunk returns static and per-frame arrays together
     calls = []
 
@@ -263,7 +266,7 @@ def test_cache_write_is_atomic_and_takes_extra_arrays(rt, tmp_path):
         return {"mesh0_triangles": np.array([[0, 1, 2]], np.int32),          # static, one row
                 "mesh0_vertices": np.repeat(chunk[:, None, None], 6, 1).reshape(-1, 3, 2).astype(np.float32)}
 
-    write_motion_cache(tmp_path / "c.npz", sc, rig, motion, np.arange(7), mesh_arrays, chunk_bytes=48)
+    write_motion_cache(tmp_path / "c.npz", sc, rig, motion, poser, np.arange(7), mesh_arrays, chunk_bytes=48)
     assert calls == [1, 2, 2, 2, 2, 1], calls              # two probes, then chunks of 2 frames (48 bytes)
     with np.load(tmp_path / "c.npz") as z:
         assert z["mesh0_triangles"].shape == (1, 3)
@@ -279,17 +282,19 @@ def test_frames_are_the_same_in_any_chunking(rt, tmp_path):
                   damping_time=0.4, modes=2, parent="branch"),
              stem("grass", 900.0, f=1.8)]
     sc = parse_scene(scene_text(skels, period=10.0), tmp_path / "scene.toml", check_images=False)
-    motion = Motion(rt, sc, build_rig(sc), checkpoint_frames=16)
+    rig = build_rig(sc)
+    motion = Motion.from_scene(rt, sc, rig, checkpoint_frames=16)
+    poser = Poser(rt, rig, motion.r_max)
     F = sc.loop_frames
-    whole_q, whole_p = motion.modal(np.arange(100)), motion.points(np.arange(100))
+    whole_q, whole_p = motion.modal(np.arange(100)), poser.points(motion, np.arange(100))
     assert np.array_equal(motion.modal(np.arange(10)), whole_q[:10]), "frames 0-9 alone vs 0-99"
-    assert np.array_equal(motion.points(np.arange(10)), whole_p[:10])
+    assert np.array_equal(poser.points(motion, np.arange(10)), whole_p[:10])
     pick = np.array([77, 3, 3, 50, 16, 15, 99, 3 + F, 64 - 2 * F])
     assert np.array_equal(motion.modal(pick), whole_q[pick % F])
-    assert np.array_equal(motion.points(pick), whole_p[pick % F])
+    assert np.array_equal(poser.points(motion, pick), whole_p[pick % F])
     assert np.array_equal(motion.wind(pick), motion.wind(pick % F))
     # planning streamed one block at a time (the smallest memory budget) plans the same motion
-    tight = Motion(rt, sc, build_rig(sc), checkpoint_frames=16, stream_bytes=1)
+    tight = Motion.from_scene(rt, sc, build_rig(sc), checkpoint_frames=16, stream_bytes=1)
     assert np.array_equal(tight.modal(np.arange(100)), whole_q)
 
 
@@ -503,7 +508,7 @@ def test_strength_scales_sway_and_lean_linearly(rt, tmp_path):
 def test_steady_wind_leans_without_swaying_and_says_so(rt, tmp_path):
     sc = parse_scene(scene_text([stem("calm", 300.0, lean=5.0)], period=4.0, turbulence=0.0),
                      tmp_path / "scene.toml", check_images=False)
-    motion = Motion(rt, sc, build_rig(sc))
+    motion = Motion.from_scene(rt, sc, build_rig(sc))
     modal = motion.modal(np.arange(sc.loop_frames)).astype(np.float64)
     assert np.ptp(modal, axis=0).max() == 0.0, "no turbulence: a still pose"
     e = tip_vectors_ref({"skeleton_offsets": motion.rig.offsets, "rest_points": motion.rig.rest_points,
@@ -570,6 +575,7 @@ sys.path.insert(0, {tests!r})
 from test_physics import scene_text, stem
 from dyntex_cl.dynamics.motion import Motion
 from dyntex_cl.io.motion_cache import write_motion_cache
+from dyntex_cl.pose.pose import Poser
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
 from dyntex_cl.scene.parse import parse_scene
@@ -580,10 +586,10 @@ skels = [stem(f"s{{i}}", float(x), f=float(f), tau=float(t)) for i, (x, f, t) in
          enumerate(zip(rng.uniform(0, 1990, n), rng.uniform(0.4, 1.2, n), rng.uniform(0.8, 2.5, n)))]
 sc = parse_scene(scene_text(skels, period=600.0), Path({out!r}) / "scene.toml", check_images=False)
 rig = build_rig(sc)
-motion = Motion(Runtime.get(), sc, rig)
+motion = Motion.from_scene(Runtime.get(), sc, rig)
 # a chunk from the end of the loop, computed without simulating what comes before
 frames = np.arange(sc.loop_frames - 200, sc.loop_frames + 100)
-write_motion_cache(Path({out!r}) / "long.npz", sc, rig, motion, frames)
+write_motion_cache(Path({out!r}) / "long.npz", sc, rig, motion, Poser(Runtime.get(), rig, motion.r_max), frames)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, motion.timings["total"])
 """
 

@@ -178,7 +178,7 @@ def cmd_check(args) -> int:
               f"{max(s.amplitude_px for s in sk):g} px, damping time {min(s.damping_time_s for s in sk):g}-"
               f"{max(s.damping_time_s for s in sk):g} s")
     from ..budget import budgets, check, estimate, gib
-    from ..dynamics.motion import check_plan
+    from ..dynamics.plan import check_plan
     from ..io.images import texture_boxes
 
     check_plan(scene)                    # the periodic solution exists for every mode (issue 9)

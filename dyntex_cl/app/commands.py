@@ -227,6 +227,7 @@ def simulate_command(args) -> int:
     """``dyntex simulate``: write the motion cache of CONTRACT.md."""
     from ..dynamics.motion import Motion
     from ..io.motion_cache import write_motion_cache
+    from ..pose.pose import Poser
     from ..device.runtime import Runtime
 
     from ..budget import check, check_scene
@@ -244,7 +245,8 @@ def simulate_command(args) -> int:
     check(est, getattr(args, "max_memory", None), rt.memory_bytes())
     rig = build_rig(scene)
     t0 = time.perf_counter()
-    motion = Motion(rt, scene, rig)
+    motion = Motion.from_scene(rt, scene, rig)
+    poser = Poser(rt, rig, motion.r_max)
     if not args.quiet:
         for note in motion.notes:
             print(f"note: {note}")
@@ -256,9 +258,9 @@ def simulate_command(args) -> int:
         textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
         meshes = build_meshes(scene, rig, textures)
         skinner = Skinner(rt, rig, meshes)
-        extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(motion.points_dev(chunk)))  # noqa: E731
+        extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(poser.points_dev(motion, chunk)))  # noqa: E731
     _make_folders([out])
-    write_motion_cache(out, scene, rig, motion, frames, extra_arrays=extra)
+    write_motion_cache(out, scene, rig, motion, poser, frames, extra_arrays=extra)
     if not args.quiet:
         print(f"wrote {out}: {len(frames)} frames, {rig.count} skeletons in {time.perf_counter() - t0:.2f} s")
     return 0

@@ -479,11 +479,11 @@ def _inputs_of(scene):
     return out
 
 
-def _key_motion(rt, scene, motion, skinner, keys, loop, key_fps, chunk=64):
+def _key_motion(rt, scene, motion, poser, skinner, keys, loop, key_fps, chunk=64):
     """Deformed polylines (n, P, 2) and the skinning kernel's vertices (n, V, 2) of the keys, float64.
 
     At the scene's rate a key is a frame: exactly what ``simulate --with-mesh`` computes (the kernel on
-    ``Motion.points_dev``). At another rate key n shows the loop at time n / key_fps: the modal
+    ``Poser.points_dev``). At another rate key n shows the loop at time n / key_fps: the modal
     coordinates of the loop's frames are a periodic, band-limited sequence (every mode's frequency is
     below the scene's Nyquist rate, mechanics.check_frequencies), so their trigonometric interpolation
     gives the motion between frames (and the frames themselves where a key falls on one); the pose
@@ -500,12 +500,12 @@ def _key_motion(rt, scene, motion, skinner, keys, loop, key_fps, chunk=64):
     for i in range(0, keys.size, chunk):
         part = keys[i:i + chunk]
         if same_rate:
-            points = motion.points_dev(part)
+            points = poser.points_dev(motion, part)
         else:
             u = np.mod(part, loop) * (float(scene.fps) / key_fps)       # time in scene frames
             phase = np.exp(2j * np.pi * np.outer(u, k) / F)              # (n, K)
             rows = np.einsum("nk,ksr->nsr", phase * amp, X).real.astype(np.float32)
-            points, _ = motion.poser.pose(to_device(rt, rows), np.arange(part.size))
+            points, _ = poser.pose(to_device(rt, rows), np.arange(part.size))
         pts_out.append(points.get().astype(np.float64))
         verts_out.append(skinner.vertices(points).astype(np.float64))
     return np.concatenate(pts_out), np.concatenate(verts_out)
@@ -514,6 +514,7 @@ def _key_motion(rt, scene, motion, skinner, keys, loop, key_fps, chunk=64):
 def export_command(args) -> int:
     """``dyntex export SCENE -o LOOP.glb|LOOP.gltf [--frames RANGE] [--fps N]``."""
     from ..dynamics.motion import Motion
+    from ..pose.pose import Poser
     from ..io.frames import parse_frames
     from ..io.images import read_image
     from ..mesh.meshes import build_meshes
@@ -560,13 +561,14 @@ def export_command(args) -> int:
 
     rt = Runtime.get(args.device)
     rig = build_rig(scene)
-    motion = Motion(rt, scene, rig)
+    motion = Motion.from_scene(rt, scene, rig)
+    poser = Poser(rt, rig, motion.r_max)
     textures = [read_image(layer.image, layer.subimage) for layer in scene.layers]
     meshes = build_meshes(scene, rig, textures)
     keys = _keyframes(frames, loop)
     skinner = Skinner(rt, rig, meshes)
     if rig.count:
-        pts, verts = _key_motion(rt, scene, motion, skinner, keys, loop, key_fps)
+        pts, verts = _key_motion(rt, scene, motion, poser, skinner, keys, loop, key_fps)
     else:
         pts = np.zeros((keys.size, 0, 2))
         verts = np.repeat(skinner.vertex_rest[None].astype(np.float64), keys.size, axis=0)

@@ -6,7 +6,7 @@ coloured by its depth in the parent tree (red: root skeletons, orange: their
 children, yellow, cyan), and every root as a blue dot (larger for root
 skeletons). It is drawn on the host, after the device has rendered the frame,
 with ``skimage.draw`` (lines) and NumPy (mesh edges and dots, vectorised:
-tens of thousands of them per frame); the deformed polylines are ``Motion.points(frames)``
+tens of thousands of them per frame); the deformed polylines are ``Poser.points(motion, frames)``
 and the deformed vertices come from the skinning stage, so the overlay shows
 exactly the geometry the frame was rendered from.
 
@@ -108,7 +108,7 @@ def draw_overlay(image: np.ndarray, points: np.ndarray, offsets: np.ndarray, dep
     image : ndarray (H, W, 4)
         uint8 straight sRGB or float premultiplied linear RGBA.
     points : ndarray (P, 2)
-        Skeleton polylines in output-frame pixels (``Motion.points(frames)[i]``).
+        Skeleton polylines in output-frame pixels (``Poser.points(motion, frames)[i]``).
     offsets : ndarray (S+1,)
         Skeleton ``s`` is ``points[offsets[s]:offsets[s+1]]``, root first.
     depth : ndarray (S,)
@@ -198,7 +198,7 @@ class OverlayRenderer:
         images = self.renderer.render(frames, encoding)
         t0 = time.perf_counter()
         frames = np.asarray(frames, np.int64)
-        points = self.renderer.motion.points(frames)                     # (F, P, 2) output-frame pixels
+        points = self.renderer.poser.points(self.renderer.motion, frames)   # (F, P, 2) output-frame pixels
         vertices = self.renderer.skinner.vertices(points)   # (F, V, 2), the geometry just rendered
         out = []
         for i, img in enumerate(images):

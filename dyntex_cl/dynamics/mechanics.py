@@ -10,7 +10,7 @@ with ``w_1 = 2 pi f``, ``w_r = w_1 (b_r / b_1)^2``, ``c = 2 / (w_1^2 tau)`` (so 
 mode 1 decays as ``exp(-t / tau)``) and ``beta_r = integral_0^1 V_r ds`` (the load
 participation of a load spread uniformly along the beam). ``F`` is the modal
 force per unit ``beta``: the skeleton's gain times its normalised drag, minus
-its base excitation (``dynamics.py`` assembles it).
+its base excitation (``oscillator.cl`` assembles it).
 
 Everything here runs on the host in float64: the device only runs the
 recurrence ``y <- P y + g0 F_k + g1 F_{k+1}`` (``dynamics/oscillator.cl``) with
@@ -33,8 +33,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..errors import InputError
-
-MAX_MODES = 4
+from ..scene.parse import MAX_MODES
 
 # Basis choice per oscillator (see :func:`discretise`).
 BASIS_ROTATION = 0      # underdamped: y = (q, (q' - sigma q) / omega_d), P is a scaled rotation
@@ -59,7 +58,7 @@ def cantilever_roots() -> tuple:
         ``(1.875104..., 4.694091..., 7.854757..., 10.995541...)``.
     """
     roots = []
-    for b in (1.875104, 4.694091, 7.854757, 10.995541):     # METHOD.md section 2, 7 digits
+    for b in (1.875104, 4.694091, 7.854757, 10.995541)[:MAX_MODES]:     # METHOD.md section 2, 7 digits
         # Newton on cos b + 1 / cosh b = 0, which stays of order one near the
         # higher roots (cosh 11 is 3e4); from 7 digits, 4 steps reach float64.
         for _ in range(4):
@@ -388,13 +387,6 @@ def period_transition(P32: np.ndarray, steps: int) -> np.ndarray:
     return np.linalg.matrix_power(np.asarray(P32, np.float64), int(steps))
 
 
-def arc_fractions(poly: np.ndarray) -> np.ndarray:
-    """Arc length fraction ``s = x / L`` of each point of a polyline, (n,) from 0 to 1."""
-    seg = np.hypot(*np.diff(poly, axis=0).T)
-    x = np.concatenate([[0.0], np.cumsum(seg)])
-    return x / x[-1]
-
-
 def segment_slopes(rig, r_max: int) -> np.ndarray:
     """Slope of each segment per unit modal coordinate: (P, r_max) float64.
 
@@ -438,7 +430,7 @@ def tip_vectors(rig, r_max: int) -> np.ndarray:
     secant slopes telescope and ``e_r = V_r(1) n``; for a curved one each
     segment turns about its own direction and ``e_r`` is neither ``V_r(1)``
     long nor along the chord normal. This is what the gains of
-    ``dynamics.Motion`` calibrate (issue 3 follow-up). A child's ``e_r`` is
+    ``dynamics.calibration`` calibrate (issue 3 follow-up). A child's ``e_r`` is
     in its own frame, which its parent carries.
 
     Parameters

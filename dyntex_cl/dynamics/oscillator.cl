@@ -23,9 +23,9 @@
  * root on the parent, from the base_excitation kernel below (HAS_BASE).
  * Skeletons with fewer modes, and padding lanes, have all coefficients 0.
  *
- * Buffers (s_pad = skeletons of the level rounded up to DT_VEC_WIDTH; float
- * unless noted; "[a][b]" = row-major, last index fastest):
- *   coef      [NCOEF][R_MAX][s_pad]   rows C_* below
+ * Launch constants: dt_integrate_params p (dynamics.h). Buffers (s_pad = skeletons of the level
+ * rounded up to DT_VEC_WIDTH; float unless noted; "[a][b]" = row-major, last index fastest):
+ *   coef      [NCOEF][R_MAX][s_pad]   rows C_*, in the order of oscillator.py COEF_ROWS (-D)
  *   par       [NPAR][s_pad]           P_WEIGHT, P_ALONG (n.d), P_ACROSS (n.d_perp), P_MEAN
  *   shift     [s_pad] int             delay in whole steps, 0 <= shift < table_len
  *   drive     [3 + R_MAX][s_pad]      gw, gb, out_gain, qbar[r] (px)
@@ -36,7 +36,7 @@
  *   state_in, state_out [2][R_MAX][s_pad]   y (px)
  *   ckpt      [n_ckpt][2][R_MAX][s_pad]     y at every CKPT_FRAMES-th frame
  *   base      [n_blk][KNODES][s_pad]        a_s at the nodes of each block (px/s^2)
- *   moments   [n_blk][3][s_pad]             per block, sums over its frames of the linearised
+ *   moments   [n_blk][NMOM][s_pad]          per block, sums over its frames of the linearised
  *                                           posed-tip displacement d = out_gain sum_r e_r (m . y)
  *                                           (px, 2-D, e_r from mechanics.tip_vectors): d_x, d_y
  *                                           and |d|^2 = d_x^2 + d_y^2 (px^2)
@@ -45,7 +45,7 @@
  *   acc       [n_blk][KNODES][n_slots][R_MAX]  q'' (px/s^2) of the lanes with acc_slot >= 0
  * KNODES = CKPT_FRAMES * SUBSTEPS + 1: a block's nodes, both ends included, so
  * that a block's force never depends on the block before (chunking invariance).
- * flags (runtime, uniform): F_WRITE_CKPT, F_WRITE_MOMENTS, F_RECORD_MODAL,
+ * p.flags (runtime, uniform): F_WRITE_CKPT, F_WRITE_MOMENTS, F_RECORD_MODAL,
  * F_WRITE_STATE select the outputs; -D HAS_BASE and RECORD_ACCEL the inner loop's.
  *
  * Every quantity a frame gets is computed from the checkpoint at or before it
@@ -53,6 +53,7 @@
  * frame bit-identical in any chunking of a range.
  */
 #include "common.h"
+#include "dynamics.h"
 
 #ifndef R_MAX
 #error "R_MAX (modes per skeleton, 1 to 4) must be defined by the host"
@@ -68,6 +69,10 @@
 #endif
 #ifndef RECORD_ACCEL
 #error "RECORD_ACCEL (0 or 1: write q'' at every node) must be defined by the host"
+#endif
+
+#if !defined(G_D) || !defined(G_C) || !defined(G_LEVER_P) || !defined(G_LEVER_C) || !defined(G_NORMAL) || !defined(NGEO)
+#error "the geometry rows (G_*, NGEO) must be defined by the host (dynamics/oscillator.py geo_defines)"
 #endif
 
 #define KNODES (CKPT_FRAMES * SUBSTEPS + 1)
@@ -108,43 +113,6 @@
 #error "DT_VEC_WIDTH must be 1, 2, 4, 8 or 16"
 #endif
 
-/* coef rows */
-#define C_P00 0
-#define C_P01 1
-#define C_P10 2
-#define C_P11 3
-#define C_G00 4   /* g0 . e0 */
-#define C_G01 5   /* g0 . e1 */
-#define C_G10 6   /* g1 . e0 */
-#define C_G11 7   /* g1 . e1 */
-#define C_M0 8
-#define C_M1 9
-#define C_A0 10
-#define C_A1 11
-#define C_BETA 12
-#define C_EX 13   /* e_r: linearised posed-tip displacement per unit q_r (x, y), see moments */
-#define C_EY 14
-#define NCOEF 15
-
-/* par rows */
-#define P_WEIGHT 0
-#define P_ALONG 1
-#define P_ACROSS 2
-#define P_MEAN 3
-#define NPAR 4
-
-/* drive rows */
-#define D_GW 0
-#define D_GB 1
-#define D_OUT 2
-#define D_QBAR 3
-
-/* flags */
-#define F_WRITE_CKPT 1
-#define F_WRITE_MOMENTS 2
-#define F_RECORD_MODAL 4
-#define F_WRITE_STATE 8
-
 #define COEF(c, r) LDV(coef + ((size_t)((c) * R_MAX + (r))) * s_pad + s0)
 
 /* Normalised fluctuating drag of the lanes at wind-table index j (node k - shift). */
@@ -176,16 +144,15 @@ inline void write_accel(__global float *acc_node, const int *slot, const floatV 
 }
 #endif
 
-__kernel void integrate(const int s_pad, const int table_len, const float turb, const float turb_v,
-                        const int flags,
-                        __global const float *coef, __global const float *par, __global const int *shift,
+__kernel void integrate(const dt_integrate_params p, __global const float *coef, __global const float *par, __global const int *shift,
                         __global const float *drive, __global const float4 *wind_tab,
                         __global const int *jobs, __global const float *state_in, __global float *state_out,
                         __global float *ckpt, __global const float *base, __global float *moments,
                         __global const int *rec_off, __global const int *rec_list, __global float *modal,
-                        __global const int *skel_index, const int s_total,
-                        __global float *acc, __global const int *acc_slot, const int n_slots)
+                        __global const int *skel_index, __global float *acc, __global const int *acc_slot)
 {
+    const int s_pad = p.s_pad, table_len = p.table_len, flags = p.flags, s_total = p.s_total, n_slots = p.n_slots;
+    const float turb = p.turb, turb_v = p.turb_v;
     const int s0 = get_global_id(0) * DT_VEC_WIDTH;
     const int job = get_global_id(1);
     const int first_frame = jobs[4 * job];
@@ -292,9 +259,9 @@ __kernel void integrate(const int s_pad, const int table_len, const float turb, 
             c2 = (t2 - s2) - a2;
             s2 = t2;
             if (in_blk == CKPT_FRAMES - 1 || fl + 1 == n_int) {
-                STV(sx, moments + ((size_t)blk * 3) * s_pad + s0);
-                STV(sy, moments + ((size_t)blk * 3 + 1) * s_pad + s0);
-                STV(s2, moments + ((size_t)blk * 3 + 2) * s_pad + s0);
+                STV(sx, moments + ((size_t)blk * NMOM) * s_pad + s0);
+                STV(sy, moments + ((size_t)blk * NMOM + 1) * s_pad + s0);
+                STV(s2, moments + ((size_t)blk * NMOM + 2) * s_pad + s0);
                 sx = sy = s2 = cx = cy = c2 = (floatV)(0.0f);
             }
         }
@@ -355,8 +322,8 @@ __kernel void integrate(const int s_pad, const int table_len, const float turb, 
  * planar cross product alpha x (x, y) = alpha (-y, x); D_r = the displacement
  * of A per unit q_r of the parent, C_r = the slope of the parent's segment at A.)
  *
- * Work item (c, node, blk): child c of the level, node of block blk.
- * Buffers:
+ * Work item (c, node, blk): child c of the level, node of block blk. Launch constants:
+ * dt_base_params p (dynamics.h). Buffers:
  *   acc        [n_blk][KNODES][n_slots][R_MAX]       parent q'' by parent slot
  *   frame_prev [n_blk][KNODES][3][s_pad_prev]        the parent level's (a_x, a_y, alpha)
  *   geo        [NGEO][s_pad]                          G_D (2 R_MAX rows: D_r x, y), G_C (R_MAX), lever_p (2),
@@ -365,18 +332,13 @@ __kernel void integrate(const int s_pad, const int table_len, const float turb, 
  *   frame_out  [n_blk][KNODES][3][s_pad]              this level's (a_x, a_y, alpha), if write_frame
  *   base_out   [n_blk][KNODES][s_pad]                 n . a_root, 0 in padding lanes
  */
-#define G_D 0
-#define G_C (2 * R_MAX)
-#define G_LEVER_P (3 * R_MAX)
-#define G_LEVER_C (3 * R_MAX + 2)
-#define G_NORMAL (3 * R_MAX + 4)
-#define NGEO (3 * R_MAX + 6)
 
-__kernel void base_excitation(const int s_pad, const int n_child, __global const float *acc, const int n_slots,
-                              __global const float *frame_prev, const int s_pad_prev,
-                              __global const float *geo, __global const int *link, const int write_frame,
-                              __global float *frame_out, __global float *base_out)
+__kernel void base_excitation(const dt_base_params p, __global const float *acc, __global const float *frame_prev,
+                              __global const float *geo, __global const int *link, __global float *frame_out,
+                              __global float *base_out)
 {
+    const int s_pad = p.s_pad, n_child = p.n_child, n_slots = p.n_slots, s_pad_prev = p.s_pad_prev;
+    const int write_frame = p.write_frame;
     const int c = get_global_id(0);
     const int node = get_global_id(1);
     const int blk = get_global_id(2);

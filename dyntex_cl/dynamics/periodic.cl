@@ -19,11 +19,14 @@
  * n oscillators; states in the oscillator kernel's layout:
  *   y_end, y0   [2][n]    component, oscillator (px)
  *   minv, phi_t [4][n]    row-major 2x2: (0,0), (0,1), (1,0), (1,1)
+ * Launch constants: dt_periodic_params p (dynamics.h): n, n_shifts.
  */
+#include "dynamics.h"
 
-__kernel void periodic_closed(const int n, __global const float *minv, __global const float *y_end,
+__kernel void periodic_closed(const dt_periodic_params p, __global const float *minv, __global const float *y_end,
                               __global float *y0)
 {
+    const int n = p.n;
     const int i = get_global_id(0);
     if (i >= n)
         return;
@@ -32,9 +35,10 @@ __kernel void periodic_closed(const int n, __global const float *minv, __global 
     y0[n + i] = minv[2 * n + i] * a + minv[3 * n + i] * b;
 }
 
-__kernel void periodic_truncated(const int n, const int n_shifts, __global const float *phi_t,
+__kernel void periodic_truncated(const dt_periodic_params p, __global const float *phi_t,
                                  __global const float *y_end, __global float *y0)
 {
+    const int n = p.n, n_shifts = p.n_shifts;
     const int i = get_global_id(0);
     if (i >= n)
         return;

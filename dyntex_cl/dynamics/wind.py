@@ -108,6 +108,38 @@ def skeleton_normals(rig) -> np.ndarray:
     return np.stack([-t[:, 1], t[:, 0]], -1)
 
 
+@dataclass(frozen=True)
+class WindCoefficients:
+    """A :class:`WindField` as plain data: the grid, the two series and each skeleton's view.
+
+    ``freq_hz``, ``*_amp``, ``*_phase``: (K,) harmonics; ``direction``, ``across_direction``: (2,);
+    ``normal``: (S, 2); ``along``, ``across``, ``delay_s``, ``shift_weight``, ``mean_drag``: (S,)
+    float64; ``shift_index``: (S,) int64 (see :class:`WindField` for their meaning and units).
+    """
+
+    fps: float
+    loop_frames: int
+    substeps: int
+    speed_px_s: float
+    turbulence: float
+    cross_turbulence: float
+    corner_hz: float
+    freq_hz: np.ndarray
+    g_amp: np.ndarray
+    g_phase: np.ndarray
+    h_amp: np.ndarray
+    h_phase: np.ndarray
+    direction: np.ndarray
+    across_direction: np.ndarray
+    normal: np.ndarray
+    along: np.ndarray
+    across: np.ndarray
+    delay_s: np.ndarray
+    shift_index: np.ndarray
+    shift_weight: np.ndarray
+    mean_drag: np.ndarray
+
+
 class WindField:
     """The wind of a scene sampled on the integration grid, and each skeleton's view of it.
 
@@ -138,18 +170,13 @@ class WindField:
     """
 
     def __init__(self, scene, rig, substeps: int):
-        self.fps = float(scene.fps)
-        self.loop_frames = scene.loop_frames
-        self.substeps = int(substeps)
-        self.table_len = self.loop_frames * self.substeps
-        self.period_s = self.loop_frames / self.fps
-        self.step_s = 1.0 / (self.fps * self.substeps)
         w = scene.wind
+        theta = np.deg2rad(w.direction_deg)
+        self._set_grid(float(scene.fps), scene.loop_frames, substeps)
         self.speed_px_s = w.speed_px_s
         self.turbulence = w.turbulence
         self.cross_turbulence = VERTICAL_RATIO * w.turbulence
         self.corner_hz = w.speed_px_s / (2.0 * np.pi * w.gust_size_px)
-        theta = np.deg2rad(w.direction_deg)
         self.direction = np.array([np.cos(theta), np.sin(theta)])
         self.across_direction = np.array([-np.sin(theta), np.cos(theta)])
         self.g, self.h = synthesize(scene)
@@ -172,8 +199,42 @@ class WindField:
         # shifts the period. That is exact for whole-step delays; a fractional
         # one smooths g slightly and leaves a tiny constant force, which is
         # still T-periodic and whose static response the lean calibration
-        # absorbs (dynamics.py measures the mean deflection it sets).
+        # absorbs (calibration.lean_offsets measures the mean deflection it sets).
         self.mean_drag = self.along * (speed * u).mean() + self.across * (speed * v).mean()
+
+    def _set_grid(self, fps: float, loop_frames: int, substeps: int) -> None:
+        self.fps = float(fps)
+        self.loop_frames = int(loop_frames)
+        self.substeps = int(substeps)
+        self.table_len = self.loop_frames * self.substeps
+        self.period_s = self.loop_frames / self.fps
+        self.step_s = 1.0 / (self.fps * self.substeps)
+
+    def coefficients(self) -> "WindCoefficients":
+        """What defines this field, as plain arrays and numbers (a stored motion plan holds it)."""
+        return WindCoefficients(
+            fps=self.fps, loop_frames=self.loop_frames, substeps=self.substeps, speed_px_s=float(self.speed_px_s),
+            turbulence=float(self.turbulence), cross_turbulence=float(self.cross_turbulence),
+            corner_hz=float(self.corner_hz), freq_hz=self.g.freq_hz, g_amp=self.g.amp, g_phase=self.g.phase,
+            h_amp=self.h.amp, h_phase=self.h.phase, direction=self.direction, across_direction=self.across_direction,
+            normal=self.normal, along=self.along, across=self.across, delay_s=self.delay_s,
+            shift_index=self.shift_index, shift_weight=self.shift_weight, mean_drag=self.mean_drag)
+
+    @classmethod
+    def from_coefficients(cls, c: "WindCoefficients") -> "WindField":
+        """The field of :meth:`coefficients`: the same tables, bit for bit (the same inverse FFT)."""
+        wf = cls.__new__(cls)
+        wf._set_grid(c.fps, c.loop_frames, c.substeps)
+        for name in ("speed_px_s", "turbulence", "cross_turbulence", "corner_hz"):
+            setattr(wf, name, getattr(c, name))
+        for name in ("direction", "across_direction", "normal", "along", "across", "delay_s", "shift_index",
+                     "shift_weight", "mean_drag"):
+            setattr(wf, name, np.asarray(getattr(c, name)))
+        wf.g = FourierSeries(np.asarray(c.freq_hz), np.asarray(c.g_amp), np.asarray(c.g_phase))
+        wf.h = FourierSeries(np.asarray(c.freq_hz), np.asarray(c.h_amp), np.asarray(c.h_phase))
+        wf.g_table = wf._table(wf.g)
+        wf.h_table = wf._table(wf.h)
+        return wf
 
     def _table(self, series: FourierSeries) -> np.ndarray:
         """Series values at the N nodes, by an inverse real FFT (exact harmonics, float64)."""

@@ -21,7 +21,7 @@ reader never sees a partial cache.
 
 Examples
 --------
->>> write_motion_cache("motion.npz", scene, rig, motion, np.arange(240))   # doctest: +SKIP
+>>> write_motion_cache("motion.npz", scene, rig, motion, poser, np.arange(240))   # doctest: +SKIP
 >>> np.load("motion.npz")["points"].shape                                  # doctest: +SKIP
 (240, 360, 2)
 """
@@ -95,7 +95,8 @@ def _write_streamed(zf: zipfile.ZipFile, name: str, frames: np.ndarray, row_shap
             f.write(np.ascontiguousarray(rows).tobytes())
 
 
-def write_motion_cache(path, scene, rig, motion, frames, extra_arrays=None, *, chunk_bytes: int = CHUNK_BYTES):
+def write_motion_cache(path, scene, rig, motion, poser, frames, extra_arrays=None, *,
+                       chunk_bytes: int = CHUNK_BYTES):
     """Write the motion cache of ``frames`` to ``path`` atomically (CONTRACT.md, "Motion cache").
 
     Parameters
@@ -107,6 +108,8 @@ def write_motion_cache(path, scene, rig, motion, frames, extra_arrays=None, *, c
     rig : dyntex_cl.scene.rig.Rig
     motion : dyntex_cl.dynamics.motion.Motion
         Planned motion of ``scene``; frames are computed chunk by chunk.
+    poser : dyntex_cl.pose.pose.Poser
+        Poses ``motion``'s modal coordinates into the ``points`` array.
     frames : array of int
         Absolute frame numbers, in the order of the range (they may repeat
         or pass the loop length; frame ``n`` shows time ``(n mod F) / fps``).
@@ -168,7 +171,8 @@ def write_motion_cache(path, scene, rig, motion, frames, extra_arrays=None, *, c
             _write_small(zf, "skeleton_names", names)
             _write_small(zf, "skeleton_offsets", rig.offsets.astype(np.int64))
             _write_small(zf, "rest_points", rig.rest_points.astype(np.float32))
-            _write_streamed(zf, "points", frames, (P, 2), np.float32, motion.points, chunk_bytes)
+            _write_streamed(zf, "points", frames, (P, 2), np.float32, lambda chunk: poser.points(motion, chunk),
+                            chunk_bytes)
             _write_streamed(zf, "modal", frames, (S, R), np.float32, motion.modal, chunk_bytes)
             _write_streamed(zf, "wind", frames, (S,), np.float32, motion.wind, chunk_bytes)
             for name, value in extra_arrays.items():

@@ -7,7 +7,7 @@ vertex of every layer for a batch of frames in one launch.
 Examples
 --------
 >>> skinner = Skinner(rt, rig, meshes)                    # doctest: +SKIP
->>> vertices = skinner.vertices_dev(motion.points_dev(frames))  # doctest: +SKIP
+>>> vertices = skinner.vertices_dev(poser.points_dev(motion, frames))  # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ class Skinner:
         ----------
         points : pyopencl.array.Array or ndarray
             float32 (F, P, 2) deformed skeleton polylines in output-frame pixels
-            (``dynamics.Motion.points_dev``), or the same as a host array.
+            (``pose.Poser.points_dev``), or the same as a host array.
         out : pyopencl.array.Array, optional
             float32 (F, V, 2) to write into; allocated when not given.
 

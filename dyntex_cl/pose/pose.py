@@ -49,6 +49,30 @@ class Poser:
         self.attach_t_dev = to_device(runtime, rig.attach_t, np.float32)
         self.level_devs = [to_device(runtime, lv, np.int32) for lv in rig.levels]
 
+    def points_dev(self, motion, frames):
+        """Deformed polylines of absolute ``frames`` of ``motion``, left on the device.
+
+        Each distinct loop frame is computed once (``motion.unique``, ``motion.modal_dev``) and posed
+        for every frame that shows it.
+
+        Parameters
+        ----------
+        motion : dyntex_cl.dynamics.motion.Motion
+        frames : array of int
+
+        Returns
+        -------
+        pyopencl.array.Array
+            ``(F, P, 2)`` float32 output-frame pixels, ``F = len(frames)``.
+        """
+        u, inv = motion.unique(frames)
+        points, _ = self.pose(motion.modal_dev(u), inv)
+        return points
+
+    def points(self, motion, frames) -> np.ndarray:
+        """Deformed polylines of absolute ``frames`` of ``motion``: (F, P, 2) float32 output-frame pixels."""
+        return self.points_dev(motion, frames).get()
+
     def pose(self, modal, frame_row, *, fill=None):
         """Deformed points of output frames whose modal coordinates are rows of ``modal``.
 
