@@ -248,6 +248,77 @@ class Discretisation:
     decay_time_s: np.ndarray   # (n,) 1 / slowest decay rate (0 for padding)
 
 
+def _rotation_basis(w, z, bt, h: float):
+    """``(P, g0, g1, T, decay_time_s)`` of underdamped oscillators (:func:`discretise`), the rotation form."""
+    # Underdamped: eigenvalues sigma +- i wd, eigenvector v = (1, lambda) = vr + i vi;
+    # T = [vr, vi] = [[1, 0], [sigma, wd]]. With zeta_c = y0 - i y1 = 2 alpha (alpha the
+    # complex eigen-coordinate), zeta_c' = lambda zeta_c + 2 gamma F, 2 gamma = -i beta / wd.
+    sigma = -z * w
+    wd = w * np.sqrt(1.0 - z * z)
+    lam = sigma + 1j * wd
+    e = np.exp(sigma * h)
+    P = np.stack([np.stack([e * np.cos(wd * h), e * np.sin(wd * h)], -1),
+                  np.stack([-e * np.sin(wd * h), e * np.cos(wd * h)], -1)], -2)
+    p1, p2 = _phi12(lam * h)
+    two_gamma = -1j * bt / wd
+    k_a = two_gamma * h * p1          # response to a constant force over the step
+    k_b = two_gamma * h * p2          # response to a unit ramp (F_{k+1} - F_k)
+    ga = np.stack([k_a.real, -k_a.imag], -1)
+    gb = np.stack([k_b.real, -k_b.imag], -1)
+    g0, g1 = ga - gb, gb
+    T = np.stack([np.stack([np.ones_like(w), np.zeros_like(w)], -1),
+                  np.stack([sigma, wd], -1)], -2)
+    with np.errstate(divide="ignore"):     # an undamped test oscillator never decays
+        decay = 1.0 / (z * w)
+    return P, g0, g1, T, decay
+
+
+def _diagonal_basis(w, z, bt, h: float):
+    """``(P, g0, g1, T, decay_time_s)`` of overdamped oscillators (:func:`discretise`), the eigenbasis."""
+    # Overdamped: real eigenvalues l1 (slow) and l2 (fast); T = [[1, 1], [l1, l2]],
+    # each eigen-component is a scalar first-order system y_i' = l_i y_i + c_i F.
+    root = np.sqrt(z * z - 1.0)
+    # The slow root -w (z - root) cancels for large z; z - root = 1 / (z + root).
+    l1 = -w / (z + root)
+    l2 = -w * (z + root)
+    lam = np.stack([l1, l2], -1)
+    cin = np.stack([-bt / (l2 - l1), bt / (l2 - l1)], -1)   # T^-1 (0, beta)
+    P = np.einsum("ni,ij->nij", np.exp(lam * h), np.eye(2))
+    p1, p2 = _phi12(lam * h)
+    ga = cin * h * p1
+    gb = cin * h * p2
+    g0, g1 = ga - gb, gb
+    T = np.stack([np.stack([np.ones_like(w), np.ones_like(w)], -1),
+                  np.stack([l1, l2], -1)], -2)
+    decay = -1.0 / l1
+    return P, g0, g1, T, decay
+
+
+def _physical_basis(w, z, bt, h: float):
+    """``(P, g0, g1, T, decay_time_s)`` of near-critical oscillators (:func:`discretise`), a physical basis."""
+    # Near critical: scaled physical basis y = (q, q'/w), where the system matrix
+    # w [[0, 1], [-1, -2 zeta]] is well scaled; Van Loan's augmented matrix
+    # [[A, b, 0], [0, 0, 1], [0, 0, 0]] gives P and the two input integrals.
+    k = w.size
+    aug = np.zeros((k, 4, 4))
+    aug[:, 0, 1] = w
+    aug[:, 1, 0] = -w
+    aug[:, 1, 1] = -2.0 * z * w
+    aug[:, 1, 2] = bt / w
+    aug[:, 2, 3] = 1.0
+    e = _expm_taylor(aug * h)
+    P = e[:, :2, :2]
+    ga = e[:, :2, 2]
+    gb = e[:, :2, 3] / h
+    g0, g1 = ga - gb, gb
+    T = np.stack([np.stack([np.ones_like(w), np.zeros_like(w)], -1),
+                  np.stack([np.zeros_like(w), w], -1)], -2)
+    # Within the band the slowest rate is at least 0.8 w, and the t e^{-w t}
+    # term of a critical pair decays like e^{-w t / 2} or faster: 2 / w bounds it.
+    decay = 2.0 / w
+    return P, g0, g1, T, decay
+
+
 def discretise(omega, zeta, beta, step_s: float) -> Discretisation:
     """Exact discretisation of eq. 2 for a flat batch of oscillators.
 
@@ -293,73 +364,12 @@ def discretise(omega, zeta, beta, step_s: float) -> Discretisation:
     T = np.zeros((n, 2, 2))
     decay = np.zeros(n)
 
-    # Underdamped: eigenvalues sigma +- i wd, eigenvector v = (1, lambda) = vr + i vi;
-    # T = [vr, vi] = [[1, 0], [sigma, wd]]. With zeta_c = y0 - i y1 = 2 alpha (alpha the
-    # complex eigen-coordinate), zeta_c' = lambda zeta_c + 2 gamma F, 2 gamma = -i beta / wd.
-    sel = basis == BASIS_ROTATION
-    if sel.any():
-        w, z, bt = omega[sel], zeta[sel], beta[sel]
-        sigma = -z * w
-        wd = w * np.sqrt(1.0 - z * z)
-        lam = sigma + 1j * wd
-        e = np.exp(sigma * h)
-        P[sel] = np.stack([np.stack([e * np.cos(wd * h), e * np.sin(wd * h)], -1),
-                           np.stack([-e * np.sin(wd * h), e * np.cos(wd * h)], -1)], -2)
-        p1, p2 = _phi12(lam * h)
-        two_gamma = -1j * bt / wd
-        k_a = two_gamma * h * p1          # response to a constant force over the step
-        k_b = two_gamma * h * p2          # response to a unit ramp (F_{k+1} - F_k)
-        ga = np.stack([k_a.real, -k_a.imag], -1)
-        gb = np.stack([k_b.real, -k_b.imag], -1)
-        g0[sel], g1[sel] = ga - gb, gb
-        T[sel] = np.stack([np.stack([np.ones_like(w), np.zeros_like(w)], -1),
-                           np.stack([sigma, wd], -1)], -2)
-        with np.errstate(divide="ignore"):     # an undamped test oscillator never decays
-            decay[sel] = 1.0 / (z * w)
-
-    # Overdamped: real eigenvalues l1 (slow) and l2 (fast); T = [[1, 1], [l1, l2]],
-    # each eigen-component is a scalar first-order system y_i' = l_i y_i + c_i F.
-    sel = basis == BASIS_DIAGONAL
-    if sel.any():
-        w, z, bt = omega[sel], zeta[sel], beta[sel]
-        root = np.sqrt(z * z - 1.0)
-        # The slow root -w (z - root) cancels for large z; z - root = 1 / (z + root).
-        l1 = -w / (z + root)
-        l2 = -w * (z + root)
-        lam = np.stack([l1, l2], -1)
-        cin = np.stack([-bt / (l2 - l1), bt / (l2 - l1)], -1)   # T^-1 (0, beta)
-        P[sel] = np.einsum("ni,ij->nij", np.exp(lam * h), np.eye(2))
-        p1, p2 = _phi12(lam * h)
-        ga = cin * h * p1
-        gb = cin * h * p2
-        g0[sel], g1[sel] = ga - gb, gb
-        T[sel] = np.stack([np.stack([np.ones_like(w), np.ones_like(w)], -1),
-                           np.stack([l1, l2], -1)], -2)
-        decay[sel] = -1.0 / l1
-
-    # Near critical: scaled physical basis y = (q, q'/w), where the system matrix
-    # w [[0, 1], [-1, -2 zeta]] is well scaled; Van Loan's augmented matrix
-    # [[A, b, 0], [0, 0, 1], [0, 0, 0]] gives P and the two input integrals.
-    sel = basis == BASIS_PHYSICAL
-    if sel.any():
-        w, z, bt = omega[sel], zeta[sel], beta[sel]
-        k = int(sel.sum())
-        aug = np.zeros((k, 4, 4))
-        aug[:, 0, 1] = w
-        aug[:, 1, 0] = -w
-        aug[:, 1, 1] = -2.0 * z * w
-        aug[:, 1, 2] = bt / w
-        aug[:, 2, 3] = 1.0
-        e = _expm_taylor(aug * h)
-        P[sel] = e[:, :2, :2]
-        ga = e[:, :2, 2]
-        gb = e[:, :2, 3] / h
-        g0[sel], g1[sel] = ga - gb, gb
-        T[sel] = np.stack([np.stack([np.ones_like(w), np.zeros_like(w)], -1),
-                           np.stack([np.zeros_like(w), w], -1)], -2)
-        # Within the band the slowest rate is at least 0.8 w, and the t e^{-w t}
-        # term of a critical pair decays like e^{-w t / 2} or faster: 2 / w bounds it.
-        decay[sel] = 2.0 / w
+    # Each basis has its own exact form (see the helpers); padding slots keep all coefficients 0.
+    for kind, form in ((BASIS_ROTATION, _rotation_basis), (BASIS_DIAGONAL, _diagonal_basis),
+                       (BASIS_PHYSICAL, _physical_basis)):
+        sel = basis == kind
+        if sel.any():
+            P[sel], g0[sel], g1[sel], T[sel], decay[sel] = form(omega[sel], zeta[sel], beta[sel], h)
 
     m = T[:, 0, :].copy()
     md = T[:, 1, :].copy()
