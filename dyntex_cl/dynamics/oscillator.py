@@ -15,7 +15,6 @@ travel as one struct per kernel, declared in ``dynamics.h`` and as a NumPy dtype
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -258,9 +257,6 @@ class Bank:
         # A base-excited level needs the parent chain's accelerations at every node.
         self.need_chain = any(lv.has_base for lv in self.levels)
         self.dev = [self._upload(lv) for lv in self.levels]
-        vec = None if self.vec == runtime.tunables.vec_width else self.vec
-        self._defines = lambda has_base, accel: kernel_defines(r_max, substeps, checkpoint_frames, has_base, accel,
-                                                              vec)
         self._knl = {}
         for lv in self.levels:                                  # built once (PoCL caches the binaries on disk)
             self._integrate_kernel(False, False)                # wind systems
@@ -269,6 +265,10 @@ class Bank:
             if self.need_chain and lv.n_slots:
                 self._integrate_kernel(lv.has_base, True)       # replays that feed children
         self._base_knl = base_kernel(runtime, **self._defines(False, False)) if self.need_chain else None
+
+    def _defines(self, has_base: bool, record_accel: bool) -> dict:
+        vec = None if self.vec == self.rt.tunables.vec_width else self.vec
+        return kernel_defines(self.r_max, self.substeps, self.checkpoint_frames, has_base, record_accel, vec)
 
     def _upload(self, lv: Level) -> dict:
         rt = self.rt
@@ -383,11 +383,3 @@ class Bank:
                            data(new_base))
             base, frame = new_base, new_frame
         return base if feed else None
-
-
-def settle_start_block(level: Level, fps: float, loop_frames: int, checkpoint_frames: int,
-                       settle_decay_times: float) -> int:
-    """First block of pass 1: what the force did more than ``settle_decay_times`` decay times before the
-    end of the period has decayed below float32 rounding."""
-    settle = int(math.ceil(settle_decay_times * level.decay_max_s * fps))
-    return max(0, (loop_frames - settle) // checkpoint_frames) if settle < loop_frames else 0

@@ -43,7 +43,7 @@ import numpy as np
 from ..device.arrays import empty, to_device
 from . import calibration, mechanics
 from .oscillator import (COEF_ROWS, F_WRITE_CKPT, F_WRITE_MOMENTS, F_WRITE_STATE, NCOEF, NMOM, NPAR, PAR_ROWS, Bank,
-                         Level, drive_rows, geo_rows, periodic_inverse, settle_start_block)
+                         Level, drive_rows, geo_rows, periodic_inverse)
 from .wind import WindCoefficients, WindField, skeleton_normals
 
 DEFAULT_CHECKPOINT_FRAMES = 64
@@ -484,7 +484,9 @@ class _Planner:
         """From rest over the period (from SETTLE_DECAY_TIMES decay times before its end); the end state."""
         lv, bank = self._lv, self.bank
         cur, nxt = self._state(0.0), self._state()
-        first_block = settle_start_block(lv, float(self.scene.fps), self.F, self.K, SETTLE_DECAY_TIMES)
+        # What the force did more than SETTLE_DECAY_TIMES decay times before the end has decayed away.
+        settle = int(math.ceil(SETTLE_DECAY_TIMES * lv.decay_max_s * float(self.scene.fps)))
+        first_block = max(0, (self.F - settle) // self.K) if settle < self.F else 0
         for group in bank.block_groups(first_block, per_block if sys == "b" else 0):
             n_int = [bank.block_frames(b) for b in group]
             base = bank.stream(group, n_int, lv.depth) if sys == "b" else None
