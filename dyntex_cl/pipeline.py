@@ -18,9 +18,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .dynamics.motion import Motion
+from .dynamics.plan import MotionPlan, plan_motion
 from .io.layered import load_background, read_layer
 from .mesh.meshes import LayerMesh, build_meshes
 from .mesh.skin import Skinner
+from .pose.pose import Poser
 from .raster.atlas import TextureAtlas, build_atlas
 from .raster.rasterizer import Rasterizer
 from .scene.parse import Scene
@@ -47,6 +49,9 @@ class PreparedRig:
         The layer textures cropped and packed as the rasterizer reads them, and the drawing list.
     background : ndarray or None
         (H, W, 4) float32 premultiplied linear background image; None for a colour (in the scene).
+    plan : MotionPlan
+        The dynamics plan: discretised oscillators, periodic states, gains, lean, checkpoints and the
+        wind's coefficients (computed on the device, so the store keys it by device).
     """
 
     scene: Scene
@@ -54,25 +59,29 @@ class PreparedRig:
     meshes: tuple
     atlas: TextureAtlas
     background: np.ndarray | None
+    plan: MotionPlan
 
     #: the dataclasses a stored prepared rig may hold (``io.prepared.unflatten``)
     @staticmethod
     def classes() -> dict:
+        from .dynamics.oscillator import Level
+        from .dynamics.wind import WindCoefficients
         from .scene.parse import Layer, Skeleton, Wind
 
-        return {c.__name__: c for c in (PreparedRig, Scene, Layer, Skeleton, Wind, Rig, LayerMesh, TextureAtlas)}
+        return {c.__name__: c for c in (PreparedRig, Scene, Layer, Skeleton, Wind, Rig, LayerMesh, TextureAtlas,
+                                        MotionPlan, Level, WindCoefficients)}
 
 
-def prepare(scene: Scene, *, memory_bytes: int | None = None) -> PreparedRig:
-    """Everything frame-independent of ``scene``: rig, meshes and bindings, texture atlas, background.
-
-    ``memory_bytes`` (the device's memory) decides whether float textures fit as float or as half.
-    """
+def prepare(scene: Scene, runtime) -> PreparedRig:
+    """Everything frame-independent of ``scene``: rig, meshes and bindings, texture atlas, background
+    and the dynamics plan (planned on ``runtime``'s device, whose memory also decides whether float
+    textures fit as float or as half)."""
     rig = build_rig(scene)
     textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]
     meshes = tuple(build_meshes(scene, rig, textures))
-    atlas = build_atlas(scene, textures, list(meshes), memory_bytes=memory_bytes)
-    return PreparedRig(scene=scene, rig=rig, meshes=meshes, atlas=atlas, background=load_background(scene))
+    atlas = build_atlas(scene, textures, list(meshes), memory_bytes=runtime.memory_bytes())
+    return PreparedRig(scene=scene, rig=rig, meshes=meshes, atlas=atlas, background=load_background(scene),
+                       plan=plan_motion(runtime, scene, rig))
 
 
 class Renderer:
@@ -88,18 +97,20 @@ class Renderer:
     def __init__(self, runtime, scene):
         self.runtime = runtime
         t0 = time.perf_counter()
-        prepared = scene if isinstance(scene, PreparedRig) else prepare(scene, memory_bytes=runtime.memory_bytes())
+        prepared = scene if isinstance(scene, PreparedRig) else prepare(scene, runtime)
         t1 = time.perf_counter()
         self.prepared = prepared
         self.scene = prepared.scene
         self.rig = prepared.rig
         self.meshes = list(prepared.meshes)
-        self.motion = Motion(runtime, self.scene, self.rig)
+        self.plan = prepared.plan
+        self.motion = Motion(runtime, self.rig, self.plan)
+        self.poser = Poser(runtime, self.rig, self.plan.r_max)
         t2 = time.perf_counter()
         self.skinner = Skinner(runtime, self.rig, self.meshes)
         self.raster = Rasterizer(runtime, self.scene, prepared.atlas, self.meshes, prepared.background)
         t3 = time.perf_counter()
-        self.timings = {"prepare_s": t1 - t0, "plan_dynamics_s": t2 - t1, "device_setup_s": t3 - t2,
+        self.timings = {"prepare_s": t1 - t0, "dynamics_setup_s": t2 - t1, "device_setup_s": t3 - t2,
                         "dynamics_s": 0.0, "skin_s": 0.0, "raster_s": 0.0}
 
     def render(self, frames, encoding: str = "float") -> list:
@@ -110,7 +121,7 @@ class Renderer:
         """
         frames = np.asarray(frames, dtype=np.int64)
         t0 = time.perf_counter()
-        points = self.motion.points_dev(frames)
+        points = self.poser.points_dev(self.motion, frames)
         t1 = time.perf_counter()
         vertices = self.skinner.vertices_dev(points)
         t2 = time.perf_counter()

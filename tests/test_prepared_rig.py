@@ -35,7 +35,9 @@ def entries(store: Path) -> list:
 
 
 def test_flatten_round_trip_is_exact(tiny_scene):
-    prepared = prepare(load_scene(tiny_scene))
+    from dyntex_cl.device.runtime import Runtime
+
+    prepared = prepare(load_scene(tiny_scene), Runtime.get())
     tree, arrays = flatten(prepared)
     json.dumps(tree)                                       # plain JSON, no pickle
     back = unflatten(json.loads(json.dumps(tree)), arrays, PreparedRig.classes())
@@ -48,6 +50,9 @@ def test_flatten_round_trip_is_exact(tiny_scene):
         assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
     assert back.atlas.layer_texels == prepared.atlas.layer_texels
     np.testing.assert_array_equal(back.rig.rest_points, prepared.rig.rest_points)
+    for a, b in zip(back.plan.levels, prepared.plan.levels):
+        np.testing.assert_array_equal(a.ckpt, b.ckpt)
+    np.testing.assert_array_equal(back.plan.wind.g_phase, prepared.plan.wind.g_phase)
     with pytest.raises(CorruptEntry, match="unknown class"):
         unflatten(tree, arrays, {})
 

@@ -298,6 +298,7 @@ def simulate_command(args) -> int:
     from ..io.motion_cache import write_motion_cache
     from ..mesh.meshes import mesh_arrays
     from ..mesh.skin import Skinner
+    from ..pose.pose import Poser
 
     scene, prepared, cache = open_scene(args.scene, args)
     frames = parse_frames(args.frames, scene.loop_frames)
@@ -314,7 +315,8 @@ def simulate_command(args) -> int:
     prepared = prepared_rig(scene, prepared, cache)
     print_note(cache, args.quiet)
     rig = prepared.rig
-    motion = Motion(rt, scene, rig)
+    motion = Motion(rt, rig, prepared.plan)
+    poser = Poser(rt, rig, prepared.plan.r_max)
     if not args.quiet:
         for note in motion.notes:
             print(f"note: {note}")
@@ -322,9 +324,9 @@ def simulate_command(args) -> int:
     if args.with_mesh:
         meshes = list(prepared.meshes)
         skinner = Skinner(rt, rig, meshes)
-        extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(motion.points_dev(chunk)))  # noqa: E731
+        extra = lambda chunk: mesh_arrays(meshes, skinner.vertices(poser.points_dev(motion, chunk)))  # noqa: E731
     _make_folders([out])
-    write_motion_cache(out, scene, rig, motion, frames, extra_arrays=extra)
+    write_motion_cache(out, scene, rig, motion, poser, frames, extra_arrays=extra)
     if not args.quiet:
         print(f"wrote {out}: {len(frames)} frames, {rig.count} skeletons in {time.perf_counter() - t0:.2f} s")
     return 0

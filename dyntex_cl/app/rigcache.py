@@ -149,7 +149,7 @@ def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext) -> Prep
         return prepared
     from ..device.runtime import Runtime
 
-    prepared = prepare(scene, memory_bytes=Runtime.get(ctx.device_spec).memory_bytes())
+    prepared = prepare(scene, Runtime.get(ctx.device_spec))
     if ctx.store is None:
         return prepared
     try:
