@@ -29,11 +29,8 @@ def main():
     ap.add_argument("--device", default=None)
     args = ap.parse_args()
 
-    from dyntex_cl.app.demo import write_demo
-    from dyntex_cl.pipeline import Renderer
-from dyntex_cl.app.commands import render_command
-    from dyntex_cl.device.runtime import Runtime
-    from dyntex_cl.scene.parse import load_scene
+    from dyntex_cl import Renderer, Runtime, load_scene, write_demo
+    from dyntex_cl.app.commands import render_command
 
     w, h = map(int, args.size.split("x"))
     tmp = Path(tempfile.mkdtemp(prefix="dyntex-bench-"))

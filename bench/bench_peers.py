@@ -246,8 +246,7 @@ def time_ours(renderer, frames: np.ndarray, encoding: str, repeats: int):
 
 def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: int):
     from dyntex_cl.io.layered import load_background, read_layer
-    from dyntex_cl.pipeline import Renderer
-    from dyntex_cl.scene.parse import load_scene
+    from dyntex_cl import Renderer, load_scene
 
     folder = tmp / f"demo-{skeletons}"
     py = [sys.executable, "-m", "dyntex_cl"]
@@ -294,7 +293,7 @@ def main():
 
     import moderngl
 
-    from dyntex_cl.device.runtime import Runtime
+    from dyntex_cl import Runtime
 
     ctx = moderngl.create_context(standalone=True, backend="egl")
     renderer = ctx.info["GL_RENDERER"]

@@ -32,24 +32,24 @@ def _size(text: str):
         raise InputError(f"--size: got '{text}'; expected WIDTHxHEIGHT, e.g. 1280x720") from None
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="dyntex", description="Physically based, seamlessly looping 2D plant animation on OpenCL.")
-    p.add_argument("--version", action="version", version=f"dyntex-cl {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+def memory_opt(sp):    # issue 9: budgets checked before any work (dyntex_cl/budget.py)
+    sp.add_argument("--max-memory", metavar="SIZE", help="memory budget, e.g. 8G or 512M, for the host and "
+                    "the device (default: half the physical memory; the device's memory)")
 
-    def memory_opt(sp):    # issue 9: budgets checked before any work (dyntex_cl/budget.py)
-        sp.add_argument("--max-memory", metavar="SIZE", help="memory budget, e.g. 8G or 512M, for the host and "
-                        "the device (default: half the physical memory; the device's memory)")
 
-    def cache_opt(sp):     # issue 11: prepared rigs kept, keyed by content (app/rigcache.py)
-        sp.add_argument("--cache", metavar="DIR", help="prepared-rig store (default: DYNTEX_CACHE, else the "
-                        "user cache folder); shared farm storage is fine")
-        sp.add_argument("--no-cache", action="store_true", help="neither read nor write the prepared-rig store")
+def cache_opt(sp):     # issue 11: prepared rigs kept, keyed by content (app/rigcache.py)
+    sp.add_argument("--cache", metavar="DIR", help="prepared-rig store (default: DYNTEX_CACHE, else the "
+                    "user cache folder); shared farm storage is fine")
+    sp.add_argument("--no-cache", action="store_true", help="neither read nor write the prepared-rig store")
 
-    def device_opt(sp):
-        sp.add_argument("--device", help="OpenCL device: 'PLATFORM:DEVICE' indices or part of its name "
-                        "(default: PYOPENCL_CTX, else the first GPU, else the first CPU)")
 
+def device_opt(sp):
+    sp.add_argument("--device", help="OpenCL device: 'PLATFORM:DEVICE' indices or part of its name "
+                    "(default: PYOPENCL_CTX, else the first GPU, else the first CPU)")
+
+
+def _render_parser(sub) -> None:
+    """``dyntex render`` and its options."""
     r = sub.add_parser("render", help="render frames of the loop (no SCENE: the built-in demo)")
     r.add_argument("scene", nargs="?", help="scene.toml (or a folder holding one); default: the built-in demo")
     r.add_argument("-o", "--output", default="dyntex_out/frame.####.png",
@@ -76,6 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
     device_opt(r)
     memory_opt(r)
     cache_opt(r)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="dyntex", description="Physically based, seamlessly looping 2D plant animation on OpenCL.")
+    p.add_argument("--version", action="version", version=f"dyntex-cl {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    _render_parser(sub)
 
     s = sub.add_parser("simulate", help="write the motion cache (.npz) of a scene")
     s.add_argument("scene")

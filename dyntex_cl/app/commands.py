@@ -28,8 +28,7 @@ from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_fram
 from ..io.writer import (EXR_COMPRESSIONS, EXR_LEVELLED, TIFF_COMPRESSIONS, FrameWriter, Interrupt,
                      check_compression, check_output_path, format_options, frame_file_ok, refuse_folder,
                      refuse_inputs, write_bytes_atomic)
-from ..scene.rig import build_rig
-from ..scene.parse import Scene, load_scene
+from ..scene.parse import Scene
 
 
 

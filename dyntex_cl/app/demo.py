@@ -44,6 +44,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
@@ -486,6 +487,14 @@ def _paint_background(lay: _Layout, rng, shadows=()) -> np.ndarray:
 
 def _tree(lay: _Layout, rng) -> _Sprite:
     """A trunk with branch skeletons (children of the trunk) and foliage on them, as one sprite."""
+    trunk = _trunk(lay, rng)                       # the random stream is drawn in this order
+    branches = _tree_branches(lay, trunk, rng)
+    twigs, clumps = _foliage(lay, trunk, branches, rng)
+    return _paint_tree(lay, trunk, branches, twigs, clumps, rng)
+
+
+def _trunk(lay: _Layout, rng) -> SimpleNamespace:
+    """The trunk: its curved axis, radius, buttress roots and skeleton."""
     u = lay.unit
     length = 0.55 * 720 * u
     root = np.array([lay.tree_x, lay.tree_root_y])
@@ -509,7 +518,13 @@ def _tree(lay: _Layout, rng) -> _Sprite:
     trunk_f = round(rng.uniform(0.32, 0.42), 3)
     trunk = _Skeleton("tree-trunk", trunk_pts, freq_hz=trunk_f, amplitude_px=0.012 * length,
                       damping_time_s=rng.uniform(2.5, 3.0), lean_px=0.008 * length, modes=_modes_for(trunk_f, 2, 3))
+    return SimpleNamespace(length=length, axis=axis, radius=radius, r_base=r_base, r_top=r_top, drawn=drawn,
+                           drawn_r=drawn_r, roots=roots, pts=trunk_pts, skeleton=trunk)
 
+
+def _tree_branches(lay: _Layout, t: SimpleNamespace, rng) -> list:
+    """Branch skeletons, children of the trunk, alternating sides up the trunk."""
+    length, r_base, r_top, trunk_pts, trunk = t.length, t.r_base, t.r_top, t.pts, t.skeleton
     branches = []
     heights = np.linspace(0.38, 0.9, lay.n_branches) + rng.uniform(-0.03, 0.03, lay.n_branches)
     first_side = 1 if rng.random() < 0.5 else -1
@@ -529,7 +544,12 @@ def _tree(lay: _Layout, rng) -> _Sprite:
                        amplitude_px=rng.uniform(0.03, 0.05) * blen, damping_time_s=rng.uniform(1.2, 2.0),
                        lean_px=rng.uniform(0.01, 0.02) * blen, modes=_modes_for(f, 2, 3), parent=trunk.name)
         branches.append((sk, baxis, br, side))
+    return branches
 
+
+def _foliage(lay: _Layout, t: SimpleNamespace, branches: list, rng) -> tuple:
+    """Twigs and leaf clumps: ``(twigs, clumps)``; every clump disk covers its anchor on the wood."""
+    u, trunk_pts = lay.unit, t.pts
     # Foliage anchors: points on the branches' outer halves, on twigs, and the crown top.
     twigs = []
     anchors = []
@@ -562,6 +582,12 @@ def _tree(lay: _Layout, rng) -> _Sprite:
                     off *= lim / max(norm, 1e-9)
                 disks.append((anchor + off, r, tier))
         clumps.append(disks)
+    return twigs, clumps
+
+
+def _paint_tree(lay: _Layout, wood: SimpleNamespace, branches: list, twigs: list, clumps: list, rng) -> _Sprite:
+    """Paint wood then foliage, dark undersides first, into one sprite."""
+    drawn, drawn_r, roots, axis, radius = wood.drawn, wood.drawn_r, wood.roots, wood.axis, wood.radius
 
     def box(points, r):
         return (points[:, 0].min() - r, points[:, 1].min() - r, points[:, 0].max() + r, points[:, 1].max() + r)
@@ -594,7 +620,7 @@ def _tree(lay: _Layout, rng) -> _Sprite:
                 if t == tier:
                     lo, hi = greens[tier]
                     cv.disk(c, r, lo + (hi - lo) * rng.random())
-    return _Sprite.from_canvas(cv, [trunk] + [b[0] for b in branches], depth=lay.tree_root_y)
+    return _Sprite.from_canvas(cv, [wood.skeleton] + [b[0] for b in branches], depth=lay.tree_root_y)
 
 
 def _arc_length(poly) -> float:
@@ -672,6 +698,17 @@ def _bamboo(lay: _Layout, rng) -> list:
 
 def _grass(lay: _Layout, rng) -> tuple:
     """Grass blades (a few with a flower), one sprite each; returns (far, near) sprite lists."""
+    shapes = _grass_shapes(lay, rng)
+    colours = _grass_colours(shapes, rng)          # the random streams are drawn in this order
+    kinematics = _grass_kinematics(shapes, rng)
+    sprites = _paint_grass(shapes, colours, kinematics)
+    far = [sp for sp, y in zip(sprites, shapes.root_y) if y < lay.tree_root_y]
+    near = [sp for sp, y in zip(sprites, shapes.root_y) if y >= lay.tree_root_y]
+    return far, near
+
+
+def _grass_shapes(lay: _Layout, rng) -> SimpleNamespace:
+    """Where each blade stands and how it is drawn: roots, lengths, radii, tufts, curves."""
     n = lay.n_grass
     W, H = lay.width, lay.height
     u = lay.unit
@@ -722,7 +759,13 @@ def _grass(lay: _Layout, rng) -> tuple:
     dirn /= np.maximum(np.hypot(dirn[..., 0], dirn[..., 1]), 1e-9)[..., None]
     drawn = np.concatenate([(t_axes[:, :, 0] - dirn * 0.6 * t_r0[..., None])[:, :, None], t_axes], axis=2)
     drawn_r = np.concatenate([radii[..., :1], radii], axis=2)
+    return SimpleNamespace(n=n, tuft=tuft, depth01=depth01, root_y=root_y, length=length, r0=r0, axes=axes,
+                           drawn=drawn, drawn_r=drawn_r)
 
+
+def _grass_colours(g: SimpleNamespace, rng) -> SimpleNamespace:
+    """Blade and flower colours, jittered and fading to the haze with distance."""
+    n, tuft, depth01, r0 = g.n, g.tuft, g.depth01, g.r0
     # Colours: green or dry, jittered, fading to the haze with distance (aerial perspective).
     dry = rng.random(n) < 0.12
     base = np.where(dry[:, None], _lin((0.42, 0.40, 0.16)), _lin((0.17, 0.33, 0.08)))
@@ -738,7 +781,13 @@ def _grass(lay: _Layout, rng) -> tuple:
     petal_rgb = petals[rng.integers(len(petals), size=n)] * (1 - mix) + haze * mix
     heart_rgb = _lin((0.85, 0.62, 0.12)) * (1 - mix) + haze * mix
     flower_r = np.where(flower, np.maximum(r0 * rng.uniform(1.3, 2.0, n), 1.6), 0.0)
+    return SimpleNamespace(base=base, tip=tip, flower=flower, petal_rgb=petal_rgb, heart_rgb=heart_rgb,
+                           flower_r=flower_r)
 
+
+def _grass_kinematics(g: SimpleNamespace, rng) -> SimpleNamespace:
+    """Frequency, amplitude, damping and lean of each blade."""
+    n, length = g.n, g.length
     # Kinematics: longer blades are slower, 3 Hz for the shortest down to 1 Hz for the longest.
     lmin, lmax = float(length.min()), float(length.max())
     frac = (length - lmin) / (lmax - lmin) if lmax > lmin else np.full(n, 0.5)
@@ -746,7 +795,14 @@ def _grass(lay: _Layout, rng) -> tuple:
     amplitude = rng.uniform(0.03, 0.06, n) * length
     damping = rng.uniform(0.8, 1.6, n)
     lean = rng.uniform(0.01, 0.03, n) * length
+    return SimpleNamespace(freq=freq, amplitude=amplitude, damping=damping, lean=lean)
 
+
+def _paint_grass(g: SimpleNamespace, c: SimpleNamespace, k: SimpleNamespace) -> list:
+    """One sprite per blade (tuft), painted in batches of boxes of similar size."""
+    n, tuft, r0, axes, drawn, drawn_r, root_y = g.n, g.tuft, g.r0, g.axes, g.drawn, g.drawn_r, g.root_y
+    base, tip, flower, petal_rgb, heart_rgb, flower_r = c.base, c.tip, c.flower, c.petal_rgb, c.heart_rgb, c.flower_r
+    freq, amplitude, damping, lean = k.freq, k.amplitude, k.damping, k.lean
     # Each blade gets its own small box; boxes of similar size are painted together as one
     # (B, h, w) batch, which is what makes 20,000 blades take seconds.
     pad = (r0 + _FIELD_REACH_PX + flower_r + 1.0)[:, None]
@@ -795,9 +851,7 @@ def _grass(lay: _Layout, rng) -> tuple:
                            lean_px=float(lean[b]), modes=_modes_for(float(freq[b]), 1, 2))
             sprites[b] = _Sprite(int(bx0[b]), int(by0[b]), pixels[j].copy(), pixels[j, ..., 3] > 0, gap[j].copy(),
                                  [sk], depth=float(root_y[b]))
-    far = [sp for sp, y in zip(sprites, root_y) if y < lay.tree_root_y]
-    near = [sp for sp, y in zip(sprites, root_y) if y >= lay.tree_root_y]
-    return far, near
+    return sprites
 
 
 def _grass_budget(sprites) -> int:
@@ -909,6 +963,24 @@ def write_demo(directory, skeletons: int = DEMO_DEFAULT_SKELETONS, size=DEMO_DEF
     if directory.exists() and not directory.is_dir():
         raise InputError(f"{directory}: exists and is not a folder")
     lay = _layout(W, H, skeletons)
+    background, groups = _paint(lay, seed)
+    directory.mkdir(parents=True, exist_ok=True)
+    write_image(directory / "background.png", background, unassociated=True)
+    lines = _scene_header(skeletons, W, H, seed)
+    for group, layers in groups:
+        for li, sprites in enumerate(layers):
+            name = "tree" if group == "tree" else f"{group}-{li:02d}"
+            lines += _write_layer(directory, name, sprites)
+    path = directory / "scene.toml"
+    from ..io.writer import write_bytes_atomic
+
+    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode("utf-8"))   # whole and checked, or not at all
+    return path
+
+
+def _paint(lay, seed: int) -> tuple:
+    """The background image and the layer groups (back to front) of sprites, from independent streams."""
+    W = lay.width
     # Independent streams per part: from 40 skeletons up, N changes the grass only.
     bg_seq, tree_seq, bamboo_seq, grass_seq, place_seq = np.random.SeedSequence(seed).spawn(5)
     tree = _tree(lay, np.random.default_rng(tree_seq))
@@ -927,10 +999,11 @@ def write_demo(directory, skeletons: int = DEMO_DEFAULT_SKELETONS, size=DEMO_DEF
     groups.append(("bamboo", _place(bamboo, 3)[0]))
     if near:
         groups.append(("meadow-near", _place(near, _grass_budget(near), (1.0, W - 1.0), place_rng)[0]))
+    return background, groups
 
-    directory.mkdir(parents=True, exist_ok=True)
-    write_image(directory / "background.png", background, unassociated=True)
-    lines = [
+
+def _scene_header(skeletons: int, W: int, H: int, seed: int) -> list:
+    return [
         f"# dyntex-cl demo scene: write_demo(skeletons={skeletons}, size=({W}, {H}), seed={seed})",
         "# Background image behind everything; layers back to front.",
         "",
@@ -949,32 +1022,29 @@ def write_demo(directory, skeletons: int = DEMO_DEFAULT_SKELETONS, size=DEMO_DEF
         f"gust_size = {_fmt(0.3 * W, 1)}",
         "strength = 1.0",
     ]
-    for group, layers in groups:
-        for li, sprites in enumerate(layers):
-            name = "tree" if group == "tree" else f"{group}-{li:02d}"
-            x0 = min(s.x0 + s.dx for s in sprites) - _LAYER_MARGIN_PX
-            y0 = min(s.y0 for s in sprites) - _LAYER_MARGIN_PX
-            x1 = max(s.x0 + s.dx + s.mask.shape[1] for s in sprites) + _LAYER_MARGIN_PX
-            y1 = max(s.y0 + s.mask.shape[0] for s in sprites) + _LAYER_MARGIN_PX
-            img = np.zeros((y1 - y0, x1 - x0, 4), np.uint8)
-            for s in sprites:
-                j, i = s.y0 - y0, s.x0 + s.dx - x0
-                win = img[j:j + s.mask.shape[0], i:i + s.mask.shape[1]]
-                win[s.mask] = s.pixels[s.mask]            # sprites of a layer never overlap
-            write_image(directory / f"{name}.png", img, unassociated=True)
-            lines += ["", "[[layers]]", f'name = "{name}"', f'image = "{name}.png"', f"offset = [{x0}, {y0}]"]
-            for s in sorted(sprites, key=lambda s: s.depth):
-                for sk in s.skeletons:
-                    pts = sk.points - [x0 - s.dx, y0]
-                    lines += ["", "[[layers.skeletons]]", f'name = "{sk.name}"',
-                              "points = [" + ", ".join(f"[{_fmt(p[0], 2)}, {_fmt(p[1], 2)}]" for p in pts) + "]",
-                              f"frequency = {_fmt(sk.freq_hz)}", f"amplitude = {_fmt(sk.amplitude_px, 2)}",
-                              f"damping_time = {_fmt(sk.damping_time_s, 2)}", f"lean = {_fmt(sk.lean_px, 2)}",
-                              f"modes = {sk.modes}"]
-                    if sk.parent:
-                        lines.append(f'parent = "{sk.parent}"')
-    path = directory / "scene.toml"
-    from ..io.writer import write_bytes_atomic
 
-    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode("utf-8"))   # whole and checked, or not at all
-    return path
+
+def _write_layer(directory: Path, name: str, sprites) -> list:
+    """Paint one layer's sprites into its image (written now); return its scene-file lines."""
+    x0 = min(s.x0 + s.dx for s in sprites) - _LAYER_MARGIN_PX
+    y0 = min(s.y0 for s in sprites) - _LAYER_MARGIN_PX
+    x1 = max(s.x0 + s.dx + s.mask.shape[1] for s in sprites) + _LAYER_MARGIN_PX
+    y1 = max(s.y0 + s.mask.shape[0] for s in sprites) + _LAYER_MARGIN_PX
+    img = np.zeros((y1 - y0, x1 - x0, 4), np.uint8)
+    for s in sprites:
+        j, i = s.y0 - y0, s.x0 + s.dx - x0
+        win = img[j:j + s.mask.shape[0], i:i + s.mask.shape[1]]
+        win[s.mask] = s.pixels[s.mask]            # sprites of a layer never overlap
+    write_image(directory / f"{name}.png", img, unassociated=True)
+    lines = ["", "[[layers]]", f'name = "{name}"', f'image = "{name}.png"', f"offset = [{x0}, {y0}]"]
+    for s in sorted(sprites, key=lambda s: s.depth):
+        for sk in s.skeletons:
+            pts = sk.points - [x0 - s.dx, y0]
+            lines += ["", "[[layers.skeletons]]", f'name = "{sk.name}"',
+                      "points = [" + ", ".join(f"[{_fmt(p[0], 2)}, {_fmt(p[1], 2)}]" for p in pts) + "]",
+                      f"frequency = {_fmt(sk.freq_hz)}", f"amplitude = {_fmt(sk.amplitude_px, 2)}",
+                      f"damping_time = {_fmt(sk.damping_time_s, 2)}", f"lean = {_fmt(sk.lean_px, 2)}",
+                      f"modes = {sk.modes}"]
+            if sk.parent:
+                lines.append(f'parent = "{sk.parent}"')
+    return lines

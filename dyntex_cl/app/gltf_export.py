@@ -589,84 +589,101 @@ def export_command(args) -> int:
     return 0
 
 
-def _build(scene, plan, textures, keys, fps, background, *, animate):
-    import pygltflib as g
+U8, U16, U32, F32 = 5121, 5123, 5125, 5126        # glTF component types
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 
-    W, H = scene.width, scene.height
-    blob = bytearray()
-    doc = g.GLTF2(asset=g.Asset(version="2.0", generator="dyntex-cl export"))
-    doc.extensionsUsed = ["KHR_materials_unlit"]
-    images = []      # (image index, name, png bytes)
 
-    def view(data: bytes, target=None):
-        while len(blob) % 4:
-            blob.append(0)
-        doc.bufferViews.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target))
-        blob.extend(data)
-        return len(doc.bufferViews) - 1
+class _Document:
+    """A glTF document under construction: one binary buffer, accessors, textures, materials, nodes."""
 
-    def accessor(a, ctype, atype, target=None, minmax=False, normalized=False):
+    def __init__(self):
+        import pygltflib as g
+
+        self.g = g
+        self.blob = bytearray()
+        self.doc = g.GLTF2(asset=g.Asset(version="2.0", generator="dyntex-cl export"))
+        self.doc.extensionsUsed = ["KHR_materials_unlit"]
+        self.images = []      # (image index, name, png bytes)
+        self.scene_nodes = []
+
+    def view(self, data: bytes, target=None) -> int:
+        while len(self.blob) % 4:
+            self.blob.append(0)
+        self.doc.bufferViews.append(self.g.BufferView(buffer=0, byteOffset=len(self.blob), byteLength=len(data),
+                                                      target=target))
+        self.blob.extend(data)
+        return len(self.doc.bufferViews) - 1
+
+    def accessor(self, a, ctype, atype, target=None, minmax=False, normalized=False) -> int:
         a = np.ascontiguousarray(a)
-        bv = view(a.tobytes(), target)
+        bv = self.view(a.tobytes(), target)
         kw = {}
         if minmax:
             flat = a.reshape(len(a), -1)
             kw = dict(min=flat.min(axis=0).tolist(), max=flat.max(axis=0).tolist())
-        doc.accessors.append(g.Accessor(bufferView=bv, componentType=ctype, count=len(a), type=atype,
-                                        normalized=normalized or None, **kw))
-        return len(doc.accessors) - 1
+        self.doc.accessors.append(self.g.Accessor(bufferView=bv, componentType=ctype, count=len(a), type=atype,
+                                                  normalized=normalized or None, **kw))
+        return len(self.doc.accessors) - 1
 
-    def texture(name, rgba8):
+    def texture(self, name, rgba8) -> int:
+        g, doc = self.g, self.doc
         png = _png(rgba8)
-        images.append((len(doc.images), name, png))
+        self.images.append((len(doc.images), name, png))
         doc.images.append(g.Image(name=name, mimeType="image/png"))
         if not doc.samplers:
             doc.samplers.append(g.Sampler(magFilter=9729, minFilter=9729, wrapS=33071, wrapT=33071))
         doc.textures.append(g.Texture(sampler=0, source=len(doc.images) - 1))
         return len(doc.textures) - 1
 
-    def material(name, factor, tex=None):
+    def material(self, name, factor, tex=None) -> int:
+        g = self.g
         pbr = g.PbrMetallicRoughness(baseColorFactor=[float(c) for c in factor], metallicFactor=0.0,
                                      roughnessFactor=1.0,
                                      baseColorTexture=g.TextureInfo(index=tex) if tex is not None else None)
-        doc.materials.append(g.Material(name=name, pbrMetallicRoughness=pbr, alphaMode="BLEND", doubleSided=True,
-                                        extensions={"KHR_materials_unlit": {}}))
-        return len(doc.materials) - 1
+        self.doc.materials.append(g.Material(name=name, pbrMetallicRoughness=pbr, alphaMode="BLEND",
+                                             doubleSided=True, extensions={"KHR_materials_unlit": {}}))
+        return len(self.doc.materials) - 1
 
-    scene_nodes = []
-    U16, U32, F32, U8 = 5123, 5125, 5126, 5121
-    if background is not None:
-        quad = np.array([[0, 0, -LAYER_DZ], [W, 0, -LAYER_DZ], [W, H, -LAYER_DZ], [0, H, -LAYER_DZ]], np.float32)
-        uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
-        if background[0] == "image":
-            mat = material("background", [1, 1, 1, 1], texture("background", _srgb8_straight(background[1])))
-        else:
-            r, gg, b, a = background[1]
-            mat = material("background", [r / a, gg / a, b / a, a])       # straight linear, as glTF's factor is
-        attrs = g.Attributes(POSITION=accessor(quad, F32, "VEC3", 34962, minmax=True),
-                             TEXCOORD_0=accessor(uv, F32, "VEC2", 34962))
-        idx = accessor(np.array([0, 1, 2, 0, 2, 3], np.uint16), U16, "SCALAR", 34963)
-        doc.meshes.append(g.Mesh(name="background", primitives=[g.Primitive(attributes=attrs, indices=idx,
-                                                                            material=mat)]))
-        doc.nodes.append(g.Node(name="background", mesh=len(doc.meshes) - 1))
-        scene_nodes.append(len(doc.nodes) - 1)
+    def mesh_node(self, name, attrs: dict, indices: int, material: int, skin=None) -> None:
+        g = self.g
+        prim = g.Primitive(attributes=g.Attributes(**attrs), indices=indices, material=material)
+        self.doc.meshes.append(g.Mesh(name=name, primitives=[prim]))
+        self.doc.nodes.append(g.Node(name=name, mesh=len(self.doc.meshes) - 1, skin=skin))
+        self.scene_nodes.append(len(self.doc.nodes) - 1)
 
-    # joints: nodes with local TRS at key 0 (the rest of the keys go to the animation)
+
+def _add_background(d: _Document, scene, background) -> None:
+    """The still background quad, behind layer 0: an image (textured) or a colour (material factor)."""
+    W, H = scene.width, scene.height
+    quad = np.array([[0, 0, -LAYER_DZ], [W, 0, -LAYER_DZ], [W, H, -LAYER_DZ], [0, H, -LAYER_DZ]], np.float32)
+    uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
+    if background[0] == "image":
+        mat = d.material("background", [1, 1, 1, 1], d.texture("background", _srgb8_straight(background[1])))
+    else:
+        r, gg, b, a = background[1]
+        mat = d.material("background", [r / a, gg / a, b / a, a])       # straight linear, as glTF's factor is
+    attrs = dict(POSITION=d.accessor(quad, F32, "VEC3", ARRAY_BUFFER, minmax=True),
+                 TEXCOORD_0=d.accessor(uv, F32, "VEC2", ARRAY_BUFFER))
+    idx = d.accessor(np.array([0, 1, 2, 0, 2, 3], np.uint16), U16, "SCALAR", ELEMENT_ARRAY_BUFFER)
+    d.mesh_node("background", attrs, idx, mat)
+
+
+def _joint_keys(plan):
+    """Local TRS of every joint at every key: ``(parent, t3, q, moving, ibm)`` (float32)."""
     parent, rest, glob = plan.J.arrays()
     Jn = len(parent)
-    p_glob = glob                                      # (F, J, 3)
-    loc_ang = p_glob[..., 0].copy()
-    loc_t = p_glob[..., 1:].copy()
+    loc_ang = glob[..., 0].copy()
+    loc_t = glob[..., 1:].copy()
     for i, p in enumerate(parent):
         if p >= 0:
-            loc_ang[:, i] = p_glob[:, i, 0] - p_glob[:, p, 0]
-            loc_t[:, i] = _inverse_apply(p_glob[:, p], p_glob[:, i, 1:])
+            loc_ang[:, i] = glob[:, i, 0] - glob[:, p, 0]
+            loc_t[:, i] = _inverse_apply(glob[:, p], glob[:, i, 1:])
     q = _quat_z(loc_ang).astype(np.float32)
     q /= np.linalg.norm(q.astype(np.float64), axis=-1, keepdims=True).astype(np.float32)
     t3 = np.concatenate([loc_t, np.zeros(loc_t.shape[:-1] + (1,))], axis=-1).astype(np.float32)
     # A joint whose local translation (or rotation) moves by less than STILL_* over the loop is written
     # still, at its first key: a chain joint's offset from its parent is a rest segment, constant but for
-    # float32 rounding of the posed points. The self-check below evaluates exactly what is written.
+    # float32 rounding of the posed points. The self-check evaluates exactly what is written.
     moving = {"translation": np.abs(t3 - t3[:1]).max(axis=(0, 2), initial=0.0) > STILL_TRANSLATION_PX,
               "rotation": np.abs(q - q[:1]).max(axis=(0, 2), initial=0.0) > STILL_ROTATION}
     t3[:, ~moving["translation"]] = t3[:1, ~moving["translation"]]
@@ -676,104 +693,132 @@ def _build(scene, plan, textures, keys, fps, background, *, animate):
         c, s = np.cos(rest[i, 0]), np.sin(rest[i, 0])
         ibm[i] = [[c, s, 0, -(c * rest[i, 1] + s * rest[i, 2])], [-s, c, 0, -(-s * rest[i, 1] + c * rest[i, 2])],
                   [0, 0, 1, 0], [0, 0, 0, 1]]
-    ibm = ibm.astype(np.float32)
-    first_joint = len(doc.nodes)
+    return parent, t3, q, moving, ibm.astype(np.float32)
+
+
+def _add_joints(d: _Document, plan, parent, t3, q, ibm) -> int:
+    """The joint nodes (TRS at key 0) and the skin; returns the first joint's node index."""
+    g = d.g
+    Jn = len(parent)
+    first_joint = len(d.doc.nodes)
     children = [[] for _ in range(Jn)]
     for i, p in enumerate(parent):
         if p >= 0:
             children[p].append(first_joint + i)
-    skinned = plan.J.glob and len(plan.JI) > 0 and animate
-    if skinned:
-        for i in range(Jn):
-            doc.nodes.append(g.Node(name=plan.J.names[i], translation=t3[0, i].tolist(), rotation=q[0, i].tolist(),
-                                    children=children[i] or None))
-        scene_nodes.append(first_joint)
-        doc.skins.append(g.Skin(name="rig", joints=list(range(first_joint, first_joint + Jn)), skeleton=first_joint,
-                                inverseBindMatrices=accessor(np.transpose(ibm, (0, 2, 1)).reshape(Jn, 16), F32,
+    for i in range(Jn):
+        d.doc.nodes.append(g.Node(name=plan.J.names[i], translation=t3[0, i].tolist(), rotation=q[0, i].tolist(),
+                                  children=children[i] or None))
+    d.scene_nodes.append(first_joint)
+    d.doc.skins.append(g.Skin(name="rig", joints=list(range(first_joint, first_joint + Jn)), skeleton=first_joint,
+                              inverseBindMatrices=d.accessor(np.transpose(ibm, (0, 2, 1)).reshape(Jn, 16), F32,
                                                              "MAT4")))
+    return first_joint
 
-    # meshes
-    Mj = joint_matrices(parent, t3, q, ibm) if skinned else None
-    start = 0
-    max_err = 0.0
-    rest_all = []
+
+def _skin_attributes(d: _Document, plan, sl, Jn) -> tuple:
+    """JOINTS_k / WEIGHTS_k accessors of the vertices ``sl``; weights summing to 1 in float32."""
+    JI, JW = plan.JI[sl], plan.JW[sl].astype(np.float32)
+    # sum exactly 1 as far as float32 goes: the rounding residue onto the largest (first) weight
+    JW[:, 0] = (1.0 - JW[:, 1:].astype(np.float64).sum(axis=1)).astype(np.float32)
+    jtype, jdt = (U8, np.uint8) if Jn <= 256 else ((U16, np.uint16) if Jn <= 65536 else (None, None))
+    if jtype is None:
+        raise DyntexError(f"export: {Jn} joints; glTF joint indices stop at 65535")
+    attrs = {}
+    for k in range(JI.shape[1] // 4):
+        attrs[f"JOINTS_{k}"] = d.accessor(JI[:, 4 * k:4 * k + 4].astype(jdt), jtype, "VEC4", ARRAY_BUFFER)
+        attrs[f"WEIGHTS_{k}"] = d.accessor(JW[:, 4 * k:4 * k + 4], F32, "VEC4", ARRAY_BUFFER)
+    return attrs, JI, JW
+
+
+def _add_layer_meshes(d: _Document, scene, plan, textures, Mj, Jn) -> float:
+    """One mesh per layer that has one; returns the largest error of the skinned keys (px)."""
+    skinned = Mj is not None
+    start, max_err = 0, 0.0
     for li, (layer, m, tex) in enumerate(zip(scene.layers, plan.meshes, textures)):
         V = m.vertex_count
         if V == 0:
-            start += V
             continue
         sl = slice(start, start + V)
         pos = np.column_stack([plan.rest_gl[sl], np.full(V, LAYER_DZ * li)]).astype(np.float32)
-        rest_all.append(pos)
         h, w = tex.shape[:2]
         uv = (m.rest.astype(np.float64) / np.array([w, h], np.float64)).astype(np.float32)
-        mat = material(layer.name, [1, 1, 1, 1], texture(layer.name, _srgb8_straight(tex)))
-        attrs = dict(POSITION=accessor(pos, F32, "VEC3", 34962, minmax=True),
-                     TEXCOORD_0=accessor(uv, F32, "VEC2", 34962))
+        mat = d.material(layer.name, [1, 1, 1, 1], d.texture(layer.name, _srgb8_straight(tex)))
+        attrs = dict(POSITION=d.accessor(pos, F32, "VEC3", ARRAY_BUFFER, minmax=True),
+                     TEXCOORD_0=d.accessor(uv, F32, "VEC2", ARRAY_BUFFER))
         if skinned:
-            JI, JW = plan.JI[sl], plan.JW[sl].astype(np.float32)
-            # sum exactly 1 as far as float32 goes: the rounding residue onto the largest (first) weight
-            JW[:, 0] = (1.0 - JW[:, 1:].astype(np.float64).sum(axis=1)).astype(np.float32)
-            jtype, jdt = (U8, np.uint8) if Jn <= 256 else ((U16, np.uint16) if Jn <= 65536 else (None, None))
-            if jtype is None:
-                raise DyntexError(f"export: {Jn} joints; glTF joint indices stop at 65535")
-            for k in range(JI.shape[1] // 4):
-                attrs[f"JOINTS_{k}"] = accessor(JI[:, 4 * k:4 * k + 4].astype(jdt), jtype, "VEC4", 34962)
-                attrs[f"WEIGHTS_{k}"] = accessor(JW[:, 4 * k:4 * k + 4], F32, "VEC4", 34962)
+            skin_attrs, JI, JW = _skin_attributes(d, plan, sl, Jn)
+            attrs.update(skin_attrs)
         # simulate's triangles (a, b, c) written (c, b, a): flipping y turns them clockwise, and glTF's front
         # faces are counter-clockwise (engines that cull back faces despite doubleSided still show them)
         tri = m.triangles[:, ::-1]
         itype, idt = (U16, np.uint16) if V <= 65535 else (U32, np.uint32)
-        idx = accessor(tri.reshape(-1).astype(idt), itype, "SCALAR", 34963)
-        a = g.Attributes(**attrs)
-        doc.meshes.append(g.Mesh(name=layer.name, primitives=[g.Primitive(attributes=a, indices=idx, material=mat)]))
-        doc.nodes.append(g.Node(name=layer.name, mesh=len(doc.meshes) - 1, skin=0 if skinned else None))
-        scene_nodes.append(len(doc.nodes) - 1)
+        idx = d.accessor(tri.reshape(-1).astype(idt), itype, "SCALAR", ELEMENT_ARRAY_BUFFER)
+        d.mesh_node(layer.name, attrs, idx, mat, skin=0 if skinned else None)
         if skinned:
             got = evaluate_keys(Mj, JI, JW, pos)
-            want = plan.target[:, sl]
-            err = np.linalg.norm(got[..., :2] - want, axis=-1)
+            err = np.linalg.norm(got[..., :2] - plan.target[:, sl], axis=-1)
             max_err = max(max_err, float(err.max(initial=0.0)))
             max_err = max(max_err, float(np.abs(got[..., 2] - pos[None, :, 2]).max(initial=0.0)))
         else:
             max_err = max(max_err, float(np.abs(plan.target[:, sl] - plan.rest_gl[None, sl]).max(initial=0.0)))
         start += V
+    return max_err
 
-    # camera "frame": orthographic, exactly the W x H frame, above every layer, looking down -z
+
+def _add_camera(d: _Document, scene) -> None:
+    """Camera "frame": orthographic, exactly the W x H frame, above every layer, looking down -z."""
+    g, W, H = d.g, scene.width, scene.height
     zc = LAYER_DZ * len(scene.layers) + 10.0
-    doc.cameras.append(g.Camera(name="frame", type="orthographic",
-                                orthographic=g.Orthographic(xmag=W / 2, ymag=H / 2, znear=1.0, zfar=zc + 10.0)))
-    doc.nodes.append(g.Node(name="frame", camera=0, translation=[W / 2, H / 2, zc]))
-    scene_nodes.append(len(doc.nodes) - 1)
+    d.doc.cameras.append(g.Camera(name="frame", type="orthographic",
+                                  orthographic=g.Orthographic(xmag=W / 2, ymag=H / 2, znear=1.0, zfar=zc + 10.0)))
+    d.doc.nodes.append(g.Node(name="frame", camera=0, translation=[W / 2, H / 2, zc]))
+    d.scene_nodes.append(len(d.doc.nodes) - 1)
 
-    # animation "loop": one shared time accessor, one accessor per channel, no channel for a still joint
+
+def _add_animation(d: _Document, keys, fps, t3, q, moving, first_joint) -> None:
+    """Animation "loop": one shared time accessor, one accessor per channel, no channel for a still joint."""
+    g = d.g
+    times = (np.arange(keys.size, dtype=np.float64) / fps).astype(np.float32)
+    samplers, channels = [], []
+    t_acc = None
+    for i in range(t3.shape[1]):
+        for path, vals in (("translation", t3[:, i]), ("rotation", q[:, i])):
+            if not moving[path][i]:
+                continue
+            if t_acc is None:
+                t_acc = d.accessor(times, F32, "SCALAR", minmax=True)
+            out_acc = d.accessor(vals, F32, "VEC3" if path == "translation" else "VEC4")
+            samplers.append(g.AnimationSampler(input=t_acc, output=out_acc, interpolation="LINEAR"))
+            channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
+                                               target=g.AnimationChannelTarget(node=first_joint + i, path=path)))
+    if not channels:
+        # a rig that never moves (wind strength 0): the clip still exists and lasts F / fps, through one
+        # constant channel on the still root joint (glTF wants at least one channel per animation)
+        t_acc = d.accessor(times, F32, "SCALAR", minmax=True)
+        samplers.append(g.AnimationSampler(input=t_acc, output=d.accessor(q[:, 0], F32, "VEC4"),
+                                           interpolation="LINEAR"))
+        channels.append(g.AnimationChannel(sampler=0, target=g.AnimationChannelTarget(node=first_joint,
+                                                                                      path="rotation")))
+    d.doc.animations.append(g.Animation(name="loop", samplers=samplers, channels=channels))
+
+
+def _build(scene, plan, textures, keys, fps, background, *, animate):
+    """The glTF document of the loop: background, joints and skin, layer meshes, camera, animation."""
+    d = _Document()
+    if background is not None:
+        _add_background(d, scene, background)
+    parent, t3, q, moving, ibm = _joint_keys(plan)
+    skinned = plan.J.glob and len(plan.JI) > 0 and animate
+    first_joint = _add_joints(d, plan, parent, t3, q, ibm) if skinned else None
+    Mj = joint_matrices(parent, t3, q, ibm) if skinned else None
+    max_err = _add_layer_meshes(d, scene, plan, textures, Mj, len(parent))
+    _add_camera(d, scene)
     if skinned:
-        times = (np.arange(keys.size, dtype=np.float64) / fps).astype(np.float32)
-        samplers, channels = [], []
-        t_acc = None
-        for i in range(Jn):
-            for path, vals in (("translation", t3[:, i]), ("rotation", q[:, i])):
-                if not moving[path][i]:
-                    continue
-                if t_acc is None:
-                    t_acc = accessor(times, F32, "SCALAR", minmax=True)
-                out_acc = accessor(vals, F32, "VEC3" if path == "translation" else "VEC4")
-                samplers.append(g.AnimationSampler(input=t_acc, output=out_acc, interpolation="LINEAR"))
-                channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
-                                                   target=g.AnimationChannelTarget(node=first_joint + i, path=path)))
-        if not channels:
-            # a rig that never moves (wind strength 0): the clip still exists and lasts F / fps, through one
-            # constant channel on the still root joint (glTF wants at least one channel per animation)
-            t_acc = accessor(times, F32, "SCALAR", minmax=True)
-            samplers.append(g.AnimationSampler(input=t_acc, output=accessor(q[:, 0], F32, "VEC4"),
-                                               interpolation="LINEAR"))
-            channels.append(g.AnimationChannel(sampler=0, target=g.AnimationChannelTarget(node=first_joint,
-                                                                                          path="rotation")))
-        doc.animations.append(g.Animation(name="loop", samplers=samplers, channels=channels))
-    doc.scenes.append(g.Scene(name=scene.path.stem, nodes=scene_nodes))
-    doc.scene = 0
-    doc.buffers.append(g.Buffer(byteLength=len(blob)))
-    return doc, blob, images, max_err
+        _add_animation(d, keys, fps, t3, q, moving, first_joint)
+    d.doc.scenes.append(d.g.Scene(name=scene.path.stem, nodes=d.scene_nodes))
+    d.doc.scene = 0
+    d.doc.buffers.append(d.g.Buffer(byteLength=len(d.blob)))
+    return d.doc, d.blob, d.images, max_err
 
 
 def _write(out: Path, doc, blob, images, stem, inputs) -> dict:

@@ -2,7 +2,7 @@
  *
  * The host (dyntex_cl/runtime.py) passes the per-device tunables as -D
  * constants; a missing one is a build error here, never a silent default
- * (STYLE.md, reikna's habit).
+ * (docs/DESIGN.md, "Kernel interfaces").
  *
  *   DT_VEC_WIDTH   lanes of the explicit vector type used by the oscillator
  *                  recurrence (1, 2, 4, 8 or 16): 16/8 on CPUs, 1 on GPUs.

@@ -340,7 +340,7 @@ def discretise(omega, zeta, beta, step_s: float) -> Discretisation:
 
         * underdamped (``zeta < 1 - CRITICAL_BAND``): the rotation form
           ``P = e^{sigma h} [[cos wd h, sin wd h], [-sin wd h, cos wd h]]``
-          (STYLE.md habit 4: rounding its entries perturbs the eigenvalues by
+          (docs/DESIGN.md, float32 conventions: rounding its entries perturbs the eigenvalues by
           about one float32 ulp, where the two-coefficient form drifts);
         * overdamped (``zeta > 1 + CRITICAL_BAND``): the diagonal eigenbasis,
           ``P = diag(e^{l1 h}, e^{l2 h})``, exact however stiff the fast mode;

@@ -12,12 +12,11 @@ This module is the encoder only; ``app/loopfile.py`` drives a render into it.
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import DyntexError, InputError
+from ..errors import DyntexError
 
 CODECS = {  # extension -> (ffmpeg encoder, its options)
     ".mp4": ("libx264", ["-pix_fmt", "yuv420p", "-crf", "18", "-preset", "medium"]),

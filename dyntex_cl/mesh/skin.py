@@ -1,6 +1,6 @@
 """Skinning on the device: deformed skeleton polylines -> deformed mesh vertices (METHOD.md section 7).
 
-Stage order (STYLE.md habit 7): scene -> rig -> dynamics -> pose -> **skin** -> raster -> output.
+Stage order (docs/DESIGN.md): scene -> rig -> dynamics -> pose -> **skin** -> raster -> output.
 The bindings are planned by :mod:`dyntex_cl.mesh.meshes`; ``mesh/skin.cl`` moves every
 vertex of every layer for a batch of frames in one launch.
 

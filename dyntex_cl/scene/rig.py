@@ -1,6 +1,6 @@
 """The rig: every skeleton of a scene packed into flat arrays with offsets (METHOD.md section 8).
 
-Stage order (STYLE.md habit 7): scene -> **rig** -> dynamics -> pose -> skin -> raster -> output.
+Stage order (docs/DESIGN.md): scene -> **rig** -> dynamics -> pose -> skin -> raster -> output.
 The rig knows the scene and nothing after it.
 
 Layout

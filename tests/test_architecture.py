@@ -1,0 +1,139 @@
+"""The shape of the code (issue 10): stages import one way, no import cycle (imports inside functions
+count), units small enough to hold in one's head, every kernel beside the module that launches it."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parent.parent / "dyntex_cl"
+MAX_FUNCTION_LINES = 100
+MAX_CLASS_LINES = 300
+# A stage may import the stages before it, never those after (docs/DESIGN.md). Shared utilities
+# (errors, color, geometry, _version) and io/ (files in and out) sit below every stage.
+LAYERS = [
+    {"_version", "errors", "color", "geometry"},
+    {"device", "io"},
+    {"scene"},
+    {"dynamics"},
+    {"pose"},
+    {"mesh"},
+    {"raster"},
+    {"budget", "pipeline"},
+    {"app"},
+]
+
+
+def modules() -> dict:
+    out = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE.parent).with_suffix("")
+        name = ".".join(rel.parts)
+        if name.endswith(".__init__"):
+            name = name[: -len(".__init__")]
+        out[name] = path
+    return out
+
+
+def imports_of(name: str, path: Path) -> set:
+    """Every dyntex_cl module ``name`` imports, at any depth of the file (functions included)."""
+    tree = ast.parse(path.read_text())
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            if mod.startswith("dyntex_cl"):
+                found.add(mod)
+                for alias in node.names:
+                    found.add(f"{mod}.{alias.name}")
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.startswith("dyntex_cl"):
+                    found.add(alias.name)
+    return found
+
+
+def graph() -> dict:
+    mods = modules()
+    g = {}
+    for name, path in mods.items():
+        g[name] = {m for m in imports_of(name, path) if m in mods and m != name}
+    return g
+
+
+def layer_of(module: str) -> int:
+    part = module.split(".")[1] if module.count(".") else ""
+    for i, layer in enumerate(LAYERS):
+        if part in layer:
+            return i
+    return -1
+
+
+def test_the_import_graph_has_no_cycle():
+    g = graph()
+    state, stack, cycles = {}, [], []
+
+    def visit(n):
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(g[n]):
+            if state.get(m) == 1:
+                cycles.append(stack[stack.index(m):] + [m])
+            elif m not in state:
+                visit(m)
+        stack.pop()
+        state[n] = 2
+
+    for n in sorted(g):
+        if n not in state:
+            visit(n)
+    assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_stages_import_only_the_stages_before_them():
+    bad = []
+    for name, deps in graph().items():
+        if name == "dyntex_cl" or name == "dyntex_cl.__main__":
+            continue                           # the public face and the entry point see everything
+        for dep in deps:
+            if dep == "dyntex_cl":
+                bad.append(f"{name} imports the package face")
+            elif layer_of(dep) > layer_of(name):
+                bad.append(f"{name} imports {dep}")
+    assert not bad, "\n".join(sorted(bad))
+
+
+def test_units_are_small():
+    big = []
+    for name, path in modules().items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                lines = node.end_lineno - node.lineno + 1
+                limit = MAX_CLASS_LINES if isinstance(node, ast.ClassDef) else MAX_FUNCTION_LINES
+                if lines > limit:
+                    big.append(f"{name}.{node.name}: {lines} lines (limit {limit})")
+    assert not big, "\n".join(big)
+
+
+@pytest.mark.parametrize("source", sorted(p.relative_to(PACKAGE).as_posix() for p in PACKAGE.rglob("*.c[lh]")
+                                          if p.suffix in (".cl", ".h")) or ["none"])
+def test_each_kernel_sits_beside_a_module_that_builds_it(source):
+    folder = (PACKAGE / source).parent
+    if source.endswith(".h"):
+        return                                 # headers are included, not built
+    users = [p for p in folder.glob("*.py") if f'"{source}"' in p.read_text()]
+    assert users, f"no module in {folder.name}/ builds {source}"
+
+
+def test_no_path_outside_the_repository_is_cited():
+    bad = [str(p) for p in list(PACKAGE.rglob("*.py")) + list(PACKAGE.rglob("*.cl")) + list(PACKAGE.rglob("*.h"))
+           if "shared/docs" in p.read_text() or "STYLE.md" in p.read_text()]
+    assert not bad, bad
