@@ -120,7 +120,7 @@ def tunables_for(device) -> Tunables:
 
     if device.type & cl.device_type.CPU:
         # Explicit vectors: PoCL's own vectoriser leaves the oscillator
-        # recurrence scalar (STYLE.md habit 2). Use the native float width.
+        # recurrence scalar (docs/DESIGN.md, PoCL notes). Use the native float width.
         width = int(device.preferred_vector_width_float or 4)
         width = max(w for w in (1, 2, 4, 8, 16) if w <= max(width, 1))
         return Tunables(vec_width=width, tile_log2=4)

@@ -29,6 +29,7 @@ Examples
 from __future__ import annotations
 
 import os
+import shutil
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,7 +182,11 @@ def write_motion_cache(path, scene, rig, motion, poser, frames, extra_arrays=Non
                 else:
                     _write_small(zf, name, value)
             for name, file in spool.items():
-                zf.write(file, name + ".npy")
+                # copied through a member opened like every other one (fixed 1980 date, no file
+                # mode): zf.write would stamp the spool file's clock time, and the cache's bytes
+                # must not depend on when it was written (issue 11)
+                with open(file, "rb") as src, _open_member(zf, name) as dst:
+                    shutil.copyfileobj(src, dst, 8 << 20)
         _verify(tmp, len(extra_arrays) + len(spool))
         os.replace(tmp, path)
     except BaseException as exc:

@@ -1,6 +1,6 @@
 """Per-layer triangle meshes bound to the skeletons (METHOD.md section 7).
 
-Stage order (STYLE.md habit 7): scene -> rig -> dynamics -> pose -> **mesh/skin** -> raster -> output.
+Stage order (docs/DESIGN.md): scene -> rig -> dynamics -> pose -> **mesh/skin** -> raster -> output.
 This module plans on the host, once per scene; ``skin.py`` moves the vertices on the device.
 
 Mesh

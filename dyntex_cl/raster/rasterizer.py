@@ -1,6 +1,6 @@
 """The rasterizer: deformed layer meshes composited into frames (METHOD.md sections 7 and 8).
 
-Stage order (STYLE.md habit 7): scene -> rig -> dynamics -> pose -> skin -> **raster** -> output.
+Stage order (docs/DESIGN.md): scene -> rig -> dynamics -> pose -> skin -> **raster** -> output.
 
 The device work is a column of stages in the shape of cudaraster, one kernel
 file each, beside this module:
