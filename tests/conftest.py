@@ -94,6 +94,30 @@ def write_tiny_scene(folder: Path, *, width=96, height=64, fps=12, period=1.0, s
     return scene
 
 
+def scene_of(width, height, layers, background=(0.0, 0.0, 0.0, 0.0)):
+    """An in-memory Scene (no files): the one scene builder of the tests that hand images to the stages.
+
+    ``layers``: list of ``(offset, [polyline, ...] in layer pixels[, [parent name or "", ...]])``; a layer
+    may have no polyline. Skeletons get frequency 1 Hz, amplitude 1 px, damping 1 s, one mode.
+    """
+    from dyntex_cl.scene.model import Layer, Scene, Skeleton, Wind
+
+    lay, skels = [], []
+    for i, spec in enumerate(layers):
+        offset, polys = spec[0], spec[1]
+        parents = spec[2] if len(spec) > 2 else [""] * len(polys)
+        mine = tuple(Skeleton(name=f"s{i}-{k}", points=tuple(map(tuple, np.asarray(p, float))), freq_hz=1.0,
+                              amplitude_px=1.0, damping_time_s=1.0, lean_px=0.0, modes=1, parent=parents[k],
+                              base_excitation=1.0, layer_index=i, key=f"layers[{i}].skeletons[{k}]")
+                     for k, p in enumerate(polys))
+        skels += mine
+        lay.append(Layer(name=f"l{i}", image=Path(f"/nonexistent/l{i}.png"), subimage=None,
+                         offset=(float(offset[0]), float(offset[1])), skeletons=mine, width=0, height=0,
+                         key=f"layers[{i}]"))
+    return Scene(path=Path("/nonexistent/scene.toml"), width=width, height=height, fps=24.0, period_s=1.0,
+                 background=background, seed=1, wind=Wind(), layers=tuple(lay), skeletons=tuple(skels))
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _private_prepared_rig_store(tmp_path_factory):
     """Every test's renders share one prepared-rig store in a temporary folder, never the user's."""

@@ -4,34 +4,21 @@ the nearest skeleton of their sprite; bindings reproduce the rest positions; ``-
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import scene_of
 
 from dyntex_cl.geometry import polyline_distance
 from dyntex_cl.mesh.meshes import (DEFAULT_BLEND_PX, blend_weights, build_meshes, mesh_arrays,
                                    skeleton_geometry)
 from dyntex_cl.scene.rig import build_rig
-from dyntex_cl.scene.parse import Layer, Scene, Skeleton, Wind
 
 
 def make_scene(width, height, layers):
     """``layers``: list of (offset, [polyline, ...] in layer pixels[, [parent name or "", ...]])."""
-    lay, skels = [], []
-    for i, spec in enumerate(layers):
-        offset, polys = spec[0], spec[1]
-        parents = spec[2] if len(spec) > 2 else [""] * len(polys)
-        mine = tuple(Skeleton(name=f"s{i}-{k}", points=tuple(map(tuple, np.asarray(p, float))), freq_hz=1.0,
-                              amplitude_px=1.0, damping_time_s=1.0, lean_px=0.0, modes=1, parent=parents[k],
-                              base_excitation=1.0, layer_index=i, key=f"layers[{i}].skeletons[{k}]")
-                     for k, p in enumerate(polys))
-        skels += mine
-        lay.append(Layer(name=f"l{i}", image=Path(f"/nonexistent/l{i}.png"), subimage=None,
-                         offset=(float(offset[0]), float(offset[1])), skeletons=mine, width=0, height=0,
-                         key=f"layers[{i}]"))
-    return Scene(path=Path("/nonexistent/scene.toml"), width=width, height=height, fps=24.0, period_s=1.0,
-                 background=(0.0, 0.0, 0.0, 0.0), seed=1, wind=Wind(), layers=tuple(lay), skeletons=tuple(skels))
+    return scene_of(width, height, layers)
 
 
 def disk(h, w, cx, cy, r, rgb=(0.5, 0.3, 0.1)):

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import scene_of
+
 from dyntex_cl.errors import InputError
 from dyntex_cl.color import code_buckets, code_tables
 from dyntex_cl.device.arrays import data, empty, to_device
@@ -26,7 +28,6 @@ from dyntex_cl.raster.rasterizer import Rasterizer
 from dyntex_cl.raster.reference import composite_reference
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.device.runtime import Runtime
-from dyntex_cl.scene.parse import Layer, Scene, Wind
 
 cl = pytest.importorskip("pyopencl")
 
@@ -42,11 +43,7 @@ def rt():
 
 def make_scene(width, height, offsets, background=(0.0, 0.0, 0.0, 0.0)):
     """A scene of layers at ``offsets`` without skeletons (images are passed to the stages directly)."""
-    layers = tuple(Layer(name=f"l{i}", image=Path(f"/nonexistent/l{i}.png"), subimage=None,
-                         offset=(float(o[0]), float(o[1])), skeletons=(), width=0, height=0, key=f"layers[{i}]")
-                   for i, o in enumerate(offsets))
-    return Scene(path=Path("/nonexistent/scene.toml"), width=width, height=height, fps=24.0, period_s=1.0,
-                 background=background, seed=1, wind=Wind(), layers=layers, skeletons=())
+    return scene_of(width, height, [(o, []) for o in offsets], background)
 
 
 def plain_mesh(index, rest, triangles) -> LayerMesh:
