@@ -314,3 +314,130 @@ def test_vectorised_helpers_match_their_loop_and_scipy_references_exactly():
             ref = ndimage.binary_dilation(a, structure=np.ones((2 * r + 1,) * 2, bool))
             got = _dilate_square(a, r)
             assert np.array_equal(got, ref), f"r={r} shape={shape}: {int((got != ref).sum())} texels differ"
+
+
+# The bisection of invert_frames and the frame evaluation as they were before they kept frame rows
+# between steps and gathered with index arrays: the new ones must agree bit for bit.
+from dyntex_cl.mesh import meshes as M  # noqa: E402
+from dyntex_cl.mesh.meshes import _CUM, _DX, _DY, _H0, _H1, _LEN, _TX, _TY, _X, _Y  # noqa: E402,F401
+
+
+def _frame_core_reference(tab, tan, g, seg, nseg, along, row=None):
+    """The frame evaluation before index-array gathers (boolean masks), as it was."""
+    r = np.take(tab, g, axis=0) if row is None else row
+    lrest = r[:, _LEN]
+    C = r[:, _X:_Y + 1] + (along / lrest)[:, None] * r[:, _DX:_DY + 1]
+    t = r[:, _TX:_TY + 1]
+    T = t.copy()
+    h0, h1 = r[:, _H0], r[:, _H1]
+    start = (seg > 0) & (along < h0)
+    if start.any():
+        gs = g[start]
+        tp = np.take(tan, gs - 1, axis=0)
+        beta = np.clip(0.5 + 0.5 * along[start] / h0[start], 0.0, 1.0)[:, None]
+        T[start] = M._unit((1 - beta) * tp + beta * t[start])
+    end = ~start & (seg < nseg - 1) & (along > lrest - h1)
+    if end.any():
+        ge = g[end]
+        tn = np.take(tan, ge + 1, axis=0)
+        beta = np.clip(0.5 * (along[end] - (lrest[end] - h1[end])) / h1[end], 0.0, 1.0)[:, None]
+        T[end] = M._unit((1 - beta) * t[end] + beta * tn)
+    return C, T
+
+
+def _invert_frames_reference(geom: SkeletonGeometry, skel, v, iterations: int = 52):
+    """The bisection before its frame rows were kept between steps, as it was."""
+    skel = np.asarray(skel, np.int64)
+    v = np.asarray(v, np.float64).reshape(-1, 2)
+    if len(skel) == 0:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    L = geom.length[skel]
+    # Search keys: skeleton k's points at base[k] + cum, ranges disjoint (base over the whole rig, so
+    # the keys are those of the whole rig). Only the skeletons in ``skel`` are gathered, renumbered
+    # contiguously ("local" points): the bisection then searches and gathers a table of this layer's
+    # skeletons instead of the rig's, with the same values.
+    S = len(geom.length)
+    base = np.zeros(S)
+    base[1:] = np.cumsum(geom.length[:-1] + 1.0)
+    used, inv = np.unique(skel, return_inverse=True)
+    count = geom.offsets[used + 1] - geom.offsets[used]
+    loc_off = np.zeros(len(used) + 1, np.int64)
+    loc_off[1:] = np.cumsum(count)
+    pidx = np.repeat(geom.offsets[used] - loc_off[:-1], count) + np.arange(loc_off[-1])   # rig point index
+    keys = np.repeat(base[used], count) + geom.cum[pidx]
+    pts = geom.points[pidx]
+    first = loc_off[inv]
+    last = loc_off[inv + 1] - 1
+
+    # Everything that does not depend on the arc length, hoisted out of the 52 bisection steps.
+    base_skel = base[skel]
+    last_seg = last - first - 1
+    nseg = last - first
+    tab, tan = M._frame_table(pts, geom.seg_len[pidx], geom.half_window[pidx], geom.cum[pidx])
+
+    def search(s):
+        return np.searchsorted(keys, base_skel + np.clip(s, 0.0, L), side="right") - 1
+
+    def locate(s, gidx):
+        seg = np.clip(gidx - first, 0, last_seg)
+        g = first + seg
+        row = np.take(tab, g, axis=0)
+        return g, seg, s - row[:, _CUM], row
+
+    lo = -np.hypot(*(v - pts[first]).T) - 1.0
+    hi = L + np.hypot(*(v - pts[last]).T) + 1.0
+    # The key search is monotone in s (clip and a rounded addition are), so once lo and hi find the
+    # same key, every mid between them does too: search only where they still differ.
+    g_lo, g_hi = search(lo), search(hi)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        g_mid = g_lo.copy()
+        open_ = np.flatnonzero(g_lo != g_hi)
+        g_mid[open_] = np.searchsorted(keys, base_skel[open_] + np.clip(mid[open_], 0.0, L[open_]),
+                                       side="right") - 1
+        g, seg, along, row = locate(mid, g_mid)
+        C, T = _frame_core_reference(tab, tan, g, seg, nseg, along, row)
+        pos = np.einsum("ij,ij->i", v - C, T) > 0
+        lo = np.where(pos, mid, lo)
+        hi = np.where(pos, hi, mid)
+        g_lo = np.where(pos, g_mid, g_lo)
+        g_hi = np.where(pos, g_hi, g_mid)
+    s = 0.5 * (lo + hi)
+    g, seg, along, row = locate(s, search(s))
+    C, T = _frame_core_reference(tab, tan, g, seg, nseg, along, row)
+    normal = (v[:, 0] - C[:, 0]) * -T[:, 1] + (v[:, 1] - C[:, 1]) * T[:, 0]
+    return seg, along, normal
+
+
+def test_invert_frames_matches_the_step_by_step_reference_exactly():
+    """Bent polylines (joint windows), points near and far, on both sides and past both ends."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(11)
+    polys, parent = [], []
+    for k in range(60):
+        n = int(rng.integers(2, 9))
+        heading = np.cumsum(rng.normal(0, 0.9, n - 1)) - np.pi / 2       # bends at every joint
+        steps = rng.uniform(1.0, 25.0, n - 1)[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+        root = rng.uniform(0, 400, 2)
+        polys.append(np.vstack([root, root + np.cumsum(steps, axis=0)]))
+        parent.append(-1 if k % 3 else max(k - 1, -1))
+    offsets = np.zeros(len(polys) + 1, np.int64)
+    offsets[1:] = np.cumsum([len(p) for p in polys])
+    rig = SimpleNamespace(offsets=offsets, rest_points=np.vstack(polys), parent=np.asarray(parent))
+    geom = skeleton_geometry(rig)
+    skel = rng.integers(0, len(polys), 4000)
+    pts = np.vstack(polys)
+    near = pts[offsets[skel] + rng.integers(0, 2, len(skel))] + rng.normal(0, 12, (len(skel), 2))
+    v = np.where(rng.random((len(skel), 1)) < 0.8, near, rng.uniform(-50, 450, (len(skel), 2)))
+    for iterations in (52, 7):
+        got = M.invert_frames(geom, skel, v, iterations)
+        ref = _invert_frames_reference(geom, skel, v, iterations)
+        for name, a, b in zip(("seg", "along", "normal"), got, ref):
+            assert a.dtype == b.dtype and np.array_equal(a, b), \
+                f"{name}, {iterations} steps: {int((a != b).sum())} of {len(a)} differ"
+    C, T = M.frame_at(geom, skel, *got[:2])
+    tab = M._frame_table(geom.points, geom.seg_len, geom.half_window, geom.cum)
+    g = geom.offsets[skel] + got[0]
+    Cr, Tr = _frame_core_reference(*tab, g, got[0], geom.offsets[skel + 1] - geom.offsets[skel] - 1, got[1])
+    assert np.array_equal(C, Cr) and np.array_equal(T, Tr)

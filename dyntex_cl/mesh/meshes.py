@@ -198,22 +198,32 @@ def _frame_core(tab, tan, g, seg, nseg, along, row=None):
     r = np.take(tab, g, axis=0) if row is None else row
     lrest = r[:, _LEN]
     C = r[:, _X:_Y + 1] + (along / lrest)[:, None] * r[:, _DX:_DY + 1]
-    t = r[:, _TX:_TY + 1]
-    T = t.copy()
-    h0, h1 = r[:, _H0], r[:, _H1]
-    start = (seg > 0) & (along < h0)
-    if start.any():
-        gs = g[start]
-        tp = np.take(tan, gs - 1, axis=0)
-        beta = np.clip(0.5 + 0.5 * along[start] / h0[start], 0.0, 1.0)[:, None]
-        T[start] = _unit((1 - beta) * tp + beta * t[start])
-    end = ~start & (seg < nseg - 1) & (along > lrest - h1)
-    if end.any():
-        ge = g[end]
-        tn = np.take(tan, ge + 1, axis=0)
-        beta = np.clip(0.5 * (along[end] - (lrest[end] - h1[end])) / h1[end], 0.0, 1.0)[:, None]
-        T[end] = _unit((1 - beta) * t[end] + beta * tn)
+    T = _joint_tangent(tan, r[:, _TX:_TY + 1], g, seg, nseg, along, lrest, r[:, _H0], r[:, _H1])
     return C, T
+
+
+def _joint_tangent(tan, t, g, seg, nseg, along, lrest, h0, h1):
+    """The frame tangent: the segment's unit tangent ``t``, blended with a neighbour's in a joint window.
+
+    Index arrays and ``np.take`` rather than boolean masks: the same values, several times faster.
+    """
+    start = np.flatnonzero((seg > 0) & (along < h0))
+    near_end = (seg < nseg - 1) & (along > lrest - h1)
+    near_end[start] = False
+    end = np.flatnonzero(near_end)
+    if not (start.size or end.size):
+        return t
+    T = t.copy()
+    if start.size:
+        tp = np.take(tan, np.take(g, start) - 1, axis=0)
+        beta = np.clip(0.5 + 0.5 * np.take(along, start) / np.take(h0, start), 0.0, 1.0)[:, None]
+        T[start] = _unit((1 - beta) * tp + beta * np.take(t, start, axis=0))
+    if end.size:
+        tn = np.take(tan, np.take(g, end) + 1, axis=0)
+        h1e = np.take(h1, end)
+        beta = np.clip(0.5 * (np.take(along, end) - (np.take(lrest, end) - h1e)) / h1e, 0.0, 1.0)[:, None]
+        T[end] = _unit((1 - beta) * np.take(t, end, axis=0) + beta * tn)
+    return T
 
 
 def frame_at(geom: SkeletonGeometry, skel, seg, along, points=None):
@@ -300,27 +310,61 @@ def invert_frames(geom: SkeletonGeometry, skel, v, iterations: int = 52):
 
     lo = -np.hypot(*(v - pts[first]).T) - 1.0
     hi = L + np.hypot(*(v - pts[last]).T) + 1.0
-    # The key search is monotone in s (clip and a rounded addition are), so once lo and hi find the
-    # same key, every mid between them does too: search only where they still differ.
-    g_lo, g_hi = search(lo), search(hi)
-    for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        g_mid = g_lo.copy()
-        open_ = np.flatnonzero(g_lo != g_hi)
-        g_mid[open_] = np.searchsorted(keys, base_skel[open_] + np.clip(mid[open_], 0.0, L[open_]),
-                                       side="right") - 1
-        g, seg, along, row = locate(mid, g_mid)
-        C, T = _frame_core(tab, tan, g, seg, nseg, along, row)
-        pos = np.einsum("ij,ij->i", v - C, T) > 0
-        lo = np.where(pos, mid, lo)
-        hi = np.where(pos, hi, mid)
-        g_lo = np.where(pos, g_mid, g_lo)
-        g_hi = np.where(pos, g_hi, g_mid)
+    lo, hi = _bisect(tab, tan, keys, base_skel, L, first, nseg, v, lo, hi, iterations)
     s = 0.5 * (lo + hi)
     g, seg, along, row = locate(s, search(s))
     C, T = _frame_core(tab, tan, g, seg, nseg, along, row)
     normal = (v[:, 0] - C[:, 0]) * -T[:, 1] + (v[:, 1] - C[:, 1]) * T[:, 0]
     return seg, along, normal
+
+
+def _bisect(tab, tan, keys, base_skel, L, first, nseg, v, lo, hi, iterations):
+    """The bisection of :func:`invert_frames` on ``(v - C(s)) . T(s) > 0``: its final ``lo, hi``.
+
+    Every step does the arithmetic of :func:`_frame_core`, element for element, so the result is
+    bit-identical to evaluating the frame afresh at each mid; but each point's frame row is kept
+    between steps, one contiguous column per quantity, and gathered again only where its segment
+    can have changed. The key search is monotone in s (clip and a rounded addition are), so once lo
+    and hi find the same key, every mid between them does too: that point's segment is fixed, and
+    only the shrinking set of "open" points (and those that closed at the last step) is searched
+    and re-gathered.
+    """
+    def search(s, i):
+        return np.searchsorted(keys, base_skel[i] + np.clip(s, 0.0, L[i]), side="right") - 1
+
+    every = np.arange(len(lo))
+    g_lo, g_hi = search(lo, every), search(hi, every)
+    g_mid = g_lo.copy()
+    row = np.empty((len(lo), _CUM + 1))
+    g = np.empty(len(lo), np.int64)
+    seg = np.empty(len(lo), np.int64)
+    v0, v1 = np.ascontiguousarray(v[:, 0]), np.ascontiguousarray(v[:, 1])
+    stale = every                      # points whose row must be gathered at this step
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        open_ = np.flatnonzero(g_lo != g_hi)
+        g_mid[stale] = g_lo[stale]
+        g_mid[open_] = search(mid[open_], open_)
+        seg[stale] = np.clip(g_mid[stale] - first[stale], 0, nseg[stale] - 1)
+        g[stale] = first[stale] + seg[stale]
+        row[stale] = np.take(tab, g[stale], axis=0)
+        if stale is every or len(stale) > len(lo) // 4:
+            x, y, dx, dy, tx, ty, lrest, h0, h1, cum = (np.ascontiguousarray(row[:, k]) for k in range(_CUM + 1))
+            t = np.ascontiguousarray(row[:, _TX:_TY + 1])
+        else:
+            for k, c in enumerate((x, y, dx, dy, tx, ty, lrest, h0, h1, cum)):
+                c[stale] = row[stale, k]
+            t[stale] = row[stale, _TX:_TY + 1]
+        stale = open_
+        along = mid - cum
+        q = along / lrest
+        T = _joint_tangent(tan, t, g, seg, nseg, along, lrest, h0, h1)
+        pos = (v0 - (x + q * dx)) * T[:, 0] + (v1 - (y + q * dy)) * T[:, 1] > 0
+        lo = np.where(pos, mid, lo)
+        hi = np.where(pos, hi, mid)
+        g_lo[open_] = np.where(pos[open_], g_mid[open_], g_lo[open_])
+        g_hi[open_] = np.where(pos[open_], g_hi[open_], g_mid[open_])
+    return lo, hi
 
 
 # ---------------------------------------------------------------------------

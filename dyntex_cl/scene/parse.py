@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -138,6 +139,28 @@ def _point(ctx, v, where):
     return (float(v[0]), float(v[1]))
 
 
+_COORD_TYPES = (int, float)      # exact types: a bool is an int to isinstance, not here
+
+
+def _valid_points(pts_doc):
+    """``pts_doc`` as float pairs when every point passes :func:`_point`, else None.
+
+    One tight loop for the common case of a big scene's many valid points: the same test (two
+    numbers, finite, within +-MAX_COORD_PX; a bound comparison is False for NaN and infinity), so
+    None exactly when :func:`_point` would fail on some point, and then it words the error.
+    """
+    lim = MAX_COORD_PX
+    out = []
+    for p in pts_doc:
+        if type(p) is not list or len(p) != 2:
+            return None
+        x, y = p
+        if type(x) not in _COORD_TYPES or type(y) not in _COORD_TYPES or not (-lim <= x <= lim and -lim <= y <= lim):
+            return None
+        out.append((float(x), float(y)))
+    return out
+
+
 def _table(ctx, doc, name, key=None):
     v = doc.get(name, {})
     if not isinstance(v, dict):
@@ -192,8 +215,26 @@ _TOP_KEYS = {"scene": 0, "wind": 0, "layers": 0, "rig": 0}
 _LAYER_KEYS.update({k: 0 for k in RIG_DEFAULTS})
 
 
+# Offset date-times (whose tzinfo classes differ between the parsers) hold a time of day; one anywhere
+# in the text (in a string too: a false alarm only costs speed) sends the text to tomllib.
+_DATETIME = re.compile(r":\d\d:")     # a time of day (hh:mm:ss): a literal first, so a quick scan
+
+
 def _decode(ctx: _Ctx, text: str) -> dict:
-    """The TOML document; a syntax error names the file."""
+    """The TOML document; a syntax error names the file.
+
+    rtoml (Rust) parses first: a big scene's tables in a fraction of tomllib's time, the same
+    values in the same order. Whatever it refuses (a syntax error, an integer past 64 bits or
+    Python's digit limit, nesting past its depth 100) goes to tomllib, whose verdict and message
+    (with the line number) are the contract; so do dates and times, whose tzinfo classes differ.
+    """
+    if not _DATETIME.search(text):
+        import rtoml
+
+        try:
+            return rtoml.loads(text)
+        except (rtoml.TomlParsingError, ValueError):
+            pass                                   # tomllib below decides, and words the error
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -305,7 +346,9 @@ def _skeleton_table(ctx: _Ctx, st, skey: str, default_name: str, il: int, fps: f
     pts_doc = st["points"]
     if not isinstance(pts_doc, list) or len(pts_doc) < 2:
         ctx.fail(f"{skey}.points", f"got {_fmt(pts_doc)}; expected [[x, y], ...] with at least two points")
-    pts = [_point(ctx, p, f"{skey}.points[{k}]") for k, p in enumerate(pts_doc)]
+    pts = _valid_points(pts_doc)
+    if pts is None:
+        pts = [_point(ctx, p, f"{skey}.points[{k}]") for k, p in enumerate(pts_doc)]
     for k in range(1, len(pts)):
         if pts[k] == pts[k - 1]:
             ctx.fail(f"{skey}.points[{k}]", f"repeats the point before it {list(pts[k])}; "
