@@ -15,6 +15,7 @@ Examples
 
 from __future__ import annotations
 
+import atexit
 import os
 import threading
 from dataclasses import dataclass
@@ -41,6 +42,22 @@ def kernel_path(name: str) -> Path:
     if not path.is_file():
         raise DeviceError(f"kernel source {path} is missing; reinstall dyntex-cl")
     return path
+
+
+def binary_store() -> Path | None:
+    """Where compiled program binaries are kept: ``DYNTEX_KERNEL_CACHE``, else the user cache folder.
+
+    None when ``PYOPENCL_NO_CACHE`` is set (or ``DYNTEX_KERNEL_CACHE`` is empty): every program is
+    then built from source.
+    """
+    if os.environ.get("PYOPENCL_NO_CACHE", "").lower() in ("1", "true", "yes", "on"):
+        return None
+    chosen = os.environ.get("DYNTEX_KERNEL_CACHE")
+    if chosen is not None:
+        return Path(chosen) if chosen else None
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("dyntex-cl")) / "kernels"
 
 
 def _platforms():
@@ -144,6 +161,8 @@ class Runtime:
         self._programs: dict = {}
         self._kernels: dict = {}
         self._build_lock = threading.Lock()
+        self._unstored: list = []          # (path, program) to write into the binary store at exit
+        atexit.register(self._store_binaries)
 
     @classmethod
     def get(cls, device_spec: str | None = None) -> "Runtime":
@@ -181,12 +200,74 @@ class Runtime:
             source = path.read_text()
             options = [f"-I{DEVICE_DIR}", f"-I{path.parent}", "-cl-std=CL1.2"]
             options += [f"-D{k}={int(v) if isinstance(v, (bool, np.bool_)) else v}" for k, v in sorted(defines.items())]
-            try:
-                prg = cl.Program(self.ctx, source).build(options=options)
-            except cl.RuntimeError as exc:
-                raise DeviceError(f"building {filename} for {self.description} failed:\n{exc}") from exc
+            prg = self._cached_build(source, options, [str(DEVICE_DIR), str(path.parent)])
+            if prg is None:
+                try:
+                    prg = cl.Program(self.ctx, source).build(options=options)
+                except cl.RuntimeError as exc:
+                    raise DeviceError(f"building {filename} for {self.description} failed:\n{exc}") from exc
+                if self._unstored and self._unstored[-1][1] is None:
+                    self._unstored[-1] = (self._unstored[-1][0], prg)
             self._programs[key] = prg
             return prg
+
+    def _cached_build(self, source: str, options: list, include_path: list):
+        """The program from the binary store (see :func:`binary_store`), or None on a miss.
+
+        PoCL caches sources itself, but a hit there still preprocesses the source with clang
+        (~35 ms a program here, ~0.4 s a render) while a stored binary loads in ~2 ms; and
+        PyOpenCL skips its own binary cache on such an ICD. A miss builds as before (the cold
+        path stays as fast) and the binary is stored when the process exits. None when the store
+        is off or the stored binary does not load (it is then rebuilt and replaced).
+        """
+        import pyopencl as cl
+
+        store = binary_store()
+        if store is None:
+            return None
+        key = self._binary_key(source, options, include_path)
+        path = store / f"{key}.bin"
+        try:
+            binary = path.read_bytes()
+        except OSError:
+            binary = None
+        if binary:
+            try:
+                return cl.Program(self.ctx, [self.device], [binary]).build(options=options)
+            except (cl.Error, ValueError):
+                pass                                          # foreign or damaged: build and replace
+        self._unstored.append((path, None))
+        return None
+
+    def _binary_key(self, source: str, options: list, include_path: list) -> str:
+        """Source, options, every header beside it, the device, its driver and PyOpenCL: sha256."""
+        import hashlib
+
+        import pyopencl as cl
+
+        h = hashlib.sha256()
+        d = self.device
+        for part in (source, " ".join(options), d.name, d.version, d.driver_version, self.platform.version,
+                     cl.VERSION_TEXT):
+            h.update(part.encode() + b"\0")
+        for folder in include_path:
+            for header in sorted(Path(folder).glob("*.h")):
+                h.update(header.name.encode() + b"\0" + header.read_bytes())
+        return h.hexdigest()
+
+    def _store_binaries(self):
+        """Write the binaries of the programs built from source in this process (at exit)."""
+        for path, prg in self._unstored:
+            if prg is None:
+                continue
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+                tmp.write_bytes(prg.binaries[0])
+                os.replace(tmp, path)            # atomic: a racing process reads a whole binary or none
+            except OSError:
+                pass                             # a read-only or full cache: the next process builds again
+        self._unstored.clear()
 
     def kernel(self, filename: str, name: str, *, arg_dtypes=None, **extra_defines):
         """The kernel ``name`` of ``filename``, fetched once per program and kept.
