@@ -90,3 +90,82 @@ def test_check_output_path(tmp_path):
         ro.chmod(0o500)
         with pytest.raises(InputError, match="not writable"):
             check_output_path(str(ro / "f.png"))
+
+
+# --------------------------------------------------------------------------
+# the fast PNG path (issue 11): fpng, checked in memory, exact, byte-stable
+
+
+def _oiio_pixels(path):
+    """``path``'s 8-bit values as stored (straight alpha kept: no premultiplication on read)."""
+    import OpenImageIO as oiio
+
+    cfg = oiio.ImageSpec()
+    cfg.attribute("oiio:UnassociatedAlpha", 1)
+    inp = oiio.ImageInput.open(str(path), cfg)
+    try:
+        return inp.read_image(format=oiio.UINT8)
+    finally:
+        inp.close()
+
+
+@pytest.mark.parametrize("channels", [4, 3])
+def test_fast_png_decodes_with_openimageio_to_the_input_pixels(tmp_path, channels):
+    from dyntex_cl.io import images
+
+    rng = np.random.default_rng(7)
+    px = rng.integers(0, 256, (37, 53, channels), dtype=np.uint8)
+    if channels == 4:
+        px[::3, ::2, 3] = 0           # transparent texels keep their colour in a straight-alpha PNG
+        px[1::3, :, 3] = 255
+    assert images.png_fast_applies(px, True)
+    digest = write_frame_file(tmp_path / "f.png", px, unassociated=True, options={})
+    data = (tmp_path / "f.png").read_bytes()
+    assert data == images.encode_png_fast(px)                     # fpng wrote it
+    assert digest == __import__("hashlib").sha256(data).hexdigest()
+    assert np.array_equal(_oiio_pixels(tmp_path / "f.png"), px)
+    assert images.encode_image(px, ".png", unassociated=True) == data     # the same bytes every time
+
+
+def test_png_level_selects_openimageio_zlib_with_the_same_pixels(tmp_path):
+    from dyntex_cl.io import images
+    from dyntex_cl.io.writer import format_options
+
+    assert format_options(".png") == {}
+    assert format_options(".png", png_level=9) == {"png:compressionLevel": 9}
+    px = np.random.default_rng(3).integers(0, 256, (40, 30, 4), dtype=np.uint8)
+    assert not images.png_fast_applies(px, True, format_options(".png", png_level=9))
+    assert not images.png_fast_applies(px, False)                 # associated alpha: OpenImageIO divides
+    assert not images.png_fast_applies(px.astype(np.uint16), True)
+    write_frame_file(tmp_path / "z.png", px, unassociated=True, options=format_options(".png", png_level=9))
+    write_frame_file(tmp_path / "f.png", px, unassociated=True, options=format_options(".png"))
+    assert (tmp_path / "z.png").read_bytes() != (tmp_path / "f.png").read_bytes()
+    assert np.array_equal(_oiio_pixels(tmp_path / "z.png"), _oiio_pixels(tmp_path / "f.png"))
+
+
+def test_fast_png_bytes_are_checked_before_writing(tmp_path, monkeypatch):
+    from dyntex_cl.io import images
+
+    px = np.random.default_rng(1).integers(0, 256, (16, 24, 4), dtype=np.uint8)
+    good = images.encode_png_fast(px)
+    images.check_png_bytes(good, 24, 16, 4)
+    flipped = bytearray(good)
+    flipped[len(good) // 2] ^= 0x10
+    for broken, why in [(good[:-5], "IEND"), (bytes(flipped), "CRC"), (b"GIF89a" + good[6:], "signature"),
+                        (good + b"junk", "IEND")]:
+        with pytest.raises(OSError, match=why):
+            images.check_png_bytes(broken, 24, 16, 4)
+    with pytest.raises(OSError, match="expected 25x16"):
+        images.check_png_bytes(good, 25, 16, 4)
+    with pytest.raises(OSError, match="colour type"):
+        images.check_png_bytes(good, 24, 16, 3)
+
+    class Truncating:                 # an encoder that returns a short buffer is caught, nothing written
+        @staticmethod
+        def from_ndarray(a):
+            return good[:-20]
+
+    monkeypatch.setattr(images, "_fpng", lambda: Truncating)
+    with pytest.raises(DyntexError, match="not whole"):
+        write_frame_file(tmp_path / "f.png", px, unassociated=True, options={})
+    assert list(tmp_path.iterdir()) == []

@@ -455,12 +455,13 @@ def test_scratch_files_of_dead_processes_are_swept(tmp_path, monkeypatch):
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    stale = tmp_path / f"dyntex-encode-{dead.pid}-1-abc.png"
-    live = tmp_path / f"dyntex-encode-{os.getppid()}-1-abc.png"
+    # OpenImageIO's formats encode into scratch files (default PNG is fpng, in memory: none)
+    stale = tmp_path / f"dyntex-encode-{dead.pid}-1-abc.tif"
+    live = tmp_path / f"dyntex-encode-{os.getppid()}-1-abc.tif"
     stale.write_bytes(b"x")
     live.write_bytes(b"x")
     monkeypatch.setenv("DYNTEX_SCRATCH", str(tmp_path))
     monkeypatch.setattr(images, "_scratch_swept", set())
-    images.encode_image(np.zeros((4, 4, 4), np.uint8), ".png", unassociated=True)
+    images.encode_image(np.zeros((4, 4, 4), np.uint8), ".tif", unassociated=True)
     assert not stale.exists() and live.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == [live.name]     # its own scratch file is gone too

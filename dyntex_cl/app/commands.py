@@ -81,7 +81,7 @@ def plan_render(scene: Scene, args) -> RenderJob:
     frames = parse_frames(args.frames, scene.loop_frames)
     pattern = str(args.output)
     check_pattern(pattern, frames)
-    if not 0 <= args.png_level <= 9:
+    if args.png_level is not None and not 0 <= args.png_level <= 9:
         raise InputError(f"--png-level: got {args.png_level}; expected 0 to 9")
     if not 1 <= args.jpeg_quality <= 100:
         raise InputError(f"--jpeg-quality: got {args.jpeg_quality}; expected 1 to 100")

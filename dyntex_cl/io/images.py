@@ -392,20 +392,112 @@ def check_image_file(path, width: int | None = None, height: int | None = None) 
         inp.close()
 
 
+PNG_LEVEL_OPTION = "png:compressionLevel"
+PNG_FALLBACK_LEVEL = 3      # OpenImageIO's zlib level where the fast encoder does not apply
+
+
+def _fpng():
+    """The ``fpng`` module, or None where it is not installed (a broken install: it is required)."""
+    try:
+        import fpng
+    except ImportError:
+        return None
+    return fpng
+
+
+def png_fast_applies(pixels: np.ndarray, unassociated: bool, options: dict | None = None) -> bool:
+    """True when a PNG of ``pixels`` is written by fpng: 8-bit RGB, or 8-bit straight-alpha RGBA, no
+    zlib level asked for (``png:compressionLevel`` in ``options``), and fpng importable."""
+    if PNG_LEVEL_OPTION in (options or {}):
+        return False
+    if pixels.ndim != 3 or pixels.dtype != np.uint8 or pixels.shape[-1] not in (3, 4):
+        return False
+    if pixels.shape[-1] == 4 and not unassociated:
+        return False        # PNG stores straight alpha: associated input needs OpenImageIO's division
+    return _fpng() is not None
+
+
+def check_png_bytes(data: bytes, width: int, height: int, channels: int) -> None:
+    """Raise ``OSError`` unless ``data`` is a whole 8-bit PNG of ``width`` x ``height`` x ``channels``.
+
+    Checked in memory, before a byte is written: the signature, an IHDR of the expected size,
+    bit depth 8, colour type RGB or RGBA and no interlace, every chunk's CRC-32, at least one
+    IDAT, and IEND closing the data exactly. The pixels themselves are fpng's, tested to decode
+    through OpenImageIO to the input (tests/test_output.py).
+    """
+    import errno
+    import struct
+    import zlib
+
+    def bad(why):
+        return OSError(errno.EIO, f"the encoded PNG is not whole: {why}")
+
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise bad("no PNG signature")
+    pos, kinds = 8, []
+    while pos + 12 <= len(data):
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        end = pos + 12 + length
+        if end > len(data):
+            raise bad(f"chunk {kind!r} runs past the end")
+        body = data[pos + 8:end - 4]
+        if zlib.crc32(kind + body) != struct.unpack(">I", data[end - 4:end])[0]:
+            raise bad(f"chunk {kind!r} fails its CRC")
+        if not kinds:
+            if kind != b"IHDR" or length != 13:
+                raise bad("the first chunk is not IHDR")
+            w, h, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", body)
+            want = (width, height, 8, 6 if channels == 4 else 2, 0)
+            if (w, h, depth, colour, interlace) != want:
+                raise bad(f"IHDR reads {w}x{h}, depth {depth}, colour type {colour}, interlace {interlace}; "
+                          f"expected {width}x{height}, depth 8, colour type {want[3]}, interlace 0")
+        kinds.append(kind)
+        pos = end
+        if kind == b"IEND":
+            break
+    if not kinds or kinds[-1] != b"IEND" or pos != len(data):
+        raise bad("no IEND at the end of the data")
+    if b"IDAT" not in kinds:
+        raise bad("no IDAT chunk")
+
+
+def encode_png_fast(pixels: np.ndarray) -> bytes:
+    """8-bit RGB or straight-alpha RGBA ``pixels`` (H, W, C) as PNG bytes from fpng, checked.
+
+    fpng compresses about 10x faster than zlib at level 3 for files about 10% larger; its output
+    is a function of the pixels alone (no clock, no options), so the same frame gives the same
+    bytes in any run. Encoded in memory: no scratch file, and :func:`check_png_bytes` checks the
+    bytes before anything is written.
+    """
+    pixels = np.ascontiguousarray(pixels)
+    h, w, c = pixels.shape
+    data = bytes(_fpng().from_ndarray(pixels))
+    check_png_bytes(data, w, h, c)
+    return data
+
+
 def encode_image(pixels: np.ndarray, ext: str, *, unassociated: bool, options: dict | None = None) -> bytes:
     """Encode ``pixels`` (H, W, C) as a file of format ``ext`` (".png", ...) and return its bytes.
 
-    Written exactly as given (no conversions by OpenImageIO), into a private scratch
+    PNG: by default (no ``png:compressionLevel`` in ``options``) 8-bit RGB and straight-alpha RGBA
+    are encoded by fpng in memory (:func:`encode_png_fast`, :func:`png_fast_applies`); with a
+    level, or for other pixels, by OpenImageIO's zlib (level ``PNG_FALLBACK_LEVEL`` unless given).
+
+    OpenImageIO: written exactly as given (no conversions by OpenImageIO), into a private scratch
     file, with OpenImageIO's error state checked after open, write and close (they can
     return True while an error is set), and the header read back before the bytes are used.
     """
     import errno
     import tempfile
 
+    ext = ext.lower()
+    if ext == ".png":
+        if png_fast_applies(pixels, unassociated, options):
+            return encode_png_fast(pixels)
+        options = {PNG_LEVEL_OPTION: PNG_FALLBACK_LEVEL, **(options or {})}
     oiio = _oiio()
     pixels = np.ascontiguousarray(pixels)
     h, w, c = pixels.shape
-    ext = ext.lower()
     spec = _image_spec(oiio, pixels, unassociated, options)
     # An upper bound on any of our formats' size (stored, uncompressed, plus headers).
     need = int(pixels.nbytes * 1.05) + (1 << 20)

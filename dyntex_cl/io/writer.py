@@ -1,8 +1,9 @@
 """Frame files: safe writes, a pool of encoders, interruption.
 
 A frame file appears only when it is complete and verified (issue 9): each
-frame is encoded into memory (a scratch file on /dev/shm), its header read
-back, then its bytes written under a hidden temporary name in the destination
+frame is encoded into memory (fpng for default PNG, its chunks and CRCs checked
+in memory; else OpenImageIO into a scratch file on /dev/shm, its header read
+back), then its bytes written under a hidden temporary name in the destination
 folder with every ``write`` checked, ``fsync``-ed, its size checked, and
 renamed with :func:`os.replace`, which is atomic on POSIX file systems. A
 ``kill -9`` can leave a hidden ``.NAME.partial-HOST-PID-TID.EXT`` behind but
@@ -10,7 +11,8 @@ never an incomplete file under a final name; leftovers whose process is gone
 are removed when the frame is written again (a live writer's never are).
 
 Encoding runs in a pool of threads while the device renders the next batch.
-OpenImageIO releases the GIL while it compresses, and its own thread pool is
+OpenImageIO releases the GIL while it compresses (fpng holds it for its few
+milliseconds a frame), and its own thread pool is
 set to one thread per write (``threads`` attribute) so that the pool, not
 OpenImageIO, decides how many cores encode.
 """
@@ -33,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DyntexError, InputError
-from .images import FLOAT_FORMATS, check_image_file, encode_image
+from .images import FLOAT_FORMATS, PNG_LEVEL_OPTION, check_image_file, encode_image
 
 SUPPORTED_FORMATS = {".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".tga", ".hdr", ".dpx", ".webp"}
 
@@ -176,13 +178,18 @@ def check_output_path(pattern: str, option: str = "-o", *, create: bool = False)
 
 
 def format_options(ext: str, *, exr_compression: str = "zip", exr_half: bool = True,
-                   png_level: int = 3, jpeg_quality: int = 95, tiff_compression: str = "lzw") -> dict:
-    """OpenImageIO attributes for one output format."""
+                   png_level: int | None = None, jpeg_quality: int = 95, tiff_compression: str = "lzw") -> dict:
+    """OpenImageIO attributes for one output format.
+
+    PNG: ``png_level`` None (the default) leaves the encoder to :func:`dyntex_cl.io.images.encode_image`,
+    which writes 8-bit frames with fpng (fast, about 10% larger than level 3); a level 0-9 asks for
+    OpenImageIO's zlib at that level (smaller files, 7-20x the CPU time).
+    """
     ext = ext.lower()
     if ext == ".exr":
         return {"compression": exr_compression}
     if ext == ".png":
-        return {"png:compressionLevel": int(png_level)}
+        return {} if png_level is None else {PNG_LEVEL_OPTION: int(png_level)}
     if ext in (".jpg", ".jpeg"):
         return {"CompressionQuality": int(jpeg_quality), "compression": f"jpeg:{int(jpeg_quality)}"}
     if ext in (".tif", ".tiff"):
