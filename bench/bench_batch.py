@@ -61,8 +61,8 @@ from dyntex_cl.app.commands import render_command
         print(f"{'render only (half, EXR)':34s} {basef:9.1f} {1.0:15.2f}")
         cases = [("EXR half, piz", "exr", dict(exr_compression="piz"), basef),
                  ("EXR half, zip", "exr", dict(exr_compression="zip"), basef),
-                 ("PNG, level 3 (default)", "png", dict(png_level=3), base8),
-                 ("PNG, level 6", "png", dict(png_level=6), base8),
+                 ("PNG, zlib level 3", "png", dict(png_level=3), base8),
+                 ("PNG, zlib level 6", "png", dict(png_level=6), base8),
                  ("TIFF, lzw (default)", "tif", dict(tiff_compression="lzw"), base8),
                  ("TIFF, zip", "tif", dict(tiff_compression="zip"), base8),
                  ("TIFF, none", "tif", dict(tiff_compression="none"), base8)]

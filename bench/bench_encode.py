@@ -100,32 +100,29 @@ def main():
                 renderer.render(np.arange(i, min(i + batch, args.frames)), encoding)
             return args.frames / (time.perf_counter() - t0)
 
-        render_only("srgb8")
-        render_only("half")
-        render_only("float")            # warm-ups: kernel builds per encoding
-        base = {"srgb8": statistics.median(render_only("srgb8") for _ in range(args.repeats)),
-                "half": statistics.median(render_only("half") for _ in range(args.repeats)),
-                "float": statistics.median(render_only("float") for _ in range(args.repeats))}
+        for encoding in ("srgb8", "half", "float"):
+            render_only(encoding)       # warm-ups: kernel builds per encoding
         print(f"device: {rt.description}; demo {args.skeletons} skeletons {w}x{h}; end to end {args.frames} "
-              f"frames per run, batch {batch}, median of {args.repeats}; encode: median of "
-              f"{args.encode_frames} frames, one thread")
-        print(f"render only: {base['srgb8']:.1f} frames/s 8-bit, {base['half']:.1f} half, "
-              f"{base['float']:.1f} float")
-        print("| format | encoder | encode ms/frame | MB/frame | end to end frames/s | vs render-only |")
-        print("| --- | --- | ---: | ---: | ---: | ---: |")
+              f"frames per run, batch {batch}, median of {args.repeats}, each beside a render-only run of "
+              f"the same frames just before it; encode: median of {args.encode_frames} frames, one thread")
+        print("| format | encoder | encode ms/frame | MB/frame | render-only frames/s | end to end frames/s "
+              "| vs render-only |")
+        print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
         for ext, name, options in CASES:
             out = tmp / "out"
             cli_args, job = _job(scene_path, out, ext, options, args.frames)
             ms, mb = _encode_ms(renderer, job, args.encode_frames)
-            rates = []
+            bases, rates = [], []
             for _ in range(args.repeats):
+                # the machine is shared: each end-to-end run is compared with a render-only run next to it
+                bases.append(render_only(job.encoding))
                 t0 = time.perf_counter()
                 render_command(scene_path, cli_args, renderer=renderer)
                 rates.append(args.frames / (time.perf_counter() - t0))
                 shutil.rmtree(out)
-            rate = statistics.median(rates)
-            print(f"| {ext} | {name} | {ms:.1f} | {mb:.2f} | {rate:.1f} | {rate / base[job.encoding]:.2f} |",
-                  flush=True)
+            ratio = statistics.median(r / b for r, b in zip(rates, bases))
+            print(f"| {ext} | {name} | {ms:.1f} | {mb:.2f} | {statistics.median(bases):.1f} | "
+                  f"{statistics.median(rates):.1f} | {ratio:.2f} |", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -64,10 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--exr-compression", default="zip", help="EXR compression (zip, piz, dwaa, none...) [zip]")
     r.add_argument("--exr-float", action="store_true", help="write 32-bit float EXR (default: half)")
     r.add_argument("--png-level", type=int, default=None, metavar="N",
-                   help="PNG: write with OpenImageIO's zlib at level N, 0-9 (smaller, slower: level 1 about "
-                   "7x and level 3 about 10x the default's time per frame, 2-10%% smaller). Default: fpng, "
-                   "one fixed fast level for 8-bit frames (about 10 ms per 1280x720 frame), the same bytes "
-                   "every run; see README 'Output formats: size and speed'")
+                   help="PNG: write with OpenImageIO's zlib at level N, 0-9, for files 2-20%% smaller at "
+                   "10-40x the default's CPU time per frame. Default: fpng, one fixed fast level for 8-bit "
+                   "frames (under 10 ms per 1280x720 frame), the same bytes every run; see the README's "
+                   "'Output formats: size and speed'")
     r.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1-100 [95]")
     r.add_argument("--tiff-compression", default="lzw",
                    help="TIFF compression: lzw, zip, packbits, none [lzw: 40%% of zip's CPU time, 10%% larger]")
