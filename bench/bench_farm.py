@@ -8,7 +8,8 @@ User scenario: on a render farm every chunk is a new process. This measures, as 
   cold = an empty ``--cache`` folder (the prepared rig is made), warm = the same folder again
   (it is loaded). The OpenCL program caches are warm in both: a node that has rendered before.
   The stage breakdown is the ``--report`` JSON's ``stages``; "outside report" is the wall time
-  the report does not cover (interpreter start, imports, scene load or prepared-rig load);
+  before the report's clock starts (interpreter start, imports, scene load); "no stage" is the
+  report's time outside its stages (the prepared rig made or loaded, the frame written);
 * ``openjd run`` of farm/openjd/dyntex-render.yaml (its Prepare step, then 240 frames in 10 tasks
   of 24) against one process rendering the same 240 frames, both from an empty cache, in the
   same run.
@@ -137,8 +138,10 @@ def main():
         for key, name, scene in cases:
             cold, warm = start_up(dyntex, scene, args.repeats, work)
             for label, res, target in (("cold", cold, TARGETS[key][1]), ("warm", warm, TARGETS[key][0])):
+                unstaged = res["report_s"] - sum(res["stages"].values())
                 rows.append((f"start-up {label}: {name}", res["first_frame_s"], target,
-                             f"outside report {res['first_frame_s'] - res['report_s']:.2f}; "
+                             f"outside report {res['first_frame_s'] - res['report_s']:.2f}; in report, no "
+                             f"stage (prepared rig made or loaded, frame written) {unstaged:.2f}; "
                              + _stage_text(res["stages"])))
         ojd, one, same = [], [], True
         for _ in range(args.openjd_repeats):
