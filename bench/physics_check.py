@@ -52,7 +52,7 @@ modes = 3
 
 
 def write_scene(folder: Path, period: float) -> Path:
-    from dyntex_cl.io.images import write_image
+    from dyntex_cl.io.writer import write_image
 
     img = np.zeros((600, 400, 4), np.uint8)
     img[100:580, 195:205] = (100, 180, 60, 255)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dyntex_cl.io.images import write_image
+from dyntex_cl.io.writer import write_image
 
 
 def paint_bar(width, height, x0, x1, y0, y1, rgb=(200, 120, 40)) -> np.ndarray:

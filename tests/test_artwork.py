@@ -19,7 +19,7 @@ import pytest
 
 from dyntex_cl.io import layered as artwork
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import write_image
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.io.layered import read_layer
 from dyntex_cl.scene.parse import load_scene
 

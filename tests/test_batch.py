@@ -54,7 +54,7 @@ def test_skip_existing_resumes(tiny_scene, tmp_path):
     out = tmp_path / "o"
     out.mkdir()
     # a whole frame is kept (issue 9: an empty or undecodable one would be rendered again)
-    from dyntex_cl.io.images import write_image
+    from dyntex_cl.io.writer import write_image
 
     write_image(out / "f.0001.png", np.full((64, 96, 4), 7, np.uint8), unassociated=True)
     keep = (out / "f.0001.png").read_bytes()

@@ -8,7 +8,7 @@ import pytest
 
 from dyntex_cl import budget
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import write_image
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.io.layered import texture_boxes
 from dyntex_cl.app.commands import estimate_device_memory
 from dyntex_cl.scene.parse import load_scene

@@ -154,7 +154,7 @@ def test_kernels_ship_with_the_package():
 def test_bad_background_leaves_no_output_folder(tmp_path):
     """An input error found while building the stages still leaves nothing written."""
     scene = write_tiny_scene(tmp_path / "s")
-    from dyntex_cl.io.images import write_image
+    from dyntex_cl.io.writer import write_image
 
     write_image(tmp_path / "s" / "bg.png", np.zeros((10, 10, 4), np.uint8), unassociated=True)
     scene.write_text(scene.read_text().replace("background = [0.2, 0.3, 0.5, 1.0]", 'background = "bg.png"'))

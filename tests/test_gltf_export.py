@@ -471,7 +471,7 @@ def test_an_input_is_never_overwritten(tmp_path):
     named = tmp_path / "s" / "scene.gltf"
     named.write_text(scene.read_text())
     p = run_cli("export", named, "-o", named)
-    assert p.returncode == 2 and "input of the scene" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 2 and "refusing to overwrite an input" in p.stderr and "Traceback" not in p.stderr
     assert named.read_text() == scene.read_text()
 
 

@@ -16,7 +16,8 @@ import pytest
 
 from dyntex_cl.dynamics.plan import check_plan
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import read_image, write_image
+from dyntex_cl.io.images import read_image
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.scene.parse import load_scene
 

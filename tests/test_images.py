@@ -14,7 +14,8 @@ import OpenImageIO as oiio
 import pytest
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import encode_for_file, probe, read_image, write_image
+from dyntex_cl.io.images import encode_for_file, probe, read_image
+from dyntex_cl.io.writer import write_image
 
 TOL = 2e-6
 

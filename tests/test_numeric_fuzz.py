@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from dyntex_cl import budget
 from dyntex_cl.dynamics.plan import check_plan
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import write_image
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.scene.parse import parse_scene
 

@@ -84,7 +84,7 @@ def test_the_key_follows_the_content(tiny_scene, tmp_path):
     assert len(entries(store)) == 2
     # a layer image's bytes changed, the scene file not: a new entry again
     img = tiny_scene.parent / "back.png"
-    from dyntex_cl.io.images import write_image
+    from dyntex_cl.io.writer import write_image
     from conftest import paint_bar
 
     write_image(img, paint_bar(96, 64, 16, 24, 6, 62, (90, 160, 60)), unassociated=True)

@@ -18,7 +18,8 @@ from conftest import scene_of
 from dyntex_cl.errors import InputError
 from dyntex_cl.color import code_buckets, code_tables
 from dyntex_cl.device.arrays import data, empty, to_device
-from dyntex_cl.io.images import encode_for_file, linear_to_srgb, write_image
+from dyntex_cl.io.images import encode_for_file, linear_to_srgb
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.io.layered import load_background
 from dyntex_cl.mesh.meshes import LayerMesh, build_meshes
 from dyntex_cl.raster.atlas import TextureAtlas, build_atlas, support_box

@@ -7,7 +7,8 @@ import numpy as np
 import pyopencl as cl
 import pytest
 
-from dyntex_cl.io.images import read_image, write_image
+from dyntex_cl.io.images import read_image
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.raster.atlas import new_lut8, srgb8_texels
 from dyntex_cl.raster.params import LUT8_ALPHA
 from dyntex_cl.device.runtime import Runtime

@@ -187,7 +187,7 @@ def test_skip_existing_rerenders_broken_frames(tiny_scene, tmp_path):
 
 def _scene_with_everything(folder: Path) -> Path:
     scene = write_tiny_scene(folder)
-    from dyntex_cl.io.images import write_image
+    from dyntex_cl.io.writer import write_image
 
     write_image(folder / "bg.png", np.full((64, 96, 4), 128, np.uint8), unassociated=True)
     text = scene.read_text().replace("background = [0.2, 0.3, 0.5, 1.0]", 'background = "bg.png"')

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import write_image
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.scene.parse import MAX_MODES, Scene, parse_scene
 
 from conftest import paint_bar

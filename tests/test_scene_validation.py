@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import write_image
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.scene.parse import depth_order, load_scene, parse_scene
 
 from conftest import paint_bar, run_cli

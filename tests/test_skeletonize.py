@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from dyntex_cl.io.images import write_image
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.scene.parse import load_scene, parse_scene
 from dyntex_cl.scene.skeletonize import RIG_DEFAULTS, find_skeletons, kinematics, scene_toml
 

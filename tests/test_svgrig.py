@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from dyntex_cl.errors import InputError
-from dyntex_cl.io.images import write_image
+from dyntex_cl.io.writer import write_image
 from dyntex_cl.scene.parse import load_scene
 from dyntex_cl.scene.svgrig import FLATTEN_TOL_PX, parse_transform, read_svg_rig, write_svg_rig
 

@@ -51,7 +51,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..color import encode_srgb8_levels, srgb_to_linear
-from ..io.images import write_image
+from ..io.writer import write_image
 
 DEMO_DEFAULT_SKELETONS = 120
 DEMO_DEFAULT_SIZE = (1280, 720)

@@ -45,6 +45,7 @@ import numpy as np
 
 from ..color import encode_srgb8
 from ..device.arrays import to_device
+from ..io.writer import check_output_folder, refuse_inputs
 from ..errors import DyntexError, InputError
 from ..io.layered import load_background
 
@@ -466,15 +467,6 @@ def _keyframes(frames, loop):
     return np.concatenate([frames, [frames[-1] + step]])
 
 
-def _inputs_of(scene):
-    out = {Path(scene.path).resolve()}
-    for layer in scene.layers:
-        out.add(Path(layer.image).resolve())
-    if isinstance(scene.background, Path):
-        out.add(Path(str(scene.background).split("#")[0]).resolve())
-    return out
-
-
 def _key_motion(rt, scene, motion, poser, skinner, keys, loop, key_fps, chunk=64):
     """Deformed polylines (n, P, 2) and the skinning kernel's vertices (n, V, 2) of the keys, float64.
 
@@ -538,20 +530,10 @@ def export_command(args) -> int:
                              f"(e.g. {scene.fps:g}, {2 * scene.fps:g})")
         loop = int(round(per_loop))
     frames = parse_frames(args.frames, loop)
-    folder = out.parent if str(out.parent) else Path(".")
-    probe = folder
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise InputError(f"-o: '{probe}' is a file, so the folder '{folder}' cannot be made")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise InputError(f"-o: the folder '{probe}' is not writable")
+    check_output_folder(out, "-o")
     stem = out.stem
     targets = [out] + ([out.with_suffix(".bin")] if ext == ".gltf" else [])
-    inputs = _inputs_of(scene)
-    for tpath in targets:
-        if tpath.resolve() in inputs:
-            raise InputError(f"-o: '{tpath}' is an input of the scene; choose another output name")
+    refuse_inputs(scene, [("-o", tpath) for tpath in targets])   # the scene, its images, rigs: never outputs
 
     rt = Runtime.get(args.device)
     prepared = prepared_rig(scene, prepared, cache)
@@ -578,7 +560,7 @@ def export_command(args) -> int:
     if max_err > LIMIT_PX:
         raise DyntexError(f"export: skinned vertices lie up to {max_err:.3f} px from the kernel's "
                           f"(limit {LIMIT_PX} px); nothing written")
-    sizes = _write(out, doc, blob, images, stem, inputs)
+    sizes = _write(out, doc, blob, images, stem, scene)
     if not args.quiet:
         nj = len(plan.J.names)
         nbins = sum(plan.J.baked)
@@ -821,7 +803,7 @@ def _build(scene, plan, textures, keys, fps, background, *, animate):
     return d.doc, d.blob, d.images, max_err
 
 
-def _write(out: Path, doc, blob, images, stem, inputs) -> dict:
+def _write(out: Path, doc, blob, images, stem, scene) -> dict:
     """Write the asset under temporary names in its folder, verify each file, then rename into place."""
     import pygltflib as g
 
@@ -837,9 +819,7 @@ def _write(out: Path, doc, blob, images, stem, inputs) -> dict:
             doc.images[idx].uri = p.name
             doc.images[idx].mimeType = None
             files[p] = png
-        for p in files:
-            if p.resolve() in inputs:
-                raise InputError(f"-o: '{p}' would overwrite an input of the scene; choose another output name")
+        refuse_inputs(scene, [("-o", p) for p in files])       # the side files must not be inputs either
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

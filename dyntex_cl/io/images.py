@@ -526,22 +526,3 @@ def encode_image(pixels: np.ndarray, ext: str, *, unassociated: bool, options: d
             os.unlink(scratch)
         except OSError:
             pass
-
-
-def write_image(path, pixels: np.ndarray, *, unassociated: bool, options: dict | None = None) -> str:
-    """Write ``pixels`` (H, W, C) to ``path`` exactly as given, whole or not at all.
-
-    Encoded in memory (:func:`encode_image`), then written by
-    :func:`dyntex_cl.io.writer.write_bytes_atomic` (every write checked, fsync, rename).
-    Returns the SHA-256 of the file's bytes.
-    """
-    import hashlib
-
-    from .writer import write_bytes_atomic
-
-    path = Path(path)
-    data = encode_image(pixels, path.suffix, unassociated=unassociated, options=options)
-    write_bytes_atomic(path, data)
-    return hashlib.sha256(data).hexdigest()
-
-

@@ -71,6 +71,15 @@ def _open_member(zf: zipfile.ZipFile, name: str):
     return zf.open(name + ".npy", "w", force_zip64=True)
 
 
+def _copy_spooled(zf: zipfile.ZipFile, spool: dict) -> None:
+    """Members spooled to files, copied in through members opened like every other one (fixed 1980
+    date, no file mode): ``zf.write`` would stamp each spool file's clock time, and the cache's bytes
+    must not depend on when it was written (issue 11)."""
+    for name, file in spool.items():
+        with open(file, "rb") as src, _open_member(zf, name) as dst:
+            shutil.copyfileobj(src, dst, 8 << 20)
+
+
 def _write_small(zf: zipfile.ZipFile, name: str, array) -> None:
     with _open_member(zf, name) as f:
         np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
@@ -181,12 +190,7 @@ def write_motion_cache(path, scene, rig, motion, poser, frames, extra_arrays=Non
                     _write_streamed(zf, name, frames, value.shape, value.dtype, value.compute, chunk_bytes)
                 else:
                     _write_small(zf, name, value)
-            for name, file in spool.items():
-                # copied through a member opened like every other one (fixed 1980 date, no file
-                # mode): zf.write would stamp the spool file's clock time, and the cache's bytes
-                # must not depend on when it was written (issue 11)
-                with open(file, "rb") as src, _open_member(zf, name) as dst:
-                    shutil.copyfileobj(src, dst, 8 << 20)
+            _copy_spooled(zf, spool)
         _verify(tmp, len(extra_arrays) + len(spool))
         os.replace(tmp, path)
     except BaseException as exc:

@@ -26,7 +26,6 @@ import os
 import re
 import signal
 import socket
-import sys
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor, wait
@@ -35,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DyntexError, InputError
-from .images import FLOAT_FORMATS, PNG_LEVEL_OPTION, check_image_file, encode_image
+from .images import PNG_LEVEL_OPTION, check_image_file, encode_image
 
 SUPPORTED_FORMATS = {".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".tga", ".hdr", ".dpx", ".webp"}
 
@@ -148,6 +147,33 @@ def write_bytes_atomic(final, data, *, check=None) -> Path:
     return final
 
 
+def write_image(path, pixels: np.ndarray, *, unassociated: bool, options: dict | None = None) -> str:
+    """Write ``pixels`` (H, W, C) to ``path`` exactly as given, whole or not at all.
+
+    Encoded in memory (:func:`encode_image`), then written by
+    :func:`write_bytes_atomic` (every write checked, fsync, rename).
+    Returns the SHA-256 of the file's bytes.
+    """
+    path = Path(path)
+    data = encode_image(pixels, path.suffix, unassociated=unassociated, options=options)
+    write_bytes_atomic(path, data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def check_output_folder(path, option: str = "-o") -> Path:
+    """The folder ``path`` goes into; InputError unless it exists as a writable folder or can be made."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    probe = folder
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InputError(f"{option}: '{probe}' is a file, so the folder '{folder}' cannot be made")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise InputError(f"{option}: the folder '{probe}' is not writable")
+    return folder
+
+
 def check_output_path(pattern: str, option: str = "-o", *, create: bool = False) -> Path:
     """Refuse an output we cannot write before any rendering starts (exit 2).
 
@@ -159,14 +185,7 @@ def check_output_path(pattern: str, option: str = "-o", *, create: bool = False)
     if ext not in SUPPORTED_FORMATS:
         raise InputError(f"{option}: '{pattern}' has extension '{path.suffix}'; expected one of "
                          f"{', '.join(sorted(SUPPORTED_FORMATS))}")
-    folder = path.parent if str(path.parent) else Path(".")
-    probe = folder
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise InputError(f"{option}: '{probe}' is a file, so the folder '{folder}' cannot be made")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise InputError(f"{option}: the folder '{probe}' is not writable")
+    folder = check_output_folder(path, option)
     if create:
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -339,10 +358,6 @@ class FrameWriter:
         finally:
             self.pool.shutdown(wait=True, cancel_futures=cancel)
         self._raise_failed()
-
-
-def is_float_format(path) -> bool:
-    return Path(path).suffix.lower() in FLOAT_FORMATS
 
 
 # --------------------------------------------------------------------------
