@@ -128,7 +128,8 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     else:
         scene, prepared, cache = open_scene(scene_path, args)
     max_memory = getattr(args, "max_memory", None)
-    estimate = check_scene(scene, max_memory=max_memory) if renderer is None else None   # issue 9: before work
+    rig = prepared.rig if prepared is not None else None       # a stored rig: the estimate need not build one
+    estimate = check_scene(scene, rig, max_memory=max_memory) if renderer is None else None   # issue 9: before work
     if str(args.output).lower().endswith(VIDEO_FORMATS):
         parse_frames(args.frames, scene.loop_frames)
         from .loopfile import render_video
@@ -301,7 +302,8 @@ def simulate_command(args) -> int:
 
     scene, prepared, cache = open_scene(args.scene, args)
     frames = parse_frames(args.frames, scene.loop_frames)
-    est = check_scene(scene, max_memory=getattr(args, "max_memory", None))   # issue 9: before any work
+    est = check_scene(scene, prepared.rig if prepared is not None else None,
+                      max_memory=getattr(args, "max_memory", None))   # issue 9: before any work
     out = Path(args.output)
     if out.suffix.lower() != ".npz":
         raise InputError(f"-o: '{out}' should end in .npz (the motion cache is a NumPy .npz file)")

@@ -24,6 +24,7 @@ import dataclasses
 import hashlib
 import io
 import json
+import math
 import os
 import shutil
 import socket
@@ -38,6 +39,10 @@ from .writer import write_bytes_atomic
 
 FORMAT = 1                 # bump when the layout of an entry or of any stored class changes
 HASH_CHUNK = 8 << 20
+
+
+_PLAIN = (int, float, str, bool, type(None))
+_FINITE = (int, float)
 
 
 class CorruptEntry(Exception):
@@ -60,6 +65,13 @@ def flatten(obj) -> tuple:
             return {"__dataclass__": type(x).__name__,
                     "fields": {f.name: enc(getattr(x, f.name)) for f in dataclasses.fields(x)}}
         if isinstance(x, tuple):
+            if x and all(type(v) is tuple and all(type(w) in _FINITE for w in v) and
+                         all(math.isfinite(w) for w in v if type(w) is float) for v in x):
+                return {"__tuples__": [list(v) for v in x]}   # polylines: a tuple of (x, y) tuples
+            if all(type(v) in _PLAIN for v in x):       # the common case (names, offsets): no recursion
+                if any(type(v) is float and not math.isfinite(v) for v in x):
+                    return {"__tuple__": [enc(v) for v in x]}
+                return {"__tuple__": list(x)}
             return {"__tuple__": [enc(v) for v in x]}
         if isinstance(x, list):
             return [enc(v) for v in x]
@@ -95,8 +107,13 @@ def unflatten(tree, arrays: dict, classes: dict):
             if cls is None:
                 raise CorruptEntry(f"unknown class {x['__dataclass__']!r}")
             return cls(**{k: dec(v) for k, v in x["fields"].items()})
+        if "__tuples__" in x:
+            return tuple(map(tuple, x["__tuples__"]))
         if "__tuple__" in x:
-            return tuple(dec(v) for v in x["__tuple__"])
+            items = x["__tuple__"]
+            if all(type(v) in _PLAIN for v in items):   # plain numbers and strings: nothing to decode
+                return tuple(items)
+            return tuple(dec(v) for v in items)
         if "__path__" in x:
             return Path(x["__path__"])
         if "__dict__" in x:

@@ -111,14 +111,16 @@ def srgb8_texels(texture: np.ndarray, lut: np.ndarray, filled: np.ndarray) -> np
     c[a == 0] = 0
     keys = np.concatenate([(a[..., None] << 8) + c, LUT8_ALPHA + a[..., None]], axis=-1).ravel()
     vals = tex.reshape(-1).view(np.uint32)
-    # Every key must have one value: sort by key, compare neighbours, and agree with the table.
-    order = np.argsort(keys, kind="stable")
-    ks, vs = keys[order], vals[order]
-    same = ks[1:] == ks[:-1]
-    if np.any(vs[1:][same] != vs[:-1][same]):
+    # Every key must have one value, and agree with the table: scatter one value per key, then every
+    # texel must find its own value there (a key with two values fails; linear, where a sort was not).
+    candidate = np.zeros(lut.size, np.uint32)
+    candidate[keys] = vals
+    if np.any(candidate[keys] != vals):
         return None
-    first = np.concatenate([[True], ~same])
-    uk, uv = ks[first], vs[first]
+    used = np.zeros(lut.size, bool)
+    used[keys] = True
+    uk = np.flatnonzero(used)
+    uv = candidate[uk]
     known = filled[uk]
     if np.any(lut.view(np.uint32)[uk[known]] != uv[known]):
         return None
