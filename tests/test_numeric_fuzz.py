@@ -23,6 +23,7 @@ from dyntex_cl.io.writer import write_image
 from dyntex_cl.scene.rig import build_rig
 from dyntex_cl.scene.parse import parse_scene
 
+from test_scene_fuzz import _toml_value
 from conftest import TINY_SCENE, paint_bar
 
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow,
@@ -35,14 +36,7 @@ VALUES = st.one_of(st.sampled_from(EXTREMES), st.floats(allow_nan=True, allow_in
 
 
 def toml_number(v) -> str:
-    if isinstance(v, int):
-        return str(v)
-    if math.isnan(v):
-        return "nan"
-    if math.isinf(v):
-        return "inf" if v > 0 else "-inf"
-    r = repr(v)
-    return r if any(c in r for c in ".e") else r + ".0"
+    return _toml_value(v)          # the scene fuzzer's TOML writer: nan, inf and floats written alike
 
 
 # Every numeric key of the tiny scene, as a (line in the TOML, how to put the value there) pair.

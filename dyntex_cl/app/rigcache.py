@@ -24,7 +24,8 @@ from ..errors import DyntexError, InputError
 from ..io.prepared import FORMAT, CorruptEntry, RigStore, file_sha256, flatten, unflatten
 from ..io.writer import scene_inputs
 from ..pipeline import PreparedRig, prepare
-from ..scene.parse import load_scene
+from ..device.runtime import selected_device_identity
+from ..scene.parse import load_scene, scene_file_of
 
 DEFAULT_MAX_BYTES = 20 << 30          # the store prunes itself to this (DYNTEX_CACHE_MAX, dyntex cache prune)
 
@@ -65,24 +66,6 @@ def max_bytes() -> int:
     return parse_size(text, "DYNTEX_CACHE_MAX")
 
 
-def device_identity(device_spec: str | None) -> str:
-    """The OpenCL platform, device and driver a render would use (part of the key: plans are float32)."""
-    from ..device.runtime import _select_device
-
-    _, _, platform, device = _select_device(device_spec)
-    return "|".join(x.strip() for x in (platform.name, platform.version, device.name, device.driver_version))
-
-
-def _scene_file(scene_path) -> Path:
-    path = Path(scene_path)
-    try:
-        if path.is_dir() and (path / "scene.toml").is_file():
-            path = path / "scene.toml"
-        return path.resolve()
-    except (OSError, ValueError):
-        return path
-
-
 def _digest(*parts) -> str:
     h = hashlib.sha256()
     for part in parts:
@@ -94,7 +77,11 @@ def _digest(*parts) -> str:
 def open_scene(scene_path, args) -> tuple:
     """``(scene, prepared or None, context)``: from a valid store entry when there is one, else parsed."""
     root = cache_root(args)
-    scene_file = _scene_file(scene_path)
+    scene_file = scene_file_of(scene_path)
+    try:
+        scene_file = scene_file.resolve()
+    except (OSError, ValueError):
+        pass                                   # a NUL or an over-long path: load_scene says which
     spec = getattr(args, "device", None)
     if root is None:
         return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)
@@ -102,7 +89,7 @@ def open_scene(scene_path, args) -> tuple:
         scene_bytes = scene_file.read_bytes()
     except (OSError, ValueError):
         return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)   # load_scene says why
-    device_id = device_identity(spec)
+    device_id = selected_device_identity(spec)   # plans are float32 results of that device
     ctx = CacheContext(RigStore(root), scene_file, _digest(FORMAT, __version__, device_id, scene_file,
                                                            scene_bytes), device_id, spec)
     prepared = _warm(ctx)

@@ -85,6 +85,18 @@ def list_devices():
     return out
 
 
+def device_identity(platform, device) -> str:
+    """Platform, device and driver as one string: what float32 results and compiled binaries depend on."""
+    return "|".join(x.strip() for x in (platform.name, platform.version, device.name, device.version,
+                                        device.driver_version))
+
+
+def selected_device_identity(spec: str | None) -> str:
+    """:func:`device_identity` of the device ``spec`` selects, without creating a context."""
+    _, _, platform, device = _select_device(spec)
+    return device_identity(platform, device)
+
+
 def _select_device(spec: str | None):
     """Pick a device: ``spec`` ("P:D", "P", or a name substring), PYOPENCL_CTX, GPU, CPU."""
     import pyopencl as cl
@@ -246,9 +258,7 @@ class Runtime:
         import pyopencl as cl
 
         h = hashlib.sha256()
-        d = self.device
-        for part in (source, " ".join(options), d.name, d.version, d.driver_version, self.platform.version,
-                     cl.VERSION_TEXT):
+        for part in (source, " ".join(options), device_identity(self.platform, self.device), cl.VERSION_TEXT):
             h.update(part.encode() + b"\0")
         for folder in include_path:
             for header in sorted(Path(folder).glob("*.h")):

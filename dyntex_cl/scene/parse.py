@@ -477,12 +477,21 @@ def parse_scene(text: str, path: Path, *, check_images: bool = True) -> Scene:
     return build_scene(resolve_rig_sources(parse_document(text, path, check_images=check_images)))
 
 
-def load_scene(path, *, check_images: bool = True) -> Scene:
-    """Read and validate the scene file at ``path``; raise :class:`InputError` if it is bad."""
+def scene_file_of(path) -> Path:
+    """``path``, or the ``scene.toml`` inside it when it is a folder holding one."""
     path = Path(path)
     try:
         if path.is_dir() and (path / "scene.toml").is_file():
-            path = path / "scene.toml"
+            return path / "scene.toml"
+    except (OSError, ValueError):
+        pass                                       # a NUL or an over-long path: check_input_file says which
+    return path
+
+
+def load_scene(path, *, check_images: bool = True) -> Scene:
+    """Read and validate the scene file at ``path``; raise :class:`InputError` if it is bad."""
+    path = scene_file_of(path)
+    try:
         if path.is_dir():
             raise InputError(f"{short_path(path)}: is a folder without a scene.toml; expected a scene file")
     except (OSError, ValueError):
