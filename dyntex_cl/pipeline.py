@@ -19,7 +19,7 @@ import numpy as np
 
 from .dynamics.motion import Motion
 from .dynamics.plan import MotionPlan, plan_motion
-from .io.layered import load_background, read_layer
+from .io.layered import load_background, read_layer_texels
 from .mesh.meshes import LayerMesh, build_meshes
 from .mesh.skin import Skinner
 from .pose.pose import Poser
@@ -77,9 +77,13 @@ def prepare(scene: Scene, runtime) -> PreparedRig:
     and the dynamics plan (planned on ``runtime``'s device, whose memory also decides whether float
     textures fit as float or as half)."""
     rig = build_rig(scene)
-    textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]
+    reads = [read_layer_texels(layer.image, layer.subimage) for layer in scene.layers]
+    # An 8-bit layer stays its codes (visible where a code is not 0): meshes and the drawing list read
+    # visibility only, and the atlas stores the codes, so its floats are never decoded (issue 11).
+    eight_bit = [r if r.codes is not None else None for r in reads]
+    textures = [r.codes if r.codes is not None else r.texels for r in reads]
     meshes = tuple(build_meshes(scene, rig, textures))
-    atlas = build_atlas(scene, textures, list(meshes), memory_bytes=runtime.memory_bytes())
+    atlas = build_atlas(scene, textures, list(meshes), memory_bytes=runtime.memory_bytes(), eight_bit=eight_bit)
     return PreparedRig(scene=scene, rig=rig, meshes=meshes, atlas=atlas, background=load_background(scene),
                        plan=plan_motion(runtime, scene, rig))
 

@@ -297,3 +297,56 @@ def test_bad_files_are_input_errors(tmp_path, make, fragment):
 def test_write_to_an_unknown_format_is_an_input_error(tmp_path):
     with pytest.raises(InputError, match="no image format"):
         write_image(tmp_path / "a.nosuchformat", np.zeros((2, 2, 4), np.uint8), unassociated=True)
+
+
+def _every_code_pair(channels: int) -> np.ndarray:
+    """A 256 x 257 image holding every (colour code, alpha code) pair, odd width (SIMD tails)."""
+    c, a = np.meshgrid(np.arange(257) % 256, np.arange(256))
+    if channels == 1:
+        return c[..., None].astype(np.uint8)
+    if channels == 2:
+        return np.stack([c, a], axis=-1).astype(np.uint8)
+    rgb = np.stack([c, (c * 7 + 3) % 256, 255 - c], axis=-1)
+    return (rgb if channels == 3 else np.concatenate([rgb, a[..., None]], axis=-1)).astype(np.uint8)
+
+
+@pytest.mark.parametrize("ext,channels", [(".png", 4), (".png", 2), (".png", 3), (".png", 1), (".tif", 4),
+                                          (".tga", 4)])
+def test_8bit_files_decode_by_table_exactly_as_the_float_path(tmp_path, monkeypatch, ext, channels):
+    """Issue 11: an 8-bit sRGB file is read as codes and decoded by a table made by the float path's own
+    conversion; every (colour, alpha) code pair gives the float path's texel bit for bit, the same box,
+    and codes that are 0 exactly where the texel is empty (colour codes zeroed under alpha 0)."""
+    from dyntex_cl.io import images
+
+    px = _every_code_pair(channels)
+    rng = np.random.default_rng(channels)
+    px = np.concatenate([px, rng.integers(0, 256, (37,) + px.shape[1:], dtype=np.uint8)], axis=0)
+    path = tmp_path / f"all{ext}"
+    write_image(path, px, unassociated=True)
+    fast = images.read_image_texels(path)
+    assert fast.codes is not None and fast.tables is not None
+    with monkeypatch.context() as m:
+        m.setattr(images, "u8_decode_tables", lambda spec, associated: None)
+        slow = images.read_image_texels(path)
+    assert slow.codes is None
+    assert fast.box == slow.box
+    assert np.array_equal(fast.texels.view(np.uint32), slow.texels.view(np.uint32))
+    assert np.array_equal((fast.codes != 0).any(axis=-1), (slow.texels != 0).any(axis=-1))
+    # and against the independent float64 reference, to the reader's float32 rounding
+    if channels == 4:
+        ref = premultiplied_ref(px[..., :3] / 255.0, px[..., 3] / 255.0)
+        np.testing.assert_allclose(fast.texels, ref, atol=TOL)
+
+
+def test_8bit_table_is_not_used_where_it_cannot_be_exact(tmp_path):
+    """Associated-alpha sRGB TIFF (colour divided by alpha before decoding) and 16-bit files keep the
+    float path: no codes."""
+    from dyntex_cl.io import images
+
+    px16 = (np.arange(4 * 5 * 4).reshape(4, 5, 4) * 997 % 65536).astype(np.uint16)
+    write_image(tmp_path / "a.png", px16, unassociated=True)
+    assert images.read_image_texels(tmp_path / "a.png").codes is None
+    spec = oiio.ImageSpec(8, 8, 4, oiio.UINT8)
+    spec.attribute("oiio:ColorSpace", "sRGB")
+    assert images.u8_decode_tables(spec, associated=True) is None
+    assert images.u8_decode_tables(spec, associated=False) is not None

@@ -57,6 +57,34 @@ def test_flatten_round_trip_is_exact(tiny_scene):
         unflatten(tree, arrays, {})
 
 
+def test_tree_stores_shared_objects_once_and_long_tuples_by_columns():
+    """Objects met twice come back as one object; a long tuple of one dataclass is stored by columns and
+    comes back equal, field types included (ints stay ints, tuples stay tuples, polylines, None)."""
+    from dyntex_cl.scene.model import Layer, Scene, Skeleton, Wind
+
+    skels = tuple(Skeleton(name=f"s{i}", points=((1, 2.5), (3.0, -4)) if i % 2 else ((0.0, 0.0), (1e-300, 7)),
+                           freq_hz=1.5 + i, amplitude_px=2, damping_time_s=0.5, lean_px=-0.0, modes=3,
+                           parent="" if i < 3 else "s0", base_excitation=1.0, layer_index=i % 2, key=f"k.{i}")
+                  for i in range(20))
+    layers = tuple(Layer(name=f"L{j}", image=Path(f"/x/{j}.png"), subimage=None if j else "2", offset=(1, 2.0),
+                         skeletons=skels[j::2], width=10, height=20, key=f"layers.{j}") for j in range(2))
+    scene = Scene(path=Path("/x/scene.toml"), width=64, height=48, fps=30.0, period_s=2.0,
+                  background=(0.1, 0.2, 0.3, 1.0), seed=7, wind=Wind(), layers=layers,
+                  skeletons=skels[0::2] + skels[1::2])
+    tree, arrays = flatten(scene)
+    text = json.dumps(tree)
+    assert "__columns__" in text and "__refs__" in text
+    back = unflatten(json.loads(text), arrays, PreparedRig.classes())
+    assert back == scene
+    assert all(a is b for a, b in zip(back.skeletons, back.layers[0].skeletons + back.layers[1].skeletons))
+    s1 = back.skeletons[10]                      # skels[1]: int and float coordinates as given
+    assert s1.points == ((1, 2.5), (3.0, -4)) and type(s1.points[0][0]) is int and type(s1.amplitude_px) is int
+    assert str(back.skeletons[0].lean_px) == "-0.0" and back.layers[0].subimage == "2"
+    tree["fields"]["layers"]["__tuple__"][0]["fields"]["skeletons"]["fields"]["name"]["__plain__"].pop()
+    with pytest.raises(CorruptEntry, match="rows"):
+        unflatten(json.loads(json.dumps(tree)), arrays, PreparedRig.classes())
+
+
 def test_warm_render_uses_the_store_and_gives_the_same_bits(tiny_scene, tmp_path):
     store = tmp_path / "store"
     cold = render(tiny_scene, tmp_path / "a", store)
@@ -103,7 +131,7 @@ def test_a_damaged_entry_is_rebuilt_never_used(tiny_scene, tmp_path, damage):
     render(tiny_scene, tmp_path / "a", store)
     (key,) = entries(store)
     folder = store / "rigs" / key
-    biggest = max(folder.glob("*.npy"), key=lambda p: p.stat().st_size)
+    biggest = folder / "arrays.bin"                  # every array of the entry
     if damage == "truncate":
         biggest.write_bytes(biggest.read_bytes()[:-100])
     elif damage == "bitflip":
@@ -116,7 +144,7 @@ def test_a_damaged_entry_is_rebuilt_never_used(tiny_scene, tmp_path, damage):
     else:   # a valid entry written by another version of dyntex-cl
         m = json.loads((folder / "manifest.json").read_text())
         m["dyntex_cl"] = "0.0.0-other"
-        blob = json.dumps(m, sort_keys=True).encode()
+        blob = json.dumps(m).encode()
         (folder / "manifest.json").write_bytes(blob)
         (folder / "manifest.sha256").write_text(hashlib.sha256(blob).hexdigest())
     proc = render(tiny_scene, tmp_path / "b", store)

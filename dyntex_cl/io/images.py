@@ -17,6 +17,7 @@ again); float formats (EXR) get premultiplied linear values.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -135,17 +136,67 @@ def read_image(path, subimage: str | None = None) -> np.ndarray:
     A scene layer (a PSD layer with its opacity, an OpenRaster layer) is read by
     :func:`dyntex_cl.io.layered.read_layer`, which calls this module and not the other way round.
     """
-    return read_image_box(path, subimage)[0]
+    return read_image_texels(path, subimage).texels
+
+
+class ImageTexels:
+    """What :func:`read_image_texels` reads.
+
+    Attributes
+    ----------
+    texels : ndarray (H, W, 4) float32
+        Premultiplied linear RGBA (for an 8-bit file decoded from ``codes`` on first use).
+    box : tuple or None
+        ``(x0, y0, x1, y1)`` (exclusive ends) of the texels that are not +0.0 bit for bit; None if none.
+    codes : ndarray (H, W, 4) uint8 or None
+        For an 8-bit sRGB file: the straight colour codes and the alpha code of each texel (colour codes
+        0 where the alpha code is 0, so a texel is visible exactly when a code is not 0), such that
+        ``texels`` is the decode of them by ``tables`` bit for bit. None for every other file.
+    tables : U8Tables or None
+        The decode of ``codes`` (:func:`u8_decode_tables`).
+    """
+
+    def __init__(self, texels, box, codes=None, tables=None):
+        self._texels, self.box, self.codes, self.tables = texels, box, codes, tables
+
+    @property
+    def texels(self) -> np.ndarray:
+        if self._texels is None:
+            self._texels = decode_u8(self.codes, self.tables, self.box)
+        return self._texels
+
+
+def decode_u8(codes: np.ndarray, tables, box) -> np.ndarray:
+    """Float32 premultiplied linear RGBA of 8-bit ``codes`` by ``tables`` (:func:`u8_decode_tables`), zero
+    outside ``box``."""
+    out = np.zeros(codes.shape, np.float32)
+    if box is not None:
+        x0, y0, x1, y1 = box
+        c = codes[y0:y1, x0:x1]
+        key = np.left_shift(c[..., 3:], 8, dtype=np.uint16) | c[..., :3]
+        out[y0:y1, x0:x1, :3] = tables.colour[key]
+        out[y0:y1, x0:x1, 3] = tables.alpha[c[..., 3]]
+    return out
 
 
 def read_image_box(path, subimage: str | None = None, *, opacity_of=None) -> tuple:
-    """Read an image as float32 (H, W, 4) premultiplied linear RGBA, and its box ``(x0, y0, x1, y1)`` of
-    texels that are not +0.0 (None if there are none).
+    """:func:`read_image_texels` as ``(texels, box)``."""
+    read = read_image_texels(path, subimage, opacity_of=opacity_of)
+    return read.texels, read.box
+
+
+def read_image_texels(path, subimage: str | None = None, *, opacity_of=None) -> ImageTexels:
+    """Read an image as float32 (H, W, 4) premultiplied linear RGBA, its box of texels that are not +0.0,
+    and, for an 8-bit sRGB file, its 8-bit codes.
 
     Grey, grey+alpha and RGB inputs are expanded; missing alpha means opaque.
     ``opacity_of(index)``, when given, is the opacity (0..1) to multiply into
     subimage ``index > 0``: :mod:`dyntex_cl.io.layered` passes a PSD layer's, which
     OpenImageIO does not apply (issue 6).
+
+    An 8-bit sRGB file (PNG, TIFF, ...) is read as its codes and decoded by a table
+    (:func:`u8_decode_tables`) made by the very conversion every other file takes, applied to every
+    pair of codes: the same float32 texels bit for bit, without a ``pow`` per texel (issue 11).
 
     Scanline files are read in bands of ``READ_BAND_BYTES`` (issue 9): each band
     is converted on its own (every conversion is per texel, so the values are
@@ -167,32 +218,40 @@ def read_image_box(path, subimage: str | None = None, *, opacity_of=None) -> tup
     opacity = None
     if opacity_of is not None and index > 0:
         opacity = np.float32(opacity_of(index))
+    tables = None
+    if spec.format.basetype == oiio.UINT8 and (opacity is None or opacity == 1.0):
+        tables = u8_decode_tables(spec, associated)
     W, H, nch = spec.width, spec.height, spec.nchannels
     # np.zeros maps zero pages lazily: rows and columns never written cost no memory
-    out = np.zeros((H, W, 4), np.float32)
+    out = np.zeros((H, W, 4), np.float32) if tables is None else None
+    codes = np.zeros((H, W, 4), np.uint8) if tables is not None else None
+    fmt = oiio.UINT8 if tables is not None else oiio.FLOAT
     bad = 0
     box = None
     try:
         if spec.tile_width > 0:
-            bands = [(0, H, inp.read_image(subimage=index, miplevel=0, chbegin=0, chend=nch, format=oiio.FLOAT))]
+            bands = [(0, H, inp.read_image(subimage=index, miplevel=0, chbegin=0, chend=nch, format=fmt))]
         else:
             rows = max(1, READ_BAND_BYTES // max(1, W * nch * 4))
             bands = ((y0, min(y0 + rows, H), None) for y0 in range(0, H, rows))
         for y0, y1, pix in bands:
             if pix is None and spec.tile_width <= 0:
-                pix = inp.read_scanlines(index, 0, spec.y + y0, spec.y + y1, spec.z, 0, nch, oiio.FLOAT)
+                pix = inp.read_scanlines(index, 0, spec.y + y0, spec.y + y1, spec.z, 0, nch, fmt)
             if pix is None:
                 why = (inp.geterror() or oiio.geterror()).strip() or "the file is truncated or corrupt"
                 raise InputError(f"cannot read the pixels of {path}: {why}")
-            pix = np.asarray(pix, dtype=np.float64).reshape(y1 - y0, W, nch)
-            finite = np.isfinite(pix).all(axis=-1)
-            if not finite.all():
-                bad += int(finite.size - np.count_nonzero(finite))
-                continue
-            band = _convert(pix, spec, is_float, associated)
-            if opacity is not None:
-                band *= opacity
-            b = _store_box(out, y0, band)
+            if tables is not None:
+                b = _store_codes(codes, y0, np.asarray(pix, np.uint8).reshape(y1 - y0, W, nch), tables)
+            else:
+                pix = np.asarray(pix, dtype=np.float64).reshape(y1 - y0, W, nch)
+                finite = np.isfinite(pix).all(axis=-1)
+                if not finite.all():
+                    bad += int(finite.size - np.count_nonzero(finite))
+                    continue
+                band = _convert(pix, spec, is_float, associated)
+                if opacity is not None:
+                    band *= opacity
+                b = _store_box(out, y0, band)
             if b is not None:
                 box = b if box is None else (min(box[0], b[0]), min(box[1], b[1]), max(box[2], b[2]),
                                              max(box[3], b[3]))
@@ -201,7 +260,100 @@ def read_image_box(path, subimage: str | None = None, *, opacity_of=None) -> tup
     if bad:
         raise InputError(f"image {path} has {bad:,} texel(s) that are not finite (NaN or infinite); "
                          "expected finite colour and alpha values")
-    return out, box
+    return ImageTexels(out, box, codes, tables)
+
+
+@dataclass(frozen=True)
+class U8Tables:
+    """The exact decode of an 8-bit file's codes (:func:`u8_decode_tables`).
+
+    ``colour[(a << 8) + c]``: the premultiplied linear colour of colour code ``c`` under alpha code ``a``;
+    ``alpha[a]``: the alpha. ``colour_ch``: the file's channels giving red, green and blue (a grey file
+    repeats its one channel); ``alpha_ch``: its alpha channel, or -1 (opaque, code 255).
+    """
+
+    colour: np.ndarray
+    alpha: np.ndarray
+    colour_ch: tuple
+    alpha_ch: int
+
+
+_U8_TABLES: dict = {}
+
+
+def _oiio_u8_floats() -> np.ndarray:
+    """The float32 OpenImageIO gives for each 8-bit code when asked for floats (its own conversion)."""
+    oiio = _oiio()
+    buf = oiio.ImageBuf(oiio.ImageSpec(256, 1, 1, oiio.UINT8))
+    buf.set_pixels(oiio.ROI(), np.arange(256, dtype=np.uint8).reshape(1, 256, 1))
+    return np.asarray(buf.get_pixels(oiio.FLOAT), np.float32).reshape(256)
+
+
+def u8_decode_tables(spec, associated: bool) -> U8Tables | None:
+    """Tables decoding the codes of an 8-bit file with ``spec`` exactly as :func:`_convert` does its floats.
+
+    :func:`_convert` is applied, per texel, to a synthetic band holding every (colour code, alpha code)
+    pair, each code as the float OpenImageIO reads it; the decode of any texel is then a look-up, equal
+    bit for bit to converting that texel's floats. None when the conversion does not fit a table of
+    colour codes per alpha code: a file that is not sRGB, associated sRGB alpha (colour is divided by
+    alpha before decoding), more than 2 colour channels kept apart, or a texel whose colour or alpha
+    is -0.0 or whose zero alpha carries colour (an empty texel must decode to +0.0 everywhere).
+    """
+    nch, alpha_ch = spec.nchannels, spec.alpha_channel
+    if alpha_ch < 0 and nch in (2, 4):
+        alpha_ch = nch - 1
+    if not _is_srgb(spec, False) or (associated and alpha_ch >= 0) or nch < 1:
+        return None
+    colour_ch = tuple(c for c in range(nch) if c != alpha_ch)[:3]
+    if len(colour_ch) == 2:
+        return None                                  # the third colour channel is a zero, not a code
+    if len(colour_ch) == 1:
+        colour_ch = colour_ch * 3
+    key = (nch, alpha_ch, colour_ch)
+    if key not in _U8_TABLES:
+        m = _oiio_u8_floats().astype(np.float64)
+        pix = np.zeros((256, 256, nch), np.float64)     # rows: alpha code, columns: colour code
+        for ch in set(colour_ch):
+            pix[..., ch] = m[None, :]
+        if alpha_ch >= 0:
+            pix[..., alpha_ch] = m[:, None]
+        conv = _convert(pix, spec, False, associated)
+        colour, alpha = conv[..., 0], conv[:, 0, 3]
+        ok = all(np.array_equal(colour.view(np.uint32), conv[..., k].view(np.uint32)) for k in (1, 2))
+        ok = ok and bool(np.all(conv[..., 3].view(np.uint32) == alpha.view(np.uint32)[:, None]))
+        ok = ok and not np.any(np.signbit(conv))
+        if alpha_ch < 0:               # opaque: alpha code 255 (alpha 1) for every texel, the other rows unused
+            ok = ok and bool(np.all(alpha == 1.0))
+            colour, alpha = np.zeros_like(colour), np.zeros_like(alpha)
+            colour[255], alpha[255] = conv[0, :, 0], 1.0
+        else:
+            ok = ok and bool(np.all(colour[0].view(np.uint32) == 0)) and alpha[0] == 0.0
+            ok = ok and bool(np.all(alpha[1:] > 0))
+        _U8_TABLES[key] = U8Tables(np.ascontiguousarray(colour.reshape(-1)), np.ascontiguousarray(alpha),
+                                   colour_ch, alpha_ch) if ok else None
+    return _U8_TABLES[key]
+
+
+def _store_codes(codes: np.ndarray, y0: int, pix: np.ndarray, tables: U8Tables):
+    """Store a band of 8-bit texels (rows, W, C) as RGBA codes; return its box of non-empty texels.
+
+    A texel is empty (+0.0 in every channel once decoded, :func:`u8_decode_tables` makes sure) exactly
+    when its alpha code is 0; its colour codes are stored as 0.
+    """
+    if tables.alpha_ch >= 0:
+        b = _box(pix[..., tables.alpha_ch] != 0, y0)
+    else:
+        b = (0, y0, pix.shape[1], y0 + pix.shape[0])
+    if b is None:
+        return None
+    x0, ya, x1, yb = b
+    sub = pix[ya - y0:yb - y0, x0:x1]
+    dst = codes[ya:yb, x0:x1]
+    dst[..., 3] = 255 if tables.alpha_ch < 0 else sub[..., tables.alpha_ch]
+    visible = dst[..., 3:] != 0
+    for k, ch in enumerate(tables.colour_ch):
+        np.multiply(sub[..., ch], visible[..., 0], out=dst[..., k])
+    return b
 
 
 def _box(nz: np.ndarray, y0: int):

@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, did_you_mean
-from .images import _box, _open, check_input_file, probe, read_image, read_image_box
+from .images import ImageTexels, _box, _open, check_input_file, probe, read_image_texels
 
 LAYERED_SUFFIXES = (".psd", ".psb", ".ora", ".tif", ".tiff", ".exr")
 _OIIO_MULTI = (".tif", ".tiff", ".exr")
@@ -483,7 +483,7 @@ def _probe_ora(path, ref: str) -> tuple:
     return layer.width, layer.height, 4
 
 
-def _read_ora(path: Path, ref: str | None) -> np.ndarray:
+def _read_ora(path: Path, ref: str | None) -> ImageTexels:
     doc = list_layers(path)
     if ref is None or ref == "0":
         src, opacity, where = "mergedimage.png", 1.0, f"{path}#0"
@@ -504,10 +504,13 @@ def _read_ora(path: Path, ref: str | None) -> np.ndarray:
         member = Path(tmp) / ("layer" + (Path(src).suffix or ".png"))
         member.write_bytes(data)
         try:
-            rgba = read_image(member)
+            read = read_image_texels(member)
         except InputError as exc:
             raise InputError(f"{where}: {exc}") from exc
-    return _apply_opacity(rgba, opacity)
+    if opacity == 1.0:
+        return read
+    rgba = _apply_opacity(read.texels, opacity)
+    return ImageTexels(rgba, _box(np.any(rgba.view(np.uint32) != 0, axis=-1), 0))
 
 
 def _apply_opacity(rgba: np.ndarray, opacity: float) -> np.ndarray:
@@ -525,15 +528,21 @@ def layer_opacity(path, subimage_index: int) -> float:
     return doc.layers[subimage_index - 1].opacity
 
 
-def read_layer_box(path, ref: str | None = None) -> tuple:
-    """:func:`read_layer` and its box ``(x0, y0, x1, y1)`` of texels that are not +0.0 (None if none)."""
+def read_layer_texels(path, ref: str | None = None) -> ImageTexels:
+    """:func:`read_layer` with its box of texels that are not +0.0 and, for an 8-bit sRGB layer whose
+    opacity is 1, its 8-bit codes (:class:`dyntex_cl.io.images.ImageTexels`)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".ora":
-        tex = _read_ora(path, ref)
-        return tex, _box(np.any(tex.view(np.uint32) != 0, axis=-1), 0)
+        return _read_ora(path, ref)
     # OpenImageIO ignores a PSD layer's opacity; a layer should look as it does in Photoshop (issue 6)
-    return read_image_box(path, ref, opacity_of=partial(layer_opacity, path) if suffix in _PSD else None)
+    return read_image_texels(path, ref, opacity_of=partial(layer_opacity, path) if suffix in _PSD else None)
+
+
+def read_layer_box(path, ref: str | None = None) -> tuple:
+    """:func:`read_layer` and its box ``(x0, y0, x1, y1)`` of texels that are not +0.0 (None if none)."""
+    read = read_layer_texels(path, ref)
+    return read.texels, read.box
 
 
 def read_layer(path, ref: str | None = None) -> np.ndarray:

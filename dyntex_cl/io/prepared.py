@@ -7,9 +7,9 @@ may be shared farm storage).
 
 Layout of a store (``--cache DIR``, ``DYNTEX_CACHE`` or the user cache folder)::
 
-    rigs/KEY/manifest.json     format, versions, the tree, and per array: file, dtype, shape, bytes, sha256
+    rigs/KEY/manifest.json     format, versions, the tree, and per array: offset, dtype, shape, bytes, sha256
     rigs/KEY/manifest.sha256   sha256 of manifest.json
-    rigs/KEY/a0000.npy ...     the arrays (NumPy .npy, memory-mapped on load)
+    rigs/KEY/arrays.bin        the arrays' bytes (C order, 64-byte aligned), memory-mapped on load
     index/ID.json              scene file -> the inputs it read (with their sha256) and the KEY
 
 An entry is written whole into a private folder and renamed into place, so many tasks starting at once
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import math
 import os
@@ -37,7 +36,9 @@ from .._version import __version__
 from ..errors import DyntexError
 from .writer import write_bytes_atomic
 
-FORMAT = 1                 # bump when the layout of an entry or of any stored class changes
+FORMAT = 2                 # bump when the layout of an entry or of any stored class changes
+ARRAYS_FILE = "arrays.bin"  # every array of an entry, one after the other, each at a 64-byte boundary
+ARRAY_ALIGN = 64
 HASH_CHUNK = 8 << 20
 
 
@@ -52,9 +53,62 @@ class CorruptEntry(Exception):
 # --------------------------------------------------------------------------------------------------
 # tree <-> JSON + arrays
 
+COLUMNS_MIN = 8            # a tuple of at least this many dataclasses of one class is stored by columns
+
+
+def _plain_value(v) -> bool:
+    """A value JSON keeps as it is: a plain scalar (finite if a float), or a tuple of them."""
+    t = type(v)
+    if t is float:
+        return math.isfinite(v)
+    if t in _PLAIN:
+        return True
+    if t is tuple:
+        return all(_plain_value(w) and type(w) is not tuple for w in v)
+    return False
+
+
+def _polyline(v) -> bool:
+    """A tuple of tuples of finite numbers (a polyline: ``((x, y), ...)``)."""
+    return type(v) is tuple and all(type(w) is tuple and all(type(z) in _FINITE for z in w) and
+                                    all(math.isfinite(z) for z in w if type(z) is float) for w in v)
+
+
 def flatten(obj) -> tuple:
-    """``(tree, arrays)``: a JSON-able tree and the NumPy arrays it refers to by name."""
+    """``(tree, arrays)``: a JSON-able tree and the NumPy arrays it refers to by name.
+
+    A dataclass object met again (the scene's skeletons are also its layers' skeletons) is stored
+    once and referred to by its number (objects are numbered as their encoding ends), and a long
+    tuple of dataclasses of one class with plain fields (20,000 skeletons) is stored by columns:
+    loading then makes one object per row without decoding a tree per field.
+    """
     arrays: dict = {}
+    seen: dict = {}            # id(object) -> its number
+    keep: list = []            # the objects numbered, kept alive so that their ids stay theirs
+
+    def number(x):
+        seen[id(x)] = len(keep)
+        keep.append(x)
+
+    def columns(x):
+        cls = type(x[0])
+        if len(x) < COLUMNS_MIN or not dataclasses.is_dataclass(cls) or any(type(v) is not cls or id(v) in seen
+                                                                              for v in x):
+            return None
+        names = [f.name for f in dataclasses.fields(cls)]
+        cols = {}
+        for name in names:
+            col = [getattr(v, name) for v in x]
+            if all(_plain_value(c) for c in col):
+                cols[name] = {"__plain__": [list(c) if type(c) is tuple else c for c in col],
+                              "tuple": [type(c) is tuple for c in col] if any(type(c) is tuple for c in col) else False}
+            elif all(_polyline(c) for c in col):
+                cols[name] = {"__polylines__": [[list(w) for w in c] for c in col]}
+            else:
+                return None
+        for v in x:
+            number(v)
+        return {"__columns__": cls.__name__, "n": len(x), "fields": cols}
 
     def enc(x):
         if isinstance(x, np.ndarray):
@@ -62,11 +116,20 @@ def flatten(obj) -> tuple:
             arrays[name] = x
             return {"__array__": name}
         if dataclasses.is_dataclass(x) and not isinstance(x, type):
-            return {"__dataclass__": type(x).__name__,
-                    "fields": {f.name: enc(getattr(x, f.name)) for f in dataclasses.fields(x)}}
+            if id(x) in seen:
+                return {"__ref__": seen[id(x)]}
+            out = {"__dataclass__": type(x).__name__,
+                   "fields": {f.name: enc(getattr(x, f.name)) for f in dataclasses.fields(x)}}
+            number(x)
+            return out
         if isinstance(x, tuple):
-            if x and all(type(v) is tuple and all(type(w) in _FINITE for w in v) and
-                         all(math.isfinite(w) for w in v if type(w) is float) for v in x):
+            if x and all(id(v) in seen for v in x) and all(dataclasses.is_dataclass(v) for v in x):
+                return {"__refs__": [seen[id(v)] for v in x]}
+            if x and dataclasses.is_dataclass(x[0]):
+                packed = columns(x)
+                if packed is not None:
+                    return packed
+            if x and _polyline(x):
                 return {"__tuples__": [list(v) for v in x]}   # polylines: a tuple of (x, y) tuples
             if all(type(v) in _PLAIN for v in x):       # the common case (names, offsets): no recursion
                 if any(type(v) is float and not math.isfinite(v) for v in x):
@@ -92,8 +155,44 @@ def flatten(obj) -> tuple:
     return enc(obj), arrays
 
 
+def _rows(cls, x: dict) -> list:
+    """The objects of a ``__columns__`` node, made without ``__init__`` (every field is given)."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    cols, n = x["fields"], x["n"]
+    if sorted(cols) != sorted(names) or type(n) is not int:
+        raise CorruptEntry(f"columns of {cls.__name__} do not match its fields")
+    values = []
+    for name in names:
+        col = cols[name]
+        if "__plain__" in col:
+            v, tup = col["__plain__"], col["tuple"]
+            if tup:
+                v = [tuple(c) if t else c for c, t in zip(v, tup)]
+        elif "__polylines__" in col:
+            v = [tuple(map(tuple, c)) for c in col["__polylines__"]]
+        else:
+            raise CorruptEntry(f"unreadable column {name!r} of {cls.__name__}")
+        if len(v) != n:
+            raise CorruptEntry(f"column {name!r} of {cls.__name__} holds {len(v)} of {n} rows")
+        values.append(v)
+    out = []
+    new = object.__new__
+    for row in zip(*values):
+        obj = new(cls)
+        obj.__dict__.update(zip(names, row))
+        out.append(obj)
+    return out
+
+
 def unflatten(tree, arrays: dict, classes: dict):
     """The inverse of :func:`flatten`; ``classes`` maps class names to the dataclasses allowed."""
+    objects: list = []
+
+    def cls_of(name):
+        cls = classes.get(name)
+        if cls is None:
+            raise CorruptEntry(f"unknown class {name!r}")
+        return cls
 
     def dec(x):
         if isinstance(x, list):
@@ -103,10 +202,18 @@ def unflatten(tree, arrays: dict, classes: dict):
         if "__array__" in x:
             return arrays[x["__array__"]]
         if "__dataclass__" in x:
-            cls = classes.get(x["__dataclass__"])
-            if cls is None:
-                raise CorruptEntry(f"unknown class {x['__dataclass__']!r}")
-            return cls(**{k: dec(v) for k, v in x["fields"].items()})
+            cls = cls_of(x["__dataclass__"])
+            obj = cls(**{k: dec(v) for k, v in x["fields"].items()})
+            objects.append(obj)
+            return obj
+        if "__ref__" in x:
+            return objects[x["__ref__"]]
+        if "__refs__" in x:
+            return tuple(objects[k] for k in x["__refs__"])
+        if "__columns__" in x:
+            rows = _rows(cls_of(x["__columns__"]), x)
+            objects.extend(rows)
+            return tuple(rows)
         if "__tuples__" in x:
             return tuple(map(tuple, x["__tuples__"]))
         if "__tuple__" in x:
@@ -122,7 +229,10 @@ def unflatten(tree, arrays: dict, classes: dict):
             return float(x["__float__"])
         raise CorruptEntry(f"unreadable tree node with keys {sorted(x)}")
 
-    return dec(tree)
+    try:
+        return dec(tree)
+    except (IndexError, TypeError, KeyError) as exc:
+        raise CorruptEntry(f"unreadable tree ({type(exc).__name__}: {exc})") from None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -136,12 +246,6 @@ def file_sha256(path: Path) -> str:
             if not chunk:
                 return h.hexdigest()
             h.update(chunk)
-
-
-def _npy_bytes(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
-    return buf.getvalue()
 
 
 class RigStore:
@@ -182,14 +286,24 @@ class RigStore:
         tmp = self._private(key)
         tmp.mkdir(parents=True)
         try:
-            table = {}
+            table, chunks, offset = {}, [], 0
             for name, a in arrays.items():
-                blob = _npy_bytes(a)
-                write_bytes_atomic(tmp / f"{name}.npy", blob)
-                table[name] = {"file": f"{name}.npy", "dtype": np.asarray(a).dtype.str, "shape": list(np.shape(a)),
-                               "bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
+                a = np.ascontiguousarray(a)
+                if a.dtype.hasobject or a.dtype.fields is not None:
+                    raise TypeError(f"cannot store a {a.dtype} array in a prepared rig")
+                pad = -offset % ARRAY_ALIGN
+                if pad:
+                    chunks.append(bytes(pad))
+                    offset += pad
+                view = memoryview(a.reshape(-1).view(np.uint8)) if a.size else memoryview(b"")
+                chunks.append(view)
+                table[name] = {"offset": offset, "dtype": a.dtype.str, "shape": list(a.shape), "bytes": len(view),
+                               "sha256": hashlib.sha256(view).hexdigest()}
+                offset += len(view)
+            write_bytes_atomic(tmp / ARRAYS_FILE, chunks)
             manifest = json.dumps({"format": FORMAT, "dyntex_cl": __version__, "key": key, "tree": tree,
-                                   "arrays": table}, sort_keys=True).encode()
+                                   "arrays_bytes": offset, "arrays": table},
+                                  separators=(",", ":")).encode()   # not sorted: the tree's order numbers its objects
             write_bytes_atomic(tmp / "manifest.json", manifest)
             write_bytes_atomic(tmp / "manifest.sha256", hashlib.sha256(manifest).hexdigest().encode())
             final.parent.mkdir(parents=True, exist_ok=True)
@@ -240,19 +354,26 @@ class RigStore:
         if meta.get("format") != FORMAT or meta.get("dyntex_cl") != __version__ or meta.get("key") != key:
             raise CorruptEntry(f"entry of format {meta.get('format')} / dyntex-cl {meta.get('dyntex_cl')}")
         arrays = {}
+        path = folder / ARRAYS_FILE
+        try:
+            size = path.stat().st_size
+            if size != meta.get("arrays_bytes"):
+                raise CorruptEntry(f"{ARRAYS_FILE} is {size} bytes, not {meta.get('arrays_bytes')}")
+            blob = np.memmap(path, np.uint8, mode="r") if size else np.zeros(0, np.uint8)
+        except (OSError, ValueError) as exc:
+            raise CorruptEntry(f"{ARRAYS_FILE}: {exc}") from exc
         for name, info in meta["arrays"].items():
-            path = folder / info["file"]
             try:
-                if path.stat().st_size != info["bytes"]:
-                    raise CorruptEntry(f"{info['file']} is {path.stat().st_size} bytes, not {info['bytes']}")
-                if file_sha256(path) != info["sha256"]:
-                    raise CorruptEntry(f"{info['file']} checksum mismatch")
-                a = np.load(path, mmap_mode="r", allow_pickle=False)
-            except OSError as exc:
-                raise CorruptEntry(f"{info['file']}: {exc}") from exc
-            if a.dtype.str != info["dtype"] or list(a.shape) != info["shape"]:
-                raise CorruptEntry(f"{info['file']} holds {a.dtype}{a.shape}")
-            arrays[name] = a
+                off, nbytes, dtype = int(info["offset"]), int(info["bytes"]), np.dtype(info["dtype"])
+                shape = tuple(int(n) for n in info["shape"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise CorruptEntry(f"array {name}: unreadable entry ({exc})") from exc
+            if dtype.hasobject or off < 0 or off + nbytes > size or nbytes != dtype.itemsize * math.prod(shape):
+                raise CorruptEntry(f"array {name}: {dtype}{shape} at {off}+{nbytes} does not fit {ARRAYS_FILE}")
+            part = blob[off:off + nbytes]
+            if hashlib.sha256(part).hexdigest() != info["sha256"]:
+                raise CorruptEntry(f"array {name} checksum mismatch")
+            arrays[name] = part.view(dtype).reshape(shape) if nbytes else np.zeros(shape, dtype)
         return meta["tree"], arrays
 
     def discard(self, key: str) -> None:

@@ -103,29 +103,32 @@ def _describe(exc: OSError) -> str:
 
 
 def write_bytes_atomic(final, data, *, check=None) -> Path:
-    """Write ``data`` to ``final``: a private temporary, every byte checked, fsync, size check, rename.
+    """Write ``data`` (bytes-like, or a list of them written one after the other) to ``final``: a private
+    temporary, every byte checked, fsync, size check, rename.
 
     ``check(temp_path)``, when given, reads the temporary back (a header) and raises if it is
     not what was meant. Any failure raises :class:`WriteError` naming ``final`` and the OS
     error, and removes the temporary: a file under a final name is always whole.
     """
     final = Path(final)
-    view = memoryview(data).cast("B")
+    views = [memoryview(d).cast("B") for d in (data if isinstance(data, (list, tuple)) else [data])]
+    total = sum(len(v) for v in views)
     remove_stale_temps(final)
     tmp = temp_name(final)
     fd = None
     try:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
-        done = 0
-        while done < len(view):
-            n = os.write(fd, view[done:done + (1 << 20)])
-            if n <= 0:
-                raise OSError(errno.EIO, f"the system wrote {n} bytes")
-            done += n
+        for view in views:
+            done = 0
+            while done < len(view):
+                n = os.write(fd, view[done:done + (4 << 20)])
+                if n <= 0:
+                    raise OSError(errno.EIO, f"the system wrote {n} bytes")
+                done += n
         os.fsync(fd)
         size = os.fstat(fd).st_size
-        if size != len(view):
-            raise OSError(errno.EIO, f"the file holds {size} of {len(view)} bytes after writing")
+        if size != total:
+            raise OSError(errno.EIO, f"the file holds {size} of {total} bytes after writing")
         fd, _fd = None, fd
         os.close(_fd)   # close reports deferred errors (NFS): checked like a write
         if check is not None:

@@ -104,10 +104,10 @@ def srgb8_texels(texture: np.ndarray, lut: np.ndarray, filled: np.ndarray) -> np
     alpha = tex[..., 3].astype(np.float64)
     if not np.all((alpha >= 0) & (alpha <= 1)):
         return None
-    a = np.round(alpha * 255.0).astype(np.int64)
+    a = np.round(alpha * 255.0).astype(np.intp)
     safe = np.where(a > 0, alpha, 1.0)[..., None]
     straight = np.where(a[..., None] > 0, tex[..., :3] / safe, 0.0)
-    c = srgb8_code(straight).astype(np.int64)
+    c = srgb8_code(straight).astype(np.intp)
     c[a == 0] = 0
     keys = np.concatenate([(a[..., None] << 8) + c, LUT8_ALPHA + a[..., None]], axis=-1).ravel()
     vals = tex.reshape(-1).view(np.uint32)
@@ -311,13 +311,43 @@ def _crop(tex: np.ndarray, cx0: int, cy0: int, cw: int, ch: int) -> np.ndarray:
     return out
 
 
-def _pack_layers(textures, precision: str, float_budget: int):
+def reader_codes(codes: np.ndarray, tables, lut: np.ndarray, filled: np.ndarray) -> np.ndarray | None:
+    """An 8-bit layer as the reader decoded it: its codes, with the table entries they use taken from the
+    reader's decode (``io.images.u8_decode_tables``, the floats the reader gives for those codes, bit for
+    bit), so nothing is recovered from floats. None when an entry another layer filled disagrees.
+
+    Parameters
+    ----------
+    codes : ndarray (h, w, 4) uint8
+        Colour codes and alpha code per texel (``io.images.ImageTexels.codes``).
+    tables : io.images.U8Tables
+        ``colour[(a << 8) + c]`` and ``alpha[a]``.
+    lut, filled : ndarray (LUT8_ALPHA + 256,)
+        As :func:`srgb8_texels`; updated only on success.
+    """
+    c = np.asarray(codes)
+    key = np.left_shift(c[..., 3:], 8, dtype=np.uint16) | c[..., :3]
+    used_c = np.flatnonzero(np.bincount(key.reshape(-1), minlength=1 << 16))
+    used_a = np.flatnonzero(np.bincount(c[..., 3].reshape(-1), minlength=256))
+    keys = np.concatenate([used_c, LUT8_ALPHA + used_a])
+    vals = np.concatenate([tables.colour[used_c], tables.alpha[used_a]]).astype(np.float32).view(np.uint32)
+    known = filled[keys]
+    if np.any(lut.view(np.uint32)[keys[known]] != vals[known]):
+        return None
+    lut.view(np.uint32)[keys] = vals
+    filled[keys] = True
+    return c
+
+
+def _pack_layers(textures, precision: str, float_budget: int, eight_bit=None):
     """Crop and pack every layer; return ``(tex_info, texels, texels8, lut8, precision, layer_texels)``."""
     tex_info = np.zeros((max(len(textures), 1), 8), np.int32)
     lut8, filled = new_lut8()
     crops, texels8, kinds = [], [], []
     base = base8 = 0
+    eight_bit = list(eight_bit) if eight_bit is not None else [None] * len(textures)
     for i, tex in enumerate(textures):
+        read = eight_bit[i]
         box = support_box(tex)
         if box is None:
             kinds.append("empty")
@@ -326,16 +356,23 @@ def _pack_layers(textures, precision: str, float_budget: int):
         x0, y0, x1, y1 = box
         cx0, cy0 = x0 - TEX_BORDER, y0 - TEX_BORDER
         cw, ch = x1 - x0 + 2 * TEX_BORDER, y1 - y0 + 2 * TEX_BORDER
-        codes = srgb8_texels(np.asarray(tex)[y0:y1, x0:x1], lut8, filled) if precision == "auto" else None
-        if codes is not None:
+        floats = tex if read is None else None
+        found = None
+        if precision == "auto" and read is not None:
+            found = reader_codes(read.codes[y0:y1, x0:x1], read.tables, lut8, filled)
+        if precision == "auto" and found is None:
+            floats = np.asarray(tex if read is None else read.texels)
+            found = srgb8_texels(floats[y0:y1, x0:x1], lut8, filled)
+        if found is not None:
             crop = np.zeros((ch, cw, 4), np.uint8)           # the border decodes to zero (lut8[0] = 0)
-            crop[TEX_BORDER:TEX_BORDER + y1 - y0, TEX_BORDER:TEX_BORDER + x1 - x0] = codes
+            crop[TEX_BORDER:TEX_BORDER + y1 - y0, TEX_BORDER:TEX_BORDER + x1 - x0] = found
             texels8.append(crop.reshape(-1, 4))
             kinds.append("srgb8")
             tex_info[i] = (base8, cx0, cy0, cw, ch, 1, 0, 0)
             base8 += cw * ch
             continue
-        crops.append(_crop(np.asarray(tex, np.float32), cx0, cy0, cw, ch).reshape(-1, 4))
+        floats = np.asarray(read.texels if floats is None else floats, np.float32)
+        crops.append(_crop(floats, cx0, cy0, cw, ch).reshape(-1, 4))
         kinds.append(None)
         tex_info[i] = (base, cx0, cy0, cw, ch, 0, 0, 0)
         base += cw * ch
@@ -367,7 +404,8 @@ def _drawing_list(meshes, textures):
     return triangles, window.reshape(-1, 4)
 
 
-def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_bytes: int | None = None) -> TextureAtlas:
+def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_bytes: int | None = None,
+                eight_bit=None) -> TextureAtlas:
     """The texture atlas of ``scene``'s layers.
 
     Parameters
@@ -384,6 +422,11 @@ def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_byte
         "half": every layer so.
     memory_bytes : int, optional
         The device's memory: "auto" keeps float4 textures within a quarter of it, too.
+    eight_bit : list of (io.images.ImageTexels or None), optional
+        Per layer, what the reader read of an 8-bit file (its codes and their decode), else None. Such a
+        layer's entry in ``textures`` may be those codes instead of floats (colour codes 0 where the
+        alpha code is, so only its visible texels are non-zero, which is all the drawing list reads);
+        it is stored 8-bit from its codes (:func:`reader_codes`), its floats decoded only if needed.
 
     Returns
     -------
@@ -395,7 +438,7 @@ def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_byte
         raise ValueError(f"need one texture and one mesh per layer: {len(scene.layers)} layers, "
                          f"{len(textures)} textures, {len(meshes)} meshes")
     budget = TEXTURE_FLOAT_BUDGET_BYTES if memory_bytes is None else min(memory_bytes // 4, TEXTURE_FLOAT_BUDGET_BYTES)
-    tex_info, texels, texels8, lut8, precision, kinds = _pack_layers(textures, precision, budget)
+    tex_info, texels, texels8, lut8, precision, kinds = _pack_layers(textures, precision, budget, eight_bit)
     triangles, tri_window = _drawing_list(meshes, textures)
     return TextureAtlas(
         layer_offset=np.array([layer.offset for layer in scene.layers], np.float64).reshape(-1, 2),
