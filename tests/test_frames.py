@@ -53,3 +53,28 @@ def test_pattern_without_frame_number():
     check_pattern("loop.mp4", np.arange(10))             # a video takes many
     with pytest.raises(InputError, match="no frame number"):
         check_pattern("still.png", np.arange(2))
+
+
+def test_plain_lists_and_ranges_read_as_fileseq_reads_them_without_importing_it():
+    """Issue 11: a farm task's ``--frames A-B`` is parsed without importing fileseq (50 ms a process);
+    every plain comma list of numbers and ascending ranges gives fileseq's frames, in its order."""
+    import random
+    import subprocess
+    import sys
+
+    import fileseq
+
+    from dyntex_cl.io.frames import _simple_frames
+
+    rng = random.Random(11)
+    specs = ["0", "5", "0-9", "007-010", "3,1,2", "0-3,2-5", "10-10", "12,12", "0-239"]
+    for _ in range(500):
+        specs.append(",".join(str(a) if rng.random() < 0.4 else f"{a}-{a + rng.randint(0, 30)}"
+                              for a in (rng.randint(0, 60) for _ in range(rng.randint(1, 4)))))
+    for spec in specs:
+        assert parse_frames(spec, 10).tolist() == list(dict.fromkeys(int(f) for f in fileseq.FrameSet(spec))), spec
+    for other in ("5-1", "0-10x2", "1-9:3", "-3", "1,,2", "0-100000000"):
+        assert _simple_frames(other) is None, other             # fileseq's forms, and its errors
+    code = ("import sys; from dyntex_cl.io.frames import parse_frames; parse_frames('0-23', 5); "
+            "print('fileseq' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"

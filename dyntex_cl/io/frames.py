@@ -41,16 +41,18 @@ def parse_frames(spec: str | None, loop_frames: int, *, option: str = "--frames"
     """
     if spec is None:
         return np.arange(loop_frames, dtype=np.int64)
-    import fileseq
-
     text = str(spec).strip().replace(" ", "")
     if not text:
         raise InputError(f"{option}: empty frame range; expected e.g. '0-99', '5', '0-9,20', '0-98x2'")
-    try:
-        fs = fileseq.FrameSet(text)
-    except (fileseq.ParseException, ValueError) as exc:
-        raise InputError(f"{option}: cannot parse frame range '{spec}'; expected e.g. '0-99', '5', "
-                         f"'0-9,20', '0-98x2' ({str(exc).splitlines()[0]})") from exc
+    fs = _simple_frames(text)
+    if fs is None:
+        import fileseq        # 50 ms to import: only for the forms beyond plain numbers and ranges
+
+        try:
+            fs = fileseq.FrameSet(text)
+        except (fileseq.ParseException, ValueError) as exc:
+            raise InputError(f"{option}: cannot parse frame range '{spec}'; expected e.g. '0-99', '5', "
+                             f"'0-9,20', '0-98x2' ({str(exc).splitlines()[0]})") from exc
     frames = [int(f) for f in fs]
     if not frames:
         raise InputError(f"{option}: frame range '{spec}' holds no frames")
@@ -70,6 +72,24 @@ def parse_frames(spec: str | None, loop_frames: int, *, option: str = "--frames"
             seen.add(f)
             out.append(f)
     return np.asarray(out, dtype=np.int64)
+
+
+_SIMPLE = re.compile(r"\d{1,16}(-\d{1,16})?(,\d{1,16}(-\d{1,16})?)*")
+
+
+def _simple_frames(text: str) -> list | None:
+    """The frames of a comma list of numbers and ascending ranges ``A-B`` (what a farm task passes), as
+    fileseq reads them, without importing fileseq; None for every other form (fileseq decides)."""
+    if _SIMPLE.fullmatch(text) is None:
+        return None
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        lo, hi = int(a), int(b or a)
+        if hi < lo or hi - lo > 10**7:
+            return None                                   # descending, or huge: fileseq's rules
+        out.extend(range(lo, hi + 1))
+    return out
 
 
 def has_frame_token(pattern: str) -> bool:
