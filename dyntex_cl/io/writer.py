@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DyntexError, InputError
-from .images import PNG_LEVEL_OPTION, check_image_file, encode_image
+from .images import PNG_LEVEL_OPTION, check_image_file, encode_image, png_fast_applies
 
 SUPPORTED_FORMATS = {".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".tga", ".hdr", ".dpx", ".webp"}
 
@@ -225,10 +225,11 @@ def write_frame_file(final: Path, pixels: np.ndarray, *, unassociated: bool, opt
     Returns the SHA-256 of the bytes written (the run report lists it; nothing is read back
     to compute it). Raises :class:`WriteError` naming the file and the OS error.
     """
-    import OpenImageIO as oiio
-
-    oiio.attribute("threads", 1)
     final = Path(final)
+    if not (final.suffix.lower() == ".png" and png_fast_applies(pixels, unassociated, options)):
+        import OpenImageIO as oiio        # 25 ms to import: not for the default PNG (fpng)
+
+        oiio.attribute("threads", 1)
     if final.suffix.lower() in (".jpg", ".jpeg") and pixels.shape[-1] == 4:
         pixels = pixels[..., :3]  # JPEG has no alpha channel
     try:
