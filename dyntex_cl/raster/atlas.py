@@ -167,6 +167,41 @@ def _index_ranges(idx) -> str:
     return "[" + ", ".join(runs) + "]"
 
 
+def _row_scans(mask: np.ndarray) -> tuple:
+    """``(first_after(y, x), last_before(y, x))``: per row ``y`` of ``mask``, the first True column at or
+    after ``x`` (a value past ``x``'s row end when there is none) and the last at or before ``x`` (-1
+    when none), for arrays of in-range ``y`` and ``x``.
+
+    The scans cover only the box of the True entries (outside it every row is empty), in int32 with a
+    sentinel row and column for the queries that fall outside: the meadow layers of the 20,000-skeleton
+    demo are mostly transparent, and full-layer int64 scans were most of the drawing list's time.
+    """
+    h, w = mask.shape
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols_any = np.flatnonzero(mask.any(axis=0))
+    y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols_any[0]), int(cols_any[-1]) + 1
+    sub = mask[y0:y1, x0:x1]
+    sw = x1 - x0
+    none_after = np.int32(w)
+    cols = np.arange(x0, x1, dtype=np.int32)
+    nxt = np.full((y1 - y0 + 1, sw + 1), none_after, np.int32)        # last row and column: none
+    nxt[:-1, :-1] = np.minimum.accumulate(np.where(sub, cols, none_after)[:, ::-1], axis=1)[:, ::-1]
+    prv = np.full((y1 - y0 + 1, sw + 1), -1, np.int32)               # last row and first column: none
+    prv[:-1, 1:] = np.maximum.accumulate(np.where(sub, cols, np.int32(-1)), axis=1)
+
+    def row_index(y):
+        yy = y - y0
+        return np.where((yy >= 0) & (yy < y1 - y0), yy, y1 - y0)
+
+    def first_after(y, x):
+        return nxt[row_index(y), np.clip(x - x0, 0, sw)].astype(np.int64)
+
+    def last_before(y, x):
+        return prv[row_index(y), np.clip(x - x0 + 1, 0, sw)].astype(np.int64)
+
+    return first_after, last_before
+
+
 def support_windows(rest, triangles, texture) -> np.ndarray:
     """Per triangle, the box of the non-zero texels its pixels can sample.
 
@@ -200,10 +235,7 @@ def support_windows(rest, triangles, texture) -> np.ndarray:
     h, w = mask.shape
     if T == 0 or not mask.any():
         return out
-    cols = np.arange(w)
-    # Per row: the first non-zero column at or after x, and the last at or before x.
-    nxt = np.minimum.accumulate(np.where(mask, cols, w)[:, ::-1], axis=1)[:, ::-1]
-    prv = np.maximum.accumulate(np.where(mask, cols, -1), axis=1)
+    first_after, last_before = _row_scans(mask)
     r = np.asarray(rest, np.float64)[triangles]                   # (T, 3, 2)
     bx0 = np.floor(r[..., 0].min(axis=1)).astype(np.int64) - 1
     by0 = np.floor(r[..., 1].min(axis=1)).astype(np.int64) - 1
@@ -221,7 +253,7 @@ def support_windows(rest, triangles, texture) -> np.ndarray:
     for k in range(int(heights.max(initial=0))):
         sel = np.flatnonzero(heights > k)
         y = by0[sel] + k
-        left, right = nxt[y, bx0[sel]], prv[y, bx1[sel]]
+        left, right = first_after(y, bx0[sel]), last_before(y, bx1[sel])
         has = left <= bx1[sel]
         hit = sel[has]
         sx0[hit] = np.minimum(sx0[hit], left[has])
