@@ -39,8 +39,24 @@ def empty(runtime, shape, dtype, fill=None):
 
     arr = cl_array.empty(runtime.queue, tuple(int(n) for n in np.atleast_1d(shape)), np.dtype(dtype))
     if fill is not None and arr.size:
-        arr.fill(arr.dtype.type(fill))
+        fill_value(arr, fill)
     return arr
+
+
+def fill_value(arr, value) -> None:
+    """Set every element of contiguous device array ``arr`` to ``value``, in order on its queue.
+
+    By ``clEnqueueFillBuffer`` with the value's bytes as the pattern: unlike ``Array.fill``, no
+    kernel is generated and built in each process (80 ms of every start-up on PoCL, issue 11).
+    """
+    import pyopencl as cl
+
+    if not arr.size:
+        return
+    if not arr.flags.forc:
+        raise ValueError("fill_value needs a contiguous device array")
+    pattern = np.full(1, value, arr.dtype)
+    cl.enqueue_fill_buffer(arr.queue, arr.base_data, pattern, arr.offset, arr.nbytes)
 
 
 def data(arr):
