@@ -3,6 +3,7 @@ frames from a stored rig bit-identical to frames without one."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -83,6 +84,12 @@ def test_tree_stores_shared_objects_once_and_long_tuples_by_columns():
     tree["fields"]["layers"]["__tuple__"][0]["fields"]["skeletons"]["fields"]["name"]["__plain__"].pop()
     with pytest.raises(CorruptEntry, match="rows"):
         unflatten(json.loads(json.dumps(tree)), arrays, PreparedRig.classes())
+    # float points only (what the scene parser gives): the points go into two arrays, not JSON
+    floats = tuple(dataclasses.replace(s, points=tuple((float(x), float(y)) for x, y in s.points)) for s in skels)
+    tree, arrays = flatten(floats)
+    assert "__polyline_arrays__" in json.dumps(tree) and len(arrays) == 2
+    back = unflatten(json.loads(json.dumps(tree)), arrays, PreparedRig.classes())
+    assert back == floats and all(type(s.points[0]) is tuple for s in back)
 
 
 def test_warm_render_uses_the_store_and_gives_the_same_bits(tiny_scene, tmp_path):

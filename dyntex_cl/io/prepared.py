@@ -74,6 +74,25 @@ def _polyline(v) -> bool:
                                     all(math.isfinite(z) for z in w if type(z) is float) for w in v)
 
 
+def _polyline_column(col: list, enc) -> dict:
+    """A column of polylines: float (x, y) points as two arrays (all points, and the points per row),
+    so that 20,000 skeletons' points are neither JSON to write nor JSON to parse; other numbers as JSON."""
+    if all(len(w) == 2 and type(w[0]) is float and type(w[1]) is float for c in col for w in c):
+        lens = np.fromiter((len(c) for c in col), np.int64, len(col))
+        xy = np.array([w for c in col for w in c], np.float64).reshape(-1, 2)
+        return {"__polyline_arrays__": {"xy": enc(xy), "len": enc(lens)}}
+    return {"__polylines__": [[list(w) for w in c] for c in col]}
+
+
+def _polyline_rows(node: dict, arrays: dict) -> list:
+    xy, lens = arrays[node["xy"]["__array__"]], arrays[node["len"]["__array__"]]
+    if xy.ndim != 2 or xy.shape[1:] != (2,) or lens.ndim != 1 or int(lens.sum()) != len(xy) or (lens < 0).any():
+        raise CorruptEntry("a polyline column's arrays do not match")
+    pts = list(map(tuple, xy.tolist()))
+    ends = np.cumsum(lens).tolist()
+    return [tuple(pts[b - n:b]) for b, n in zip(ends, lens.tolist())]
+
+
 def flatten(obj) -> tuple:
     """``(tree, arrays)``: a JSON-able tree and the NumPy arrays it refers to by name.
 
@@ -103,7 +122,7 @@ def flatten(obj) -> tuple:
                 cols[name] = {"__plain__": [list(c) if type(c) is tuple else c for c in col],
                               "tuple": [type(c) is tuple for c in col] if any(type(c) is tuple for c in col) else False}
             elif all(_polyline(c) for c in col):
-                cols[name] = {"__polylines__": [[list(w) for w in c] for c in col]}
+                cols[name] = _polyline_column(col, enc)
             else:
                 return None
         for v in x:
@@ -155,7 +174,7 @@ def flatten(obj) -> tuple:
     return enc(obj), arrays
 
 
-def _rows(cls, x: dict) -> list:
+def _rows(cls, x: dict, arrays: dict) -> list:
     """The objects of a ``__columns__`` node, made without ``__init__`` (every field is given)."""
     names = [f.name for f in dataclasses.fields(cls)]
     cols, n = x["fields"], x["n"]
@@ -170,6 +189,8 @@ def _rows(cls, x: dict) -> list:
                 v = [tuple(c) if t else c for c, t in zip(v, tup)]
         elif "__polylines__" in col:
             v = [tuple(map(tuple, c)) for c in col["__polylines__"]]
+        elif "__polyline_arrays__" in col:
+            v = _polyline_rows(col["__polyline_arrays__"], arrays)
         else:
             raise CorruptEntry(f"unreadable column {name!r} of {cls.__name__}")
         if len(v) != n:
@@ -211,7 +232,7 @@ def unflatten(tree, arrays: dict, classes: dict):
         if "__refs__" in x:
             return tuple(objects[k] for k in x["__refs__"])
         if "__columns__" in x:
-            rows = _rows(cls_of(x["__columns__"]), x)
+            rows = _rows(cls_of(x["__columns__"]), x, arrays)
             objects.extend(rows)
             return tuple(rows)
         if "__tuples__" in x:
