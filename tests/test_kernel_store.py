@@ -56,3 +56,25 @@ def test_pyopencl_no_cache_turns_the_store_off(tmp_path):
     store = tmp_path / "kernels"
     assert _run(store, PYOPENCL_NO_CACHE="1") == "built"
     assert not store.exists()
+
+
+def test_cache_prune_removes_compiled_programs_unused_for_the_days_given(tmp_path):
+    """A loaded binary's mtime marks its last use; `dyntex cache prune --older-than D` removes binaries
+    unused for D days (other versions and drivers pile up) and `dyntex cache info` counts them."""
+    store = tmp_path / "kernels"
+    assert _run(store) == "built"
+    (binary,) = store.glob("*.bin")
+    stale = store / ("0" * 64 + ".bin")
+    stale.write_bytes(b"old driver's binary")
+    os.utime(stale, (1000, 1000))
+    os.utime(binary, (1000, 1000))
+    assert _run(store) == "loaded"                       # use refreshes its time
+    env = {k: v for k, v in os.environ.items() if k != "PYOPENCL_NO_CACHE"}
+    env.update(DYNTEX_KERNEL_CACHE=str(store), PYTHONPATH=str(Path(__file__).parents[1]))
+    cmd = [sys.executable, "-m", "dyntex_cl", "cache"]
+    info = subprocess.run(cmd + ["info", "--cache", str(tmp_path / "rigs")], env=env, capture_output=True, text=True)
+    assert info.returncode == 0 and "2 compiled kernel program(s)" in info.stdout, info.stdout + info.stderr
+    pruned = subprocess.run(cmd + ["prune", "--older-than", "1", "--cache", str(tmp_path / "rigs")], env=env,
+                            capture_output=True, text=True)
+    assert pruned.returncode == 0 and "removed 1 compiled kernel program(s)" in pruned.stdout, pruned.stdout
+    assert binary.is_file() and not stale.exists()

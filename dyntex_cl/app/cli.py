@@ -116,9 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     ca = sub.add_parser("cache", help="manage the prepared-rig store")
     ca_sub = ca.add_subparsers(dest="cache_command", metavar="ACTION", required=True)
-    cp = ca_sub.add_parser("prune", help="remove least recently used prepared rigs")
+    cp = ca_sub.add_parser("prune", help="remove least recently used prepared rigs (and compiled kernels unused "
+                                         "for --older-than days, default 30)")
     cp.add_argument("--max-size", metavar="SIZE", help="keep at most SIZE (e.g. 5G) [DYNTEX_CACHE_MAX or 20G]")
-    cp.add_argument("--older-than", metavar="DAYS", type=float, help="remove entries unused for DAYS days")
+    cp.add_argument("--older-than", metavar="DAYS", type=float,
+                    help="remove entries (and compiled kernels) unused for DAYS days")
     cp.add_argument("--cache", metavar="DIR", help="the store (default: DYNTEX_CACHE, else the user cache folder)")
     ci = ca_sub.add_parser("info", help="where the store is, its entries and size")
     ci.add_argument("--cache", metavar="DIR", help="the store (default: DYNTEX_CACHE, else the user cache folder)")

@@ -357,11 +357,16 @@ def prepared_summary(scene: Scene) -> str:
     return f"{len(scene.skeletons)} skeletons, {len(scene.layers)} layers, {scene.width}x{scene.height}"
 
 
+KERNEL_UNUSED_DAYS = 30      # dyntex cache prune removes compiled programs unused this long
+
+
 def cache_command(args) -> int:
     """``dyntex cache prune`` / ``dyntex cache info``."""
     from ..budget import parse_size
     from ..io.prepared import RigStore
     from .rigcache import cache_root, max_bytes
+
+    from ..device.runtime import binary_store_usage, prune_binaries
 
     store = RigStore(cache_root(args))
     if args.cache_command == "info":
@@ -370,6 +375,9 @@ def cache_command(args) -> int:
         print(f"{store.root}: {len(entries)} prepared rig(s), {total / 2**20:.1f} MiB")
         for key, size, _ in entries:
             print(f"  {key[:16]}  {size / 2**20:9.1f} MiB")
+        folder, count, size = binary_store_usage()
+        if folder is not None:
+            print(f"{folder}: {count} compiled kernel program(s), {size / 2**20:.1f} MiB")
         return 0
     limit = parse_size(args.max_size, "--max-size") if args.max_size else max_bytes()
     if args.older_than is not None and not args.older_than >= 0:
@@ -377,4 +385,10 @@ def cache_command(args) -> int:
     older = None if args.older_than is None else args.older_than * 86400.0
     removed, freed = store.prune(max_bytes=limit, older_than_s=older)
     print(f"{store.root}: removed {removed} prepared rig(s), {freed / 2**20:.1f} MiB freed")
+    # compiled programs: those unused for --older-than days, else for KERNEL_UNUSED_DAYS
+    days = KERNEL_UNUSED_DAYS if args.older_than is None else args.older_than
+    k_removed, k_freed = prune_binaries(days * 86400.0)
+    if k_removed:
+        print(f"removed {k_removed} compiled kernel program(s) unused for {days:g} days, "
+              f"{k_freed / 2**20:.1f} MiB freed")
     return 0

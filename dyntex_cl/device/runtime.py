@@ -60,6 +60,38 @@ def binary_store() -> Path | None:
     return Path(platformdirs.user_cache_dir("dyntex-cl")) / "kernels"
 
 
+def binary_store_usage() -> tuple:
+    """``(folder or None, binaries, bytes)`` of the compiled-program store."""
+    store = binary_store()
+    if store is None or not store.is_dir():
+        return store, 0, 0
+    sizes = [p.stat().st_size for p in store.glob("*.bin")]
+    return store, len(sizes), sum(sizes)
+
+
+def prune_binaries(older_than_s: float) -> tuple:
+    """Remove compiled programs not used for ``older_than_s`` seconds (other versions, other drivers,
+    other devices pile up there); return ``(removed, bytes freed)``. A removed one is built again when
+    needed."""
+    import time
+
+    store = binary_store()
+    removed = freed = 0
+    if store is None or not store.is_dir():
+        return removed, freed
+    now = time.time()
+    for path in store.iterdir():
+        try:
+            st = path.stat()
+            stale_tmp = path.suffix == ".tmp" and now - st.st_mtime > 3600
+            if (path.suffix == ".bin" and now - st.st_mtime > older_than_s) or stale_tmp:
+                path.unlink()
+                removed, freed = removed + 1, freed + st.st_size
+        except OSError:
+            continue
+    return removed, freed
+
+
 def _platforms():
     import pyopencl as cl
 
@@ -245,9 +277,15 @@ class Runtime:
             binary = None
         if binary:
             try:
-                return cl.Program(self.ctx, [self.device], [binary]).build(options=options)
+                prg = cl.Program(self.ctx, [self.device], [binary]).build(options=options)
             except (cl.Error, ValueError):
                 pass                                          # foreign or damaged: build and replace
+            else:
+                try:
+                    os.utime(path)                            # last use, for prune_binaries
+                except OSError:
+                    pass
+                return prg
         self._unstored.append((path, None))
         return None
 
