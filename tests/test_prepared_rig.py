@@ -212,3 +212,32 @@ def test_an_unwritable_store_costs_a_note_not_the_render(tiny_scene, tmp_path):
     proc = run_cli("render", tiny_scene, "-o", tmp_path / "o" / "f.####.png", "--frames", "0", "--cache", store)
     assert proc.returncode == 0, proc.stderr
     assert "not stored" in proc.stderr and (tmp_path / "o" / "f.0000.png").is_file()
+
+
+def test_a_killed_writers_private_folder_is_swept(tmp_path):
+    """A render stores a new entry on a thread while it renders; one killed meanwhile leaves only its
+    private folder, which the next prune of any process on the host removes (a live one's stays)."""
+    import socket
+
+    store = RigStore(tmp_path / "s")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    host = socket.gethostname()
+    gone = tmp_path / "s" / "tmp" / f"{'ab' * 32}-{host}-{dead}-123"
+    live = tmp_path / "s" / "tmp" / f"{'cd' * 32}-{host}-{os.getpid()}-456"
+    other = tmp_path / "s" / "tmp" / f"{'ef' * 32}-another-host-{dead}-789"
+    for p in (gone, live, other):
+        p.mkdir(parents=True)
+        (p / "arrays.bin").write_bytes(b"partial")
+    store.prune(max_bytes=1 << 30)
+    assert not gone.exists() and live.exists() and other.exists()
+
+
+def test_a_cold_render_stores_its_entry_while_it_renders(tiny_scene, tmp_path):
+    store = tmp_path / "store"
+    proc = render(tiny_scene, tmp_path / "a", store)
+    assert "stored in" in proc.stdout and "being stored" not in proc.stdout   # told once it is whole
+    (key,) = entries(store)
+    assert (store / "rigs" / key / "arrays.bin").is_file()
+    assert "loaded from" in render(tiny_scene, tmp_path / "b", store).stdout
+    assert frames_of(tmp_path / "a") == frames_of(tmp_path / "b")

@@ -21,7 +21,7 @@ import numpy as np
 from .._version import __version__
 from ..pipeline import Renderer
 from .progress import Progress
-from .rigcache import describe, open_scene, prepared_rig, print_note
+from .rigcache import describe, finish_store, open_scene, prepared_rig, print_note
 from ..errors import DyntexError, InputError
 from ..raster.encode import encoding_for
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
@@ -167,10 +167,12 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
     if estimate is not None:
         check(estimate, max_memory, rt.memory_bytes())
     if renderer is None:
-        renderer = Renderer(rt, prepared_rig(job.scene, prepared, cache))
-        print_note(cache, args.quiet)
-        if not args.quiet:
-            progress.message(describe(cache))
+        # a new entry is stored on a thread while the first frames render (issue 11: cold start)
+        renderer = Renderer(rt, prepared_rig(job.scene, prepared, cache, background=True))
+        if cache.pending is None:
+            print_note(cache, args.quiet)
+            if not args.quiet:
+                progress.message(describe(cache))
     if wrap is not None:
         renderer = wrap(renderer)
     created = _make_folders([p for _, p in job.todo])
@@ -201,6 +203,11 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
                 if not writer.written:
                     _remove_empty_folders(created)
         interrupted = stop.signum
+    if cache is not None and cache.pending is not None and interrupted is None:
+        finish_store(cache)            # stopped by a signal: not waited for (a daemon thread)
+        print_note(cache, args.quiet)
+        if not args.quiet:
+            progress.message(describe(cache))
     return RenderResult(written=writer.written, hashes=writer.hashes, interrupted=interrupted,
                         device_text=rt.description, timings=renderer.timings, batch=batch,
                         workers=writer.workers, encode_s=writer.encode_seconds,

@@ -43,6 +43,7 @@ class CacheContext:
     key: str = ""
     entry_bytes: int = 0
     note: str = ""
+    pending: object = None          # the thread storing the entry (prepared_rig(background=True))
 
 
 def cache_root(args) -> Path | None:
@@ -127,10 +128,12 @@ def _warm(ctx: CacheContext) -> PreparedRig | None:
     return prepared
 
 
-def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext) -> PreparedRig:
+def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext, *, background: bool = False) -> PreparedRig:
     """The prepared rig of ``scene``: the loaded one, else built now and stored (when the store is on).
 
-    A store that cannot be written (full, read-only) costs a note, never the render.
+    ``background``: store it on a thread while the caller goes on (a render's first frames), which must
+    then call :func:`finish_store` before it reports; the rig is read-only, so both may read it. A store
+    that cannot be written (full, read-only) costs a note, never the render.
     """
     if prepared is not None:
         return prepared
@@ -141,20 +144,45 @@ def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext) -> Prep
         return prepared
     try:
         inputs = [(str(p), file_sha256(p)) for p in scene_inputs(scene)]
-        ctx.key = _digest(FORMAT, __version__, ctx.device_id, *[f"{p}={h}" for p, h in sorted(inputs)])
+    except OSError as exc:
+        ctx.note = f"the prepared rig was not stored ({exc}); rendering without the store"
+        return prepared
+    ctx.key = _digest(FORMAT, __version__, ctx.device_id, *[f"{p}={h}" for p, h in sorted(inputs)])
+    if background:
+        import threading
+
+        # a daemon: a render stopped by a signal does not wait for it (its private folder is swept later)
+        ctx.pending = threading.Thread(target=_store, args=(prepared, inputs, ctx), name="dyntex-store",
+                                       daemon=True)
+        ctx.pending.start()
+    else:
+        _store(prepared, inputs, ctx)
+    return prepared
+
+
+def _store(prepared: PreparedRig, inputs: list, ctx: CacheContext) -> None:
+    try:
         tree, arrays = flatten(prepared)
         _, ctx.entry_bytes = ctx.store.save(ctx.key, tree, arrays)
         ctx.store.index_put(ctx.index_id, {"scene": str(ctx.scene_file), "inputs": inputs, "key": ctx.key})
         ctx.store.prune(max_bytes=max_bytes(), keep=(ctx.key,))
     except (OSError, DyntexError, InputError) as exc:
         ctx.note = f"the prepared rig was not stored ({exc}); rendering without the store"
-    return prepared
+
+
+def finish_store(ctx: CacheContext | None) -> None:
+    """Wait for a store begun by ``prepared_rig(..., background=True)``; its note, if any, is then set."""
+    if ctx is not None and ctx.pending is not None:
+        ctx.pending.join()
+        ctx.pending = None
 
 
 def describe(ctx: CacheContext) -> str:
     """One line for the log: where the prepared rig came from."""
     if ctx.store is None:
         return "prepared rig: not stored (--no-cache)"
+    if ctx.pending is not None:
+        return f"prepared rig {ctx.key[:12]} being stored in {ctx.store.root}"
     state = "loaded from" if ctx.hit else "stored in"
     return f"prepared rig {ctx.key[:12]} ({ctx.entry_bytes / 2**20:.1f} MiB) {state} {ctx.store.root}"
 

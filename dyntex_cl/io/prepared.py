@@ -278,6 +278,21 @@ def file_sha256(path: Path) -> str:
             h.update(chunk)
 
 
+def _dead_writer(name: str) -> bool:
+    """True when private folder ``name`` (``RigStore._private``) belongs to a process of this host that
+    is gone (killed while storing an entry)."""
+    prefix, pid, _ = (name.rsplit("-", 2) + ["", ""])[:3]
+    if not pid.isdigit() or not prefix.endswith("-" + socket.gethostname()) or int(pid) == os.getpid():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except (OSError, OverflowError):
+        return False
+    return False
+
+
 class RigStore:
     """A folder of prepared rigs (see the module docstring for the layout)."""
 
@@ -454,10 +469,10 @@ class RigStore:
                 removed += 1
                 freed += size
         tmp = self.root / "tmp"
-        if tmp.is_dir():       # leftovers of killed writers, a day old
+        if tmp.is_dir():       # leftovers of killed writers: of a dead process of this host, or a day old
             for p in tmp.iterdir():
                 try:
-                    if now - p.stat().st_mtime > 86400:
+                    if now - p.stat().st_mtime > 86400 or _dead_writer(p.name):
                         shutil.rmtree(p, ignore_errors=True)
                 except OSError:
                     continue
