@@ -344,9 +344,10 @@ def _crop(tex: np.ndarray, cx0: int, cy0: int, cw: int, ch: int) -> np.ndarray:
 
 
 def reader_codes(codes: np.ndarray, tables, lut: np.ndarray, filled: np.ndarray) -> np.ndarray | None:
-    """An 8-bit layer as the reader decoded it: its codes, with the table entries they use taken from the
-    reader's decode (``io.images.u8_decode_tables``, the floats the reader gives for those codes, bit for
-    bit), so nothing is recovered from floats. None when an entry another layer filled disagrees.
+    """An 8-bit layer as the reader decoded it: its codes, with the table entries of its alpha codes
+    taken from the reader's decode (``io.images.u8_decode_tables``, the floats the reader gives for
+    those codes, bit for bit), so nothing is recovered from floats. None when an entry another layer
+    filled disagrees (every 8-bit sRGB file agrees: one conversion).
 
     Parameters
     ----------
@@ -358,9 +359,10 @@ def reader_codes(codes: np.ndarray, tables, lut: np.ndarray, filled: np.ndarray)
         As :func:`srgb8_texels`; updated only on success.
     """
     c = np.asarray(codes)
-    key = np.left_shift(c[..., 3:], 8, dtype=np.uint16) | c[..., :3]
-    used_c = np.flatnonzero(np.bincount(key.reshape(-1), minlength=1 << 16))
-    used_a = np.flatnonzero(np.bincount(c[..., 3].reshape(-1), minlength=256))
+    # The entries of every alpha code the file can hold: all of them, or 255 alone for a file without
+    # alpha (its table's other rows are unused zeros). No count of the codes used: the table is exact.
+    used_a = np.arange(256) if tables.alpha_ch >= 0 else np.array([255])
+    used_c = ((used_a[:, None] << 8) + np.arange(256)).reshape(-1)
     keys = np.concatenate([used_c, LUT8_ALPHA + used_a])
     vals = np.concatenate([tables.colour[used_c], tables.alpha[used_a]]).astype(np.float32).view(np.uint32)
     known = filled[keys]
