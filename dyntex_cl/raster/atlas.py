@@ -382,7 +382,7 @@ def _pack_layers(textures, precision: str, float_budget: int, eight_bit=None):
     eight_bit = list(eight_bit) if eight_bit is not None else [None] * len(textures)
     for i, tex in enumerate(textures):
         read = eight_bit[i]
-        box = support_box(tex)
+        box = support_box(tex) if read is None else read.box    # the reader's box: its visible texels
         if box is None:
             kinds.append("empty")
             tex_info[i] = (base, 0, 0, 0, 0, 0, 0, 0)
