@@ -322,49 +322,171 @@ def _bisect(tab, tan, keys, base_skel, L, first, nseg, v, lo, hi, iterations):
     """The bisection of :func:`invert_frames` on ``(v - C(s)) . T(s) > 0``: its final ``lo, hi``.
 
     Every step does the arithmetic of :func:`_frame_core`, element for element, so the result is
-    bit-identical to evaluating the frame afresh at each mid; but each point's frame row is kept
-    between steps, one contiguous column per quantity, and gathered again only where its segment
-    can have changed. The key search is monotone in s (clip and a rounded addition are), so once lo
-    and hi find the same key, every mid between them does too: that point's segment is fixed, and
-    only the shrinking set of "open" points (and those that closed at the last step) is searched
-    and re-gathered.
+    bit-identical to evaluating the frame afresh at each mid. The key search is monotone in s (clip
+    and a rounded addition are), so once lo and hi find the same key, every mid between them does
+    too: the point's segment is fixed. The joint-window tests (``along < h0``, ``along > lrest - h1``)
+    are monotone in s too (``along = s - cum`` is), so once they give the same answer at lo and at
+    hi, every later mid is in the same case: plain segment, start window or end window. From then
+    on the point needs none of the search, gathers and case analysis of the general step; it leaves
+    the general loop for :func:`_finish_confined`, which runs its remaining steps with the same
+    arithmetic on per-point constants (:func:`_confined_step`).
     """
-    def search(s, i):
-        return np.searchsorted(keys, base_skel[i] + np.clip(s, 0.0, L[i]), side="right") - 1
-
-    every = np.arange(len(lo))
-    g_lo, g_hi = search(lo, every), search(hi, every)
-    g_mid = g_lo.copy()
-    row = np.empty((len(lo), _CUM + 1))
-    g = np.empty(len(lo), np.int64)
-    seg = np.empty(len(lo), np.int64)
+    N = len(lo)
+    out_lo, out_hi = np.array(lo, np.float64), np.array(hi, np.float64)
+    idx = np.arange(N)
     v0, v1 = np.ascontiguousarray(v[:, 0]), np.ascontiguousarray(v[:, 1])
-    stale = every                      # points whose row must be gathered at this step
-    for _ in range(iterations):
+    base_skel, L, first, nseg = base_skel.copy(), L.copy(), first.copy(), nseg.copy()
+
+    def search(s, i=None):
+        b, lim = (base_skel, L) if i is None else (base_skel[i], L[i])
+        return np.searchsorted(keys, b + np.clip(s, 0.0, lim), side="right") - 1
+
+    g_lo, g_hi = search(lo), search(hi)
+    pools = _ConfinedPools()
+    for it in range(iterations):
         mid = 0.5 * (lo + hi)
         open_ = np.flatnonzero(g_lo != g_hi)
-        g_mid[stale] = g_lo[stale]
+        g_mid = g_lo.copy()
         g_mid[open_] = search(mid[open_], open_)
-        seg[stale] = np.clip(g_mid[stale] - first[stale], 0, nseg[stale] - 1)
-        g[stale] = first[stale] + seg[stale]
-        row[stale] = np.take(tab, g[stale], axis=0)
-        if stale is every or len(stale) > len(lo) // 4:
-            x, y, dx, dy, tx, ty, lrest, h0, h1, cum = (np.ascontiguousarray(row[:, k]) for k in range(_CUM + 1))
-            t = np.ascontiguousarray(row[:, _TX:_TY + 1])
-        else:
-            for k, c in enumerate((x, y, dx, dy, tx, ty, lrest, h0, h1, cum)):
-                c[stale] = row[stale, k]
-            t[stale] = row[stale, _TX:_TY + 1]
-        stale = open_
+        seg = np.clip(g_mid - first, 0, nseg - 1)
+        g = first + seg
+        row = np.take(tab, g, axis=0)
+        x, y, dx, dy, tx, ty, lrest, h0, h1, cum = (np.ascontiguousarray(row[:, k]) for k in range(_CUM + 1))
         along = mid - cum
         q = along / lrest
-        T = _joint_tangent(tan, t, g, seg, nseg, along, lrest, h0, h1)
+        T = _joint_tangent(tan, np.ascontiguousarray(row[:, _TX:_TY + 1]), g, seg, nseg, along, lrest, h0, h1)
         pos = (v0 - (x + q * dx)) * T[:, 0] + (v1 - (y + q * dy)) * T[:, 1] > 0
         lo = np.where(pos, mid, lo)
         hi = np.where(pos, hi, mid)
-        g_lo[open_] = np.where(pos[open_], g_mid[open_], g_lo[open_])
-        g_hi[open_] = np.where(pos[open_], g_hi[open_], g_mid[open_])
+        g_lo = np.where(pos, g_mid, g_lo)
+        g_hi = np.where(pos, g_hi, g_mid)
+        if it + 1 == iterations:
+            break
+        # Which points are confined to one segment and one case for every later mid (see above)?
+        closed = g_lo == g_hi
+        al_lo, al_hi = lo - cum, hi - cum
+        s_ok, e_ok = seg > 0, seg < nseg - 1
+        start_lo, start_hi = s_ok & (al_lo < h0), s_ok & (al_hi < h0)
+        thr = lrest - h1
+        end_lo, end_hi = e_ok & (al_lo > thr), e_ok & (al_hi > thr)
+        c_start = closed & start_hi
+        c_end = closed & ~start_lo & end_lo
+        c_plain = closed & ~start_lo & ~end_hi
+        leave = c_start | c_end | c_plain
+        if not leave.any():
+            continue
+        rem = iterations - it - 1
+        cols = dict(x=x, y=y, dx=dx, dy=dy, lrest=lrest, cum=cum, v0=v0, v1=v1, lo=lo, hi=hi)
+        sel = np.flatnonzero(c_plain)
+        pools.add_plain(idx[sel], rem, {**{k: a[sel] for k, a in cols.items()}, "tx": tx[sel], "ty": ty[sel]})
+        for sel, start in ((np.flatnonzero(c_start), True), (np.flatnonzero(c_end), False)):
+            if sel.size:
+                pools.add_window(idx[sel], rem, {k: a[sel] for k, a in cols.items()}, start,
+                                 tan, g[sel], tx[sel], ty[sel], h0[sel], h1[sel])
+        keep = np.flatnonzero(~leave)
+        lo, hi, g_lo, g_hi, idx = lo[keep], hi[keep], g_lo[keep], g_hi[keep], idx[keep]
+        v0, v1, base_skel, L, first, nseg = v0[keep], v1[keep], base_skel[keep], L[keep], first[keep], nseg[keep]
+    out_lo[idx], out_hi[idx] = lo, hi
+    pools.finish(out_lo, out_hi)
+    return out_lo, out_hi
+
+
+_CONFINED_CHUNK = 16384      # points per block of confined steps: the temporaries stay in cache
+
+
+class _ConfinedPools:
+    """Points that left :func:`_bisect`'s general loop, with the constants of their fixed case.
+
+    Two pools: plain segment (``T = t``) and joint window (``T = unit((1 - beta) A + beta B)``, with
+    ``beta = clip(c0 + 0.5 (along - k) / h, 0, 1)``: for a start window ``A`` is the previous
+    segment's tangent, ``B = t``, ``k = 0``, ``h = h0``, ``c0 = 0.5``; for an end window ``A = t``,
+    ``B`` the next segment's tangent, ``k = lrest - h1``, ``h = h1`` and ``c0 = -0.0``, the exact
+    additive identity, so that both reproduce :func:`_joint_tangent`'s expressions bit for bit).
+    Points are added in order of leaving, so their remaining step counts never increase.
+    """
+
+    def __init__(self):
+        self.parts = {"plain": [], "window": []}
+
+    def add_plain(self, idx, rem, cols):
+        if len(idx):
+            self.parts["plain"].append((idx, np.full(len(idx), rem), cols))
+
+    def add_window(self, idx, rem, cols, start, tan, g, tx, ty, h0, h1):
+        n = len(idx)
+        if start:
+            a = np.take(tan, g - 1, axis=0)
+            cols.update(A0=np.ascontiguousarray(a[:, 0]), A1=np.ascontiguousarray(a[:, 1]), B0=tx, B1=ty,
+                        k=np.zeros(n), h=h0, c0=np.full(n, 0.5))
+        else:
+            b = np.take(tan, g + 1, axis=0)
+            cols.update(A0=tx, A1=ty, B0=np.ascontiguousarray(b[:, 0]), B1=np.ascontiguousarray(b[:, 1]),
+                        k=cols["lrest"] - h1, h=h1, c0=np.full(n, -0.0))
+        self.parts["window"].append((idx, np.full(n, rem), cols))
+
+    def finish(self, out_lo, out_hi):
+        for kind, parts in self.parts.items():
+            if not parts:
+                continue
+            idx = np.concatenate([p[0] for p in parts])
+            rem = np.concatenate([p[1] for p in parts])
+            cols = {k: np.concatenate([p[2][k] for p in parts]) for k in parts[0][2]}
+            for a in range(0, len(idx), _CONFINED_CHUNK):
+                sl = slice(a, a + _CONFINED_CHUNK)
+                lo, hi = _confined_steps(kind, rem[sl], {k: c[sl] for k, c in cols.items()})
+                out_lo[idx[sl]], out_hi[idx[sl]] = lo, hi
+
+
+def _confined_steps(kind, rem, c):
+    """Run each point's ``rem`` remaining bisection steps (``rem`` non-increasing): its final lo, hi."""
+    lo, hi = c["lo"].copy(), c["hi"].copy()
+    n = len(rem)
+    # active[k]: how many points (a prefix) still take step k
+    active = np.searchsorted(-rem, -np.arange(int(rem[0]) if n else 0), side="left")
+    buf = [np.empty(n) for _ in range(6)]
+    for m in active.tolist():
+        view = {k: a[:m] for k, a in c.items()}
+        _confined_step(kind, view, lo[:m], hi[:m], [b[:m] for b in buf])
     return lo, hi
+
+
+def _confined_step(kind, c, lo, hi, buf):
+    """One bisection step, in place on ``lo, hi``, with :func:`_bisect`'s arithmetic for a fixed case."""
+    mid, along, q, t0, t1, w = buf
+    np.add(lo, hi, out=mid)
+    np.multiply(0.5, mid, out=mid)
+    np.subtract(mid, c["cum"], out=along)
+    np.divide(along, c["lrest"], out=q)
+    if kind == "plain":
+        t0, t1 = c["tx"], c["ty"]
+    else:
+        np.subtract(along, c["k"], out=w)          # beta = clip(c0 + 0.5 (along - k) / h, 0, 1)
+        np.multiply(0.5, w, out=w)
+        np.divide(w, c["h"], out=w)
+        np.add(c["c0"], w, out=w)
+        np.clip(w, 0.0, 1.0, out=w)
+        np.multiply(w, c["B0"], out=t0)            # T = unit((1 - beta) A + beta B)
+        np.multiply(w, c["B1"], out=t1)
+        np.subtract(1, w, out=w)
+        t0 += w * c["A0"]
+        t1 += w * c["A1"]
+        np.hypot(t0, t1, out=w)
+        np.maximum(w, 1e-300, out=w)
+        np.divide(t0, w, out=t0)
+        np.divide(t1, w, out=t1)
+    # pos = (v0 - (x + q dx)) T0 + (v1 - (y + q dy)) T1 > 0
+    np.multiply(q, c["dx"], out=w)
+    w += c["x"]
+    np.subtract(c["v0"], w, out=w)
+    w *= t0
+    np.multiply(q, c["dy"], out=q)
+    q += c["y"]
+    np.subtract(c["v1"], q, out=q)
+    q *= t1
+    w += q
+    pos = w > 0
+    np.copyto(lo, mid, where=pos)
+    np.copyto(hi, mid, where=~pos)
 
 
 # ---------------------------------------------------------------------------
@@ -618,19 +740,76 @@ def _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blen
     return bskel, bweight
 
 
-def _frame_bindings(geom: SkeletonGeometry | None, rest, offset, bskel) -> tuple:
-    """Segment, along and normal (each (V, 2)) of every binding in its skeleton's frame (zeros unbound)."""
-    V = len(rest)
-    seg = np.zeros((V, 2), np.int64)
-    along = np.zeros((V, 2))
-    normal = np.zeros((V, 2))
-    bound = bskel >= 0
-    if bound.any():
-        rows_b, cols_b = np.nonzero(bound)
-        v_out = rest[rows_b] + np.asarray(offset, np.float64)
-        sg, al, nm = invert_frames(geom, bskel[rows_b, cols_b], v_out)
-        seg[rows_b, cols_b], along[rows_b, cols_b], normal[rows_b, cols_b] = sg, al, nm
-    return seg, along, normal
+def _frame_bindings(geom: SkeletonGeometry | None, plans) -> list:
+    """Segment, along and normal (each (V, 2)) of every binding of every plan (zeros unbound).
+
+    One :func:`invert_frames` over the bindings of all layers: each point's bisection is its own, so
+    the result is that of one call per layer, without the per-call overhead 60 times over.
+    """
+    rows, skel, v_out = [], [], []
+    for p in plans:
+        rows_b, cols_b = np.nonzero(p.bskel >= 0) if p is not None else (np.zeros(0, np.int64),) * 2
+        rows.append((rows_b, cols_b))
+        if p is not None:
+            skel.append(p.bskel[rows_b, cols_b])
+            v_out.append(p.rest[rows_b] + np.asarray(p.offset, np.float64))
+    total = sum(len(r) for r, _ in rows)
+    if total:
+        sg, al, nm = invert_frames(geom, np.concatenate(skel), np.concatenate(v_out))
+    out, start = [], 0
+    for p, (rows_b, cols_b) in zip(plans, rows):
+        if p is None:
+            out.append(None)
+            continue
+        V = len(p.rest)
+        seg, along, normal = np.zeros((V, 2), np.int64), np.zeros((V, 2)), np.zeros((V, 2))
+        if len(rows_b):
+            end = start + len(rows_b)
+            seg[rows_b, cols_b], along[rows_b, cols_b], normal[rows_b, cols_b] = \
+                sg[start:end], al[start:end], nm[start:end]
+            start = end
+        out.append((seg, along, normal))
+    return out
+
+
+@dataclass(frozen=True)
+class _LayerPlan:
+    """A layer's mesh and ownership, before its bindings are put in the skeletons' frames."""
+
+    offset: tuple
+    rest: np.ndarray        # (V, 2) float64 layer px
+    triangles: np.ndarray
+    sprite: np.ndarray
+    bskel: np.ndarray       # (V, 2) int64
+    bweight: np.ndarray     # (V, 2) float64
+
+
+def _plan_layer(texture, offset, skeleton_ids, skeleton_points, cell_px, margin_px, blend_px):
+    """The :class:`_LayerPlan` of one layer, or None when it has no visible texel."""
+    if cell_px < 1 or margin_px < 1:
+        raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
+    mask = visible_texels(texture)
+    if not mask.any():
+        return None
+    grid = _grid(mask, cell_px, margin_px)
+    rest, triangles = _grid_triangles(grid, cell_px)
+    sprites = _Sprites(grid)
+    # Vertices lie on texel corners: the four texels around one contain it.
+    sprite = sprites.of(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
+    skel_sprite = _skeleton_sprites(sprites, skeleton_points)
+    bskel, bweight = _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px)
+    return _LayerPlan(offset=offset, rest=rest, triangles=triangles, sprite=sprite, bskel=bskel, bweight=bweight)
+
+
+def _layer_mesh(index, offset, plan, frames, cell_px, margin_px) -> LayerMesh:
+    if plan is None:
+        return _empty_mesh(index, offset, cell_px, margin_px)
+    seg, along, normal = frames
+    return LayerMesh(layer_index=index, offset=tuple(float(o) for o in offset), triangles=plan.triangles,
+                     rest=plan.rest.astype(np.float32), sprite=plan.sprite, skeleton=plan.bskel.astype(np.int32),
+                     segment=seg.astype(np.int32), along_px=along.astype(np.float32),
+                     normal_px=normal.astype(np.float32), weight=plan.bweight.astype(np.float32),
+                     cell_px=int(cell_px), margin_px=int(margin_px))
 
 
 def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom: SkeletonGeometry | None, *,
@@ -659,24 +838,8 @@ def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom
     -------
     LayerMesh
     """
-    if cell_px < 1 or margin_px < 1:
-        raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
-    mask = visible_texels(texture)
-    if not mask.any():
-        return _empty_mesh(index, offset, cell_px, margin_px)
-    grid = _grid(mask, cell_px, margin_px)
-    rest, triangles = _grid_triangles(grid, cell_px)
-    sprites = _Sprites(grid)
-    # Vertices lie on texel corners: the four texels around one contain it.
-    sprite = sprites.of(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
-    skel_sprite = _skeleton_sprites(sprites, skeleton_points)
-    bskel, bweight = _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px)
-    seg, along, normal = _frame_bindings(geom, rest, offset, bskel)
-    return LayerMesh(layer_index=index, offset=tuple(float(o) for o in offset), triangles=triangles,
-                     rest=rest.astype(np.float32), sprite=sprite, skeleton=bskel.astype(np.int32),
-                     segment=seg.astype(np.int32), along_px=along.astype(np.float32),
-                     normal_px=normal.astype(np.float32), weight=bweight.astype(np.float32),
-                     cell_px=int(cell_px), margin_px=int(margin_px))
+    plan = _plan_layer(texture, offset, skeleton_ids, skeleton_points, cell_px, margin_px, blend_px)
+    return _layer_mesh(index, offset, plan, _frame_bindings(geom, [plan])[0], cell_px, margin_px)
 
 
 def build_meshes(scene, rig, textures, *, cell_px: int = DEFAULT_CELL_PX, margin_px: int = DEFAULT_MARGIN_PX,
@@ -711,13 +874,15 @@ def build_meshes(scene, rig, textures, *, cell_px: int = DEFAULT_CELL_PX, margin
     if len(textures) != len(scene.layers):
         raise ValueError(f"got {len(textures)} textures for {len(scene.layers)} layers")
     geom = skeleton_geometry(rig) if rig.count else None
-    out = []
+    layer_of = np.asarray(rig.layer[:rig.count])
+    plans = []
     for li, (layer, tex) in enumerate(zip(scene.layers, textures)):
-        ids = np.flatnonzero(np.asarray(rig.layer[:rig.count]) == li).tolist()
+        ids = np.flatnonzero(layer_of == li).tolist()
         pts = [np.asarray(scene.skeletons[k].points, np.float64) for k in ids]
-        out.append(build_layer_mesh(li, tex, layer.offset, ids, pts, geom, cell_px=cell_px,
-                                    margin_px=margin_px, blend_px=blend_px))
-    return out
+        plans.append(_plan_layer(tex, layer.offset, ids, pts, cell_px, margin_px, blend_px))
+    frames = _frame_bindings(geom, plans)
+    return [_layer_mesh(li, layer.offset, plan, fr, cell_px, margin_px)
+            for li, (layer, plan, fr) in enumerate(zip(scene.layers, plans, frames))]
 
 
 def mesh_arrays(meshes, vertices_per_frame) -> dict:
