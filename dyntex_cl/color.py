@@ -176,7 +176,41 @@ def visible_texels(texture) -> np.ndarray:
     texture : ndarray (h, w, C)
     """
     texture = np.asarray(texture)
+    words = _texel_words(texture)
+    if words is not None:
+        bits, keep = words
+        n = bits.shape[-1]
+        mask = bits[..., 0] if n == 1 else bits[..., 0] | bits[..., 1]
+        for k in range(2, n):
+            mask |= bits[..., k]
+        if keep is not None:
+            mask = mask & keep if n == 1 else np.bitwise_and(mask, keep, out=mask)
+        return mask != 0
     mask = texture[..., 0] != 0            # a channel loop beats np.any(axis=-1) about 4x
     for ch in range(1, texture.shape[-1]):
         mask |= texture[..., ch] != 0
     return mask
+
+
+def _texel_words(texture):
+    """The texels of a C-contiguous texture as whole 64-bit words, and the bits that make a value non-zero.
+
+    A float is zero (``0.0`` or ``-0.0``) exactly when its bits other than the sign are all zero, an
+    integer when all its bits are; NaN has non-zero bits, and ``NaN != 0`` too. So OR-ing a texel's
+    words and masking off the sign bits gives the channel loop's answer with a few passes over
+    8-byte words instead of one per channel. None when the layout does not allow it.
+    """
+    kind, size = texture.dtype.kind, texture.dtype.itemsize
+    if texture.ndim < 1 or kind not in "fiub" or not texture.flags.c_contiguous or texture.shape[-1] == 0:
+        return None
+    row = size * texture.shape[-1]
+    if row % 8 or 8 % size or texture.dtype.byteorder not in "=|" + ("<" if np.little_endian else ">"):
+        return None
+    bits = texture.view(np.uint64)
+    if kind != "f":
+        return bits, None
+    item = (1 << (8 * size - 1)) - 1                     # every bit but the sign
+    keep = 0
+    for k in range(8 // size):
+        keep |= item << (8 * size * k)
+    return bits, np.uint64(keep)

@@ -149,14 +149,29 @@ def skeleton_geometry(rig) -> SkeletonGeometry:
     cum = np.zeros(P)
     length = np.zeros(S)
     fade = np.zeros(S)
-    for k in range(S):
-        a, b = int(offsets[k]), int(offsets[k + 1])
-        ls = np.hypot(*np.diff(pts[a:b], axis=0).T)
-        seg_len[a:b - 1] = ls
-        cum[a + 1:b] = np.cumsum(ls)
-        length[k] = ls.sum()
-        half[a + 1:b - 1] = JOINT_WINDOW * np.minimum(ls[:-1], ls[1:])
-        fade[k] = min(ROOT_FADE_PX, 0.5 * ls[0]) if rig.parent[k] < 0 else 0.0
+    counts = np.diff(offsets)
+    # Element-wise quantities over all segments at once; per skeleton, the running sum and the sum,
+    # grouped by segment count: a row of a (G, n) array sums and accumulates exactly as the 1-D
+    # array of its skeleton's lengths did (one reduction per row, in the same order).
+    d = pts[1:] - pts[:-1]
+    ls_all = np.hypot(d[:, 0], d[:, 1])
+    is_seg = np.ones(max(P - 1, 0), bool)
+    is_seg[offsets[1:-1] - 1] = False
+    seg_len[:-1][is_seg] = ls_all[is_seg]
+    inner = np.ones(P, bool)
+    inner[offsets[:-1]] = inner[offsets[1:] - 1] = False
+    inner_idx = np.flatnonzero(inner)
+    half[inner_idx] = JOINT_WINDOW * np.minimum(seg_len[inner_idx - 1], seg_len[inner_idx])
+    for n in np.unique(counts - 1).tolist():
+        ks = np.flatnonzero(counts - 1 == n)
+        cols = offsets[ks][:, None] + np.arange(n)
+        rows = seg_len[cols]
+        cum[cols + 1] = np.cumsum(rows, axis=1)
+        length[ks] = rows.sum(axis=1)
+    if S:
+        h = 0.5 * seg_len[offsets[:-1]]
+        root = np.asarray(rig.parent[:S]) < 0
+        fade = np.where(root, np.where(h < ROOT_FADE_PX, h, ROOT_FADE_PX), 0.0)
     return SkeletonGeometry(offsets=offsets, points=pts, seg_len=seg_len, half_window=half, cum=cum,
                             length=length, root_fade_px=fade)
 
@@ -716,27 +731,42 @@ def _skeleton_sprites(sprites: _Sprites, skeleton_points) -> np.ndarray:
 
 
 def _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px: float) -> tuple:
-    """Per vertex, its one or two skeletons (V, 2) int64 (-1: none) and their blend weights (V, 2)."""
+    """Per vertex, its one or two skeletons (V, 2) int64 (-1: none) and their blend weights (V, 2).
+
+    A sprite without skeletons stays still; a sprite with one gives it all its vertices (both by
+    look-up, all sprites at once); only sprites with several skeletons blend, one at a time.
+    """
     V = len(rest)
     bskel = np.full((V, 2), -1, np.int64)
     bweight = np.zeros((V, 2))
-    for sp in np.unique(sprite):
-        members = np.flatnonzero(skel_sprite == sp)
-        verts = np.flatnonzero(sprite == sp)
-        if members.size == 0:
-            continue                                  # a sprite without skeletons stays still
-        if members.size == 1:
-            bskel[verts, 0] = skeleton_ids[members[0]]
-            bweight[verts, 0] = 1.0
-            continue
-        idx, dist = _three_nearest(rest[verts], [skeleton_points[m] for m in members])
-        w1, w2 = blend_weights(dist[:, 0], dist[:, 1], dist[:, 2], blend_px)
-        ids = np.asarray(skeleton_ids)[members]
-        bskel[verts, 0] = ids[idx[:, 0]]
-        second = (idx[:, 1] >= 0) & (w2 > 0)
-        bskel[verts[second], 1] = ids[idx[second, 1]]
-        bweight[verts, 0] = w1
-        bweight[verts[second], 1] = w2[second]
+    if V == 0:
+        return bskel, bweight
+    ids = np.asarray(skeleton_ids, np.int64)
+    nl = int(max(sprite.max(), skel_sprite.max() if len(skel_sprite) else 0)) + 1
+    count = np.bincount(skel_sprite, minlength=nl)
+    owner = np.full(nl, -1, np.int64)                 # the one skeleton of a one-skeleton sprite
+    single = np.flatnonzero(count == 1)
+    if single.size:
+        at = np.flatnonzero(count[skel_sprite] == 1)
+        owner[skel_sprite[at]] = ids[at]
+    one = np.flatnonzero(count[sprite] == 1)
+    bskel[one, 0] = owner[sprite[one]]
+    bweight[one, 0] = 1.0
+    multi = np.flatnonzero(count[sprite] > 1)
+    if multi.size:
+        order = multi[np.argsort(sprite[multi], kind="stable")]
+        sp_sorted = sprite[order]
+        cuts = np.flatnonzero(np.diff(sp_sorted)) + 1
+        for verts in np.split(order, cuts):
+            members = np.flatnonzero(skel_sprite == sprite[verts[0]])
+            idx, dist = _three_nearest(rest[verts], [skeleton_points[m] for m in members])
+            w1, w2 = blend_weights(dist[:, 0], dist[:, 1], dist[:, 2], blend_px)
+            mids = ids[members]
+            bskel[verts, 0] = mids[idx[:, 0]]
+            second = (idx[:, 1] >= 0) & (w2 > 0)
+            bskel[verts[second], 1] = mids[idx[second, 1]]
+            bweight[verts, 0] = w1
+            bweight[verts[second], 1] = w2[second]
     return bskel, bweight
 
 
