@@ -428,3 +428,44 @@ def test_invert_frames_matches_the_step_by_step_reference_exactly():
     g = geom.offsets[skel] + got[0]
     Cr, Tr = _frame_core_reference(*tab, g, got[0], geom.offsets[skel + 1] - geom.offsets[skel] - 1, got[1])
     assert np.array_equal(C, Cr) and np.array_equal(T, Tr)
+
+
+def test_invert_frames_confined_cases_match_the_reference_on_window_edges():
+    """Points whose binding lies on a joint-window edge, a joint, the root or the tip, on straight,
+    bent, short and long segments: they leave the general loop late, early or in a different case
+    (plain, start window, end window), and must still reproduce the step-by-step bisection."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(23)
+    polys, parent = [], []
+    for k in range(80):
+        n = int(rng.integers(2, 12))
+        bend = 0.0 if k % 4 == 0 else 0.7                              # some straight: T constant
+        heading = np.cumsum(rng.normal(0, bend, n - 1)) + rng.uniform(0, 2 * np.pi)
+        steps = (10 ** rng.uniform(-2, 1.7, n - 1))[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+        root = rng.uniform(0, 300, 2)
+        polys.append(np.vstack([root, root + np.cumsum(steps, axis=0)]))
+        parent.append(-1 if k % 2 else 0)
+    offsets = np.zeros(len(polys) + 1, np.int64)
+    offsets[1:] = np.cumsum([len(p) for p in polys])
+    rig = SimpleNamespace(offsets=offsets, rest_points=np.vstack(polys), parent=np.asarray(parent))
+    geom = skeleton_geometry(rig)
+    skel = rng.integers(0, len(polys), 6000)
+    # arc lengths at window edges (cum +- half window), joints, root, tip, and random
+    g = offsets[skel] + rng.integers(0, 1 + np.diff(offsets)[skel] - 1)
+    g = np.minimum(g, offsets[skel + 1] - 1)
+    pick = rng.integers(0, 5, len(skel))
+    s = np.select([pick == 0, pick == 1, pick == 2, pick == 3],
+                  [geom.cum[g] + geom.half_window[g], geom.cum[g] - geom.half_window[g], geom.cum[g],
+                   rng.uniform(-20, 20, len(skel))], geom.length[skel] * rng.random(len(skel)))
+    seg = np.clip(np.searchsorted(geom.cum, s) - 1 - offsets[skel], 0, np.diff(offsets)[skel] - 2)
+    along = s - geom.cum[offsets[skel] + seg]
+    C, T = M.frame_at(geom, skel, seg, along)
+    normal = rng.choice([0.0, 1e-9, -3.0, 12.0, -40.0], len(skel))
+    v = C + normal[:, None] * np.column_stack([-T[:, 1], T[:, 0]])
+    for iterations in (52, 30, 1):
+        got = M.invert_frames(geom, skel, v, iterations)
+        ref = _invert_frames_reference(geom, skel, v, iterations)
+        for name, a, b in zip(("seg", "along", "normal"), got, ref):
+            assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), \
+                f"{name}, {iterations} steps: {int((a != b).sum())} of {len(a)} differ"

@@ -676,26 +676,35 @@ class _Sprites:
 
     The sprite of a point is that of the non-transparent texel whose centre is nearest (a k-d tree
     over the texel centres: exact for vertices on texel corners, and for skeleton points).
+    :meth:`lookup` answers from the texels around each point where it can; :meth:`resolve` asks the
+    tree for the rest, and :meth:`submit` does that on an executor's thread (the tree's build and
+    queries release the GIL), so that several layers' trees grow while the host does other work.
     """
 
     def __init__(self, grid: _Grid):
-        from scipy.spatial import cKDTree
         from skimage.measure import label
 
         self.grid = grid
         self.labels = label(grid.ext, connectivity=2)
-        ty, tx = np.nonzero(self.labels)
-        self.tree = cKDTree(np.column_stack([tx + grid.ex0 + 0.5, ty + grid.ey0 + 0.5]))
-        self.texel_sprite = self.labels[ty, tx].astype(np.int32)
+        # The texels in row-major order (as np.nonzero gives them) and their labels.
+        flat = self.labels.ravel()
+        idx = np.flatnonzero(flat)
+        ew = self.labels.shape[1]
+        ty = idx // ew
+        centres = np.empty((len(idx), 2))
+        np.add(idx - ty * ew, grid.ex0 + 0.5, out=centres[:, 0])
+        np.add(ty, grid.ey0 + 0.5, out=centres[:, 1])
+        self.centres = centres
+        self.texel_sprite = flat[idx].astype(np.int32)
 
-    def of(self, p: np.ndarray, squares) -> np.ndarray:
-        """Sprite labels (N,) int32 of points ``p`` (N, 2), layer px, trying the texels ``squares`` first.
+    def lookup(self, p: np.ndarray, squares) -> np.ndarray:
+        """Sprite labels (N,) int32 of points ``p`` (N, 2), layer px, from the texels ``squares``; 0: ask the tree.
 
         The k-d tree's nearest texel t to p and any non-transparent texel c whose closed square
         contains p are both within sqrt(1/2) (+ rounding) of p, so their centres are at most
         sqrt(2) apart: t and c are 8-neighbours (or equal), hence of one sprite. So c's label is
         the tree's answer, whichever of several equidistant texels the tree picks; only points
-        with no such c are queried.
+        with no such c need the tree.
         """
         g, labels = self.grid, self.labels
         eh, ew = labels.shape
@@ -706,23 +715,52 @@ class _Sprites:
             ix, iy = ix0 + dx, iy0 + dy
             todo = np.flatnonzero((out == 0) & (ix >= 0) & (ix < ew) & (iy >= 0) & (iy < eh))
             out[todo] = labels[iy[todo], ix[todo]]
-        todo = np.flatnonzero(out == 0)
-        if todo.size:
-            out[todo] = self.texel_sprite[self.tree.query(p[todo])[1]]
+        return out
+
+    def resolve(self, queries):
+        """For each ``(p, out)`` of :meth:`lookup`, fill ``out``'s zeros from the tree (in place); returns ``queries``."""
+        todo = [np.flatnonzero(out == 0) for _, out in queries]
+        if any(t.size for t in todo):
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(self.centres)
+            for (p, out), t in zip(queries, todo):
+                if t.size:
+                    out[t] = self.texel_sprite[tree.query(p[t])[1]]
+        return queries
+
+    def submit(self, executor, queries):
+        """:meth:`resolve` on ``executor`` (a future), or at once when it is None (a done future)."""
+        if executor is not None:
+            return executor.submit(self.resolve, queries)
+        from concurrent.futures import Future
+
+        done = Future()
+        done.set_result(self.resolve(queries))
+        return done
+
+    def of(self, p: np.ndarray, squares) -> np.ndarray:
+        """:meth:`lookup` then :meth:`resolve`: the sprite of every point."""
+        out = self.lookup(p, squares)
+        self.resolve([(p, out)])
         return out
 
 
-def _skeleton_sprites(sprites: _Sprites, skeleton_points) -> np.ndarray:
-    """The sprite of each skeleton: the one most of its resampled polyline lies on (or nearest to).
+def _skeleton_sprites(owner, lab, count) -> np.ndarray:
+    """The sprite of each of ``count`` skeletons: the one most of its resampled polyline lies on (or nearest to).
 
-    All skeletons in one query; the label counted most often per skeleton, the smallest on a tie.
+    ``owner, lab``: the skeleton and sprite of every sample. The label counted most often per
+    skeleton, the smallest on a tie.
     """
-    samples, owner = resample_polylines(skeleton_points, 0.5)
-    skel_sprite = np.zeros(len(skeleton_points), np.int64)
-    if len(samples):
-        lab = sprites.of(samples, ((0, 0),)).astype(np.int64)
+    skel_sprite = np.zeros(count, np.int64)
+    if len(lab):
+        lab = lab.astype(np.int64)
         nlab = int(lab.max()) + 1
-        keys, counts = np.unique(owner * nlab + lab, return_counts=True)
+        key = owner * nlab + lab
+        if count * nlab <= 4 * len(lab) + 65536:             # a dense (skeleton, label) table is cheap
+            table = np.bincount(key, minlength=count * nlab).reshape(count, nlab)
+            return np.argmax(table, axis=1).astype(np.int64)
+        keys, counts = np.unique(key, return_counts=True)
         k_skel, k_lab = keys // nlab, keys % nlab
         order = np.lexsort((k_lab, -counts, k_skel))
         best = order[np.r_[True, k_skel[order][1:] != k_skel[order][:-1]]]
@@ -814,8 +852,13 @@ class _LayerPlan:
     bweight: np.ndarray     # (V, 2) float64
 
 
-def _plan_layer(texture, offset, skeleton_ids, skeleton_points, cell_px, margin_px, blend_px):
-    """The :class:`_LayerPlan` of one layer, or None when it has no visible texel."""
+def _start_layer(texture, skeleton_points, cell_px, margin_px, executor=None):
+    """The first half of a layer's plan: everything up to the sprites the k-d tree decides (submitted).
+
+    Returns None for a layer without visible texels, else ``(rest, triangles, future)``, where the
+    future gives ``[(vertices, sprite), (skeleton samples, sprite)]`` once the tree has answered, and
+    the sample owners.
+    """
     if cell_px < 1 or margin_px < 1:
         raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
     mask = visible_texels(texture)
@@ -825,10 +868,27 @@ def _plan_layer(texture, offset, skeleton_ids, skeleton_points, cell_px, margin_
     rest, triangles = _grid_triangles(grid, cell_px)
     sprites = _Sprites(grid)
     # Vertices lie on texel corners: the four texels around one contain it.
-    sprite = sprites.of(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
-    skel_sprite = _skeleton_sprites(sprites, skeleton_points)
+    sprite = sprites.lookup(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
+    samples, owner = resample_polylines(skeleton_points, 0.5)
+    sample_sprite = sprites.lookup(samples, ((0, 0),))
+    return rest, triangles, owner, sprites.submit(executor, [(rest, sprite), (samples, sample_sprite)])
+
+
+def _finish_layer(started, offset, skeleton_ids, skeleton_points, blend_px):
+    """The :class:`_LayerPlan` of a layer from :func:`_start_layer`'s result (None: no visible texel)."""
+    if started is None:
+        return None
+    rest, triangles, owner, future = started
+    (_, sprite), (_, sample_sprite) = future.result()
+    skel_sprite = _skeleton_sprites(owner, sample_sprite, len(skeleton_points))
     bskel, bweight = _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px)
     return _LayerPlan(offset=offset, rest=rest, triangles=triangles, sprite=sprite, bskel=bskel, bweight=bweight)
+
+
+def _plan_layer(texture, offset, skeleton_ids, skeleton_points, cell_px, margin_px, blend_px):
+    """The :class:`_LayerPlan` of one layer, or None when it has no visible texel."""
+    started = _start_layer(texture, skeleton_points, cell_px, margin_px)
+    return _finish_layer(started, offset, skeleton_ids, skeleton_points, blend_px)
 
 
 def _layer_mesh(index, offset, plan, frames, cell_px, margin_px) -> LayerMesh:
@@ -905,11 +965,16 @@ def build_meshes(scene, rig, textures, *, cell_px: int = DEFAULT_CELL_PX, margin
         raise ValueError(f"got {len(textures)} textures for {len(scene.layers)} layers")
     geom = skeleton_geometry(rig) if rig.count else None
     layer_of = np.asarray(rig.layer[:rig.count])
-    plans = []
-    for li, (layer, tex) in enumerate(zip(scene.layers, textures)):
-        ids = np.flatnonzero(layer_of == li).tolist()
-        pts = [np.asarray(scene.skeletons[k].points, np.float64) for k in ids]
-        plans.append(_plan_layer(tex, layer.offset, ids, pts, cell_px, margin_px, blend_px))
+    ids = [np.flatnonzero(layer_of == li).tolist() for li in range(len(scene.layers))]
+    pts = [[np.asarray(scene.skeletons[k].points, np.float64) for k in i] for i in ids]
+    # Two passes: the k-d tree work of every layer runs on a second thread while the host prepares
+    # the next layers; each layer's result is the same as from _plan_layer alone.
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dyntex-mesh") as executor:
+        started = [_start_layer(tex, p, cell_px, margin_px, executor) for tex, p in zip(textures, pts)]
+        plans = [_finish_layer(st, layer.offset, i, p, blend_px)
+                 for st, layer, i, p in zip(started, scene.layers, ids, pts)]
     frames = _frame_bindings(geom, plans)
     return [_layer_mesh(li, layer.offset, plan, fr, cell_px, margin_px)
             for li, (layer, plan, fr) in enumerate(zip(scene.layers, plans, frames))]
