@@ -60,6 +60,7 @@ ROOT_FADE_PX = 8.0        # root skeletons: displacement fades out this far belo
 DEFAULT_CELL_PX = 8
 DEFAULT_MARGIN_PX = 2
 DEFAULT_BLEND_PX = 6.0
+_BINDING_BATCH = 65536        # build_meshes puts this many vertices' bindings in their frames at a time
 _BRUTE_FORCE_SKELETONS = 32   # sprites with more skeletons find candidates with a k-d tree
 
 
@@ -290,6 +291,18 @@ def invert_frames(geom: SkeletonGeometry, skel, v, iterations: int = 52):
     v = np.asarray(v, np.float64).reshape(-1, 2)
     if len(skel) == 0:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    # Points in skeleton order: each point's arithmetic is its own, and the searches and gathers of
+    # neighbouring points then touch neighbouring memory.
+    order = np.argsort(skel, kind="stable")
+    seg, along, normal = _invert_sorted(geom, skel[order], v[order], iterations)
+    out = (np.empty_like(seg), np.empty_like(along), np.empty_like(normal))
+    for o, r in zip(out, (seg, along, normal)):
+        o[order] = r
+    return out
+
+
+def _invert_sorted(geom: SkeletonGeometry, skel, v, iterations):
+    """:func:`invert_frames` of points sorted by skeleton."""
     L = geom.length[skel]
     # Search keys: skeleton k's points at base[k] + cum, ranges disjoint (base over the whole rig, so
     # the keys are those of the whole rig). Only the skeletons in ``skel`` are gathered, renumbered
@@ -358,6 +371,7 @@ def _bisect(tab, tan, keys, base_skel, L, first, nseg, v, lo, hi, iterations):
 
     g_lo, g_hi = search(lo), search(hi)
     pools = _ConfinedPools()
+    columns = [np.ascontiguousarray(tab[:, k]) for k in range(_CUM + 1)]
     for it in range(iterations):
         mid = 0.5 * (lo + hi)
         open_ = np.flatnonzero(g_lo != g_hi)
@@ -365,11 +379,10 @@ def _bisect(tab, tan, keys, base_skel, L, first, nseg, v, lo, hi, iterations):
         g_mid[open_] = search(mid[open_], open_)
         seg = np.clip(g_mid - first, 0, nseg - 1)
         g = first + seg
-        row = np.take(tab, g, axis=0)
-        x, y, dx, dy, tx, ty, lrest, h0, h1, cum = (np.ascontiguousarray(row[:, k]) for k in range(_CUM + 1))
+        x, y, dx, dy, tx, ty, lrest, h0, h1, cum = (np.take(c, g) for c in columns)
         along = mid - cum
         q = along / lrest
-        T = _joint_tangent(tan, np.ascontiguousarray(row[:, _TX:_TY + 1]), g, seg, nseg, along, lrest, h0, h1)
+        T = _joint_tangent(tan, np.take(tan, g, axis=0), g, seg, nseg, along, lrest, h0, h1)
         pos = (v0 - (x + q * dx)) * T[:, 0] + (v1 - (y + q * dy)) * T[:, 1] > 0
         lo = np.where(pos, mid, lo)
         hi = np.where(pos, hi, mid)
@@ -378,32 +391,43 @@ def _bisect(tab, tan, keys, base_skel, L, first, nseg, v, lo, hi, iterations):
         if it + 1 == iterations:
             break
         # Which points are confined to one segment and one case for every later mid (see above)?
-        closed = g_lo == g_hi
-        al_lo, al_hi = lo - cum, hi - cum
-        s_ok, e_ok = seg > 0, seg < nseg - 1
-        start_lo, start_hi = s_ok & (al_lo < h0), s_ok & (al_hi < h0)
-        thr = lrest - h1
-        end_lo, end_hi = e_ok & (al_lo > thr), e_ok & (al_hi > thr)
-        c_start = closed & start_hi
-        c_end = closed & ~start_lo & end_lo
-        c_plain = closed & ~start_lo & ~end_hi
-        leave = c_start | c_end | c_plain
-        if not leave.any():
+        closed = np.flatnonzero(g_lo == g_hi)
+        if not closed.size:
+            continue
+        cases = _confined_cases(closed, lo, hi, seg, nseg, cum, h0, h1, lrest)
+        if not any(c.size for c in cases):
             continue
         rem = iterations - it - 1
         cols = dict(x=x, y=y, dx=dx, dy=dy, lrest=lrest, cum=cum, v0=v0, v1=v1, lo=lo, hi=hi)
-        sel = np.flatnonzero(c_plain)
-        pools.add_plain(idx[sel], rem, {**{k: a[sel] for k, a in cols.items()}, "tx": tx[sel], "ty": ty[sel]})
-        for sel, start in ((np.flatnonzero(c_start), True), (np.flatnonzero(c_end), False)):
+        c_plain, c_start, c_end = cases
+        pools.add_plain(idx[c_plain], rem, {**{k: a[c_plain] for k, a in cols.items()},
+                                            "tx": tx[c_plain], "ty": ty[c_plain]})
+        for sel, start in ((c_start, True), (c_end, False)):
             if sel.size:
                 pools.add_window(idx[sel], rem, {k: a[sel] for k, a in cols.items()}, start,
                                  tan, g[sel], tx[sel], ty[sel], h0[sel], h1[sel])
-        keep = np.flatnonzero(~leave)
+        stay = np.ones(len(lo), bool)
+        for c in cases:
+            stay[c] = False
+        keep = np.flatnonzero(stay)
         lo, hi, g_lo, g_hi, idx = lo[keep], hi[keep], g_lo[keep], g_hi[keep], idx[keep]
         v0, v1, base_skel, L, first, nseg = v0[keep], v1[keep], base_skel[keep], L[keep], first[keep], nseg[keep]
     out_lo[idx], out_hi[idx] = lo, hi
     pools.finish(out_lo, out_hi)
     return out_lo, out_hi
+
+
+def _confined_cases(closed, lo, hi, seg, nseg, cum, h0, h1, lrest):
+    """Of the points ``closed`` (one segment for every later mid), those confined to one case: plain,
+    start window, end window (index arrays). The window tests are monotone in s, so testing them at lo
+    and at hi decides every mid between."""
+    al_lo, al_hi = lo[closed] - cum[closed], hi[closed] - cum[closed]
+    sg, h0c = seg[closed], h0[closed]
+    s_ok, e_ok = sg > 0, sg < nseg[closed] - 1
+    start_lo, start_hi = s_ok & (al_lo < h0c), s_ok & (al_hi < h0c)
+    thr = lrest[closed] - h1[closed]
+    end_lo, end_hi = e_ok & (al_lo > thr), e_ok & (al_hi > thr)
+    return (closed[~start_lo & ~end_hi], closed[start_hi], closed[~start_lo & end_lo])
 
 
 _CONFINED_CHUNK = 16384      # points per block of confined steps: the temporaries stay in cache
@@ -968,14 +992,21 @@ def build_meshes(scene, rig, textures, *, cell_px: int = DEFAULT_CELL_PX, margin
     ids = [np.flatnonzero(layer_of == li).tolist() for li in range(len(scene.layers))]
     pts = [[np.asarray(scene.skeletons[k].points, np.float64) for k in i] for i in ids]
     # Two passes: the k-d tree work of every layer runs on a second thread while the host prepares
-    # the next layers; each layer's result is the same as from _plan_layer alone.
+    # the next layers, then puts the bindings of the layers whose trees have answered in their frames
+    # (in batches) while the later trees grow; each layer's result is the same as _plan_layer's alone
+    # followed by its own _frame_bindings.
     from concurrent.futures import ThreadPoolExecutor
 
+    plans, frames, batch = [], [], []
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dyntex-mesh") as executor:
         started = [_start_layer(tex, p, cell_px, margin_px, executor) for tex, p in zip(textures, pts)]
-        plans = [_finish_layer(st, layer.offset, i, p, blend_px)
-                 for st, layer, i, p in zip(started, scene.layers, ids, pts)]
-    frames = _frame_bindings(geom, plans)
+        for li, (st, layer) in enumerate(zip(started, scene.layers)):
+            plans.append(_finish_layer(st, layer.offset, ids[li], pts[li], blend_px))
+            started[li] = None                                  # its memory can go
+            batch.append(plans[-1])
+            if li + 1 == len(started) or sum(len(b.rest) for b in batch if b is not None) >= _BINDING_BATCH:
+                frames += _frame_bindings(geom, batch)
+                batch = []
     return [_layer_mesh(li, layer.offset, plan, fr, cell_px, margin_px)
             for li, (layer, plan, fr) in enumerate(zip(scene.layers, plans, frames))]
 
