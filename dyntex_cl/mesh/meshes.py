@@ -701,8 +701,7 @@ class _Sprites:
     The sprite of a point is that of the non-transparent texel whose centre is nearest (a k-d tree
     over the texel centres: exact for vertices on texel corners, and for skeleton points).
     :meth:`lookup` answers from the texels around each point where it can; :meth:`resolve` asks the
-    tree for the rest, and :meth:`submit` does that on an executor's thread (the tree's build and
-    queries release the GIL), so that several layers' trees grow while the host does other work.
+    tree for the rest (:func:`_layer_sprites` does both on a second thread).
     """
 
     def __init__(self, grid: _Grid):
@@ -752,16 +751,6 @@ class _Sprites:
                 if t.size:
                     out[t] = self.texel_sprite[tree.query(p[t])[1]]
         return queries
-
-    def submit(self, executor, queries):
-        """:meth:`resolve` on ``executor`` (a future), or at once when it is None (a done future)."""
-        if executor is not None:
-            return executor.submit(self.resolve, queries)
-        from concurrent.futures import Future
-
-        done = Future()
-        done.set_result(self.resolve(queries))
-        return done
 
     def of(self, p: np.ndarray, squares) -> np.ndarray:
         """:meth:`lookup` then :meth:`resolve`: the sprite of every point."""
@@ -879,9 +868,9 @@ class _LayerPlan:
 def _start_layer(texture, skeleton_points, cell_px, margin_px, executor=None):
     """The first half of a layer's plan: everything up to the sprites the k-d tree decides (submitted).
 
-    Returns None for a layer without visible texels, else ``(rest, triangles, future)``, where the
-    future gives ``[(vertices, sprite), (skeleton samples, sprite)]`` once the tree has answered, and
-    the sample owners.
+    Returns None for a layer without visible texels, else ``(rest, triangles, owner, future)``:
+    the vertices, the triangles, the skeleton of each skeleton sample, and a future of
+    :func:`_layer_sprites`' answer (on ``executor``, or already done when it is None).
     """
     if cell_px < 1 or margin_px < 1:
         raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
@@ -890,12 +879,28 @@ def _start_layer(texture, skeleton_points, cell_px, margin_px, executor=None):
         return None
     grid = _grid(mask, cell_px, margin_px)
     rest, triangles = _grid_triangles(grid, cell_px)
+    samples, owner = resample_polylines(skeleton_points, 0.5)
+    if executor is not None:
+        return rest, triangles, owner, executor.submit(_layer_sprites, grid, rest, samples)
+    from concurrent.futures import Future
+
+    done = Future()
+    done.set_result(_layer_sprites(grid, rest, samples))
+    return rest, triangles, owner, done
+
+
+def _layer_sprites(grid, rest, samples):
+    """Sprite labels of the vertices ``rest`` and of the skeleton ``samples``: ``(sprite, sample_sprite)``.
+
+    Labelling, texel look-ups and the k-d tree's build and queries, all in C most of the time with
+    the GIL released: build_meshes runs this on a second thread, several layers ahead.
+    """
     sprites = _Sprites(grid)
     # Vertices lie on texel corners: the four texels around one contain it.
     sprite = sprites.lookup(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
-    samples, owner = resample_polylines(skeleton_points, 0.5)
     sample_sprite = sprites.lookup(samples, ((0, 0),))
-    return rest, triangles, owner, sprites.submit(executor, [(rest, sprite), (samples, sample_sprite)])
+    sprites.resolve([(rest, sprite), (samples, sample_sprite)])
+    return sprite, sample_sprite
 
 
 def _finish_layer(started, offset, skeleton_ids, skeleton_points, blend_px):
@@ -903,7 +908,7 @@ def _finish_layer(started, offset, skeleton_ids, skeleton_points, blend_px):
     if started is None:
         return None
     rest, triangles, owner, future = started
-    (_, sprite), (_, sample_sprite) = future.result()
+    sprite, sample_sprite = future.result()
     skel_sprite = _skeleton_sprites(owner, sample_sprite, len(skeleton_points))
     bskel, bweight = _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px)
     return _LayerPlan(offset=offset, rest=rest, triangles=triangles, sprite=sprite, bskel=bskel, bweight=bweight)
