@@ -130,11 +130,14 @@ def resample_polylines(polys, spacing):
     samples = np.empty((total, 2))
     first = npts > 0
     samples[out_start[first]] = pts[starts[first]]
-    k = np.arange(1, int(n.sum()) + 1) - np.repeat(np.cumsum(n) - n, n)     # 1..n within each segment
-    s_id = np.repeat(np.arange(len(n)), n)
-    t = (k / n[s_id])[:, None]
-    is_sample = np.ones(total, bool)
-    is_sample[out_start[first]] = False
-    samples[is_sample] = a[s_id] + t * d[s_id]
+    m = int(n.sum())
+    k = np.arange(1, m + 1) - np.repeat(np.cumsum(n) - n, n)     # 1..n within each segment
+    t = k / np.repeat(n, n)
+    # The m inner samples in order, each after the first points of its polyline and those before.
+    pos = np.arange(m) + np.repeat(np.cumsum(first)[seg_poly], n)
+    vals = np.repeat(d, n, axis=0)           # a + t d, as rows repeated rather than gathered
+    vals *= t[:, None]
+    vals += np.repeat(a, n, axis=0)
+    samples[pos] = vals
     owner = np.repeat(np.arange(len(polys)), per_poly)
     return samples, owner

@@ -173,3 +173,20 @@ def test_build_meshes_two_passes_equal_one_layer_at_a_time(tmp_path):
         for f in alone.__dataclass_fields__:
             a, b = getattr(together[li], f), getattr(alone, f)
             assert (np.array_equal(a, b) and a.dtype == b.dtype) if isinstance(a, np.ndarray) else a == b, f
+
+
+def test_resample_polylines_with_empty_and_one_point_polylines_anywhere():
+    """Inner samples are placed by position (each after the first points so far): empty polylines
+    (no first point) and one-point polylines (no segment) anywhere in the list must not shift them."""
+    from dyntex_cl.geometry import resample_polylines
+
+    rng = np.random.default_rng(8)
+    polys = [rng.uniform(-20, 80, (int(rng.choice([0, 1, 2, 5])), 2)) for _ in range(60)]
+    samples, owner = resample_polylines(polys, 0.5)
+    for k, poly in enumerate(polys):
+        ref = [poly[:1]]
+        for a, b in zip(poly[:-1], poly[1:]):
+            n = max(1, int(np.ceil(np.hypot(*(b - a)) / 0.5)))
+            ref.append(a + (np.arange(1, n + 1) / n)[:, None] * (b - a))
+        ref = np.concatenate(ref)
+        assert np.array_equal(samples[owner == k], ref), k
