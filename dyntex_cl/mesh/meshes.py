@@ -718,7 +718,7 @@ class _Sprites:
         np.add(idx - ty * ew, grid.ex0 + 0.5, out=centres[:, 0])
         np.add(ty, grid.ey0 + 0.5, out=centres[:, 1])
         self.centres = centres
-        self.texel_sprite = flat[idx].astype(np.int32)
+        self.texel_sprite = flat[idx].astype(np.int32, copy=False)
 
     def lookup(self, p: np.ndarray, squares) -> np.ndarray:
         """Sprite labels (N,) int32 of points ``p`` (N, 2), layer px, from the texels ``squares``; 0: ask the tree.
