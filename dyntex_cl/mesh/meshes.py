@@ -709,9 +709,10 @@ class _Sprites:
 
         self.grid = grid
         self.labels = label(grid.ext, connectivity=2)
-        # The texels in row-major order (as np.nonzero gives them) and their labels.
+        # The texels in row-major order (as np.nonzero gives them) and their labels; a texel is
+        # labelled exactly where the mask is set, and a bool mask is the faster one to scan.
         flat = self.labels.ravel()
-        idx = np.flatnonzero(flat)
+        idx = np.flatnonzero(grid.ext.ravel())
         ew = self.labels.shape[1]
         ty = idx // ew
         centres = np.empty((len(idx), 2))
