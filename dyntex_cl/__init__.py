@@ -13,11 +13,14 @@ Examples
 
 from ._version import __version__
 from .errors import DeviceError, DyntexError, InputError
-from .scene import Scene, load_scene, parse_scene
 
-# Names whose modules import PyOpenCL or build meshes: loaded on first use (PEP 562), so that
-# ``import dyntex_cl`` stays light for tools that only read scenes.
+# Every other name is loaded on first use (PEP 562), so that ``import dyntex_cl`` costs nothing
+# heavy: the ``dyntex`` command imports this package before it knows whether it needs NumPy at all
+# (a render handed to ``dyntex serve`` does not, issue 11).
 _LAZY = {
+    "Scene": "dyntex_cl.scene.model",
+    "load_scene": "dyntex_cl.scene.parse",
+    "parse_scene": "dyntex_cl.scene.parse",
     "Runtime": "dyntex_cl.device.runtime",
     "Renderer": "dyntex_cl.pipeline",
     "PreparedRig": "dyntex_cl.pipeline",

@@ -76,6 +76,8 @@ def _render_parser(sub) -> None:
     r.add_argument("--chunk", type=int, default=24, help="frames per Dask task [24]")
     r.add_argument("--overlay", action="store_true", help="draw the rig over each frame: mesh edges, deformed "
                    "skeletons (coloured by depth) and roots, to check a rig at a glance")
+    r.add_argument("--server", metavar="SOCKET", help="hand this render to the warm 'dyntex serve' at SOCKET "
+                   "(default: DYNTEX_SERVER); without one answering there, render here")
     device_opt(r)
     memory_opt(r)
     cache_opt(r)
@@ -113,6 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
     device_opt(pr)
     memory_opt(pr)
     cache_opt(pr)
+
+    sv = sub.add_parser("serve", help="a warm process that renders the 'dyntex render --server SOCKET' jobs of "
+                        "a farm session, one after the other")
+    sv.add_argument("--socket", required=True, metavar="SOCKET", help="the Unix socket to listen at")
+    sv.add_argument("--detach", action="store_true", help="run in the background; return once it listens")
+    sv.add_argument("--stop", action="store_true", help="stop the server listening at SOCKET")
+    sv.add_argument("--idle-timeout", type=float, default=1800.0, metavar="SECONDS",
+                    help="leave after this long without a job [1800]")
 
     ca = sub.add_parser("cache", help="manage the prepared-rig store")
     ca_sub = ca.add_subparsers(dest="cache_command", metavar="ACTION", required=True)
@@ -323,11 +333,39 @@ def cmd_cache(args) -> int:
     return cache_command(args)
 
 
-COMMANDS = {"render": cmd_render, "simulate": cmd_simulate, "export": cmd_export, "demo": cmd_demo, "check": cmd_check,
+def cmd_serve(args) -> int:
+    from . import server
+
+    if args.stop:
+        return server.stop(args.socket)
+    if not args.idle_timeout > 0:
+        raise InputError(f"--idle-timeout: got {args.idle_timeout:g}; expected seconds > 0")
+    global IN_SERVER
+    IN_SERVER = True                 # its jobs run here, never handed to a server again
+    if args.detach:
+        return server.start_detached(args.socket, idle_timeout=args.idle_timeout, run=main)
+    print(f"dyntex server on {args.socket} (pid {os.getpid()}); Ctrl-C or 'dyntex serve --socket "
+          f"{args.socket} --stop' to stop", flush=True)
+    return server.serve(args.socket, idle_timeout=args.idle_timeout, run=main)
+
+
+COMMANDS = {"serve": cmd_serve, "render": cmd_render, "simulate": cmd_simulate, "export": cmd_export, "demo": cmd_demo, "check": cmd_check,
             "devices": cmd_devices, "skeletonize": cmd_skeletonize, "prepare": cmd_prepare, "cache": cmd_cache}
 
 
+IN_SERVER = False       # set by dyntex serve, whose jobs must not be handed to a server again
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["render"] and not IN_SERVER:
+        from .client import forward, server_path
+
+        path = server_path(argv)
+        if path is not None:
+            status = forward(path, argv)            # None: no server took it, render here
+            if status is not None:
+                return status
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

@@ -157,6 +157,26 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     return 0 if result.interrupted is None else 128 + int(result.interrupted)
 
 
+#: ``dyntex serve`` sets a dict here: device stages kept per prepared-rig key across its jobs
+RENDERER_CACHE: dict | None = None
+
+
+def _renderer_for(rt, prepared, cache) -> Renderer:
+    """A Renderer of ``prepared``; in a server, the one an earlier job of the same rig built, if any."""
+    key = (cache.key, rt.description) if cache is not None and cache.key else None
+    if RENDERER_CACHE is None or key is None:
+        return Renderer(rt, prepared)
+    renderer = RENDERER_CACHE.pop(key, None)
+    if renderer is None:
+        renderer = Renderer(rt, prepared)
+    else:
+        renderer.timings = {k: 0.0 for k in renderer.timings}
+    RENDERER_CACHE[key] = renderer                 # most recently used last
+    while len(RENDERER_CACHE) > 2:
+        RENDERER_CACHE.pop(next(iter(RENDERER_CACHE)))
+    return renderer
+
+
 def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_memory, prepared,
                  cache) -> RenderResult:
     """Render on this machine's device, encoding on a pool of threads while the device renders on."""
@@ -168,7 +188,7 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
         check(estimate, max_memory, rt.memory_bytes())
     if renderer is None:
         # a new entry is stored on a thread while the first frames render (issue 11: cold start)
-        renderer = Renderer(rt, prepared_rig(job.scene, prepared, cache, background=True))
+        renderer = _renderer_for(rt, prepared_rig(job.scene, prepared, cache, background=True), cache)
         if cache.pending is None:
             print_note(cache, args.quiet)
             if not args.quiet:

@@ -260,8 +260,25 @@ class Stopped(KeyboardInterrupt):
         self.signum = int(signum)
 
 
+_external_stop: list = []          # request_stop(): the signal number a server's client asked to stop with
+_received: list = []               # signals Interrupt caught (a server leaves after one)
+
+
+def request_stop(signum) -> None:
+    """Stop the running render between frames as if ``signum`` had reached it; None clears the request.
+
+    For ``dyntex serve``, whose jobs are stopped by their client (cancelled, or gone), not by a signal.
+    """
+    _external_stop[:] = [] if signum is None else [int(signum)]
+
+
+def signal_received() -> bool:
+    """True once a real SIGINT or SIGTERM has reached a render in this process."""
+    return bool(_received)
+
+
 class Interrupt:
-    """SIGINT/SIGTERM turned into a flag the render loop polls between frames."""
+    """SIGINT/SIGTERM (or :func:`request_stop`) turned into a flag the render loop polls between frames."""
 
     def __init__(self):
         self.signum = None
@@ -274,19 +291,23 @@ class Interrupt:
         return self
 
     def _handle(self, signum, frame):
+        _received.append(signum)
         if self.signum is not None:  # a second signal: stop now, reporting the first
             raise Stopped(self.signum)
         self.signum = signum
 
     @property
     def stopped(self) -> bool:
+        if self.signum is None and _external_stop:
+            self.signum = _external_stop[0]
         return self.signum is not None
 
     def __exit__(self, *exc):
         for sig, old in self._old.items():
-            # Once stopped, the command only winds down (bounded work) and exits 128 + the first signal:
-            # a later signal is ignored, where the default SIGINT would raise out of that cleanup.
-            signal.signal(sig, old if self.signum is None else signal.SIG_IGN)
+            # Once stopped by a signal, the command only winds down (bounded work) and exits 128 + the
+            # first signal: a later signal is ignored, where the default SIGINT would raise out of that
+            # cleanup. Stopped by request_stop (a server's job), the handlers are given back.
+            signal.signal(sig, old if self.signum is None or not _received else signal.SIG_IGN)
         return False
 
 

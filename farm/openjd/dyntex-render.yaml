@@ -5,7 +5,8 @@
 #
 # The Prepare step builds the prepared rig once (scene parsed, layers read, meshes built, keyed by
 # content) into CacheDir, shared storage the render nodes see; every Render task then starts from it
-# instead of preparing again (issue 11). Each task renders one contiguous chunk of frames with
+# instead of preparing again (issue 11), handing its chunk to the session's warm 'dyntex serve' (a step
+# environment) when it answers. Each task renders one contiguous chunk of frames with
 # --skip-existing, so a requeued or interrupted task resumes where it stopped; frames appear only when
 # complete. An empty CacheDir means each node's DYNTEX_CACHE, else its user cache folder.
 specificationVersion: jobtemplate-2023-09
@@ -53,6 +54,19 @@ steps:
   - name: Render
     dependencies:
       - dependsOn: Prepare
+    stepEnvironments:
+      # One warm dyntex process per session renders the session's chunks: a task then pays for a
+      # small client, not for a Python with NumPy, OpenCL and the kernels (issue 11). A task that
+      # finds no server (it failed to start, or died) renders in its own process, the same files.
+      - name: DyntexServer
+        script:
+          actions:
+            onEnter:
+              command: "{{Param.DyntexCommand}}"
+              args: [serve, --socket, "{{Session.WorkingDirectory}}/dyntex.sock", --detach]
+            onExit:
+              command: "{{Param.DyntexCommand}}"
+              args: [serve, --socket, "{{Session.WorkingDirectory}}/dyntex.sock", --stop]
     parameterSpace:
       taskParameterDefinitions:
         - name: Frame
@@ -75,6 +89,8 @@ steps:
             - --skip-existing
             - --cache
             - "{{Param.CacheDir}}"
+            - --server
+            - "{{Session.WorkingDirectory}}/dyntex.sock"
           cancelation:
             mode: NOTIFY_THEN_TERMINATE
             notifyPeriodInSeconds: 30
