@@ -341,6 +341,9 @@ def _typed_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_nam
     all_in = -lim <= min(coords) and max(coords) <= lim
     it = iter(coords)
     pairs = list(zip(it, it))
+    # a point that repeats the point before it (rare; the last of a block and the first of the next count
+    # too): only then is each block looked at for one
+    repeats = any(map(tuple.__eq__, pairs[1:], pairs))
     half, lkey, lname = fps / 2.0, layer.key, layer.name
     out, at = [], 0
     for js, b in enumerate(blocks):
@@ -352,7 +355,7 @@ def _typed_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_nam
         sk = None
         if f is not None and n >= 2 and (name is None or name.strip()) and \
                 (all_in or all(-lim <= c <= lim for p in pts for c in p)) and \
-                not any(map(tuple.__eq__, pts, pts[1:])):
+                not (repeats and any(map(tuple.__eq__, pts, pts[1:]))):
             freq = float(f)
             amp = 10.0 if a is None else float(a)
             tau = 1.0 if d is None else float(d)
