@@ -5,14 +5,36 @@
  *   binning atomics scrambled it), then every work item walks the sorted
  *   triangles over its own DT_RASTER_ITEM_W x DT_RASTER_ITEM_H block of pixels:
  *   for each pixel centre a triangle covers (exact fixed-point edge functions
- *   with the top-left rule, so shared edges are watertight; each row's covered
- *   run is found by exact integer division, dt_span, and narrowed to the
- *   pixels whose samples can be non-zero, dt_window) it takes the rest
- *   position u = M p + c, the bilinear sample of the layer texture there, and
- *   composites it "over" the accumulated colour, which starts as the
- *   background. Walking triangles in drawing order composites layers back to
- *   front; at rest exactly one triangle of a layer covers each pixel, and
- *   where a deformation folds a layer over itself both triangles composite.
+ *   with the top-left rule, so shared edges are watertight), narrowed to the
+ *   pixels whose samples can be non-zero (the triangle's sample window), it
+ *   takes the rest position u = M p + c, the bilinear sample of the layer
+ *   texture there, and composites it "over" the accumulated colour, which
+ *   starts as the background. Walking triangles in drawing order composites
+ *   layers back to front; at rest exactly one triangle of a layer covers each
+ *   pixel, and where a deformation folds a layer over itself both triangles
+ *   composite. Two ways to do it, chosen by DT_TILE_ALGO, give the same frames
+ *   bit for bit (tests/test_raster.py):
+ *
+ *   DT_TILE_SPANS (0): triangle by triangle, row by row: each row's covered run
+ *     found by exact integer division (dt_span), narrowed by the window
+ *     (dt_window), and each pixel of the run sampled and composited at once.
+ *     The GPU default (a pixel per work item: there is no row to speak of).
+ *   DT_TILE_FRAGMENTS (1): the CPU default, in two passes over a private list
+ *     of fragments (DT_FRAG_CAP of them; a full list is flushed, so any bin
+ *     length works). Pass 1, per triangle and row: DT_LANES pixels at once in
+ *     vector registers (edge functions as long vectors, the window as float
+ *     compares: the same tests as dt_span and dt_window, so the same pixels),
+ *     the run's first pixel and length from two reductions, and for the run
+ *     the tap index and the weights of dt_sample computed lane by lane with
+ *     its very operations, appended with unaligned vector stores: no branch
+ *     per pixel, no division. Pass 2 composites the list in order. With
+ *     DT_SKIP (only where raster/occlusion.py proves it exact for the scene) a
+ *     pass in between reads each fragment's two-bit tap class (class8 /
+ *     classf): a fragment whose four taps are all zero is dropped (it would
+ *     composite as a no-op), and a fragment whose four taps all have alpha 1
+ *     starts its pixel afresh: the fragments of that pixel before it are
+ *     skipped (they are hidden: src + (1 - 1) dst = src). About half the
+ *     samples of the 20,000-skeleton demo go that way.
  *
  * composite_bare: the same layers without any mesh: every pixel samples every
  *   layer at its undeformed position p - offset and composites. It is the rest
@@ -31,10 +53,17 @@
  *       straight sRGB RGBA (dt_encode_srgb8 with the code_lut / code_thr
  *       tables), DT_OUT_HALF half4 premultiplied linear RGBA.
  *
+ *   DT_TILE_ALGO  DT_TILE_SPANS or DT_TILE_FRAGMENTS (above); DT_SKIP 0 or 1,
+ *       DT_FRAG_CAP and DT_SLOT_CAP (fragments and triangles a flush holds)
+ *       for DT_TILE_FRAGMENTS.
+ *
  * Buffers: the setup records and textures of raster.h; tri_window float4 (T)
  * (u_x0, u_y0, u_x1, u_y1) per triangle, the rest positions in layer pixels
  * outside which its samples are zero; bins as in raster_bin.cl; frames
- * (F, H, W) pixels of the DT_OUTPUT type;
+ * (F, H, W) pixels of the DT_OUTPUT type; class8, classf the two-bit tap
+ * classes of the tex8 and tex texels (raster/occlusion.py tap_classes: texel
+ * i in bits 2 (i % 4) of byte i / 4; 1: the 2x2 taps from i all zero, 2: all
+ * alpha 1), read only with DT_SKIP;
  * composite_bare writes float4 (H, W).
  */
 #include "raster.h"
@@ -53,6 +82,14 @@
 #endif
 #ifndef DT_OUTPUT
 #error "DT_OUTPUT must be defined by the host (DT_OUT_FLOAT, DT_OUT_SRGB8 or DT_OUT_HALF)"
+#endif
+#define DT_TILE_SPANS 0
+#define DT_TILE_FRAGMENTS 1
+#if !defined(DT_TILE_ALGO) || !defined(DT_SKIP)
+#error "DT_TILE_ALGO and DT_SKIP must be defined by the host (raster/rasterizer.py)"
+#endif
+#if DT_TILE_ALGO == DT_TILE_FRAGMENTS && (!defined(DT_FRAG_CAP) || !defined(DT_SLOT_CAP))
+#error "DT_FRAG_CAP and DT_SLOT_CAP must be defined by the host for DT_TILE_FRAGMENTS"
 #endif
 
 #if DT_OUTPUT == DT_OUT_FLOAT
@@ -127,6 +164,284 @@ DT_INLINE void dt_window(const float a, const float inv_a, const float b, const 
     *hi = DT_MIN(*hi, i1);
 }
 
+/* The launch constants and buffers every tile pass reads, gathered so the passes take one argument. */
+typedef struct {
+    __global const int8 *tri_edge;
+    __global const long4 *tri_c;
+    __global const float8 *tri_map;
+    __global const int4 *tri_bbox;
+    __global const float4 *tri_window;
+    __global const DT_TEX_T *tex;
+    __global const int8 *tex_info;
+    __global const uchar4 *tex8;
+    __global const float *lut8;
+    __global const uchar *class8, *classf;
+    __global const int *bin;      /* this tile's sorted bin, n entries */
+    int n;
+    size_t rec0;                  /* f * tri_count: this frame's setup records */
+    int rx0, ry0, rx1, ry1;       /* the item's pixel block, inclusive, inside the frame */
+} dt_tile_args;
+
+#if DT_TILE_ALGO == DT_TILE_SPANS
+
+/* Triangle by triangle, row by row, pixel by pixel (see the top of the file). */
+DT_INLINE void dt_tile_spans(const dt_tile_args *A, float4 *acc)
+{
+    const int rx0 = A->rx0, ry0 = A->ry0, rx1 = A->rx1, ry1 = A->ry1;
+    for (int k = 0; k < A->n; ++k) {
+        const int t = A->bin[k];
+        const size_t rec = A->rec0 + t;
+        const int4 box = A->tri_bbox[rec];
+        const int xa = DT_MAX(box.x, rx0), xb = DT_MIN(box.z, rx1);   /* box clipped to the block */
+        const int ya = DT_MAX(box.y, ry0), yb = DT_MIN(box.w, ry1);
+        if (xa > xb || ya > yb)
+            continue;                                        /* binned by box, misses this block */
+        const int8 e = A->tri_edge[rec];
+        const long4 c = A->tri_c[rec];
+        const float8 m = A->tri_map[rec];
+        const int8 info = A->tex_info[e.s6];
+        const float4 win = A->tri_window[t];                /* rest positions of non-zero samples */
+        const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
+        /* Edge functions at the first pixel centre of the box, stepped a row at a time. */
+        const long px0 = (long)xa * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
+        const long py0 = (long)ya * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
+        long row0 = e.s0 * px0 + e.s3 * py0 + c.x;
+        long row1 = e.s1 * px0 + e.s4 * py0 + c.y;
+        long row2 = e.s2 * px0 + e.s5 * py0 + c.z;
+        const long sx0 = (long)e.s0 * DT_SUBPIXEL, sx1 = (long)e.s1 * DT_SUBPIXEL, sx2 = (long)e.s2 * DT_SUBPIXEL;
+        const long sy0 = (long)e.s3 * DT_SUBPIXEL, sy1 = (long)e.s4 * DT_SUBPIXEL, sy2 = (long)e.s5 * DT_SUBPIXEL;
+        for (int y = ya; y <= yb; ++y) {
+            /* The covered pixels of a row are one run: each edge bounds it on one side. */
+            int lo = xa, hi = xb;
+            dt_span(row0, sx0, xa, xb, &lo, &hi);
+            dt_span(row1, sx1, xa, xb, &lo, &hi);
+            dt_span(row2, sx2, xa, xb, &lo, &hi);
+            const float py = (float)y + 0.5f;
+            dt_window(m.s0, inv_x, m.s1 * py + m.s4, win.x, win.z, &lo, &hi);   /* u.x in the window */
+            dt_window(m.s2, inv_y, m.s3 * py + m.s5, win.y, win.w, &lo, &hi);   /* u.y in the window */
+            for (int x = lo; x <= hi; ++x) {
+                const float px = (float)x + 0.5f;
+                const float2 u = (float2)(m.s0 * px + m.s1 * py + m.s4, m.s2 * px + m.s3 * py + m.s5);
+                const int i = (y - ry0) * DT_RASTER_ITEM_W + (x - rx0);
+                acc[i] = dt_over(dt_sample(A->tex, A->tex8, A->lut8, info, u), acc[i]);   /* back to front */
+            }
+            row0 += sy0; row1 += sy1; row2 += sy2;
+        }
+    }
+}
+
+#else /* DT_TILE_FRAGMENTS */
+
+/* Pass 1 works on DT_LANES pixels of a row at a time. */
+#define DT_LANES 8
+typedef long8 dt_longv;
+typedef int8 dt_intv;
+typedef float8 dt_floatv;
+typedef int8 dt_intv_u __attribute__((aligned(4)));       /* for unaligned vector stores */
+typedef float8 dt_floatv_u __attribute__((aligned(4)));
+#define DT_LANE_IDS ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
+#define dt_convert_intv convert_int8
+#define dt_convert_floatv convert_float8
+#define dt_convert_longv convert_long8
+/* Sum and minimum of the lanes (written out: PoCL's vector builtins are calls). */
+DT_INLINE int dt_hsum(const int8 a) { const int4 b = a.lo + a.hi; const int2 c = b.lo + b.hi; return c.x + c.y; }
+DT_INLINE int dt_hmin(const int8 a) {
+    const int4 b = DT_MIN(a.lo, a.hi);
+    const int2 c = DT_MIN(b.lo, b.hi);
+    return DT_MIN(c.x, c.y);
+}
+
+/* The fragment list: per fragment the tap index i00 and weights of dt_sample, the texel row stride
+ * of its layer, and (slot << 16) | pixel, slot indexing the triangles of the flush. */
+typedef struct {
+    int i00[DT_FRAG_CAP + DT_LANES];
+    float wx[DT_FRAG_CAP + DT_LANES];
+    float wy[DT_FRAG_CAP + DT_LANES];
+    int pix[DT_FRAG_CAP + DT_LANES];
+} dt_frags;
+
+/* dt_window's bounds before it rounds them: pixel x of the row passes iff lo <= x <= hi, the same
+ * pixels dt_window keeps (it clamps the bounds to the row and takes ceil / floor, which selects the
+ * same integers; NaN bounds, from a NaN map, keep no pixel in both). */
+DT_INLINE float2 dt_window_bounds(const float a, const float inv_a, const float b, const float wlo, const float whi)
+{
+    if (a == 0.0f) {                                          /* u constant along the row */
+        const int inside = b >= wlo && b <= whi;
+        return (float2)(inside ? -INFINITY : INFINITY, INFINITY);
+    }
+    const float p0 = (wlo - b) * inv_a, p1 = (whi - b) * inv_a;
+    return (float2)(DT_MIN(p0, p1) - 0.5f - DT_WINDOW_SLACK, DT_MAX(p0, p1) - 0.5f + DT_WINDOW_SLACK);
+}
+
+DT_INLINE float4 dt_bilerp(const float4 t00, const float4 t10, const float4 t01, const float4 t11,
+                           const float wx, const float wy)
+{
+    const float4 top = t00 + (t10 - t00) * wx;               /* dt_sample's lerps */
+    const float4 bottom = t01 + (t11 - t01) * wx;
+    return top + (bottom - top) * wy;
+}
+
+/* DT_SKIP: drop the fragments whose taps are all zero and note in start[] each pixel's last fragment
+ * whose taps all have alpha 1 (its index counted over the whole tile, from gbase); the texels of
+ * the kept ones are prefetched for pass 2. Returns how many are kept (compacted in place). */
+DT_INLINE int dt_classify(const dt_tile_args *A, const int nf, const int gbase, dt_frags *F,
+                          const int8 *sinfo, int *start)
+{
+    int nc = 0;
+    for (int j = 0; j < nf; ++j) {
+        const int i00 = F->i00[j], r = F->pix[j];
+        const float wx = F->wx[j], wy = F->wy[j];
+        const int8 info = sinfo[r >> 16];
+        const uchar bits = (info.s5 ? A->class8 : A->classf)[i00 >> 2];
+        const int cls = (bits >> ((i00 & 3) * 2)) & 3;
+        if (cls == 2)
+            start[r & 0xFFFF] = gbase + nc;
+        if (info.s5) {
+            __builtin_prefetch(A->tex8 + i00);
+            __builtin_prefetch(A->tex8 + i00 + info.s3);
+        }
+        F->i00[nc] = i00; F->wx[nc] = wx; F->wy[nc] = wy; F->pix[nc] = r;
+        nc += cls != 1;
+    }
+    return nc;
+}
+
+/* Pass 2: the fragments' samples composited in order (those hidden by a later opaque one skipped). */
+DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase, const dt_frags *F,
+                            const int8 *sinfo, const int *start, float4 *acc)
+{
+    for (int j = 0; j < nc; ++j) {
+        const int r = F->pix[j];
+        const int i = r & 0xFFFF;
+#if DT_SKIP
+        if (gbase + j < start[i])
+            continue;
+#endif
+        const int8 info = sinfo[r >> 16];
+        const int i00 = F->i00[j], w = info.s3;
+        float4 t00, t10, t01, t11;
+        if (info.s5) {                                      /* as dt_sample */
+            t00 = dt_texel8(A->tex8, A->lut8, i00);
+            t10 = dt_texel8(A->tex8, A->lut8, i00 + 1);
+            t01 = dt_texel8(A->tex8, A->lut8, i00 + w);
+            t11 = dt_texel8(A->tex8, A->lut8, i00 + w + 1);
+        } else {
+            t00 = DT_TEX_LOAD(i00, A->tex);
+            t10 = DT_TEX_LOAD(i00 + 1, A->tex);
+            t01 = DT_TEX_LOAD(i00 + w, A->tex);
+            t11 = DT_TEX_LOAD(i00 + w + 1, A->tex);
+        }
+        acc[i] = dt_over(dt_bilerp(t00, t10, t01, t11, F->wx[j], F->wy[j]), acc[i]);   /* back to front */
+    }
+}
+
+/* Pass 1 for one triangle over the block: its fragments appended to F from F[*nf], tagged with
+ * slot. The covered pixels of a row are one run (each edge bounds it on one side, and so does each
+ * window bound); a chunk of DT_LANES pixels holds a part of it, found from the lanes that pass. */
+DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa, const int xb, const int ya,
+                               const int yb, const int slot, const int8 info, dt_frags *F, int *nf)
+{
+    const size_t rec = A->rec0 + t;
+    const int8 e = A->tri_edge[rec];
+    const long4 c = A->tri_c[rec];
+    const float8 m = A->tri_map[rec];
+    const float4 win = A->tri_window[t];
+    const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
+    const long px0 = (long)xa * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
+    const long py0 = (long)ya * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
+    long row0 = e.s0 * px0 + e.s3 * py0 + c.x;
+    long row1 = e.s1 * px0 + e.s4 * py0 + c.y;
+    long row2 = e.s2 * px0 + e.s5 * py0 + c.z;
+    const dt_intv lane = DT_LANE_IDS;
+    const dt_longv lanel = dt_convert_longv(lane);
+    const dt_floatv lanef = dt_convert_floatv(lane);
+    const dt_longv sx0 = lanel * ((long)e.s0 * DT_SUBPIXEL), sx1 = lanel * ((long)e.s1 * DT_SUBPIXEL);
+    const dt_longv sx2 = lanel * ((long)e.s2 * DT_SUBPIXEL);
+    const long cs0 = (long)e.s0 * (DT_SUBPIXEL * DT_LANES), cs1 = (long)e.s1 * (DT_SUBPIXEL * DT_LANES);
+    const long cs2 = (long)e.s2 * (DT_SUBPIXEL * DT_LANES);
+    const long sy0 = (long)e.s3 * DT_SUBPIXEL, sy1 = (long)e.s4 * DT_SUBPIXEL, sy2 = (long)e.s5 * DT_SUBPIXEL;
+    const int tw = info.s3, th = info.s4;
+    const float ox = (float)info.s1, oy = (float)info.s2, twf = (float)tw, thf = (float)th;
+    const int tag = (slot << 16) - A->rx0 - A->ry0 * DT_RASTER_ITEM_W;
+    int n = *nf;
+    for (int y = ya; y <= yb; ++y) {
+        const float py = (float)y + 0.5f;
+        const float2 bx = dt_window_bounds(m.s0, inv_x, m.s1 * py + m.s4, win.x, win.z);
+        const float2 by = dt_window_bounds(m.s2, inv_y, m.s3 * py + m.s5, win.y, win.w);
+        long c0 = row0, c1 = row1, c2 = row2;
+        row0 += sy0; row1 += sy1; row2 += sy2;
+        for (int cx = xa; cx <= xb; cx += DT_LANES) {
+            const dt_longv ev = (c0 + sx0) | (c1 + sx1) | (c2 + sx2);      /* sign bit: some edge < 0 */
+            c0 += cs0; c1 += cs1; c2 += cs2;
+            const dt_floatv xf = (float)cx + lanef;
+            const dt_intv ok = (lane <= xb - cx) & dt_convert_intv(ev >= 0) & (xf >= bx.x) & (xf <= bx.y)
+                               & (xf >= by.x) & (xf <= by.y);
+            const int count = -dt_hsum(ok);
+            if (count == 0)
+                continue;
+            const int first = dt_hmin(ok ? lane : (dt_intv)(DT_LANES));
+            /* dt_sample's tap index and weights, lane l for pixel cx + first + l: its operations, in its order. */
+            const dt_floatv px = ((float)(cx + first) + lanef) + 0.5f;
+            const dt_floatv ux = m.s0 * px + m.s1 * py + m.s4, uy = m.s2 * px + m.s3 * py + m.s5;
+            const dt_floatv fx = DT_CLAMP(ux - ox - 0.5f, (dt_floatv)(-1.0f), (dt_floatv)(twf));
+            const dt_floatv fy = DT_CLAMP(uy - oy - 0.5f, (dt_floatv)(-1.0f), (dt_floatv)(thf));
+            dt_intv x0 = dt_convert_intv(fx), y0 = dt_convert_intv(fy);    /* truncates towards zero */
+            x0 = fx < dt_convert_floatv(x0) ? x0 - 1 : x0;                  /* ... so this is floor */
+            y0 = fy < dt_convert_floatv(y0) ? y0 - 1 : y0;
+            x0 = DT_CLAMP(x0, (dt_intv)(0), (dt_intv)(tw - 2));
+            y0 = DT_CLAMP(y0, (dt_intv)(0), (dt_intv)(th - 2));
+            *(dt_floatv_u *)(F->wx + n) = DT_CLAMP(fx - dt_convert_floatv(x0), (dt_floatv)(0.0f), (dt_floatv)(1.0f));
+            *(dt_floatv_u *)(F->wy + n) = DT_CLAMP(fy - dt_convert_floatv(y0), (dt_floatv)(0.0f), (dt_floatv)(1.0f));
+            *(dt_intv_u *)(F->i00 + n) = info.s0 + y0 * tw + x0;
+            *(dt_intv_u *)(F->pix + n) = lane + (tag + y * DT_RASTER_ITEM_W + cx + first);
+            n += count;
+        }
+    }
+    *nf = n;
+}
+
+/* The two passes over the bin, flushing the fragment list whenever the next triangle might not fit. */
+DT_INLINE void dt_tile_fragments(const dt_tile_args *A, float4 *acc)
+{
+    int start[DT_ITEM_PIXELS];                               /* DT_SKIP: where each pixel starts */
+    for (int i = 0; i < DT_ITEM_PIXELS; ++i)
+        start[i] = 0;
+    dt_frags F;
+    int8 sinfo[DT_SLOT_CAP];                                 /* the layer of each slot */
+    int nf = 0, ns = 0, gbase = 0;
+    for (int k = 0; k <= A->n; ++k) {
+        int t = 0, xa = 0, xb = -1, ya = 0, yb = -1;
+        if (k < A->n) {
+            t = A->bin[k];
+            const int4 box = A->tri_bbox[A->rec0 + t];
+            xa = DT_MAX(box.x, A->rx0); xb = DT_MIN(box.z, A->rx1);   /* box clipped to the block */
+            ya = DT_MAX(box.y, A->ry0); yb = DT_MIN(box.w, A->ry1);
+            if (xa > xb || ya > yb)
+                continue;                                    /* binned by box, misses this block */
+        }
+        if (k == A->n || nf + (xb - xa + 1) * (yb - ya + 1) > DT_FRAG_CAP || ns == DT_SLOT_CAP) {
+#if DT_SKIP
+            const int nc = dt_classify(A, nf, gbase, &F, sinfo, start);
+#else
+            const int nc = nf;
+#endif
+            dt_composite(A, nc, gbase, &F, sinfo, start, acc);
+            gbase += nc;
+            nf = 0;
+            ns = 0;
+            if (k == A->n)
+                break;
+        }
+        const int8 info = A->tex_info[A->tri_edge[A->rec0 + t].s6];
+        const int nf0 = nf;
+        dt_fragments_of(A, t, xa, xb, ya, yb, ns, info, &F, &nf);
+        if (nf > nf0)
+            sinfo[ns++] = info;
+    }
+}
+
+#endif /* DT_TILE_ALGO */
+
 __kernel __attribute__((reqd_work_group_size(DT_ITEMS_PER_TILE, 1, 1)))
 void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __global const long4 *tri_c,
                   __global const float8 *tri_map, __global const int4 *tri_bbox,
@@ -135,7 +450,8 @@ void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __glo
                   __global const DT_TEX_T *tex, __global const int8 *tex_info,
                   __global const uchar4 *tex8, __global const float *lut8,
                   __global const float4 *bg_image, __global const uchar *code_lut,
-                  __global const float *code_thr, __global DT_OUT_T *frames)
+                  __global const float *code_thr, __global DT_OUT_T *frames,
+                  __global const uchar *class8, __global const uchar *classf)
 {
     const int tri_count = P.tri_count, bin_total = P.bin_total, tiles_x = P.tiles_x, tile_count = P.tile_count;
     const int width = P.width, height = P.height;
@@ -165,8 +481,8 @@ void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __glo
     /* This item's pixel block, in frame pixels. */
     const int rx0 = (tile % tiles_x) * DT_TILE_SIZE + (lid % DT_ITEMS_X) * DT_RASTER_ITEM_W;
     const int ry0 = (tile / tiles_x) * DT_TILE_SIZE + (lid / DT_ITEMS_X) * DT_RASTER_ITEM_H;
-    const int rx1 = min(rx0 + DT_RASTER_ITEM_W, width) - 1;   /* inclusive, inside the frame */
-    const int ry1 = min(ry0 + DT_RASTER_ITEM_H, height) - 1;
+    const int rx1 = DT_MIN(rx0 + DT_RASTER_ITEM_W, width) - 1;   /* inclusive, inside the frame */
+    const int ry1 = DT_MIN(ry0 + DT_RASTER_ITEM_H, height) - 1;
     if (rx0 > rx1 || ry0 > ry1)
         return;                                              /* block past the frame's edge */
 
@@ -175,47 +491,13 @@ void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __glo
         for (int x = rx0; x <= rx1; ++x)
             acc[(y - ry0) * DT_RASTER_ITEM_W + (x - rx0)] = dt_background(bg_colour, bg_image, x, y, width);
 
-    const size_t rec0 = (size_t)f * tri_count;
-    for (int k = 0; k < n; ++k) {
-        const int t = bin[k];
-        const size_t rec = rec0 + t;
-        const int4 box = tri_bbox[rec];
-        const int xa = DT_MAX(box.x, rx0), xb = DT_MIN(box.z, rx1);   /* box clipped to the block */
-        const int ya = DT_MAX(box.y, ry0), yb = DT_MIN(box.w, ry1);
-        if (xa > xb || ya > yb)
-            continue;                                        /* binned by box, misses this block */
-        const int8 e = tri_edge[rec];
-        const long4 c = tri_c[rec];
-        const float8 m = tri_map[rec];
-        const int8 info = tex_info[e.s6];
-        const float4 win = tri_window[t];                   /* rest positions of non-zero samples */
-        const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
-        /* Edge functions at the first pixel centre of the box, stepped a row at a time. */
-        const long px0 = (long)xa * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
-        const long py0 = (long)ya * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
-        long row0 = e.s0 * px0 + e.s3 * py0 + c.x;
-        long row1 = e.s1 * px0 + e.s4 * py0 + c.y;
-        long row2 = e.s2 * px0 + e.s5 * py0 + c.z;
-        const long sx0 = (long)e.s0 * DT_SUBPIXEL, sx1 = (long)e.s1 * DT_SUBPIXEL, sx2 = (long)e.s2 * DT_SUBPIXEL;
-        const long sy0 = (long)e.s3 * DT_SUBPIXEL, sy1 = (long)e.s4 * DT_SUBPIXEL, sy2 = (long)e.s5 * DT_SUBPIXEL;
-        for (int y = ya; y <= yb; ++y) {
-            /* The covered pixels of a row are one run: each edge bounds it on one side. */
-            int lo = xa, hi = xb;
-            dt_span(row0, sx0, xa, xb, &lo, &hi);
-            dt_span(row1, sx1, xa, xb, &lo, &hi);
-            dt_span(row2, sx2, xa, xb, &lo, &hi);
-            const float py = (float)y + 0.5f;
-            dt_window(m.s0, inv_x, m.s1 * py + m.s4, win.x, win.z, &lo, &hi);   /* u.x in the window */
-            dt_window(m.s2, inv_y, m.s3 * py + m.s5, win.y, win.w, &lo, &hi);   /* u.y in the window */
-            for (int x = lo; x <= hi; ++x) {
-                const float px = (float)x + 0.5f;
-                const float2 u = (float2)(m.s0 * px + m.s1 * py + m.s4, m.s2 * px + m.s3 * py + m.s5);
-                const int i = (y - ry0) * DT_RASTER_ITEM_W + (x - rx0);
-                acc[i] = dt_over(dt_sample(tex, tex8, lut8, info, u), acc[i]);   /* back to front */
-            }
-            row0 += sy0; row1 += sy1; row2 += sy2;
-        }
-    }
+    const dt_tile_args A = {tri_edge, tri_c, tri_map, tri_bbox, tri_window, tex, tex_info, tex8, lut8,
+                            class8, classf, bin, n, (size_t)f * tri_count, rx0, ry0, rx1, ry1};
+#if DT_TILE_ALGO == DT_TILE_SPANS
+    dt_tile_spans(&A, acc);
+#else
+    dt_tile_fragments(&A, acc);
+#endif
 
     const size_t frame0 = (size_t)f * width * height;
     for (int y = ry0; y <= ry1; ++y)

@@ -15,7 +15,12 @@ file each, beside this module:
 3. ``raster_tile.cl``   per tile and frame: sort the bin into drawing order
    (layer, then triangle), then for each covered pixel the bilinear sample of
    the layer texture composited "over" the pixels behind, and the pixel
-   encoded for the output format as the tile is written;
+   encoded for the output format as the tile is written. Two ways
+   (``tile_algo``), the same frames bit for bit: ``"spans"``, pixel by pixel
+   as each row's run is found (the GPU default), and ``"fragments"``, a
+   private list of fragments built with vector instructions and then
+   composited, dropping the samples that :mod:`.occlusion` proves transparent
+   or hidden (the CPU default);
 4. ``resolve.cl``       the same encodings for a float frame already in memory (:mod:`.encode`).
 
 The textures and the drawing list come prepared as a :class:`~.atlas.TextureAtlas`, the
@@ -43,9 +48,14 @@ import numpy as np
 from ..device.arrays import data, empty, to_device
 from .binner import Binner
 from .encode import DTYPES, Encoder, check_encoding
+from .occlusion import skip_is_exact, tap_classes
 from .params import OUTPUT_CODES, PARAMS_DTYPE, new_params, raster_defines
 
 DEFAULT_BATCH_BYTES = 256 * 2**20
+TILE_ALGOS = {"spans": 0, "fragments": 1}    # raster_tile.cl DT_TILE_ALGO
+TILE_ALGO_ENV = "DYNTEX_RASTER_TILE"       # overrides the default tile_algo (A/B timing)
+FRAG_CAP = 2048                            # fragments one flush of "fragments" holds (per work item)
+SLOT_CAP = 512                             # triangles one flush holds
 MAX_BATCH_FRAMES = 16
 # Device bytes per triangle and frame of a batch: the setup records of raster.h
 # (tri_edge 32, tri_c 32, tri_map 32, tri_bbox 16) with room for their bins.
@@ -113,10 +123,17 @@ class Rasterizer:
         default the whole tile on a CPU (one item walks each triangle's box once; measured 2x
         faster on PoCL than a row per item and 6x faster than a pixel per item) and one pixel on
         a GPU.
+    tile_algo : {"spans", "fragments"}, optional
+        How the tile stage walks its triangles (``raster_tile.cl``; the same frames bit for bit).
+        By default ``$DYNTEX_RASTER_TILE`` if set, else "fragments" on a CPU and "spans" on a GPU.
+    skip : bool, optional
+        Let "fragments" drop transparent and hidden samples; only honoured where
+        :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). Default True.
     """
 
     def __init__(self, runtime, scene_or_size, atlas, meshes, background=None, *,
-                 batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None):
+                 batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None,
+                 tile_algo: str | None = None, skip: bool = True):
         self.rt = runtime
         self.queue = runtime.queue
         self.width, self.height = _frame_size(scene_or_size)
@@ -134,6 +151,9 @@ class Rasterizer:
         self.triangles = atlas.triangles
         self.tri_count = len(self.triangles)
         self.bg_colour, bg_image = _background(scene_or_size, background, self.width, self.height)
+        self.tile_algo = _tile_algo(tile_algo, runtime.is_cpu)
+        self.skip = bool(skip) and self.tile_algo == "fragments" and skip_is_exact(
+            atlas, self.bg_colour, bg_image, self.tri_count)
         self._upload(bg_image)
         self._build_kernels(item_px, bg_image is not None)
         self.binner = Binner(runtime, self.width, self.height, self.tile_size, self.rest_vertices(),
@@ -155,6 +175,9 @@ class Rasterizer:
         self.tex_info_dev = to_device(rt, atlas.tex_info, np.int32)
         self.layer_offset_dev = to_device(rt, atlas.layer_offset, np.float32)
         self.bg_dev = to_device(rt, bg_image if bg_image is not None else np.zeros((0, 4)), np.float32)
+        class8, classf = tap_classes(atlas) if self.skip else (np.zeros(0), np.zeros(0))
+        self.class8_dev = to_device(rt, class8, np.uint8)
+        self.classf_dev = to_device(rt, classf, np.uint8)
 
     def _build_kernels(self, item_px, bg_is_image: bool):
         if item_px is None:
@@ -168,7 +191,12 @@ class Rasterizer:
         self.k_setup = self.rt.kernel("raster/raster_setup.cl", "setup_triangles",
                                       arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **self._defs)
         self._tile_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
-                               DT_BG_IMAGE=int(bg_is_image), **self._defs)
+                               DT_BG_IMAGE=int(bg_is_image), DT_TILE_ALGO=TILE_ALGOS[self.tile_algo],
+                               DT_SKIP=int(self.skip), **self._defs)
+        if self.tile_algo == "fragments":
+            pixels = self.item_w * self.item_h
+            self._tile_defs.update(DT_FRAG_CAP=max(FRAG_CAP if pixels >= 64 else 64, pixels),
+                                   DT_SLOT_CAP=SLOT_CAP if pixels >= 64 else 64)
         self._k_tile = {}                       # encoding -> raster_tiles, built on first use
         self.k_bare = self.rt.kernel("raster/raster_tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 7,
                                      DT_OUTPUT=OUTPUT_CODES["float"], **self._tile_defs)
@@ -218,7 +246,7 @@ class Rasterizer:
         """``raster_tiles`` specialised for ``encoding`` (built once, kept)."""
         knl = self._k_tile.get(encoding)
         if knl is None:
-            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 16,
+            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 18,
                                  DT_OUTPUT=OUTPUT_CODES[encoding], **self._tile_defs)
             self._k_tile[encoding] = knl
         return knl
@@ -233,7 +261,8 @@ class Rasterizer:
             data(batch.tri_edge), data(batch.tri_c), data(batch.tri_map), data(batch.tri_bbox),
             data(self.tri_window_dev), data(batch.bins), data(self.binner.offsets_dev), data(batch.bin_count),
             data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
-            data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame))
+            data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame),
+            data(self.class8_dev), data(self.classf_dev))
 
     def download(self, frame_dev, frames: int, encoding: str, out=None) -> np.ndarray:
         """Copy ``frames`` frames of encoded pixels from device array ``frame_dev`` into ``out`` (frames, H, W, 4)."""
@@ -297,6 +326,16 @@ class Rasterizer:
         self.k_bare(self.queue, (_round_up(self.width, 16), self.height), None, self.params(),
                     data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
                     data(self.layer_offset_dev), data(self.bg_dev), data(frame))
+
+
+def _tile_algo(requested, is_cpu: bool) -> str:
+    """The tile stage's algorithm: ``requested``, else ``$DYNTEX_RASTER_TILE``, else the device's default."""
+    import os
+
+    algo = requested or os.environ.get(TILE_ALGO_ENV) or ("fragments" if is_cpu else "spans")
+    if algo not in TILE_ALGOS:
+        raise ValueError(f"tile_algo {algo!r}: expected one of {sorted(TILE_ALGOS)}")
+    return algo
 
 
 def _round_up(n: int, m: int) -> int:
