@@ -24,7 +24,7 @@ from dyntex_cl.io.layered import load_background
 from dyntex_cl.mesh.meshes import LayerMesh, build_meshes
 from dyntex_cl.raster.atlas import TextureAtlas, build_atlas, support_box
 from dyntex_cl.raster.encode import encoding_for
-from dyntex_cl.raster.params import CODE_SHIFT, PARAMS_DTYPE, raster_defines
+from dyntex_cl.raster.params import CODE_SHIFT, LUT8_ALPHA, PARAMS_DTYPE, raster_defines
 from dyntex_cl.raster.rasterizer import Rasterizer
 from dyntex_cl.raster.reference import composite_reference
 from dyntex_cl.scene.rig import build_rig
@@ -305,13 +305,36 @@ def test_setup_records_match_numpy(rt):
             assert err < tol, f"triangle {t} vertex {i}: map error {err:.3g} / tolerance {tol:.3g}"
 
 
+def covered_centres(edge, c, x0, x1, y0, y1):
+    """Whether the triangle of setup record (edge int8, c long4) covers a pixel centre of the inclusive box,
+    brute force in Python integers."""
+    xs = np.arange(x0, x1 + 1, dtype=object) * 256 + 128
+    ys = np.arange(y0, y1 + 1, dtype=object)[:, None] * 256 + 128
+    ok = np.ones((len(ys), len(xs)), bool)
+    for i in range(3):
+        ok &= (int(edge[i]) * xs + int(edge[3 + i]) * ys + int(c[i])) >= 0
+    return bool(ok.any())
+
+
+def edge_misses_box(edge, c, x0, x1, y0, y1):
+    """raster_bin.cl's test: some edge function negative at all four corners of the box of pixel centres."""
+    for i in range(3):
+        a, b = int(edge[i]), int(edge[3 + i])
+        if max(a * (x * 256 + 128) + b * (y * 256 + 128) + int(c[i]) for x in (x0, x1) for y in (y0, y1)) < 0:
+            return True
+    return False
+
+
 def test_bins_hold_every_overlapping_triangle_sorted_and_overflow_is_retried(rt):
-    """After the tile stage each bin lists, ascending, exactly the triangles whose box touches the tile.
-    With bins far too small the host detects the overflow, re-sizes and bins again: same frame."""
+    """After the tile stage each bin lists, ascending, the triangles whose box touches the tile less those
+    with an edge negative at all four corners of the tile's pixel centres in the box; every triangle
+    covering a pixel centre of the tile is there (brute force). With bins far too small the host detects
+    the overflow, re-sizes and bins again: same frame."""
     W, H = 70, 50
     rng = np.random.default_rng(5)
     rest, tris = grid_mesh(0, 0, 9, 6, 8)
     frames = np.stack([rest + rng.uniform(-3, 3, rest.shape) for _ in range(2)])
+    frames[1, :, 0] += 0.6 * frames[1, :, 1]                     # sheared: slanted boxes miss tiles
     scene = make_scene(W, H, [(0, 0)], background=(0.0, 0.0, 0.0, 1.0))
     tex = blob_texture(rng, 48, 72)
     ra = half_rasterizer(rt, scene, [tex], [plain_mesh(0, rest, tris)])
@@ -319,18 +342,31 @@ def test_bins_hold_every_overlapping_triangle_sorted_and_overflow_is_retried(rt)
     counts = np.empty((2, ra.tile_count), np.int32)
     bins = np.empty((2, ra.binner.total), np.int32)
     box = np.empty((2, ra.tri_count, 4), np.int32)
-    cl.enqueue_copy(ra.queue, counts, batch.bin_count.data)
-    cl.enqueue_copy(ra.queue, bins, batch.bins.data)
-    cl.enqueue_copy(ra.queue, box, batch.tri_bbox.data)
+    edge = np.empty((2, ra.tri_count, 8), np.int32)
+    cc = np.empty((2, ra.tri_count, 4), np.int64)
+    for dst, src in ((counts, batch.bin_count), (bins, batch.bins), (box, batch.tri_bbox), (edge, batch.tri_edge),
+                     (cc, batch.tri_c)):
+        cl.enqueue_copy(ra.queue, dst, src.data)
     ts = ra.tile_size
+    culled = 0
     for f in range(2):
         for tile in range(ra.tile_count):
             tx, ty = tile % ra.tiles_x, tile // ra.tiles_x
             b = box[f]
             hit = ((b[:, 0] <= b[:, 2]) & (b[:, 1] <= b[:, 3]) & (b[:, 0] // ts <= tx) & (b[:, 2] // ts >= tx)
                    & (b[:, 1] // ts <= ty) & (b[:, 3] // ts >= ty))
+            want = []
+            for t in np.flatnonzero(hit):
+                x0, x1 = max(b[t, 0], tx * ts), min(b[t, 2], tx * ts + ts - 1)
+                y0, y1 = max(b[t, 1], ty * ts), min(b[t, 3], ty * ts + ts - 1)
+                if edge_misses_box(edge[f, t], cc[f, t], x0, x1, y0, y1):
+                    assert not covered_centres(edge[f, t], cc[f, t], x0, x1, y0, y1), f"frame {f} tile {tile} tri {t}"
+                    culled += 1
+                else:
+                    want.append(int(t))
             got = bins[f, ra.binner.offsets[tile]:ra.binner.offsets[tile] + counts[f, tile]]
-            assert got.tolist() == np.flatnonzero(hit).tolist(), f"frame {f} tile {tile}"
+            assert got.tolist() == want, f"frame {f} tile {tile}"
+    assert culled > 0, "the test should exercise the tile-overlap cull"
     ra.binner.set_capacity(np.ones(ra.tile_count, np.int64))     # force an overflow
     retries = ra.binner.retries
     _, out_retry = run_stages(ra, upload(rt, frames), 2)
@@ -631,3 +667,168 @@ def test_rasterizer_is_handed_its_background(rt):
     np.testing.assert_array_equal(out[0], px)
     out = Rasterizer(rt, (8, 6), atlas, [], (0.5, 0.25, 0.0, 1.0)).render(empty(rt, (1, 0, 2), np.float32), 1)
     np.testing.assert_array_equal(out[0], np.broadcast_to(np.float32([0.5, 0.25, 0.0, 1.0]), (6, 8, 4)))
+
+
+# ---------------------------------------------------------------- tile algorithms and skipping
+
+def png8_layer(tmp_path, rng, h, w, name, hole=False):
+    """An 8-bit straight sRGB PNG read back as the renderer reads layers: an opaque interior (alpha 255),
+    a soft rim, transparent outside; ``hole``: a transparent disc in the middle too."""
+    from dyntex_cl.io.images import read_image
+
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    d = np.hypot((xx - w / 2) / (0.45 * w), (yy - h / 2) / (0.45 * h))
+    alpha = np.clip((1.0 - d) * 4.0, 0.0, 1.0)
+    if hole:
+        alpha = np.where(d < 0.25, 0.0, alpha)
+    img = np.zeros((h, w, 4), np.uint8)
+    img[..., :3] = rng.integers(0, 256, (h, w, 3))
+    img[..., 3] = np.round(alpha * 255)
+    img[img[..., 3] == 0] = 0
+    write_image(tmp_path / name, img, unassociated=True)
+    return read_image(tmp_path / name)
+
+
+def overlapping_layers(rng, textures, W, H, nframes=3):
+    """Deformed meshes of ``textures`` over the frame, each with a fold; (meshes, vertices (F, V, 2), layers
+    for reference_raster of frame 0). Fine grids on some layers put more triangles in a tile than one flush
+    of the "fragments" algorithm holds."""
+    meshes, per_frame, layers = [], [[] for _ in range(nframes)], []
+    for li, tex in enumerate(textures):
+        h, w = tex.shape[:2]
+        step = 2 if li % 3 == 0 else 6
+        rest, tris = grid_mesh(0, 0, -(-w // step), -(-h // step), step)
+        off = np.array([(W - w) / 2 + rng.integers(-3, 4), (H - h) / 2 + rng.integers(-3, 4)])
+        meshes.append(plain_mesh(li, rest, tris))
+        for f in range(nframes):
+            v = rest + off + (rng.uniform(-1.2, 1.2, rest.shape) if f else 0.0)
+            if f:
+                v[5] = v[6] + (0.3, 0.2)                        # a fold
+            v = v.astype(np.float32).astype(np.float64)
+            per_frame[f].append(v)
+            if f == 1:
+                layers.append((np.asarray(tex, np.float64), v, rest, tris))
+    verts = np.stack([np.concatenate(vs) for vs in per_frame])
+    return meshes, verts, layers
+
+
+def frames_of(rt, scene, textures, meshes, verts, **kwargs):
+    ra = make_rasterizer(rt, scene, textures, meshes, **kwargs)
+    return ra, run_stages(ra, upload(rt, verts), len(verts))[1]
+
+
+@pytest.mark.parametrize("item_px", [None, 1, 4])
+@pytest.mark.parametrize("texels", ["8-bit", "float"])
+def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels):
+    """"spans", "fragments" and "fragments" skipping transparent and hidden samples render the same frames,
+    bit for bit, in both work layouts (item_px 1 is the GPU one) and within tolerance of reference_raster:
+    ten overlapping deformed layers with opaque interiors and folds, more fragments and triangles per tile
+    than one flush holds, partial tiles at the frame's edges."""
+    W, H = 45, 37
+    rng = np.random.default_rng(17)
+    if texels == "8-bit":
+        textures = [png8_layer(tmp_path, rng, 28 + 2 * i, 34 - i, f"l{i}.png", hole=i == 4) for i in range(10)]
+    else:
+        textures = [blob_texture(rng, 28 + 2 * i, 34 - i) for i in range(10)]
+    meshes, verts, layers = overlapping_layers(rng, textures, W, H)
+    scene = make_scene(W, H, [(0, 0)] * len(textures), background=(0.1, 0.2, 0.3, 1.0))
+    outs = {}
+    for algo, skip in (("spans", False), ("fragments", False), ("fragments", True)):
+        ra, outs[algo, skip] = frames_of(rt, scene, textures, meshes, verts, item_px=item_px,
+                                         tile_algo=algo, skip=skip, texture_precision="auto")
+        assert ra.tile_algo == algo and ra.skip == (algo == "fragments" and skip)
+        assert (ra.atlas.layer_texels[0] == "srgb8") == (texels == "8-bit")
+    base = outs["spans", False]
+    for key, out in outs.items():
+        assert np.array_equal(out.view(np.uint32), base.view(np.uint32)), f"{key} differs from spans"
+    ref = reference_raster(W, H, scene.background, layers)
+    err = np.abs(base[1] - ref).max()
+    assert err < 2e-4, f"max error {err:.3g} against reference_raster"
+
+
+def test_skipping_only_where_it_is_exact(rt, tmp_path, monkeypatch):
+    """A -0 in the background (or a NaN, a negative or an alpha above 1 in a texel) turns skipping off,
+    and the frames stay those of "spans" bit for bit; forced on there anyway, a dropped transparent
+    sample would leave the -0 where "over" makes it +0: the check is what keeps frames exact."""
+    from dyntex_cl.raster import occlusion, rasterizer
+
+    W, H = 30, 26
+    rng = np.random.default_rng(23)
+    textures = [png8_layer(tmp_path, rng, 24, 26, "a.png", hole=True)]
+    meshes, verts, _ = overlapping_layers(rng, textures, W, H, nframes=2)
+    neg0 = make_scene(W, H, [(0, 0)], background=(-0.0, 0.2, 0.3, 1.0))
+    ra, spans = frames_of(rt, neg0, textures, meshes, verts, tile_algo="spans")
+    ra, frags = frames_of(rt, neg0, textures, meshes, verts, tile_algo="fragments")
+    assert not ra.skip
+    assert np.array_equal(frags.view(np.uint32), spans.view(np.uint32))
+    monkeypatch.setattr(rasterizer, "skip_is_exact", lambda *a, **k: True)
+    ra, forced = frames_of(rt, neg0, textures, meshes, verts, tile_algo="fragments")
+    assert ra.skip and not np.array_equal(forced.view(np.uint32), spans.view(np.uint32))
+    assert np.array_equal(forced, spans)                           # equal as numbers: only the sign of 0
+    monkeypatch.undo()
+    atlas = ra.atlas
+    ok = dict(bg_colour=np.array([0.0, 0.2, 0.3, 1.0], np.float32), bg_image=None, tri_count=ra.tri_count)
+    assert occlusion.skip_is_exact(atlas, **ok)
+    assert not occlusion.skip_is_exact(atlas, **{**ok, "bg_colour": np.array([np.nan, 0, 0, 1], np.float32)})
+    assert not occlusion.skip_is_exact(atlas, **{**ok, "bg_image": np.full((H, W, 4), -0.0, np.float32)})
+    fl = make_rasterizer(rt, make_scene(W, H, [(0, 0)]), [blob_texture(rng, 20, 20)],
+                         [plain_mesh(0, *grid_mesh(0, 0, 4, 4, 5))]).atlas
+    assert occlusion.skip_is_exact(fl, **ok)
+    for bad in (np.nan, -0.5, -0.0):
+        tex = fl.texels.copy()
+        tex[3, 0] = bad
+        assert not occlusion.skip_is_exact(TextureAtlas(**{**fl.__dict__, "texels": tex}), **ok), bad
+    tex = fl.texels.copy()
+    tex[3, 3] = 1.5
+    assert not occlusion.skip_is_exact(TextureAtlas(**{**fl.__dict__, "texels": tex}), **ok)
+
+
+def test_tap_classes_against_the_four_taps(tmp_path):
+    """Two bits per possible i00: 1 when the 2x2 texels from it are all zero (decoded), 2 when all have
+    alpha 1, else 0; positions a sample never starts at (last row and column of a crop) 0."""
+    from dyntex_cl.raster.occlusion import OPAQUE, ZERO, tap_classes
+
+    rng = np.random.default_rng(29)
+    textures = [png8_layer(tmp_path, rng, 19, 23, "p.png", hole=True), blob_texture(rng, 17, 15),
+                png8_layer(tmp_path, rng, 9, 12, "q.png")]
+    meshes = [plain_mesh(i, *grid_mesh(0, 0, 3, 3, 6)) for i in range(3)]
+    scene = make_scene(40, 40, [(0, 0)] * 3)
+    atlas = build_atlas(scene, textures, meshes)
+    class8, classf = tap_classes(atlas)
+    lut = atlas.lut8
+
+    def decoded8(i):
+        t = atlas.texels8[i].astype(np.int64)
+        return np.array([lut[(t[3] << 8) + t[0]], lut[(t[3] << 8) + t[1]], lut[(t[3] << 8) + t[2]],
+                         lut[LUT8_ALPHA + t[3]]])
+
+    seen = {ZERO: 0, OPAQUE: 0}
+    for info in atlas.tex_info:
+        base, w, h, is8 = int(info[0]), int(info[3]), int(info[4]), int(info[5])
+        packed = class8 if is8 else classf
+        for y in range(h):
+            for x in range(w):
+                i = base + y * w + x
+                got = (int(packed[i >> 2]) >> (2 * (i & 3))) & 3
+                want = 0
+                if x <= w - 2 and y <= h - 2:
+                    taps = [i, i + 1, i + w, i + w + 1]
+                    vals = np.array([decoded8(j) if is8 else atlas.texels[j].astype(np.float64) for j in taps])
+                    want = ZERO if (vals == 0).all() else OPAQUE if (vals[:, 3] == 1).all() else 0
+                assert got == want, (base, x, y)
+                seen[want] = seen.get(want, 0) + 1
+    assert seen[ZERO] and seen[OPAQUE]
+
+
+def test_tile_algo_is_chosen_by_argument_environment_or_device(rt, monkeypatch):
+    from dyntex_cl.raster.rasterizer import TILE_ALGO_ENV
+
+    scene = make_scene(20, 20, [(0, 0)])
+    args = (rt, scene, [np.ones((8, 8, 4), np.float32)], [plain_mesh(0, *grid_mesh(0, 0, 2, 2, 4))])
+    monkeypatch.delenv(TILE_ALGO_ENV, raising=False)
+    assert make_rasterizer(*args).tile_algo == ("fragments" if rt.is_cpu else "spans")
+    monkeypatch.setenv(TILE_ALGO_ENV, "spans")
+    assert make_rasterizer(*args).tile_algo == "spans"
+    assert make_rasterizer(*args, tile_algo="fragments").tile_algo == "fragments"
+    with pytest.raises(ValueError, match="tile_algo"):
+        make_rasterizer(*args, tile_algo="scanline")

@@ -85,7 +85,7 @@ class Binner:
         self.rt = runtime
         self.tile_count = -(-width // tile_size) * -(-height // tile_size)
         self.kernel = runtime.kernel("raster/raster_bin.cl", "bin_triangles",
-                                     arg_dtypes=[PARAMS_DTYPE] + [None] * 5, **defines)
+                                     arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **defines)
         self.retries = 0
         self.set_capacity(2 * tile_counts(rest_vertices, triangles, width, height, tile_size) + BIN_SLACK)
 
@@ -104,7 +104,10 @@ class Binner:
                     overflow=empty(self.rt, (1,), np.int32))
 
     def bin(self, params, batch, frames: int) -> None:
-        """Bin ``frames`` frames of ``batch.tri_bbox``; on overflow enlarge the bins and bin again.
+        """Bin ``frames`` frames of ``batch``'s setup records; on overflow enlarge the bins and bin again.
+
+        A triangle goes to every tile its box touches, less those it provably covers no pixel
+        centre of (``raster_bin.cl``); :func:`tile_counts` (the box count) bounds the need.
 
         ``params`` is the launch's ``dt_raster_params``; its ``bin_total`` is set here. On return
         ``batch.bins`` holds every triangle of every tile it touches, ``batch.bin_count`` the counts.
@@ -119,7 +122,8 @@ class Binner:
                 return
             batch.overflow.fill(0)
             params["bin_total"] = self.total
-            self.kernel(self.rt.queue, (_round_up(tri_count, 64), frames), None, params, data(batch.tri_bbox),
+            self.kernel(self.rt.queue, (_round_up(tri_count, 64), frames), None, params, data(batch.tri_edge),
+                        data(batch.tri_c), data(batch.tri_bbox),
                         data(self.offsets_dev), data(batch.bin_count), data(batch.bins), data(batch.overflow))
             if not batch.overflow.get()[0]:
                 return

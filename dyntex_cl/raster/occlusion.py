@@ -40,11 +40,12 @@ def skip_is_exact(atlas, bg_colour, bg_image, tri_count: int) -> bool:
 
     True when the background (colour or image), the 8-bit decode table and every float / half texel
     are finite and >= +0 (no -0), alpha lies in [0, 1], and ``(T + 2) * max`` stays below 2^100, so
-    that the running "over" of a pixel stays finite and never -0 (see the module); and when the
-    8-bit decode gives exactly +0 for alpha code 0 and exactly 1 for alpha code 255.
+    that the running "over" of a pixel stays finite and never -0 (see the module); and, where there
+    are 8-bit layers, when their decode gives exactly +0 in every channel for alpha code 0
+    (:func:`tap_classes` relies on it; alpha 1 it reads from the table itself).
     """
     lut = np.asarray(atlas.lut8, np.float32)
-    if lut[:256].view(np.uint32).any() or lut[LUT8_ALPHA + 255] != np.float32(1.0):
+    if len(atlas.texels8) and (lut[:256].view(np.uint32).any() or lut[LUT8_ALPHA:LUT8_ALPHA + 1].view(np.uint32).any()):
         return False
     bg = np.asarray(bg_image if bg_image is not None else bg_colour, np.float32)
     tex = np.asarray(atlas.texels)
