@@ -30,7 +30,11 @@ Image quality: the 8-bit peer frame against ours (8-bit straight sRGB), max and 
 difference in 8-bit codes over the RGBA of frame 0, and the half peer against ours in half floats
 encoded to 8-bit the same way.
 
-    python bench/bench_peers.py [--cases 1000:1280x720,20000:1920x1080] [--frames 16] [--repeats 3]
+With ``--spans`` ours is also timed with the tile stage's older algorithm (``Rasterizer.use_tile_algo
+("spans")``, the same frames bit for bit) in the same run, a column "ours 8-bit, spans ms": the A/B of
+the fragment-list tile stage (raster_tile.cl) against the walk it replaced.
+
+    python bench/bench_peers.py [--cases 1000:1280x720,20000:1920x1080] [--frames 16] [--repeats 3] [--spans]
 
 Needs ``moderngl`` (``pip install -e .[bench]``) and Mesa's EGL + llvmpipe
 (``apt-get install libegl1 libgl1-mesa-dri``).
@@ -244,7 +248,7 @@ def time_ours(renderer, frames: np.ndarray, encoding: str, repeats: int):
     return statistics.median(runs), out
 
 
-def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: int):
+def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: int, spans: bool = False):
     from dyntex_cl.io.layered import load_background, read_layer
     from dyntex_cl import Renderer, load_scene
 
@@ -267,6 +271,12 @@ def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: in
     ours8, frame8 = time_ours(renderer, frames, "srgb8", repeats)
     oursh, frameh = time_ours(renderer, frames, "half", repeats)
     row = dict(case=f"{skeletons:,} skeletons, {size[0]}x{size[1]}", ours8=ours8, oursh=oursh)
+    if spans:
+        algo = renderer.raster.tile_algo
+        renderer.raster.use_tile_algo("spans")
+        row["ours8_spans"], frame_spans = time_ours(renderer, frames, "srgb8", repeats)
+        renderer.raster.use_tile_algo(algo)
+        assert np.array_equal(np.asarray(frame_spans), np.asarray(frame8)), "tile algorithms disagree"
     ours_codes = np.asarray(frame8)
     for precision in ("8", "8u", "half"):
         peer = Peer(ctx, scene, textures, background, cache, precision)
@@ -289,6 +299,7 @@ def main():
     ap.add_argument("--frames", type=int, default=16, help="frames per timed run (ours) / timed frames (peer)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of ours")
     ap.add_argument("--device", default=None)
+    ap.add_argument("--spans", action="store_true", help="also time ours with the 'spans' tile algorithm")
     args = ap.parse_args()
 
     import moderngl
@@ -308,7 +319,7 @@ def main():
         for spec in args.cases.split(","):
             n, wh = spec.split(":")
             size = tuple(int(v) for v in wh.split("x"))
-            rows.append(run_case(rt, ctx, tmp, int(n), size, args.frames, args.repeats))
+            rows.append(run_case(rt, ctx, tmp, int(n), size, args.frames, args.repeats, args.spans))
             r = rows[-1]
             print(f"  {r['case']}: ours 8-bit {r['ours8'] * 1e3:.1f} ms, ours half {r['oursh'] * 1e3:.1f} ms, "
                   f"llvmpipe 8-bit {r['peer8'] * 1e3:.1f} ms, 8-bit UNORM {r['peer8u'] * 1e3:.1f} ms, half {r['peerhalf'] * 1e3:.1f} ms", flush=True)
@@ -320,6 +331,12 @@ def main():
           "| llvmpipe 8-bit UNORM ms (/ ours 8-bit) | llvmpipe half ms (/ ours half) "
           "| \\|d\\| max / mean: 8-bit sRGB | 8-bit UNORM | half |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    if args.spans:
+        print("\nours 8-bit with the tile stage's 'spans' algorithm, same run:")
+        for r in rows:
+            print(f"  {r['case']}: spans {r['ours8_spans'] * 1e3:.1f} ms, fragments {r['ours8'] * 1e3:.1f} ms "
+                  f"(x{r['ours8_spans'] / r['ours8']:.2f})")
+        print()
     for r in rows:
         print(f"| {r['case']} | {r['triangles'] / 1e3:.1f}k | {r['ours8'] * 1e3:.1f} | {r['oursh'] * 1e3:.1f} "
               f"| {r['peer8'] * 1e3:.1f} ({r['peer8'] / r['ours8']:.2f}x) "

@@ -17,7 +17,13 @@ warm-up run (kernel builds), and the share of ``frame``. ``encode`` is a differe
 on a loaded machine it can even come out negative: compare medians of runs made close together, and
 a kernel change against the old kernel in the same process where it can be switched.
 
+``--tile-algos spans,fragments`` times each tile algorithm of ``raster_tile.cl`` (the rasterizer's
+``use_tile_algo``; the frames are the same bit for bit) in the same process, the runs interleaved, one
+column each, with the ratio of the first to each other; ``fragments`` skips transparent and hidden
+samples where that is exact (``raster/occlusion.py``), ``fragments-noskip`` never does.
+
     python bench/profile_raster.py DIR [DIR ...] [--frames 16] [--batch 8] [--repeats 5]
+                                   [--tile-algos spans,fragments]
 """
 
 from __future__ import annotations
@@ -38,8 +44,15 @@ def _timed(fn, queue) -> float:
     return time.perf_counter() - t0
 
 
-def profile(renderer, frames: int, batch: int, repeats: int) -> dict:
-    """Median seconds per frame of each stage (see the module docstring) of ``renderer.raster``."""
+def use(ra, algo: str) -> None:
+    """Switch ``ra``'s tile stage to ``algo`` ("spans", "fragments" or "fragments-noskip")."""
+    name, _, noskip = algo.partition("-")
+    ra.use_tile_algo(name, skip=noskip != "noskip")
+
+
+def profile(renderer, frames: int, batch: int, repeats: int, algos=(None,)) -> dict:
+    """Median seconds per frame of each stage (see the module docstring) of ``renderer.raster``, per tile
+    algorithm in ``algos`` (None: the rasterizer's own), runs interleaved: {algo: {stage: seconds}}."""
     ra, q = renderer.raster, renderer.runtime.queue
     starts = list(range(0, frames - batch + 1, batch))
     verts = [renderer.skinner.vertices_dev(renderer.poser.points_dev(renderer.motion, np.arange(f0, f0 + batch)))
@@ -55,20 +68,26 @@ def profile(renderer, frames: int, batch: int, repeats: int) -> dict:
         "tile+encode": lambda v: ra.tile(b, batch, "srgb8"),
         "download": lambda v: ra.download(b.frame, batch, "srgb8", out8),
     }
-    runs = {name: [] for name in list(stages) + ["frame"]}
+    runs = {a: {name: [] for name in list(stages) + ["frame"]} for a in algos}
     for r in range(repeats + 1):                  # run 0 is the warm-up
-        sums = dict.fromkeys(runs, 0.0)
-        for v in verts:
-            for name, fn in stages.items():
-                sums[name] += _timed(lambda: fn(v), q)
-            sums["frame"] += _timed(lambda: ra.render(v, batch, "srgb8"), q)
-        if r:
-            for name, s in sums.items():
-                runs[name].append(s / (len(starts) * batch))
-    med = {name: statistics.median(v) for name, v in runs.items()}
-    med["encode"] = med.pop("tile+encode") - med["tile"]
-    del med["rebin"]
-    return med
+        for a in algos:
+            if a is not None:
+                use(ra, a)
+            sums = dict.fromkeys(runs[a], 0.0)
+            for v in verts:
+                for name, fn in stages.items():
+                    sums[name] += _timed(lambda: fn(v), q)
+                sums["frame"] += _timed(lambda: ra.render(v, batch, "srgb8"), q)
+            if r:
+                for name, s in sums.items():
+                    runs[a][name].append(s / (len(starts) * batch))
+    out = {}
+    for a in algos:
+        med = {name: statistics.median(v) for name, v in runs[a].items()}
+        med["encode"] = med.pop("tile+encode") - med["tile"]
+        del med["rebin"]
+        out[a] = med
+    return out
 
 
 def main():
@@ -78,7 +97,11 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default=None)
+    ap.add_argument("--tile-algos", default=None,
+                    help="comma-separated tile algorithms to compare in this process: spans, fragments, "
+                         "fragments-noskip (default: the rasterizer's own)")
     args = ap.parse_args()
+    algos = tuple(args.tile_algos.split(",")) if args.tile_algos else (None,)
 
     from dyntex_cl.device.runtime import Runtime
     from dyntex_cl.pipeline import Renderer
@@ -92,12 +115,23 @@ def main():
         scene = load_scene(path / "scene.toml" if path.is_dir() else path)
         renderer = Renderer(rt, scene)
         ra = renderer.raster
-        med = profile(renderer, args.frames, args.batch, args.repeats)
+        meds = profile(renderer, args.frames, args.batch, args.repeats, algos)
         print(f"\n{folder}: {scene.width}x{scene.height}, {ra.tri_count} triangles, {ra.tile_count} tiles, "
               f"item {ra.item_w}x{ra.item_h} px")
-        print(f"{'stage':10s} {'ms/frame':>9s} {'share':>6s}")
+        if algos == (None,):
+            med = meds[None]
+            print(f"tile algorithm {ra.tile_algo}{' (skipping)' if ra.skip else ''}")
+            print(f"{'stage':10s} {'ms/frame':>9s} {'share':>6s}")
+            for name in ("setup", "bin", "tile", "encode", "download", "frame"):
+                print(f"{name:10s} {1e3 * med[name]:9.2f} {med[name] / med['frame']:6.2f}")
+            continue
+        first = meds[algos[0]]
+        print(f"{'stage':10s}" + "".join(f" {a:>17s}" for a in algos) + "   ms/frame (x: first / this)")
         for name in ("setup", "bin", "tile", "encode", "download", "frame"):
-            print(f"{name:10s} {1e3 * med[name]:9.2f} {med[name] / med['frame']:6.2f}")
+            cells = [f"{1e3 * meds[a][name]:9.2f}" + (f" x{first[name] / meds[a][name]:5.2f}"
+                                                      if i and meds[a][name] > 0 else " " * 7)
+                     for i, a in enumerate(algos)]
+            print(f"{name:10s}" + "".join(f" {c:>17s}" for c in cells))
 
 
 if __name__ == "__main__":

@@ -150,12 +150,10 @@ class Rasterizer:
             np.concatenate([m.rest for m in meshes]) if meshes else np.zeros((0, 2)), np.float32).reshape(-1, 2)
         self.triangles = atlas.triangles
         self.tri_count = len(self.triangles)
-        self.bg_colour, bg_image = _background(scene_or_size, background, self.width, self.height)
-        self.tile_algo = _tile_algo(tile_algo, runtime.is_cpu)
-        self.skip = bool(skip) and self.tile_algo == "fragments" and skip_is_exact(
-            atlas, self.bg_colour, bg_image, self.tri_count)
-        self._upload(bg_image)
-        self._build_kernels(item_px, bg_image is not None)
+        self.bg_colour, self._bg_image = _background(scene_or_size, background, self.width, self.height)
+        self._upload(self._bg_image)
+        self._build_kernels(item_px, self._bg_image is not None)
+        self.use_tile_algo(tile_algo, skip)
         self.binner = Binner(runtime, self.width, self.height, self.tile_size, self.rest_vertices(),
                              self.triangles, self._defs)
         self.frame_bytes = (self.tri_count * _TRI_RECORD_BYTES + self.width * self.height * 16
@@ -175,9 +173,6 @@ class Rasterizer:
         self.tex_info_dev = to_device(rt, atlas.tex_info, np.int32)
         self.layer_offset_dev = to_device(rt, atlas.layer_offset, np.float32)
         self.bg_dev = to_device(rt, bg_image if bg_image is not None else np.zeros((0, 4)), np.float32)
-        class8, classf = tap_classes(atlas) if self.skip else (np.zeros(0), np.zeros(0))
-        self.class8_dev = to_device(rt, class8, np.uint8)
-        self.classf_dev = to_device(rt, classf, np.uint8)
 
     def _build_kernels(self, item_px, bg_is_image: bool):
         if item_px is None:
@@ -190,16 +185,28 @@ class Rasterizer:
         self.encoder = Encoder(self.rt, **self._defs)
         self.k_setup = self.rt.kernel("raster/raster_setup.cl", "setup_triangles",
                                       arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **self._defs)
-        self._tile_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
-                               DT_BG_IMAGE=int(bg_is_image), DT_TILE_ALGO=TILE_ALGOS[self.tile_algo],
-                               DT_SKIP=int(self.skip), **self._defs)
-        if self.tile_algo == "fragments":
-            pixels = self.item_w * self.item_h
-            self._tile_defs.update(DT_FRAG_CAP=max(FRAG_CAP if pixels >= 64 else 64, pixels),
-                                   DT_SLOT_CAP=SLOT_CAP if pixels >= 64 else 64)
-        self._k_tile = {}                       # encoding -> raster_tiles, built on first use
+        self._item_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
+                               DT_BG_IMAGE=int(bg_is_image), **self._defs)
         self.k_bare = self.rt.kernel("raster/raster_tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 7,
-                                     DT_OUTPUT=OUTPUT_CODES["float"], **self._tile_defs)
+                                     DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, **self._item_defs)
+
+    def use_tile_algo(self, tile_algo: str | None = None, skip: bool = True) -> None:
+        """Set how the tile stage walks its triangles (see the class; frames stay the same bit for bit).
+
+        Sets ``tile_algo`` and ``skip`` (True only where :func:`.occlusion.skip_is_exact` holds),
+        uploads the tap classes skipping reads; benchmarks switch with it to time both in one process.
+        """
+        self.tile_algo = _tile_algo(tile_algo, self.rt.is_cpu)
+        self.skip = bool(skip) and self.tile_algo == "fragments" and skip_is_exact(
+            self.atlas, self.bg_colour, self._bg_image, self.tri_count)
+        class8, classf = tap_classes(self.atlas) if self.skip else (np.zeros(0), np.zeros(0))
+        self.class8_dev = to_device(self.rt, class8, np.uint8)
+        self.classf_dev = to_device(self.rt, classf, np.uint8)
+        self._tile_defs = dict(DT_TILE_ALGO=TILE_ALGOS[self.tile_algo], DT_SKIP=int(self.skip), **self._item_defs)
+        if self.tile_algo == "fragments":
+            small = self.item_w * self.item_h < 64                   # the GPU layout: little private memory
+            self._tile_defs.update(DT_FRAG_CAP=64 if small else FRAG_CAP, DT_SLOT_CAP=64 if small else SLOT_CAP)
+        self._k_tile = {}                       # encoding -> raster_tiles, built on first use
 
     def batch_frames_for(self, budget_bytes: int) -> int:
         """Frames per batch that fit ``budget_bytes`` of device memory (1 to 16): the one batch policy."""
