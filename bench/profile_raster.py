@@ -19,8 +19,8 @@ a kernel change against the old kernel in the same process where it can be switc
 
 ``--tile-algos spans,fragments`` times each tile algorithm of ``raster_tile.cl`` (the rasterizer's
 ``use_tile_algo``; the frames are the same bit for bit) in the same process, the runs interleaved, one
-column each, with the ratio of the first to each other; ``fragments`` skips transparent and hidden
-samples where that is exact (``raster/occlusion.py``), ``fragments-noskip`` never does.
+column each, with the ratio of the first to each other; ``fragments-skip`` also drops transparent and
+hidden samples where that is exact (``raster/occlusion.py``).
 
     python bench/profile_raster.py DIR [DIR ...] [--frames 16] [--batch 8] [--repeats 5]
                                    [--tile-algos spans,fragments]
@@ -45,9 +45,9 @@ def _timed(fn, queue) -> float:
 
 
 def use(ra, algo: str) -> None:
-    """Switch ``ra``'s tile stage to ``algo`` ("spans", "fragments" or "fragments-noskip")."""
-    name, _, noskip = algo.partition("-")
-    ra.use_tile_algo(name, skip=noskip != "noskip")
+    """Switch ``ra``'s tile stage to ``algo`` ("spans", "fragments" or "fragments-skip")."""
+    name, _, skip = algo.partition("-")
+    ra.use_tile_algo(name, skip=skip == "skip")
 
 
 def profile(renderer, frames: int, batch: int, repeats: int, algos=(None,)) -> dict:
@@ -99,7 +99,7 @@ def main():
     ap.add_argument("--device", default=None)
     ap.add_argument("--tile-algos", default=None,
                     help="comma-separated tile algorithms to compare in this process: spans, fragments, "
-                         "fragments-noskip (default: the rasterizer's own)")
+                         "fragments-skip (default: the rasterizer's own)")
     args = ap.parse_args()
     algos = tuple(args.tile_algos.split(",")) if args.tile_algos else (None,)
 

@@ -747,7 +747,8 @@ def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels
 
 
 def test_skipping_only_where_it_is_exact(rt, tmp_path, monkeypatch):
-    """A -0 in the background (or a NaN, a negative or an alpha above 1 in a texel) turns skipping off,
+    """A -0 in the background (or a NaN, a negative or an alpha above 1 in a texel) turns skipping off
+    (asked for: it is off by default),
     and the frames stay those of "spans" bit for bit; forced on there anyway, a dropped transparent
     sample would leave the -0 where "over" makes it +0: the check is what keeps frames exact."""
     from dyntex_cl.raster import occlusion, rasterizer
@@ -758,11 +759,11 @@ def test_skipping_only_where_it_is_exact(rt, tmp_path, monkeypatch):
     meshes, verts, _ = overlapping_layers(rng, textures, W, H, nframes=2)
     neg0 = make_scene(W, H, [(0, 0)], background=(-0.0, 0.2, 0.3, 1.0))
     ra, spans = frames_of(rt, neg0, textures, meshes, verts, tile_algo="spans")
-    ra, frags = frames_of(rt, neg0, textures, meshes, verts, tile_algo="fragments")
+    ra, frags = frames_of(rt, neg0, textures, meshes, verts, tile_algo="fragments", skip=True)
     assert not ra.skip
     assert np.array_equal(frags.view(np.uint32), spans.view(np.uint32))
     monkeypatch.setattr(rasterizer, "skip_is_exact", lambda *a, **k: True)
-    ra, forced = frames_of(rt, neg0, textures, meshes, verts, tile_algo="fragments")
+    ra, forced = frames_of(rt, neg0, textures, meshes, verts, tile_algo="fragments", skip=True)
     assert ra.skip and not np.array_equal(forced.view(np.uint32), spans.view(np.uint32))
     assert np.array_equal(forced, spans)                           # equal as numbers: only the sign of 0
     monkeypatch.undo()

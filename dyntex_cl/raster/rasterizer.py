@@ -19,8 +19,8 @@ file each, beside this module:
    (``tile_algo``), the same frames bit for bit: ``"spans"``, pixel by pixel
    as each row's run is found (the GPU default), and ``"fragments"``, a
    private list of fragments built with vector instructions and then
-   composited, dropping the samples that :mod:`.occlusion` proves transparent
-   or hidden (the CPU default);
+   composited (the CPU default), optionally (``skip``) dropping the samples
+   that :mod:`.occlusion` proves transparent or hidden;
 4. ``resolve.cl``       the same encodings for a float frame already in memory (:mod:`.encode`).
 
 The textures and the drawing list come prepared as a :class:`~.atlas.TextureAtlas`, the
@@ -128,12 +128,14 @@ class Rasterizer:
         By default ``$DYNTEX_RASTER_TILE`` if set, else "fragments" on a CPU and "spans" on a GPU.
     skip : bool, optional
         Let "fragments" drop transparent and hidden samples; only honoured where
-        :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). Default True.
+        :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). Off by default:
+        on PoCL the pass that finds them costs what it saves (measured on the 1,000- and
+        20,000-skeleton demos, docs/DESIGN.md), and its tables cost start-up time.
     """
 
     def __init__(self, runtime, scene_or_size, atlas, meshes, background=None, *,
                  batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None,
-                 tile_algo: str | None = None, skip: bool = True):
+                 tile_algo: str | None = None, skip: bool = False):
         self.rt = runtime
         self.queue = runtime.queue
         self.width, self.height = _frame_size(scene_or_size)
@@ -190,7 +192,7 @@ class Rasterizer:
         self.k_bare = self.rt.kernel("raster/raster_tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 7,
                                      DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, **self._item_defs)
 
-    def use_tile_algo(self, tile_algo: str | None = None, skip: bool = True) -> None:
+    def use_tile_algo(self, tile_algo: str | None = None, skip: bool = False) -> None:
         """Set how the tile stage walks its triangles (see the class; frames stay the same bit for bit).
 
         Sets ``tile_algo`` and ``skip`` (True only where :func:`.occlusion.skip_is_exact` holds),
