@@ -325,18 +325,18 @@ def main():
                   f"llvmpipe 8-bit {r['peer8'] * 1e3:.1f} ms, 8-bit UNORM {r['peer8u'] * 1e3:.1f} ms, half {r['peerhalf'] * 1e3:.1f} ms", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    print(f"\nmarginal ms per frame, readback included in every column; ours: median of {args.repeats} runs of "
-          f"{args.frames} frames; llvmpipe: median of {args.frames} frames; |d|: 8-bit codes vs ours 8-bit, frame 0")
-    print("| case | triangles | ours 8-bit ms | ours half ms | llvmpipe 8-bit sRGB ms (/ ours 8-bit) "
-          "| llvmpipe 8-bit UNORM ms (/ ours 8-bit) | llvmpipe half ms (/ ours half) "
-          "| \\|d\\| max / mean: 8-bit sRGB | 8-bit UNORM | half |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     if args.spans:
         print("\nours 8-bit with the tile stage's 'spans' algorithm, same run:")
         for r in rows:
             print(f"  {r['case']}: spans {r['ours8_spans'] * 1e3:.1f} ms, fragments {r['ours8'] * 1e3:.1f} ms "
                   f"(x{r['ours8_spans'] / r['ours8']:.2f})")
         print()
+    print(f"\nmarginal ms per frame, readback included in every column; ours: median of {args.repeats} runs of "
+          f"{args.frames} frames; llvmpipe: median of {args.frames} frames; |d|: 8-bit codes vs ours 8-bit, frame 0")
+    print("| case | triangles | ours 8-bit ms | ours half ms | llvmpipe 8-bit sRGB ms (/ ours 8-bit) "
+          "| llvmpipe 8-bit UNORM ms (/ ours 8-bit) | llvmpipe half ms (/ ours half) "
+          "| \\|d\\| max / mean: 8-bit sRGB | 8-bit UNORM | half |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
         print(f"| {r['case']} | {r['triangles'] / 1e3:.1f}k | {r['ours8'] * 1e3:.1f} | {r['oursh'] * 1e3:.1f} "
               f"| {r['peer8'] * 1e3:.1f} ({r['peer8'] / r['ours8']:.2f}x) "
