@@ -237,8 +237,19 @@ DT_INLINE void dt_tile_spans(const dt_tile_args *A, float4 *acc)
 typedef long8 dt_longv;
 typedef int8 dt_intv;
 typedef float8 dt_floatv;
-typedef int8 dt_intv_u __attribute__((aligned(4)));       /* for unaligned vector stores */
+/* Unaligned vector stores: clang (PoCL) takes a typedef with a lowered alignment and emits one store
+ * (its vstore8 is a library call); other compilers get the portable vstore8. */
+#ifdef __clang__
+typedef int8 dt_intv_u __attribute__((aligned(4)));
 typedef float8 dt_floatv_u __attribute__((aligned(4)));
+#define DT_STOREV_I(v, p) (*(dt_intv_u *)(p) = (v))
+#define DT_STOREV_F(v, p) (*(dt_floatv_u *)(p) = (v))
+#define DT_PREFETCH(p) __builtin_prefetch(p)
+#else
+#define DT_STOREV_I(v, p) vstore8((v), 0, (p))
+#define DT_STOREV_F(v, p) vstore8((v), 0, (p))
+#define DT_PREFETCH(p) prefetch((p), 1)
+#endif
 #define DT_LANE_IDS ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
 #define dt_convert_intv convert_int8
 #define dt_convert_floatv convert_float8
@@ -297,8 +308,8 @@ DT_INLINE int dt_classify(const dt_tile_args *A, const int nf, const int gbase, 
         if (cls == 2)
             start[r & 0xFFFF] = gbase + nc;
         if (info.s5) {
-            __builtin_prefetch(A->tex8 + i00);
-            __builtin_prefetch(A->tex8 + i00 + info.s3);
+            DT_PREFETCH(A->tex8 + i00);
+            DT_PREFETCH(A->tex8 + i00 + info.s3);
         }
         F->i00[nc] = i00; F->wx[nc] = wx; F->wy[nc] = wy; F->pix[nc] = r;
         nc += cls != 1;
@@ -390,10 +401,10 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
             y0 = fy < dt_convert_floatv(y0) ? y0 - 1 : y0;
             x0 = DT_CLAMP(x0, (dt_intv)(0), (dt_intv)(tw - 2));
             y0 = DT_CLAMP(y0, (dt_intv)(0), (dt_intv)(th - 2));
-            *(dt_floatv_u *)(F->wx + n) = DT_CLAMP(fx - dt_convert_floatv(x0), (dt_floatv)(0.0f), (dt_floatv)(1.0f));
-            *(dt_floatv_u *)(F->wy + n) = DT_CLAMP(fy - dt_convert_floatv(y0), (dt_floatv)(0.0f), (dt_floatv)(1.0f));
-            *(dt_intv_u *)(F->i00 + n) = info.s0 + y0 * tw + x0;
-            *(dt_intv_u *)(F->pix + n) = lane + (tag + y * DT_RASTER_ITEM_W + cx + first);
+            DT_STOREV_F(DT_CLAMP(fx - dt_convert_floatv(x0), (dt_floatv)(0.0f), (dt_floatv)(1.0f)), F->wx + n);
+            DT_STOREV_F(DT_CLAMP(fy - dt_convert_floatv(y0), (dt_floatv)(0.0f), (dt_floatv)(1.0f)), F->wy + n);
+            DT_STOREV_I(info.s0 + y0 * tw + x0, F->i00 + n);
+            DT_STOREV_I(lane + (tag + y * DT_RASTER_ITEM_W + cx + first), F->pix + n);
             n += count;
         }
     }
