@@ -28,8 +28,9 @@
  *     the tap index and the weights of dt_sample computed lane by lane with
  *     its very operations, appended with unaligned vector stores: no branch
  *     per pixel, no division. Pass 2 composites the list in order. With
- *     DT_SKIP (only where raster/occlusion.py proves it exact for the scene) a
- *     pass in between reads each fragment's two-bit tap class (class8 /
+ *     DT_SKIP (asked for with Rasterizer(skip=True), off by default: on PoCL it
+ *     costs what it saves; and only where raster/occlusion.py proves it exact
+ *     for the scene) a pass in between reads each fragment's two-bit tap class (class8 /
  *     classf): a fragment whose four taps are all zero is dropped (it would
  *     composite as a no-op), and a fragment whose four taps all have alpha 1
  *     starts its pixel afresh: the fragments of that pixel before it are
