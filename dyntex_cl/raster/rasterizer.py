@@ -15,7 +15,12 @@ file each, beside this module:
 3. ``raster_tile.cl``   per tile and frame: sort the bin into drawing order
    (layer, then triangle), then for each covered pixel the bilinear sample of
    the layer texture composited "over" the pixels behind, and the pixel
-   encoded for the output format as the tile is written;
+   encoded for the output format as the tile is written. Two ways
+   (``tile_algo``), the same frames bit for bit: ``"spans"``, pixel by pixel
+   as each row's run is found (the GPU default), and ``"fragments"``, a
+   private list of fragments built with vector instructions and then
+   composited (the CPU default), optionally (``skip``) dropping the samples
+   that :mod:`.occlusion` proves transparent or hidden;
 4. ``resolve.cl``       the same encodings for a float frame already in memory (:mod:`.encode`).
 
 The textures and the drawing list come prepared as a :class:`~.atlas.TextureAtlas`, the
@@ -43,9 +48,14 @@ import numpy as np
 from ..device.arrays import data, empty, to_device
 from .binner import Binner
 from .encode import DTYPES, Encoder, check_encoding
+from .occlusion import skip_is_exact, tap_classes
 from .params import OUTPUT_CODES, PARAMS_DTYPE, new_params, raster_defines
 
 DEFAULT_BATCH_BYTES = 256 * 2**20
+TILE_ALGOS = {"spans": 0, "fragments": 1}    # raster_tile.cl DT_TILE_ALGO
+TILE_ALGO_ENV = "DYNTEX_RASTER_TILE"       # overrides the default tile_algo (A/B timing)
+FRAG_CAP = 2048                            # fragments one flush of "fragments" holds (per work item)
+SLOT_CAP = 512                             # triangles one flush holds
 MAX_BATCH_FRAMES = 16
 # Device bytes per triangle and frame of a batch: the setup records of raster.h
 # (tri_edge 32, tri_c 32, tri_map 32, tri_bbox 16) with room for their bins.
@@ -113,10 +123,19 @@ class Rasterizer:
         default the whole tile on a CPU (one item walks each triangle's box once; measured 2x
         faster on PoCL than a row per item and 6x faster than a pixel per item) and one pixel on
         a GPU.
+    tile_algo : {"spans", "fragments"}, optional
+        How the tile stage walks its triangles (``raster_tile.cl``; the same frames bit for bit).
+        By default ``$DYNTEX_RASTER_TILE`` if set, else "fragments" on a CPU and "spans" on a GPU.
+    skip : bool, optional
+        Let "fragments" drop transparent and hidden samples; only honoured where
+        :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). Off by default:
+        on PoCL the pass that finds them costs what it saves (measured on the 1,000- and
+        20,000-skeleton demos, docs/DESIGN.md), and its tables cost start-up time.
     """
 
     def __init__(self, runtime, scene_or_size, atlas, meshes, background=None, *,
-                 batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None):
+                 batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None,
+                 tile_algo: str | None = None, skip: bool = False):
         self.rt = runtime
         self.queue = runtime.queue
         self.width, self.height = _frame_size(scene_or_size)
@@ -133,9 +152,10 @@ class Rasterizer:
             np.concatenate([m.rest for m in meshes]) if meshes else np.zeros((0, 2)), np.float32).reshape(-1, 2)
         self.triangles = atlas.triangles
         self.tri_count = len(self.triangles)
-        self.bg_colour, bg_image = _background(scene_or_size, background, self.width, self.height)
-        self._upload(bg_image)
-        self._build_kernels(item_px, bg_image is not None)
+        self.bg_colour, self._bg_image = _background(scene_or_size, background, self.width, self.height)
+        self._upload(self._bg_image)
+        self._build_kernels(item_px, self._bg_image is not None)
+        self.use_tile_algo(tile_algo, skip)
         self.binner = Binner(runtime, self.width, self.height, self.tile_size, self.rest_vertices(),
                              self.triangles, self._defs)
         self.frame_bytes = (self.tri_count * _TRI_RECORD_BYTES + self.width * self.height * 16
@@ -167,11 +187,28 @@ class Rasterizer:
         self.encoder = Encoder(self.rt, **self._defs)
         self.k_setup = self.rt.kernel("raster/raster_setup.cl", "setup_triangles",
                                       arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **self._defs)
-        self._tile_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
+        self._item_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
                                DT_BG_IMAGE=int(bg_is_image), **self._defs)
-        self._k_tile = {}                       # encoding -> raster_tiles, built on first use
         self.k_bare = self.rt.kernel("raster/raster_tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 7,
-                                     DT_OUTPUT=OUTPUT_CODES["float"], **self._tile_defs)
+                                     DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, **self._item_defs)
+
+    def use_tile_algo(self, tile_algo: str | None = None, skip: bool = False) -> None:
+        """Set how the tile stage walks its triangles (see the class; frames stay the same bit for bit).
+
+        Sets ``tile_algo`` and ``skip`` (True only where :func:`.occlusion.skip_is_exact` holds),
+        uploads the tap classes skipping reads; benchmarks switch with it to time both in one process.
+        """
+        self.tile_algo = _tile_algo(tile_algo, self.rt.is_cpu)
+        self.skip = bool(skip) and self.tile_algo == "fragments" and skip_is_exact(
+            self.atlas, self.bg_colour, self._bg_image, self.tri_count)
+        class8, classf = tap_classes(self.atlas) if self.skip else (np.zeros(0), np.zeros(0))
+        self.class8_dev = to_device(self.rt, class8, np.uint8)
+        self.classf_dev = to_device(self.rt, classf, np.uint8)
+        self._tile_defs = dict(DT_TILE_ALGO=TILE_ALGOS[self.tile_algo], DT_SKIP=int(self.skip), **self._item_defs)
+        if self.tile_algo == "fragments":
+            small = self.item_w * self.item_h < 64                   # the GPU layout: little private memory
+            self._tile_defs.update(DT_FRAG_CAP=64 if small else FRAG_CAP, DT_SLOT_CAP=64 if small else SLOT_CAP)
+        self._k_tile = {}                       # encoding -> raster_tiles, built on first use
 
     def batch_frames_for(self, budget_bytes: int) -> int:
         """Frames per batch that fit ``budget_bytes`` of device memory (1 to 16): the one batch policy."""
@@ -218,7 +255,7 @@ class Rasterizer:
         """``raster_tiles`` specialised for ``encoding`` (built once, kept)."""
         knl = self._k_tile.get(encoding)
         if knl is None:
-            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 16,
+            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 18,
                                  DT_OUTPUT=OUTPUT_CODES[encoding], **self._tile_defs)
             self._k_tile[encoding] = knl
         return knl
@@ -233,7 +270,8 @@ class Rasterizer:
             data(batch.tri_edge), data(batch.tri_c), data(batch.tri_map), data(batch.tri_bbox),
             data(self.tri_window_dev), data(batch.bins), data(self.binner.offsets_dev), data(batch.bin_count),
             data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
-            data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame))
+            data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame),
+            data(self.class8_dev), data(self.classf_dev))
 
     def download(self, frame_dev, frames: int, encoding: str, out=None) -> np.ndarray:
         """Copy ``frames`` frames of encoded pixels from device array ``frame_dev`` into ``out`` (frames, H, W, 4)."""
@@ -297,6 +335,16 @@ class Rasterizer:
         self.k_bare(self.queue, (_round_up(self.width, 16), self.height), None, self.params(),
                     data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
                     data(self.layer_offset_dev), data(self.bg_dev), data(frame))
+
+
+def _tile_algo(requested, is_cpu: bool) -> str:
+    """The tile stage's algorithm: ``requested``, else ``$DYNTEX_RASTER_TILE``, else the device's default."""
+    import os
+
+    algo = requested or os.environ.get(TILE_ALGO_ENV) or ("fragments" if is_cpu else "spans")
+    if algo not in TILE_ALGOS:
+        raise ValueError(f"tile_algo {algo!r}: expected one of {sorted(TILE_ALGOS)}")
+    return algo
 
 
 def _round_up(n: int, m: int) -> int:
