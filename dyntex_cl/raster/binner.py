@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..device.arrays import data, empty, to_device
+from ..device.arrays import data, empty, fill_value, to_device
 from .params import PARAMS_DTYPE, SUBPIXEL
 
 BIN_SLACK = 16                   # extra bin room per tile on top of twice the rest count
@@ -47,11 +47,15 @@ def tile_counts(vertices, triangles, width: int, height: int, tile_size: int) ->
     ok = (x0 <= x1) & (y0 <= y1)
     s = tile_size
     tx0, tx1, ty0, ty1 = x0[ok] // s, x1[ok] // s, y0[ok] // s, y1[ok] // s
-    # Count every tile of each box with a 2D difference array.
-    np.add.at(counts, (ty0, tx0), 1)
-    np.add.at(counts, (ty0, tx1 + 1), -1)
-    np.add.at(counts, (ty1 + 1, tx0), -1)
-    np.add.at(counts, (ty1 + 1, tx1 + 1), 1)
+    # Count every tile of each box with a 2D difference array (corner counts by bincount: np.add.at is
+    # several times slower, and this runs at every start, issue 11).
+    w, n = tiles_x + 1, counts.size
+
+    def corners(y, x):
+        return np.bincount(y * w + x, minlength=n)
+
+    counts = (corners(ty0, tx0) - corners(ty0, tx1 + 1) - corners(ty1 + 1, tx0)
+              + corners(ty1 + 1, tx1 + 1)).reshape(counts.shape).astype(np.int64)
     counts = counts.cumsum(axis=0).cumsum(axis=1)
     return counts[:-1, :-1].ravel()
 
@@ -117,10 +121,10 @@ class Binner:
             if batch.bins_total != self.total:
                 batch.bins = empty(self.rt, (batch.frames, self.total), np.int32)
                 batch.bins_total = self.total
-            batch.bin_count[:frames].fill(0)
+            fill_value(batch.bin_count[:frames], 0)
             if tri_count == 0:
                 return
-            batch.overflow.fill(0)
+            fill_value(batch.overflow, 0)
             params["bin_total"] = self.total
             self.kernel(self.rt.queue, (_round_up(tri_count, 64), frames), None, params, data(batch.tri_edge),
                         data(batch.tri_c), data(batch.tri_bbox),
