@@ -21,7 +21,7 @@ import numpy as np
 from .._version import __version__
 from ..pipeline import Renderer
 from .progress import Progress
-from .rigcache import describe, open_scene, prepared_rig, print_note
+from .rigcache import describe, finish_store, open_scene, prepared_rig, print_note
 from ..errors import DyntexError, InputError
 from ..raster.encode import encoding_for
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
@@ -157,6 +157,26 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
     return 0 if result.interrupted is None else 128 + int(result.interrupted)
 
 
+#: ``dyntex serve`` sets a dict here: device stages kept per prepared-rig key across its jobs
+RENDERER_CACHE: dict | None = None
+
+
+def _renderer_for(rt, prepared, cache) -> Renderer:
+    """A Renderer of ``prepared``; in a server, the one an earlier job of the same rig built, if any."""
+    key = (cache.key, rt.description) if cache is not None and cache.key else None
+    if RENDERER_CACHE is None or key is None:
+        return Renderer(rt, prepared)
+    renderer = RENDERER_CACHE.pop(key, None)
+    if renderer is None:
+        renderer = Renderer(rt, prepared)
+    else:
+        renderer.timings = {k: 0.0 for k in renderer.timings}
+    RENDERER_CACHE[key] = renderer                 # most recently used last
+    while len(RENDERER_CACHE) > 2:
+        RENDERER_CACHE.pop(next(iter(RENDERER_CACHE)))
+    return renderer
+
+
 def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_memory, prepared,
                  cache) -> RenderResult:
     """Render on this machine's device, encoding on a pool of threads while the device renders on."""
@@ -167,10 +187,12 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
     if estimate is not None:
         check(estimate, max_memory, rt.memory_bytes())
     if renderer is None:
-        renderer = Renderer(rt, prepared_rig(job.scene, prepared, cache))
-        print_note(cache, args.quiet)
-        if not args.quiet:
-            progress.message(describe(cache))
+        # a new entry is stored on a thread while the first frames render (issue 11: cold start)
+        renderer = _renderer_for(rt, prepared_rig(job.scene, prepared, cache, background=True), cache)
+        if cache.pending is None:
+            print_note(cache, args.quiet)
+            if not args.quiet:
+                progress.message(describe(cache))
     if wrap is not None:
         renderer = wrap(renderer)
     created = _make_folders([p for _, p in job.todo])
@@ -201,6 +223,11 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
                 if not writer.written:
                     _remove_empty_folders(created)
         interrupted = stop.signum
+    if cache is not None and cache.pending is not None and interrupted is None:
+        finish_store(cache)            # stopped by a signal: not waited for (a daemon thread)
+        print_note(cache, args.quiet)
+        if not args.quiet:
+            progress.message(describe(cache))
     return RenderResult(written=writer.written, hashes=writer.hashes, interrupted=interrupted,
                         device_text=rt.description, timings=renderer.timings, batch=batch,
                         workers=writer.workers, encode_s=writer.encode_seconds,
@@ -357,11 +384,16 @@ def prepared_summary(scene: Scene) -> str:
     return f"{len(scene.skeletons)} skeletons, {len(scene.layers)} layers, {scene.width}x{scene.height}"
 
 
+KERNEL_UNUSED_DAYS = 30      # dyntex cache prune removes compiled programs unused this long
+
+
 def cache_command(args) -> int:
     """``dyntex cache prune`` / ``dyntex cache info``."""
     from ..budget import parse_size
     from ..io.prepared import RigStore
     from .rigcache import cache_root, max_bytes
+
+    from ..device.runtime import binary_store_usage, prune_binaries
 
     store = RigStore(cache_root(args))
     if args.cache_command == "info":
@@ -370,6 +402,9 @@ def cache_command(args) -> int:
         print(f"{store.root}: {len(entries)} prepared rig(s), {total / 2**20:.1f} MiB")
         for key, size, _ in entries:
             print(f"  {key[:16]}  {size / 2**20:9.1f} MiB")
+        folder, count, size = binary_store_usage()
+        if folder is not None:
+            print(f"{folder}: {count} compiled kernel program(s), {size / 2**20:.1f} MiB")
         return 0
     limit = parse_size(args.max_size, "--max-size") if args.max_size else max_bytes()
     if args.older_than is not None and not args.older_than >= 0:
@@ -377,4 +412,10 @@ def cache_command(args) -> int:
     older = None if args.older_than is None else args.older_than * 86400.0
     removed, freed = store.prune(max_bytes=limit, older_than_s=older)
     print(f"{store.root}: removed {removed} prepared rig(s), {freed / 2**20:.1f} MiB freed")
+    # compiled programs: those unused for --older-than days, else for KERNEL_UNUSED_DAYS
+    days = KERNEL_UNUSED_DAYS if args.older_than is None else args.older_than
+    k_removed, k_freed = prune_binaries(days * 86400.0)
+    if k_removed:
+        print(f"removed {k_removed} compiled kernel program(s) unused for {days:g} days, "
+              f"{k_freed / 2**20:.1f} MiB freed")
     return 0

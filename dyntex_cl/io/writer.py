@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DyntexError, InputError
-from .images import PNG_LEVEL_OPTION, check_image_file, encode_image
+from .images import PNG_LEVEL_OPTION, check_image_file, encode_image, png_fast_applies
 
 SUPPORTED_FORMATS = {".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".tga", ".hdr", ".dpx", ".webp"}
 
@@ -103,29 +103,32 @@ def _describe(exc: OSError) -> str:
 
 
 def write_bytes_atomic(final, data, *, check=None) -> Path:
-    """Write ``data`` to ``final``: a private temporary, every byte checked, fsync, size check, rename.
+    """Write ``data`` (bytes-like, or a list of them written one after the other) to ``final``: a private
+    temporary, every byte checked, fsync, size check, rename.
 
     ``check(temp_path)``, when given, reads the temporary back (a header) and raises if it is
     not what was meant. Any failure raises :class:`WriteError` naming ``final`` and the OS
     error, and removes the temporary: a file under a final name is always whole.
     """
     final = Path(final)
-    view = memoryview(data).cast("B")
+    views = [memoryview(d).cast("B") for d in (data if isinstance(data, (list, tuple)) else [data])]
+    total = sum(len(v) for v in views)
     remove_stale_temps(final)
     tmp = temp_name(final)
     fd = None
     try:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
-        done = 0
-        while done < len(view):
-            n = os.write(fd, view[done:done + (1 << 20)])
-            if n <= 0:
-                raise OSError(errno.EIO, f"the system wrote {n} bytes")
-            done += n
+        for view in views:
+            done = 0
+            while done < len(view):
+                n = os.write(fd, view[done:done + (4 << 20)])
+                if n <= 0:
+                    raise OSError(errno.EIO, f"the system wrote {n} bytes")
+                done += n
         os.fsync(fd)
         size = os.fstat(fd).st_size
-        if size != len(view):
-            raise OSError(errno.EIO, f"the file holds {size} of {len(view)} bytes after writing")
+        if size != total:
+            raise OSError(errno.EIO, f"the file holds {size} of {total} bytes after writing")
         fd, _fd = None, fd
         os.close(_fd)   # close reports deferred errors (NFS): checked like a write
         if check is not None:
@@ -222,10 +225,11 @@ def write_frame_file(final: Path, pixels: np.ndarray, *, unassociated: bool, opt
     Returns the SHA-256 of the bytes written (the run report lists it; nothing is read back
     to compute it). Raises :class:`WriteError` naming the file and the OS error.
     """
-    import OpenImageIO as oiio
-
-    oiio.attribute("threads", 1)
     final = Path(final)
+    if not (final.suffix.lower() == ".png" and png_fast_applies(pixels, unassociated, options)):
+        import OpenImageIO as oiio        # 25 ms to import: not for the default PNG (fpng)
+
+        oiio.attribute("threads", 1)
     if final.suffix.lower() in (".jpg", ".jpeg") and pixels.shape[-1] == 4:
         pixels = pixels[..., :3]  # JPEG has no alpha channel
     try:
@@ -256,8 +260,25 @@ class Stopped(KeyboardInterrupt):
         self.signum = int(signum)
 
 
+_external_stop: list = []          # request_stop(): the signal number a server's client asked to stop with
+_received: list = []               # signals Interrupt caught (a server leaves after one)
+
+
+def request_stop(signum) -> None:
+    """Stop the running render between frames as if ``signum`` had reached it; None clears the request.
+
+    For ``dyntex serve``, whose jobs are stopped by their client (cancelled, or gone), not by a signal.
+    """
+    _external_stop[:] = [] if signum is None else [int(signum)]
+
+
+def signal_received() -> bool:
+    """True once a real SIGINT or SIGTERM has reached a render in this process."""
+    return bool(_received)
+
+
 class Interrupt:
-    """SIGINT/SIGTERM turned into a flag the render loop polls between frames."""
+    """SIGINT/SIGTERM (or :func:`request_stop`) turned into a flag the render loop polls between frames."""
 
     def __init__(self):
         self.signum = None
@@ -270,19 +291,23 @@ class Interrupt:
         return self
 
     def _handle(self, signum, frame):
+        _received.append(signum)
         if self.signum is not None:  # a second signal: stop now, reporting the first
             raise Stopped(self.signum)
         self.signum = signum
 
     @property
     def stopped(self) -> bool:
+        if self.signum is None and _external_stop:
+            self.signum = _external_stop[0]
         return self.signum is not None
 
     def __exit__(self, *exc):
         for sig, old in self._old.items():
-            # Once stopped, the command only winds down (bounded work) and exits 128 + the first signal:
-            # a later signal is ignored, where the default SIGINT would raise out of that cleanup.
-            signal.signal(sig, old if self.signum is None else signal.SIG_IGN)
+            # Once stopped by a signal, the command only winds down (bounded work) and exits 128 + the
+            # first signal: a later signal is ignored, where the default SIGINT would raise out of that
+            # cleanup. Stopped by request_stop (a server's job), the handlers are given back.
+            signal.signal(sig, old if self.signum is None or not _received else signal.SIG_IGN)
         return False
 
 

@@ -60,6 +60,7 @@ ROOT_FADE_PX = 8.0        # root skeletons: displacement fades out this far belo
 DEFAULT_CELL_PX = 8
 DEFAULT_MARGIN_PX = 2
 DEFAULT_BLEND_PX = 6.0
+_BINDING_BATCH = 65536        # build_meshes puts this many vertices' bindings in their frames at a time
 _BRUTE_FORCE_SKELETONS = 32   # sprites with more skeletons find candidates with a k-d tree
 
 
@@ -149,14 +150,29 @@ def skeleton_geometry(rig) -> SkeletonGeometry:
     cum = np.zeros(P)
     length = np.zeros(S)
     fade = np.zeros(S)
-    for k in range(S):
-        a, b = int(offsets[k]), int(offsets[k + 1])
-        ls = np.hypot(*np.diff(pts[a:b], axis=0).T)
-        seg_len[a:b - 1] = ls
-        cum[a + 1:b] = np.cumsum(ls)
-        length[k] = ls.sum()
-        half[a + 1:b - 1] = JOINT_WINDOW * np.minimum(ls[:-1], ls[1:])
-        fade[k] = min(ROOT_FADE_PX, 0.5 * ls[0]) if rig.parent[k] < 0 else 0.0
+    counts = np.diff(offsets)
+    # Element-wise quantities over all segments at once; per skeleton, the running sum and the sum,
+    # grouped by segment count: a row of a (G, n) array sums and accumulates exactly as the 1-D
+    # array of its skeleton's lengths did (one reduction per row, in the same order).
+    d = pts[1:] - pts[:-1]
+    ls_all = np.hypot(d[:, 0], d[:, 1])
+    is_seg = np.ones(max(P - 1, 0), bool)
+    is_seg[offsets[1:-1] - 1] = False
+    seg_len[:-1][is_seg] = ls_all[is_seg]
+    inner = np.ones(P, bool)
+    inner[offsets[:-1]] = inner[offsets[1:] - 1] = False
+    inner_idx = np.flatnonzero(inner)
+    half[inner_idx] = JOINT_WINDOW * np.minimum(seg_len[inner_idx - 1], seg_len[inner_idx])
+    for n in np.unique(counts - 1).tolist():
+        ks = np.flatnonzero(counts - 1 == n)
+        cols = offsets[ks][:, None] + np.arange(n)
+        rows = seg_len[cols]
+        cum[cols + 1] = np.cumsum(rows, axis=1)
+        length[ks] = rows.sum(axis=1)
+    if S:
+        h = 0.5 * seg_len[offsets[:-1]]
+        root = np.asarray(rig.parent[:S]) < 0
+        fade = np.where(root, np.where(h < ROOT_FADE_PX, h, ROOT_FADE_PX), 0.0)
     return SkeletonGeometry(offsets=offsets, points=pts, seg_len=seg_len, half_window=half, cum=cum,
                             length=length, root_fade_px=fade)
 
@@ -275,6 +291,18 @@ def invert_frames(geom: SkeletonGeometry, skel, v, iterations: int = 52):
     v = np.asarray(v, np.float64).reshape(-1, 2)
     if len(skel) == 0:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    # Points in skeleton order: each point's arithmetic is its own, and the searches and gathers of
+    # neighbouring points then touch neighbouring memory.
+    order = np.argsort(skel, kind="stable")
+    seg, along, normal = _invert_sorted(geom, skel[order], v[order], iterations)
+    out = (np.empty_like(seg), np.empty_like(along), np.empty_like(normal))
+    for o, r in zip(out, (seg, along, normal)):
+        o[order] = r
+    return out
+
+
+def _invert_sorted(geom: SkeletonGeometry, skel, v, iterations):
+    """:func:`invert_frames` of points sorted by skeleton."""
     L = geom.length[skel]
     # Search keys: skeleton k's points at base[k] + cum, ranges disjoint (base over the whole rig, so
     # the keys are those of the whole rig). Only the skeletons in ``skel`` are gathered, renumbered
@@ -322,49 +350,182 @@ def _bisect(tab, tan, keys, base_skel, L, first, nseg, v, lo, hi, iterations):
     """The bisection of :func:`invert_frames` on ``(v - C(s)) . T(s) > 0``: its final ``lo, hi``.
 
     Every step does the arithmetic of :func:`_frame_core`, element for element, so the result is
-    bit-identical to evaluating the frame afresh at each mid; but each point's frame row is kept
-    between steps, one contiguous column per quantity, and gathered again only where its segment
-    can have changed. The key search is monotone in s (clip and a rounded addition are), so once lo
-    and hi find the same key, every mid between them does too: that point's segment is fixed, and
-    only the shrinking set of "open" points (and those that closed at the last step) is searched
-    and re-gathered.
+    bit-identical to evaluating the frame afresh at each mid. The key search is monotone in s (clip
+    and a rounded addition are), so once lo and hi find the same key, every mid between them does
+    too: the point's segment is fixed. The joint-window tests (``along < h0``, ``along > lrest - h1``)
+    are monotone in s too (``along = s - cum`` is), so once they give the same answer at lo and at
+    hi, every later mid is in the same case: plain segment, start window or end window. From then
+    on the point needs none of the search, gathers and case analysis of the general step; it leaves
+    the general loop for :func:`_finish_confined`, which runs its remaining steps with the same
+    arithmetic on per-point constants (:func:`_confined_step`).
     """
-    def search(s, i):
-        return np.searchsorted(keys, base_skel[i] + np.clip(s, 0.0, L[i]), side="right") - 1
-
-    every = np.arange(len(lo))
-    g_lo, g_hi = search(lo, every), search(hi, every)
-    g_mid = g_lo.copy()
-    row = np.empty((len(lo), _CUM + 1))
-    g = np.empty(len(lo), np.int64)
-    seg = np.empty(len(lo), np.int64)
+    N = len(lo)
+    out_lo, out_hi = np.array(lo, np.float64), np.array(hi, np.float64)
+    idx = np.arange(N)
     v0, v1 = np.ascontiguousarray(v[:, 0]), np.ascontiguousarray(v[:, 1])
-    stale = every                      # points whose row must be gathered at this step
-    for _ in range(iterations):
+    base_skel, L, first, nseg = base_skel.copy(), L.copy(), first.copy(), nseg.copy()
+
+    def search(s, i=None):
+        b, lim = (base_skel, L) if i is None else (base_skel[i], L[i])
+        return np.searchsorted(keys, b + np.clip(s, 0.0, lim), side="right") - 1
+
+    g_lo, g_hi = search(lo), search(hi)
+    pools = _ConfinedPools()
+    columns = [np.ascontiguousarray(tab[:, k]) for k in range(_CUM + 1)]
+    for it in range(iterations):
         mid = 0.5 * (lo + hi)
         open_ = np.flatnonzero(g_lo != g_hi)
-        g_mid[stale] = g_lo[stale]
+        g_mid = g_lo.copy()
         g_mid[open_] = search(mid[open_], open_)
-        seg[stale] = np.clip(g_mid[stale] - first[stale], 0, nseg[stale] - 1)
-        g[stale] = first[stale] + seg[stale]
-        row[stale] = np.take(tab, g[stale], axis=0)
-        if stale is every or len(stale) > len(lo) // 4:
-            x, y, dx, dy, tx, ty, lrest, h0, h1, cum = (np.ascontiguousarray(row[:, k]) for k in range(_CUM + 1))
-            t = np.ascontiguousarray(row[:, _TX:_TY + 1])
-        else:
-            for k, c in enumerate((x, y, dx, dy, tx, ty, lrest, h0, h1, cum)):
-                c[stale] = row[stale, k]
-            t[stale] = row[stale, _TX:_TY + 1]
-        stale = open_
+        seg = np.clip(g_mid - first, 0, nseg - 1)
+        g = first + seg
+        x, y, dx, dy, tx, ty, lrest, h0, h1, cum = (np.take(c, g) for c in columns)
         along = mid - cum
         q = along / lrest
-        T = _joint_tangent(tan, t, g, seg, nseg, along, lrest, h0, h1)
+        T = _joint_tangent(tan, np.take(tan, g, axis=0), g, seg, nseg, along, lrest, h0, h1)
         pos = (v0 - (x + q * dx)) * T[:, 0] + (v1 - (y + q * dy)) * T[:, 1] > 0
         lo = np.where(pos, mid, lo)
         hi = np.where(pos, hi, mid)
-        g_lo[open_] = np.where(pos[open_], g_mid[open_], g_lo[open_])
-        g_hi[open_] = np.where(pos[open_], g_hi[open_], g_mid[open_])
+        g_lo = np.where(pos, g_mid, g_lo)
+        g_hi = np.where(pos, g_hi, g_mid)
+        if it + 1 == iterations:
+            break
+        # Which points are confined to one segment and one case for every later mid (see above)?
+        closed = np.flatnonzero(g_lo == g_hi)
+        if not closed.size:
+            continue
+        cases = _confined_cases(closed, lo, hi, seg, nseg, cum, h0, h1, lrest)
+        if not any(c.size for c in cases):
+            continue
+        rem = iterations - it - 1
+        cols = dict(x=x, y=y, dx=dx, dy=dy, lrest=lrest, cum=cum, v0=v0, v1=v1, lo=lo, hi=hi)
+        c_plain, c_start, c_end = cases
+        pools.add_plain(idx[c_plain], rem, {**{k: a[c_plain] for k, a in cols.items()},
+                                            "tx": tx[c_plain], "ty": ty[c_plain]})
+        for sel, start in ((c_start, True), (c_end, False)):
+            if sel.size:
+                pools.add_window(idx[sel], rem, {k: a[sel] for k, a in cols.items()}, start,
+                                 tan, g[sel], tx[sel], ty[sel], h0[sel], h1[sel])
+        stay = np.ones(len(lo), bool)
+        for c in cases:
+            stay[c] = False
+        keep = np.flatnonzero(stay)
+        lo, hi, g_lo, g_hi, idx = lo[keep], hi[keep], g_lo[keep], g_hi[keep], idx[keep]
+        v0, v1, base_skel, L, first, nseg = v0[keep], v1[keep], base_skel[keep], L[keep], first[keep], nseg[keep]
+    out_lo[idx], out_hi[idx] = lo, hi
+    pools.finish(out_lo, out_hi)
+    return out_lo, out_hi
+
+
+def _confined_cases(closed, lo, hi, seg, nseg, cum, h0, h1, lrest):
+    """Of the points ``closed`` (one segment for every later mid), those confined to one case: plain,
+    start window, end window (index arrays). The window tests are monotone in s, so testing them at lo
+    and at hi decides every mid between."""
+    al_lo, al_hi = lo[closed] - cum[closed], hi[closed] - cum[closed]
+    sg, h0c = seg[closed], h0[closed]
+    s_ok, e_ok = sg > 0, sg < nseg[closed] - 1
+    start_lo, start_hi = s_ok & (al_lo < h0c), s_ok & (al_hi < h0c)
+    thr = lrest[closed] - h1[closed]
+    end_lo, end_hi = e_ok & (al_lo > thr), e_ok & (al_hi > thr)
+    return (closed[~start_lo & ~end_hi], closed[start_hi], closed[~start_lo & end_lo])
+
+
+_CONFINED_CHUNK = 16384      # points per block of confined steps: the temporaries stay in cache
+
+
+class _ConfinedPools:
+    """Points that left :func:`_bisect`'s general loop, with the constants of their fixed case.
+
+    Two pools: plain segment (``T = t``) and joint window (``T = unit((1 - beta) A + beta B)``, with
+    ``beta = clip(c0 + 0.5 (along - k) / h, 0, 1)``: for a start window ``A`` is the previous
+    segment's tangent, ``B = t``, ``k = 0``, ``h = h0``, ``c0 = 0.5``; for an end window ``A = t``,
+    ``B`` the next segment's tangent, ``k = lrest - h1``, ``h = h1`` and ``c0 = -0.0``, the exact
+    additive identity, so that both reproduce :func:`_joint_tangent`'s expressions bit for bit).
+    Points are added in order of leaving, so their remaining step counts never increase.
+    """
+
+    def __init__(self):
+        self.parts = {"plain": [], "window": []}
+
+    def add_plain(self, idx, rem, cols):
+        if len(idx):
+            self.parts["plain"].append((idx, np.full(len(idx), rem), cols))
+
+    def add_window(self, idx, rem, cols, start, tan, g, tx, ty, h0, h1):
+        n = len(idx)
+        if start:
+            a = np.take(tan, g - 1, axis=0)
+            cols.update(A0=np.ascontiguousarray(a[:, 0]), A1=np.ascontiguousarray(a[:, 1]), B0=tx, B1=ty,
+                        k=np.zeros(n), h=h0, c0=np.full(n, 0.5))
+        else:
+            b = np.take(tan, g + 1, axis=0)
+            cols.update(A0=tx, A1=ty, B0=np.ascontiguousarray(b[:, 0]), B1=np.ascontiguousarray(b[:, 1]),
+                        k=cols["lrest"] - h1, h=h1, c0=np.full(n, -0.0))
+        self.parts["window"].append((idx, np.full(n, rem), cols))
+
+    def finish(self, out_lo, out_hi):
+        for kind, parts in self.parts.items():
+            if not parts:
+                continue
+            idx = np.concatenate([p[0] for p in parts])
+            rem = np.concatenate([p[1] for p in parts])
+            cols = {k: np.concatenate([p[2][k] for p in parts]) for k in parts[0][2]}
+            for a in range(0, len(idx), _CONFINED_CHUNK):
+                sl = slice(a, a + _CONFINED_CHUNK)
+                lo, hi = _confined_steps(kind, rem[sl], {k: c[sl] for k, c in cols.items()})
+                out_lo[idx[sl]], out_hi[idx[sl]] = lo, hi
+
+
+def _confined_steps(kind, rem, c):
+    """Run each point's ``rem`` remaining bisection steps (``rem`` non-increasing): its final lo, hi."""
+    lo, hi = c["lo"].copy(), c["hi"].copy()
+    n = len(rem)
+    # active[k]: how many points (a prefix) still take step k
+    active = np.searchsorted(-rem, -np.arange(int(rem[0]) if n else 0), side="left")
+    buf = [np.empty(n) for _ in range(6)]
+    for m in active.tolist():
+        view = {k: a[:m] for k, a in c.items()}
+        _confined_step(kind, view, lo[:m], hi[:m], [b[:m] for b in buf])
     return lo, hi
+
+
+def _confined_step(kind, c, lo, hi, buf):
+    """One bisection step, in place on ``lo, hi``, with :func:`_bisect`'s arithmetic for a fixed case."""
+    mid, along, q, t0, t1, w = buf
+    np.add(lo, hi, out=mid)
+    np.multiply(0.5, mid, out=mid)
+    np.subtract(mid, c["cum"], out=along)
+    np.divide(along, c["lrest"], out=q)
+    if kind == "plain":
+        t0, t1 = c["tx"], c["ty"]
+    else:
+        np.subtract(along, c["k"], out=w)          # beta = clip(c0 + 0.5 (along - k) / h, 0, 1)
+        np.multiply(0.5, w, out=w)
+        np.divide(w, c["h"], out=w)
+        np.add(c["c0"], w, out=w)
+        np.clip(w, 0.0, 1.0, out=w)
+        np.multiply(w, c["B0"], out=t0)            # T = unit((1 - beta) A + beta B)
+        np.multiply(w, c["B1"], out=t1)
+        np.subtract(1, w, out=w)
+        t0 += w * c["A0"]
+        t1 += w * c["A1"]
+        np.hypot(t0, t1, out=w)
+        np.maximum(w, 1e-300, out=w)
+        np.divide(t0, w, out=t0)
+        np.divide(t1, w, out=t1)
+    # pos = (v0 - (x + q dx)) T0 + (v1 - (y + q dy)) T1 > 0
+    np.multiply(q, c["dx"], out=w)
+    w += c["x"]
+    np.subtract(c["v0"], w, out=w)
+    w *= t0
+    np.multiply(q, c["dy"], out=q)
+    q += c["y"]
+    np.subtract(c["v1"], q, out=q)
+    q *= t1
+    w += q
+    pos = w > 0
+    np.copyto(lo, mid, where=pos)
+    np.copyto(hi, mid, where=~pos)
 
 
 # ---------------------------------------------------------------------------
@@ -539,26 +700,35 @@ class _Sprites:
 
     The sprite of a point is that of the non-transparent texel whose centre is nearest (a k-d tree
     over the texel centres: exact for vertices on texel corners, and for skeleton points).
+    :meth:`lookup` answers from the texels around each point where it can; :meth:`resolve` asks the
+    tree for the rest (:func:`_layer_sprites` does both on a second thread).
     """
 
     def __init__(self, grid: _Grid):
-        from scipy.spatial import cKDTree
         from skimage.measure import label
 
         self.grid = grid
         self.labels = label(grid.ext, connectivity=2)
-        ty, tx = np.nonzero(self.labels)
-        self.tree = cKDTree(np.column_stack([tx + grid.ex0 + 0.5, ty + grid.ey0 + 0.5]))
-        self.texel_sprite = self.labels[ty, tx].astype(np.int32)
+        # The texels in row-major order (as np.nonzero gives them) and their labels; a texel is
+        # labelled exactly where the mask is set, and a bool mask is the faster one to scan.
+        flat = self.labels.ravel()
+        idx = np.flatnonzero(grid.ext.ravel())
+        ew = self.labels.shape[1]
+        ty = idx // ew
+        centres = np.empty((len(idx), 2))
+        np.add(idx - ty * ew, grid.ex0 + 0.5, out=centres[:, 0])
+        np.add(ty, grid.ey0 + 0.5, out=centres[:, 1])
+        self.centres = centres
+        self.texel_sprite = flat[idx].astype(np.int32, copy=False)
 
-    def of(self, p: np.ndarray, squares) -> np.ndarray:
-        """Sprite labels (N,) int32 of points ``p`` (N, 2), layer px, trying the texels ``squares`` first.
+    def lookup(self, p: np.ndarray, squares) -> np.ndarray:
+        """Sprite labels (N,) int32 of points ``p`` (N, 2), layer px, from the texels ``squares``; 0: ask the tree.
 
         The k-d tree's nearest texel t to p and any non-transparent texel c whose closed square
         contains p are both within sqrt(1/2) (+ rounding) of p, so their centres are at most
         sqrt(2) apart: t and c are 8-neighbours (or equal), hence of one sprite. So c's label is
         the tree's answer, whichever of several equidistant texels the tree picks; only points
-        with no such c are queried.
+        with no such c need the tree.
         """
         g, labels = self.grid, self.labels
         eh, ew = labels.shape
@@ -569,23 +739,42 @@ class _Sprites:
             ix, iy = ix0 + dx, iy0 + dy
             todo = np.flatnonzero((out == 0) & (ix >= 0) & (ix < ew) & (iy >= 0) & (iy < eh))
             out[todo] = labels[iy[todo], ix[todo]]
-        todo = np.flatnonzero(out == 0)
-        if todo.size:
-            out[todo] = self.texel_sprite[self.tree.query(p[todo])[1]]
+        return out
+
+    def resolve(self, queries):
+        """For each ``(p, out)`` of :meth:`lookup`, fill ``out``'s zeros from the tree (in place); returns ``queries``."""
+        todo = [np.flatnonzero(out == 0) for _, out in queries]
+        if any(t.size for t in todo):
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(self.centres)
+            for (p, out), t in zip(queries, todo):
+                if t.size:
+                    out[t] = self.texel_sprite[tree.query(p[t])[1]]
+        return queries
+
+    def of(self, p: np.ndarray, squares) -> np.ndarray:
+        """:meth:`lookup` then :meth:`resolve`: the sprite of every point."""
+        out = self.lookup(p, squares)
+        self.resolve([(p, out)])
         return out
 
 
-def _skeleton_sprites(sprites: _Sprites, skeleton_points) -> np.ndarray:
-    """The sprite of each skeleton: the one most of its resampled polyline lies on (or nearest to).
+def _skeleton_sprites(owner, lab, count) -> np.ndarray:
+    """The sprite of each of ``count`` skeletons: the one most of its resampled polyline lies on (or nearest to).
 
-    All skeletons in one query; the label counted most often per skeleton, the smallest on a tie.
+    ``owner, lab``: the skeleton and sprite of every sample. The label counted most often per
+    skeleton, the smallest on a tie.
     """
-    samples, owner = resample_polylines(skeleton_points, 0.5)
-    skel_sprite = np.zeros(len(skeleton_points), np.int64)
-    if len(samples):
-        lab = sprites.of(samples, ((0, 0),)).astype(np.int64)
+    skel_sprite = np.zeros(count, np.int64)
+    if len(lab):
+        lab = lab.astype(np.int64)
         nlab = int(lab.max()) + 1
-        keys, counts = np.unique(owner * nlab + lab, return_counts=True)
+        key = owner * nlab + lab
+        if count * nlab <= 4 * len(lab) + 65536:             # a dense (skeleton, label) table is cheap
+            table = np.bincount(key, minlength=count * nlab).reshape(count, nlab)
+            return np.argmax(table, axis=1).astype(np.int64)
+        keys, counts = np.unique(key, return_counts=True)
         k_skel, k_lab = keys // nlab, keys % nlab
         order = np.lexsort((k_lab, -counts, k_skel))
         best = order[np.r_[True, k_skel[order][1:] != k_skel[order][:-1]]]
@@ -594,43 +783,153 @@ def _skeleton_sprites(sprites: _Sprites, skeleton_points) -> np.ndarray:
 
 
 def _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px: float) -> tuple:
-    """Per vertex, its one or two skeletons (V, 2) int64 (-1: none) and their blend weights (V, 2)."""
+    """Per vertex, its one or two skeletons (V, 2) int64 (-1: none) and their blend weights (V, 2).
+
+    A sprite without skeletons stays still; a sprite with one gives it all its vertices (both by
+    look-up, all sprites at once); only sprites with several skeletons blend, one at a time.
+    """
     V = len(rest)
     bskel = np.full((V, 2), -1, np.int64)
     bweight = np.zeros((V, 2))
-    for sp in np.unique(sprite):
-        members = np.flatnonzero(skel_sprite == sp)
-        verts = np.flatnonzero(sprite == sp)
-        if members.size == 0:
-            continue                                  # a sprite without skeletons stays still
-        if members.size == 1:
-            bskel[verts, 0] = skeleton_ids[members[0]]
-            bweight[verts, 0] = 1.0
-            continue
-        idx, dist = _three_nearest(rest[verts], [skeleton_points[m] for m in members])
-        w1, w2 = blend_weights(dist[:, 0], dist[:, 1], dist[:, 2], blend_px)
-        ids = np.asarray(skeleton_ids)[members]
-        bskel[verts, 0] = ids[idx[:, 0]]
-        second = (idx[:, 1] >= 0) & (w2 > 0)
-        bskel[verts[second], 1] = ids[idx[second, 1]]
-        bweight[verts, 0] = w1
-        bweight[verts[second], 1] = w2[second]
+    if V == 0:
+        return bskel, bweight
+    ids = np.asarray(skeleton_ids, np.int64)
+    nl = int(max(sprite.max(), skel_sprite.max() if len(skel_sprite) else 0)) + 1
+    count = np.bincount(skel_sprite, minlength=nl)
+    owner = np.full(nl, -1, np.int64)                 # the one skeleton of a one-skeleton sprite
+    single = np.flatnonzero(count == 1)
+    if single.size:
+        at = np.flatnonzero(count[skel_sprite] == 1)
+        owner[skel_sprite[at]] = ids[at]
+    one = np.flatnonzero(count[sprite] == 1)
+    bskel[one, 0] = owner[sprite[one]]
+    bweight[one, 0] = 1.0
+    multi = np.flatnonzero(count[sprite] > 1)
+    if multi.size:
+        order = multi[np.argsort(sprite[multi], kind="stable")]
+        sp_sorted = sprite[order]
+        cuts = np.flatnonzero(np.diff(sp_sorted)) + 1
+        for verts in np.split(order, cuts):
+            members = np.flatnonzero(skel_sprite == sprite[verts[0]])
+            idx, dist = _three_nearest(rest[verts], [skeleton_points[m] for m in members])
+            w1, w2 = blend_weights(dist[:, 0], dist[:, 1], dist[:, 2], blend_px)
+            mids = ids[members]
+            bskel[verts, 0] = mids[idx[:, 0]]
+            second = (idx[:, 1] >= 0) & (w2 > 0)
+            bskel[verts[second], 1] = mids[idx[second, 1]]
+            bweight[verts, 0] = w1
+            bweight[verts[second], 1] = w2[second]
     return bskel, bweight
 
 
-def _frame_bindings(geom: SkeletonGeometry | None, rest, offset, bskel) -> tuple:
-    """Segment, along and normal (each (V, 2)) of every binding in its skeleton's frame (zeros unbound)."""
-    V = len(rest)
-    seg = np.zeros((V, 2), np.int64)
-    along = np.zeros((V, 2))
-    normal = np.zeros((V, 2))
-    bound = bskel >= 0
-    if bound.any():
-        rows_b, cols_b = np.nonzero(bound)
-        v_out = rest[rows_b] + np.asarray(offset, np.float64)
-        sg, al, nm = invert_frames(geom, bskel[rows_b, cols_b], v_out)
-        seg[rows_b, cols_b], along[rows_b, cols_b], normal[rows_b, cols_b] = sg, al, nm
-    return seg, along, normal
+def _frame_bindings(geom: SkeletonGeometry | None, plans) -> list:
+    """Segment, along and normal (each (V, 2)) of every binding of every plan (zeros unbound).
+
+    One :func:`invert_frames` over the bindings of all layers: each point's bisection is its own, so
+    the result is that of one call per layer, without the per-call overhead 60 times over.
+    """
+    rows, skel, v_out = [], [], []
+    for p in plans:
+        rows_b, cols_b = np.nonzero(p.bskel >= 0) if p is not None else (np.zeros(0, np.int64),) * 2
+        rows.append((rows_b, cols_b))
+        if p is not None:
+            skel.append(p.bskel[rows_b, cols_b])
+            v_out.append(p.rest[rows_b] + np.asarray(p.offset, np.float64))
+    total = sum(len(r) for r, _ in rows)
+    if total:
+        sg, al, nm = invert_frames(geom, np.concatenate(skel), np.concatenate(v_out))
+    out, start = [], 0
+    for p, (rows_b, cols_b) in zip(plans, rows):
+        if p is None:
+            out.append(None)
+            continue
+        V = len(p.rest)
+        seg, along, normal = np.zeros((V, 2), np.int64), np.zeros((V, 2)), np.zeros((V, 2))
+        if len(rows_b):
+            end = start + len(rows_b)
+            seg[rows_b, cols_b], along[rows_b, cols_b], normal[rows_b, cols_b] = \
+                sg[start:end], al[start:end], nm[start:end]
+            start = end
+        out.append((seg, along, normal))
+    return out
+
+
+@dataclass(frozen=True)
+class _LayerPlan:
+    """A layer's mesh and ownership, before its bindings are put in the skeletons' frames."""
+
+    offset: tuple
+    rest: np.ndarray        # (V, 2) float64 layer px
+    triangles: np.ndarray
+    sprite: np.ndarray
+    bskel: np.ndarray       # (V, 2) int64
+    bweight: np.ndarray     # (V, 2) float64
+
+
+def _start_layer(texture, skeleton_points, cell_px, margin_px, executor=None):
+    """The first half of a layer's plan: everything up to the sprites the k-d tree decides (submitted).
+
+    Returns None for a layer without visible texels, else ``(rest, triangles, owner, future)``:
+    the vertices, the triangles, the skeleton of each skeleton sample, and a future of
+    :func:`_layer_sprites`' answer (on ``executor``, or already done when it is None).
+    """
+    if cell_px < 1 or margin_px < 1:
+        raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
+    mask = visible_texels(texture)
+    if not mask.any():
+        return None
+    grid = _grid(mask, cell_px, margin_px)
+    rest, triangles = _grid_triangles(grid, cell_px)
+    samples, owner = resample_polylines(skeleton_points, 0.5)
+    if executor is not None:
+        return rest, triangles, owner, executor.submit(_layer_sprites, grid, rest, samples)
+    from concurrent.futures import Future
+
+    done = Future()
+    done.set_result(_layer_sprites(grid, rest, samples))
+    return rest, triangles, owner, done
+
+
+def _layer_sprites(grid, rest, samples):
+    """Sprite labels of the vertices ``rest`` and of the skeleton ``samples``: ``(sprite, sample_sprite)``.
+
+    Labelling, texel look-ups and the k-d tree's build and queries, all in C most of the time with
+    the GIL released: build_meshes runs this on a second thread, several layers ahead.
+    """
+    sprites = _Sprites(grid)
+    # Vertices lie on texel corners: the four texels around one contain it.
+    sprite = sprites.lookup(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
+    sample_sprite = sprites.lookup(samples, ((0, 0),))
+    sprites.resolve([(rest, sprite), (samples, sample_sprite)])
+    return sprite, sample_sprite
+
+
+def _finish_layer(started, offset, skeleton_ids, skeleton_points, blend_px):
+    """The :class:`_LayerPlan` of a layer from :func:`_start_layer`'s result (None: no visible texel)."""
+    if started is None:
+        return None
+    rest, triangles, owner, future = started
+    sprite, sample_sprite = future.result()
+    skel_sprite = _skeleton_sprites(owner, sample_sprite, len(skeleton_points))
+    bskel, bweight = _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px)
+    return _LayerPlan(offset=offset, rest=rest, triangles=triangles, sprite=sprite, bskel=bskel, bweight=bweight)
+
+
+def _plan_layer(texture, offset, skeleton_ids, skeleton_points, cell_px, margin_px, blend_px):
+    """The :class:`_LayerPlan` of one layer, or None when it has no visible texel."""
+    started = _start_layer(texture, skeleton_points, cell_px, margin_px)
+    return _finish_layer(started, offset, skeleton_ids, skeleton_points, blend_px)
+
+
+def _layer_mesh(index, offset, plan, frames, cell_px, margin_px) -> LayerMesh:
+    if plan is None:
+        return _empty_mesh(index, offset, cell_px, margin_px)
+    seg, along, normal = frames
+    return LayerMesh(layer_index=index, offset=tuple(float(o) for o in offset), triangles=plan.triangles,
+                     rest=plan.rest.astype(np.float32), sprite=plan.sprite, skeleton=plan.bskel.astype(np.int32),
+                     segment=seg.astype(np.int32), along_px=along.astype(np.float32),
+                     normal_px=normal.astype(np.float32), weight=plan.bweight.astype(np.float32),
+                     cell_px=int(cell_px), margin_px=int(margin_px))
 
 
 def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom: SkeletonGeometry | None, *,
@@ -659,24 +958,8 @@ def build_layer_mesh(index, texture, offset, skeleton_ids, skeleton_points, geom
     -------
     LayerMesh
     """
-    if cell_px < 1 or margin_px < 1:
-        raise ValueError(f"cell_px and margin_px must be >= 1 (got {cell_px}, {margin_px})")
-    mask = visible_texels(texture)
-    if not mask.any():
-        return _empty_mesh(index, offset, cell_px, margin_px)
-    grid = _grid(mask, cell_px, margin_px)
-    rest, triangles = _grid_triangles(grid, cell_px)
-    sprites = _Sprites(grid)
-    # Vertices lie on texel corners: the four texels around one contain it.
-    sprite = sprites.of(rest, ((0, 0), (-1, 0), (0, -1), (-1, -1)))
-    skel_sprite = _skeleton_sprites(sprites, skeleton_points)
-    bskel, bweight = _blend_owners(rest, sprite, skel_sprite, skeleton_ids, skeleton_points, blend_px)
-    seg, along, normal = _frame_bindings(geom, rest, offset, bskel)
-    return LayerMesh(layer_index=index, offset=tuple(float(o) for o in offset), triangles=triangles,
-                     rest=rest.astype(np.float32), sprite=sprite, skeleton=bskel.astype(np.int32),
-                     segment=seg.astype(np.int32), along_px=along.astype(np.float32),
-                     normal_px=normal.astype(np.float32), weight=bweight.astype(np.float32),
-                     cell_px=int(cell_px), margin_px=int(margin_px))
+    plan = _plan_layer(texture, offset, skeleton_ids, skeleton_points, cell_px, margin_px, blend_px)
+    return _layer_mesh(index, offset, plan, _frame_bindings(geom, [plan])[0], cell_px, margin_px)
 
 
 def build_meshes(scene, rig, textures, *, cell_px: int = DEFAULT_CELL_PX, margin_px: int = DEFAULT_MARGIN_PX,
@@ -711,13 +994,27 @@ def build_meshes(scene, rig, textures, *, cell_px: int = DEFAULT_CELL_PX, margin
     if len(textures) != len(scene.layers):
         raise ValueError(f"got {len(textures)} textures for {len(scene.layers)} layers")
     geom = skeleton_geometry(rig) if rig.count else None
-    out = []
-    for li, (layer, tex) in enumerate(zip(scene.layers, textures)):
-        ids = np.flatnonzero(np.asarray(rig.layer[:rig.count]) == li).tolist()
-        pts = [np.asarray(scene.skeletons[k].points, np.float64) for k in ids]
-        out.append(build_layer_mesh(li, tex, layer.offset, ids, pts, geom, cell_px=cell_px,
-                                    margin_px=margin_px, blend_px=blend_px))
-    return out
+    layer_of = np.asarray(rig.layer[:rig.count])
+    ids = [np.flatnonzero(layer_of == li).tolist() for li in range(len(scene.layers))]
+    pts = [[np.asarray(scene.skeletons[k].points, np.float64) for k in i] for i in ids]
+    # Two passes: the k-d tree work of every layer runs on a second thread while the host prepares
+    # the next layers, then puts the bindings of the layers whose trees have answered in their frames
+    # (in batches) while the later trees grow; each layer's result is the same as _plan_layer's alone
+    # followed by its own _frame_bindings.
+    from concurrent.futures import ThreadPoolExecutor
+
+    plans, frames, batch = [], [], []
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dyntex-mesh") as executor:
+        started = [_start_layer(tex, p, cell_px, margin_px, executor) for tex, p in zip(textures, pts)]
+        for li, (st, layer) in enumerate(zip(started, scene.layers)):
+            plans.append(_finish_layer(st, layer.offset, ids[li], pts[li], blend_px))
+            started[li] = None                                  # its memory can go
+            batch.append(plans[-1])
+            if li + 1 == len(started) or sum(len(b.rest) for b in batch if b is not None) >= _BINDING_BATCH:
+                frames += _frame_bindings(geom, batch)
+                batch = []
+    return [_layer_mesh(li, layer.offset, plan, fr, cell_px, margin_px)
+            for li, (layer, plan, fr) in enumerate(zip(scene.layers, plans, frames))]
 
 
 def mesh_arrays(meshes, vertices_per_frame) -> dict:

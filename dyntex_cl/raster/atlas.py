@@ -104,10 +104,10 @@ def srgb8_texels(texture: np.ndarray, lut: np.ndarray, filled: np.ndarray) -> np
     alpha = tex[..., 3].astype(np.float64)
     if not np.all((alpha >= 0) & (alpha <= 1)):
         return None
-    a = np.round(alpha * 255.0).astype(np.int64)
+    a = np.round(alpha * 255.0).astype(np.intp)
     safe = np.where(a > 0, alpha, 1.0)[..., None]
     straight = np.where(a[..., None] > 0, tex[..., :3] / safe, 0.0)
-    c = srgb8_code(straight).astype(np.int64)
+    c = srgb8_code(straight).astype(np.intp)
     c[a == 0] = 0
     keys = np.concatenate([(a[..., None] << 8) + c, LUT8_ALPHA + a[..., None]], axis=-1).ravel()
     vals = tex.reshape(-1).view(np.uint32)
@@ -167,6 +167,41 @@ def _index_ranges(idx) -> str:
     return "[" + ", ".join(runs) + "]"
 
 
+def _row_scans(mask: np.ndarray) -> tuple:
+    """``(first_after(y, x), last_before(y, x))``: per row ``y`` of ``mask``, the first True column at or
+    after ``x`` (a value past ``x``'s row end when there is none) and the last at or before ``x`` (-1
+    when none), for arrays of in-range ``y`` and ``x``.
+
+    The scans cover only the box of the True entries (outside it every row is empty), in int32 with a
+    sentinel row and column for the queries that fall outside: the meadow layers of the 20,000-skeleton
+    demo are mostly transparent, and full-layer int64 scans were most of the drawing list's time.
+    """
+    h, w = mask.shape
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols_any = np.flatnonzero(mask.any(axis=0))
+    y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols_any[0]), int(cols_any[-1]) + 1
+    sub = mask[y0:y1, x0:x1]
+    sw = x1 - x0
+    none_after = np.int32(w)
+    cols = np.arange(x0, x1, dtype=np.int32)
+    nxt = np.full((y1 - y0 + 1, sw + 1), none_after, np.int32)        # last row and column: none
+    nxt[:-1, :-1] = np.minimum.accumulate(np.where(sub, cols, none_after)[:, ::-1], axis=1)[:, ::-1]
+    prv = np.full((y1 - y0 + 1, sw + 1), -1, np.int32)               # last row and first column: none
+    prv[:-1, 1:] = np.maximum.accumulate(np.where(sub, cols, np.int32(-1)), axis=1)
+
+    def row_index(y):
+        yy = y - y0
+        return np.where((yy >= 0) & (yy < y1 - y0), yy, y1 - y0)
+
+    def first_after(y, x):
+        return nxt[row_index(y), np.clip(x - x0, 0, sw)].astype(np.int64)
+
+    def last_before(y, x):
+        return prv[row_index(y), np.clip(x - x0 + 1, 0, sw)].astype(np.int64)
+
+    return first_after, last_before
+
+
 def support_windows(rest, triangles, texture) -> np.ndarray:
     """Per triangle, the box of the non-zero texels its pixels can sample.
 
@@ -200,10 +235,7 @@ def support_windows(rest, triangles, texture) -> np.ndarray:
     h, w = mask.shape
     if T == 0 or not mask.any():
         return out
-    cols = np.arange(w)
-    # Per row: the first non-zero column at or after x, and the last at or before x.
-    nxt = np.minimum.accumulate(np.where(mask, cols, w)[:, ::-1], axis=1)[:, ::-1]
-    prv = np.maximum.accumulate(np.where(mask, cols, -1), axis=1)
+    first_after, last_before = _row_scans(mask)
     r = np.asarray(rest, np.float64)[triangles]                   # (T, 3, 2)
     bx0 = np.floor(r[..., 0].min(axis=1)).astype(np.int64) - 1
     by0 = np.floor(r[..., 1].min(axis=1)).astype(np.int64) - 1
@@ -221,7 +253,7 @@ def support_windows(rest, triangles, texture) -> np.ndarray:
     for k in range(int(heights.max(initial=0))):
         sel = np.flatnonzero(heights > k)
         y = by0[sel] + k
-        left, right = nxt[y, bx0[sel]], prv[y, bx1[sel]]
+        left, right = first_after(y, bx0[sel]), last_before(y, bx1[sel])
         has = left <= bx1[sel]
         hit = sel[has]
         sx0[hit] = np.minimum(sx0[hit], left[has])
@@ -311,14 +343,46 @@ def _crop(tex: np.ndarray, cx0: int, cy0: int, cw: int, ch: int) -> np.ndarray:
     return out
 
 
-def _pack_layers(textures, precision: str, float_budget: int):
+def reader_codes(codes: np.ndarray, tables, lut: np.ndarray, filled: np.ndarray) -> np.ndarray | None:
+    """An 8-bit layer as the reader decoded it: its codes, with the table entries of its alpha codes
+    taken from the reader's decode (``io.images.u8_decode_tables``, the floats the reader gives for
+    those codes, bit for bit), so nothing is recovered from floats. None when an entry another layer
+    filled disagrees (every 8-bit sRGB file agrees: one conversion).
+
+    Parameters
+    ----------
+    codes : ndarray (h, w, 4) uint8
+        Colour codes and alpha code per texel (``io.images.ImageTexels.codes``).
+    tables : io.images.U8Tables
+        ``colour[(a << 8) + c]`` and ``alpha[a]``.
+    lut, filled : ndarray (LUT8_ALPHA + 256,)
+        As :func:`srgb8_texels`; updated only on success.
+    """
+    c = np.asarray(codes)
+    # The entries of every alpha code the file can hold: all of them, or 255 alone for a file without
+    # alpha (its table's other rows are unused zeros). No count of the codes used: the table is exact.
+    used_a = np.arange(256) if tables.alpha_ch >= 0 else np.array([255])
+    used_c = ((used_a[:, None] << 8) + np.arange(256)).reshape(-1)
+    keys = np.concatenate([used_c, LUT8_ALPHA + used_a])
+    vals = np.concatenate([tables.colour[used_c], tables.alpha[used_a]]).astype(np.float32).view(np.uint32)
+    known = filled[keys]
+    if np.any(lut.view(np.uint32)[keys[known]] != vals[known]):
+        return None
+    lut.view(np.uint32)[keys] = vals
+    filled[keys] = True
+    return c
+
+
+def _pack_layers(textures, precision: str, float_budget: int, eight_bit=None):
     """Crop and pack every layer; return ``(tex_info, texels, texels8, lut8, precision, layer_texels)``."""
     tex_info = np.zeros((max(len(textures), 1), 8), np.int32)
     lut8, filled = new_lut8()
     crops, texels8, kinds = [], [], []
     base = base8 = 0
+    eight_bit = list(eight_bit) if eight_bit is not None else [None] * len(textures)
     for i, tex in enumerate(textures):
-        box = support_box(tex)
+        read = eight_bit[i]
+        box = support_box(tex) if read is None else read.box    # the reader's box: its visible texels
         if box is None:
             kinds.append("empty")
             tex_info[i] = (base, 0, 0, 0, 0, 0, 0, 0)
@@ -326,16 +390,23 @@ def _pack_layers(textures, precision: str, float_budget: int):
         x0, y0, x1, y1 = box
         cx0, cy0 = x0 - TEX_BORDER, y0 - TEX_BORDER
         cw, ch = x1 - x0 + 2 * TEX_BORDER, y1 - y0 + 2 * TEX_BORDER
-        codes = srgb8_texels(np.asarray(tex)[y0:y1, x0:x1], lut8, filled) if precision == "auto" else None
-        if codes is not None:
+        floats = tex if read is None else None
+        found = None
+        if precision == "auto" and read is not None:
+            found = reader_codes(read.codes[y0:y1, x0:x1], read.tables, lut8, filled)
+        if precision == "auto" and found is None:
+            floats = np.asarray(tex if read is None else read.texels)
+            found = srgb8_texels(floats[y0:y1, x0:x1], lut8, filled)
+        if found is not None:
             crop = np.zeros((ch, cw, 4), np.uint8)           # the border decodes to zero (lut8[0] = 0)
-            crop[TEX_BORDER:TEX_BORDER + y1 - y0, TEX_BORDER:TEX_BORDER + x1 - x0] = codes
+            crop[TEX_BORDER:TEX_BORDER + y1 - y0, TEX_BORDER:TEX_BORDER + x1 - x0] = found
             texels8.append(crop.reshape(-1, 4))
             kinds.append("srgb8")
             tex_info[i] = (base8, cx0, cy0, cw, ch, 1, 0, 0)
             base8 += cw * ch
             continue
-        crops.append(_crop(np.asarray(tex, np.float32), cx0, cy0, cw, ch).reshape(-1, 4))
+        floats = np.asarray(read.texels if floats is None else floats, np.float32)
+        crops.append(_crop(floats, cx0, cy0, cw, ch).reshape(-1, 4))
         kinds.append(None)
         tex_info[i] = (base, cx0, cy0, cw, ch, 0, 0, 0)
         base += cw * ch
@@ -367,7 +438,8 @@ def _drawing_list(meshes, textures):
     return triangles, window.reshape(-1, 4)
 
 
-def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_bytes: int | None = None) -> TextureAtlas:
+def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_bytes: int | None = None,
+                eight_bit=None) -> TextureAtlas:
     """The texture atlas of ``scene``'s layers.
 
     Parameters
@@ -384,6 +456,11 @@ def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_byte
         "half": every layer so.
     memory_bytes : int, optional
         The device's memory: "auto" keeps float4 textures within a quarter of it, too.
+    eight_bit : list of (io.images.ImageTexels or None), optional
+        Per layer, what the reader read of an 8-bit file (its codes and their decode), else None. Such a
+        layer's entry in ``textures`` may be those codes instead of floats (colour codes 0 where the
+        alpha code is, so only its visible texels are non-zero, which is all the drawing list reads);
+        it is stored 8-bit from its codes (:func:`reader_codes`), its floats decoded only if needed.
 
     Returns
     -------
@@ -395,7 +472,7 @@ def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_byte
         raise ValueError(f"need one texture and one mesh per layer: {len(scene.layers)} layers, "
                          f"{len(textures)} textures, {len(meshes)} meshes")
     budget = TEXTURE_FLOAT_BUDGET_BYTES if memory_bytes is None else min(memory_bytes // 4, TEXTURE_FLOAT_BUDGET_BYTES)
-    tex_info, texels, texels8, lut8, precision, kinds = _pack_layers(textures, precision, budget)
+    tex_info, texels, texels8, lut8, precision, kinds = _pack_layers(textures, precision, budget, eight_bit)
     triangles, tri_window = _drawing_list(meshes, textures)
     return TextureAtlas(
         layer_offset=np.array([layer.offset for layer in scene.layers], np.float64).reshape(-1, 2),
