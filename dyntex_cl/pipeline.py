@@ -78,12 +78,13 @@ def prepare(scene: Scene, runtime) -> PreparedRig:
     textures fit as float or as half)."""
     rig = build_rig(scene)
     reads = [read_layer_texels(layer.image, layer.subimage) for layer in scene.layers]
-    # An 8-bit layer stays its codes (visible where a code is not 0): meshes and the drawing list read
+    # An 8-bit or 16-bit layer stays its codes (visible where a code is not 0): meshes and the drawing list read
     # visibility only, and the atlas stores the codes, so its floats are never decoded (issue 11).
-    eight_bit = [r if r.codes is not None else None for r in reads]
+    coded = [r if r.codes is not None else None for r in reads]
     textures = [r.codes if r.codes is not None else r.texels for r in reads]
     meshes = tuple(build_meshes(scene, rig, textures))
-    atlas = build_atlas(scene, textures, list(meshes), memory_bytes=runtime.memory_bytes(), eight_bit=eight_bit)
+    atlas = build_atlas(scene, textures, list(meshes), memory_bytes=runtime.memory_bytes(), coded=coded,
+                        fp64=runtime.has_fp64)
     return PreparedRig(scene=scene, rig=rig, meshes=meshes, atlas=atlas, background=load_background(scene),
                        plan=plan_motion(runtime, scene, rig))
 

@@ -9,7 +9,7 @@ import pytest
 from dyntex_cl.io.images import read_image_texels
 from dyntex_cl.io.writer import write_image
 from dyntex_cl.mesh.meshes import build_meshes
-from dyntex_cl.raster.atlas import build_atlas
+from dyntex_cl.raster.atlas import build_atlas, decode_srgb16
 from dyntex_cl.scene.parse import load_scene
 from dyntex_cl.scene.rig import build_rig
 
@@ -19,7 +19,9 @@ def decoded(atlas) -> list:
     out = []
     for info in atlas.tex_info:
         base, _, _, w, h, is8 = (int(v) for v in info[:6])
-        if is8:
+        if is8 == 2:
+            f = decode_srgb16(atlas.texels16[base:base + w * h], atlas.lut16)
+        elif is8:
             t = np.asarray(atlas.texels8[base:base + w * h], np.intp)
             row = t[:, 3] << 8
             f = np.stack([atlas.lut8[row + t[:, 0]], atlas.lut8[row + t[:, 1]], atlas.lut8[row + t[:, 2]],
@@ -72,3 +74,24 @@ def test_a_layer_whose_table_entries_disagree_falls_back_to_floats(tmp_path):
     lut2[key], filled2[key] = np.float32(0.5), True
     assert reader_codes(read.codes, read.tables, lut2, filled2) is None
     assert not filled2[(128 << 8) + 100]                   # nothing filled on failure
+
+
+def test_16bit_atlas_from_codes_equals_atlas_from_floats(tmp_path):
+    """16-bit layers stored from the reader's codes ("srgb16", with fp64) decode to the float atlas's
+    texels bit for bit, with the same crops and drawing list; without fp64 they are float texels."""
+    from test_raster import png16_layer
+
+    rng = np.random.default_rng(6)
+    reads = [png16_layer(tmp_path, rng, 20, 26, "a.png", hole=True), png16_layer(tmp_path, rng, 12, 9, "b.png")]
+    from conftest import scene_of
+    from test_raster import grid_mesh, plain_mesh
+
+    scene = scene_of(40, 30, [((0, 0), []), ((3, 2), [])])
+    meshes = [plain_mesh(i, *grid_mesh(-1, -1, 6, 5, 6)) for i in range(2)]
+    old = build_atlas(scene, [r.texels for r in reads], meshes, precision="float")
+    new = build_atlas(scene, [r.codes for r in reads], meshes, coded=reads, fp64=True)
+    assert new.layer_texels == ["srgb16", "srgb16"] and old.layer_texels == ["float", "float"]
+    for (box_a, a), (box_b, b) in zip(decoded(old), decoded(new)):
+        assert box_a == box_b and np.array_equal(a, b)
+    assert np.array_equal(old.triangles, new.triangles) and np.array_equal(old.tri_window, new.tri_window)
+    assert build_atlas(scene, [r.codes for r in reads], meshes, eight_bit=reads).layer_texels == ["float", "float"]

@@ -339,14 +339,66 @@ def test_8bit_files_decode_by_table_exactly_as_the_float_path(tmp_path, monkeypa
 
 
 def test_8bit_table_is_not_used_where_it_cannot_be_exact(tmp_path):
-    """Associated-alpha sRGB TIFF (colour divided by alpha before decoding) and 16-bit files keep the
-    float path: no codes."""
+    """Associated-alpha sRGB TIFF (colour divided by alpha before decoding) keeps the float path: no codes;
+    a 16-bit file is read as 16-bit codes, never through the 8-bit table."""
     from dyntex_cl.io import images
 
     px16 = (np.arange(4 * 5 * 4).reshape(4, 5, 4) * 997 % 65536).astype(np.uint16)
     write_image(tmp_path / "a.png", px16, unassociated=True)
-    assert images.read_image_texels(tmp_path / "a.png").codes is None
+    read16 = images.read_image_texels(tmp_path / "a.png")
+    assert read16.codes.dtype == np.uint16 and isinstance(read16.tables, images.U16Tables)
     spec = oiio.ImageSpec(8, 8, 4, oiio.UINT8)
     spec.attribute("oiio:ColorSpace", "sRGB")
     assert images.u8_decode_tables(spec, associated=True) is None
     assert images.u8_decode_tables(spec, associated=False) is not None
+
+
+def _every_16bit_code(channels: int) -> np.ndarray:
+    """A 256 x 256 x 5 image (five bands, stacked) holding every 16-bit colour code under alpha codes
+    0, 1, 257, 40000 and 65535, the other channels' codes random; then random pairs."""
+    rng = np.random.default_rng(channels)
+    c = np.arange(65536).reshape(256, 256)
+    bands = []
+    for a in (0, 1, 257, 40000, 65535):
+        rgb = np.stack([c, rng.integers(0, 65536, c.shape), rng.integers(0, 65536, c.shape)], axis=-1)
+        bands.append(np.concatenate([rgb, np.full(c.shape + (1,), a)], axis=-1))
+    bands.append(rng.integers(0, 65536, (64, 256, 4)))
+    px = np.concatenate(bands).astype(np.uint16)
+    return np.ascontiguousarray({1: px[..., :1], 2: px[..., [0, 3]], 3: px[..., :3], 4: px}[channels])
+
+
+@pytest.mark.parametrize("ext,channels", [(".png", 4), (".png", 2), (".png", 3), (".png", 1), (".tif", 4)])
+def test_16bit_files_decode_by_tables_exactly_as_the_float_path(tmp_path, monkeypatch, ext, channels):
+    """A 16-bit sRGB straight-alpha file is read as its 16-bit codes and decoded by two float64 tables
+    (float32(linear[c] * alpha[a])); every colour code under several alpha codes, and random pairs, give
+    the float path's texel bit for bit, the same box, and codes 0 exactly where the texel is empty."""
+    from dyntex_cl.io import images
+
+    px = _every_16bit_code(channels)
+    path = tmp_path / f"all{ext}"
+    write_image(path, px, unassociated=True)
+    fast = images.read_image_texels(path)
+    assert fast.bits == 16 and isinstance(fast.tables, images.U16Tables)
+    assert fast.codes.nbytes == 8 * px.shape[0] * px.shape[1]           # half float32 texels' bytes
+    with monkeypatch.context() as m:
+        m.setattr(images, "u16_decode_tables", lambda spec, associated: None)
+        slow = images.read_image_texels(path)
+    assert slow.codes is None
+    assert fast.box == slow.box
+    assert np.array_equal(fast.texels.view(np.uint32), slow.texels.view(np.uint32))
+    assert np.array_equal((fast.codes != 0).any(axis=-1), (slow.texels != 0).any(axis=-1))
+    if channels == 4:
+        ref = premultiplied_ref(px[..., :3] / 65535.0, px[..., 3] / 65535.0)
+        np.testing.assert_allclose(fast.texels, ref, atol=TOL)
+
+
+def test_16bit_tables_refuse_what_they_cannot_decode_exactly(tmp_path):
+    """Associated alpha (an associated TIFF), a linear colour space: floats, no codes."""
+    from dyntex_cl.io import images
+
+    spec = oiio.ImageSpec(8, 8, 4, oiio.UINT16)
+    spec.attribute("oiio:ColorSpace", "sRGB")
+    assert images.u16_decode_tables(spec, associated=True) is None
+    assert images.u16_decode_tables(spec, associated=False) is not None
+    spec.attribute("oiio:ColorSpace", "lin_rec709_scene")
+    assert images.u16_decode_tables(spec, associated=False) is None

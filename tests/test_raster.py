@@ -86,9 +86,11 @@ def blob_texture(rng, h, w, n=3):
     return tex.astype(np.float32)
 
 
-def make_rasterizer(rt, scene, textures, meshes, *, texture_precision="auto", **kwargs):
-    """The rasterizer of ``scene`` as the pipeline builds it: its atlas, its background loaded."""
-    atlas = build_atlas(scene, textures, meshes, precision=texture_precision, memory_bytes=rt.memory_bytes())
+def make_rasterizer(rt, scene, textures, meshes, *, texture_precision="auto", coded=None, **kwargs):
+    """The rasterizer of ``scene`` as the pipeline builds it: its atlas (``coded``: the reads of 8-bit and
+    16-bit layers, stored from their codes), its background loaded."""
+    atlas = build_atlas(scene, textures, meshes, precision=texture_precision, memory_bytes=rt.memory_bytes(),
+                        coded=coded, fp64=rt.has_fp64)
     return Rasterizer(rt, scene, atlas, meshes, load_background(scene), **kwargs)
 
 
@@ -689,6 +691,26 @@ def png8_layer(tmp_path, rng, h, w, name, hole=False):
     return read_image(tmp_path / name)
 
 
+def png16_layer(tmp_path, rng, h, w, name, hole=False, channels=4):
+    """A 16-bit straight sRGB PNG (``png8_layer``'s shape, 16-bit codes: every alpha level of a soft rim)
+    read back as the renderer reads layers (``io.images.ImageTexels`` with its 16-bit codes)."""
+    from dyntex_cl.io.images import read_image_texels
+
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    d = np.hypot((xx - w / 2) / (0.45 * w), (yy - h / 2) / (0.45 * h))
+    alpha = np.clip((1.0 - d) * 4.0, 0.0, 1.0)
+    if hole:
+        alpha = np.where(d < 0.25, 0.0, alpha)
+    img = np.zeros((h, w, 4), np.uint16)
+    img[..., :3] = rng.integers(0, 65536, (h, w, 3))
+    img[..., 3] = np.round(alpha * 65535)
+    img[img[..., 3] == 0] = 0
+    write_image(tmp_path / name, np.ascontiguousarray(img[..., :channels]), unassociated=True)
+    read = read_image_texels(tmp_path / name)
+    assert read.bits == 16
+    return read
+
+
 def overlapping_layers(rng, textures, W, H, nframes=3):
     """Deformed meshes of ``textures`` over the frame, each with a fold; (meshes, vertices (F, V, 2), layers
     for reference_raster of frame 0). Fine grids on some layers put more triangles in a tile than one flush
@@ -718,7 +740,7 @@ def frames_of(rt, scene, textures, meshes, verts, **kwargs):
 
 
 @pytest.mark.parametrize("item_px", [None, 1, 4])
-@pytest.mark.parametrize("texels", ["8-bit", "float"])
+@pytest.mark.parametrize("texels", ["8-bit", "16-bit", "float"])
 def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels):
     """"spans", "fragments" and "fragments" skipping transparent and hidden samples render the same frames,
     bit for bit, in both work layouts (item_px 1 is the GPU one) and within tolerance of reference_raster:
@@ -726,8 +748,12 @@ def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels
     than one flush holds, partial tiles at the frame's edges."""
     W, H = 45, 37
     rng = np.random.default_rng(17)
+    coded = None
     if texels == "8-bit":
         textures = [png8_layer(tmp_path, rng, 28 + 2 * i, 34 - i, f"l{i}.png", hole=i == 4) for i in range(10)]
+    elif texels == "16-bit":
+        coded = [png16_layer(tmp_path, rng, 28 + 2 * i, 34 - i, f"l{i}.png", hole=i == 4) for i in range(10)]
+        textures = [r.texels for r in coded]
     else:
         textures = [blob_texture(rng, 28 + 2 * i, 34 - i) for i in range(10)]
     meshes, verts, layers = overlapping_layers(rng, textures, W, H)
@@ -735,9 +761,12 @@ def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels
     outs = {}
     for algo, skip in (("spans", False), ("fragments", False), ("fragments", True)):
         ra, outs[algo, skip] = frames_of(rt, scene, textures, meshes, verts, item_px=item_px,
-                                         tile_algo=algo, skip=skip, texture_precision="auto")
-        assert ra.tile_algo == algo and ra.skip == (algo == "fragments" and skip)
+                                         tile_algo=algo, skip=skip, texture_precision="auto", coded=coded)
+        assert ra.tile_algo == algo and ra.skip == (algo == "fragments" and skip and texels != "16-bit")
         assert (ra.atlas.layer_texels[0] == "srgb8") == (texels == "8-bit")
+        assert (ra.atlas.layer_texels[0] == "srgb16") == (texels == "16-bit" and rt.has_fp64)
+    if texels == "16-bit":            # and the same bits as float4 texels of the reader's floats
+        _, outs["float4"] = frames_of(rt, scene, textures, meshes, verts, item_px=item_px, texture_precision="float")
     base = outs["spans", False]
     for key, out in outs.items():
         assert np.array_equal(out.view(np.uint32), base.view(np.uint32)), f"{key} differs from spans"

@@ -212,10 +212,11 @@ def cmd_check(args) -> int:
         sub = f"#{layer.subimage}" if layer.subimage is not None else ""
         print(f"  [{i}] {layer.name}: {layer.image.name}{sub} {layer.width}x{layer.height} at "
               f"({layer.offset[0]:g}, {layer.offset[1]:g}), {len(layer.skeletons)} skeletons")
-    from ..io.layered import read_layer
+    from ..io.layered import read_layer_texels
     from ..raster.atlas import texel_report
 
-    print(f"texels    {texel_report([read_layer(layer.image, layer.subimage) for layer in scene.layers])}")
+    reads = [read_layer_texels(layer.image, layer.subimage) for layer in scene.layers]
+    print(f"texels    {texel_report(reads)}")
     sk = scene.skeletons
     levels = depth_order(scene)
     print(f"skeletons {len(sk)} ({sum(s.modes for s in sk)} modes; {len(levels)} level(s) of parents)")

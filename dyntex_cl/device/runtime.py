@@ -202,6 +202,10 @@ class Runtime:
         self.queue = cl.CommandQueue(self.ctx)
         self.tunables = tunables_for(self.device)
         self.is_cpu = bool(self.device.type & cl.device_type.CPU)
+        try:                            # cl_khr_fp64: 16-bit texels are decoded in double precision
+            self.has_fp64 = bool(self.device.double_fp_config)
+        except cl.Error:
+            self.has_fp64 = False
         self._programs: dict = {}
         self._kernels: dict = {}
         self._build_lock = threading.Lock()

@@ -148,12 +148,13 @@ class ImageTexels:
         Premultiplied linear RGBA (for an 8-bit file decoded from ``codes`` on first use).
     box : tuple or None
         ``(x0, y0, x1, y1)`` (exclusive ends) of the texels that are not +0.0 bit for bit; None if none.
-    codes : ndarray (H, W, 4) uint8 or None
-        For an 8-bit sRGB file: the straight colour codes and the alpha code of each texel (colour codes
-        0 where the alpha code is 0, so a texel is visible exactly when a code is not 0), such that
-        ``texels`` is the decode of them by ``tables`` bit for bit. None for every other file.
-    tables : U8Tables or None
-        The decode of ``codes`` (:func:`u8_decode_tables`).
+    codes : ndarray (H, W, 4) uint8 or uint16, or None
+        For an 8-bit or 16-bit sRGB straight-alpha file: the straight colour codes and the alpha code of
+        each texel (colour codes 0 where the alpha code is 0, so a texel is visible exactly when a code
+        is not 0), such that ``texels`` is the decode of them by ``tables`` bit for bit. None for every
+        other file.
+    tables : U8Tables, U16Tables or None
+        The decode of ``codes`` (:func:`u8_decode_tables`, :func:`u16_decode_tables`).
     """
 
     def __init__(self, texels, box, codes=None, tables=None):
@@ -162,8 +163,14 @@ class ImageTexels:
     @property
     def texels(self) -> np.ndarray:
         if self._texels is None:
-            self._texels = decode_u8(self.codes, self.tables, self.box)
+            decode = decode_u16 if isinstance(self.tables, U16Tables) else decode_u8
+            self._texels = decode(self.codes, self.tables, self.box)
         return self._texels
+
+    @property
+    def bits(self) -> int:
+        """8 or 16 for a file read as its codes, else 0."""
+        return 0 if self.codes is None else 8 * self.codes.dtype.itemsize
 
 
 def decode_u8(codes: np.ndarray, tables, box) -> np.ndarray:
@@ -176,6 +183,20 @@ def decode_u8(codes: np.ndarray, tables, box) -> np.ndarray:
         key = np.left_shift(c[..., 3:], 8, dtype=np.uint16) | c[..., :3]
         out[y0:y1, x0:x1, :3] = tables.colour[key]
         out[y0:y1, x0:x1, 3] = tables.alpha[c[..., 3]]
+    return out
+
+
+def decode_u16(codes: np.ndarray, tables, box) -> np.ndarray:
+    """Float32 premultiplied linear RGBA of 16-bit ``codes`` by ``tables`` (:func:`u16_decode_tables`):
+    colour ``float32(linear[c] * alpha[a])``, alpha ``float32(alpha[a])`` (float64 products), zero outside
+    ``box``."""
+    out = np.zeros(codes.shape, np.float32)
+    if box is not None:
+        x0, y0, x1, y1 = box
+        c = codes[y0:y1, x0:x1]
+        a = tables.alpha[c[..., 3]]
+        out[y0:y1, x0:x1, :3] = tables.linear[c[..., :3]] * a[..., None]
+        out[y0:y1, x0:x1, 3] = a
     return out
 
 
@@ -219,13 +240,17 @@ def read_image_texels(path, subimage: str | None = None, *, opacity_of=None) -> 
     if opacity_of is not None and index > 0:
         opacity = np.float32(opacity_of(index))
     tables = None
-    if spec.format.basetype == oiio.UINT8 and (opacity is None or opacity == 1.0):
-        tables = u8_decode_tables(spec, associated)
+    if opacity is None or opacity == 1.0:
+        if spec.format.basetype == oiio.UINT8:
+            tables = u8_decode_tables(spec, associated)
+        elif spec.format.basetype == oiio.UINT16:
+            tables = u16_decode_tables(spec, associated)
     W, H, nch = spec.width, spec.height, spec.nchannels
     # np.zeros maps zero pages lazily: rows and columns never written cost no memory
     out = np.zeros((H, W, 4), np.float32) if tables is None else None
-    codes = np.zeros((H, W, 4), np.uint8) if tables is not None else None
-    fmt = oiio.UINT8 if tables is not None else oiio.FLOAT
+    code_type = np.uint16 if isinstance(tables, U16Tables) else np.uint8
+    codes = np.zeros((H, W, 4), code_type) if tables is not None else None
+    fmt = oiio.FLOAT if tables is None else oiio.UINT16 if code_type is np.uint16 else oiio.UINT8
     bad = 0
     box = None
     try:
@@ -241,7 +266,7 @@ def read_image_texels(path, subimage: str | None = None, *, opacity_of=None) -> 
                 why = (inp.geterror() or oiio.geterror()).strip() or "the file is truncated or corrupt"
                 raise InputError(f"cannot read the pixels of {path}: {why}")
             if tables is not None:
-                b = _store_codes(codes, y0, np.asarray(pix, np.uint8).reshape(y1 - y0, W, nch), tables)
+                b = _store_codes(codes, y0, np.asarray(pix, code_type).reshape(y1 - y0, W, nch), tables)
             else:
                 pix = np.asarray(pix, dtype=np.float64).reshape(y1 - y0, W, nch)
                 finite = np.isfinite(pix).all(axis=-1)
@@ -334,11 +359,12 @@ def u8_decode_tables(spec, associated: bool) -> U8Tables | None:
     return _U8_TABLES[key]
 
 
-def _store_codes(codes: np.ndarray, y0: int, pix: np.ndarray, tables: U8Tables):
-    """Store a band of 8-bit texels (rows, W, C) as RGBA codes; return its box of non-empty texels.
+def _store_codes(codes: np.ndarray, y0: int, pix: np.ndarray, tables):
+    """Store a band of 8-bit or 16-bit texels (rows, W, C) as RGBA codes; return its box of non-empty texels.
 
-    A texel is empty (+0.0 in every channel once decoded, :func:`u8_decode_tables` makes sure) exactly
-    when its alpha code is 0; its colour codes are stored as 0.
+    A texel is empty (+0.0 in every channel once decoded, :func:`u8_decode_tables` and
+    :func:`u16_decode_tables` make sure) exactly when its alpha code is 0; its colour codes are stored
+    as 0. A file without alpha gets the opaque code (255 or 65535).
     """
     if tables.alpha_ch >= 0:
         b = _box(pix[..., tables.alpha_ch] != 0, y0)
@@ -349,11 +375,99 @@ def _store_codes(codes: np.ndarray, y0: int, pix: np.ndarray, tables: U8Tables):
     x0, ya, x1, yb = b
     sub = pix[ya - y0:yb - y0, x0:x1]
     dst = codes[ya:yb, x0:x1]
-    dst[..., 3] = 255 if tables.alpha_ch < 0 else sub[..., tables.alpha_ch]
+    dst[..., 3] = np.iinfo(codes.dtype).max if tables.alpha_ch < 0 else sub[..., tables.alpha_ch]
     visible = dst[..., 3:] != 0
     for k, ch in enumerate(tables.colour_ch):
         np.multiply(sub[..., ch], visible[..., 0], out=dst[..., k])
     return b
+
+
+@dataclass(frozen=True)
+class U16Tables:
+    """The exact decode of a 16-bit sRGB straight-alpha file's codes (:func:`u16_decode_tables`).
+
+    Colour is separable: colour code ``c`` under alpha code ``a`` decodes to ``float32(linear[c] *
+    alpha[a])`` (a float64 product rounded once), alpha to ``float32(alpha[a])``. ``linear`` (65,536,)
+    float64 is the sRGB decode of each code's float, ``alpha`` (65,536,) float64 each code's float
+    clipped to [0, 1]; ``colour_ch`` / ``alpha_ch`` as :class:`U8Tables` (opaque: alpha code 65535).
+    """
+
+    linear: np.ndarray
+    alpha: np.ndarray
+    colour_ch: tuple
+    alpha_ch: int
+
+
+_U16_TABLES: dict = {}
+U16_CHECK_ALPHAS = (0, 1, 2, 3, 255, 256, 4369, 21845, 32767, 32768, 43690, 65279, 65533, 65534, 65535)
+
+
+def _oiio_u16_floats() -> np.ndarray:
+    """The float32 OpenImageIO gives for each 16-bit code when asked for floats (its own conversion)."""
+    oiio = _oiio()
+    buf = oiio.ImageBuf(oiio.ImageSpec(65536, 1, 1, oiio.UINT16))
+    buf.set_pixels(oiio.ROI(), np.arange(65536, dtype=np.uint16).reshape(1, 65536, 1))
+    return np.asarray(buf.get_pixels(oiio.FLOAT), np.float32).reshape(65536)
+
+
+def u16_linear_alpha() -> tuple:
+    """``(linear, alpha)`` float64 (65,536,) each: per 16-bit code, the sRGB decode of its OpenImageIO
+    float (clipped to [0, 1]) and that float clipped to [0, 1], the very operations of :func:`_convert`."""
+    if "linear" not in _U16_TABLES:
+        m = _oiio_u16_floats().astype(np.float64)
+        alpha = np.clip(m, 0.0, 1.0)
+        _U16_TABLES["linear"] = (np.ascontiguousarray(srgb_to_linear(np.clip(m, 0.0, 1.0)), np.float64), alpha)
+    return _U16_TABLES["linear"]
+
+
+def u16_decode_tables(spec, associated: bool, check_alphas=U16_CHECK_ALPHAS) -> U16Tables | None:
+    """Tables decoding the codes of a 16-bit file with ``spec`` exactly as :func:`_convert` does its floats.
+
+    Four billion code pairs do not fit a table of colours per alpha as the 8-bit one does; colour is
+    separable instead (``_convert`` multiplies the float64 sRGB decode of the colour by the float64
+    alpha, then rounds to float32 once), so two tables of 65,536 float64 values decode any texel with
+    one product. That is checked here against :func:`_convert` itself on synthetic bands: every colour
+    code under each alpha code of ``check_alphas``, and every alpha code under a spread of colour codes
+    (tests/test_images.py checks more). None when the file is not sRGB, has associated alpha, keeps 2
+    colour channels apart, or when any check fails (then the file is read as floats).
+    """
+    nch, alpha_ch = spec.nchannels, spec.alpha_channel
+    if alpha_ch < 0 and nch in (2, 4):
+        alpha_ch = nch - 1
+    if not _is_srgb(spec, False) or (associated and alpha_ch >= 0) or nch < 1:
+        return None
+    colour_ch = tuple(c for c in range(nch) if c != alpha_ch)[:3]
+    if len(colour_ch) == 2:
+        return None
+    if len(colour_ch) == 1:
+        colour_ch = colour_ch * 3
+    key = (nch, alpha_ch, colour_ch, tuple(check_alphas))
+    if key not in _U16_TABLES:
+        linear, alpha = u16_linear_alpha()
+        tables = U16Tables(linear, alpha, colour_ch, alpha_ch)
+        ok = alpha[65535] == 1.0 and alpha[0] == 0.0 and bool(np.all(alpha[1:] > 0))
+        ok = ok and bool(np.all(np.isfinite(linear))) and not np.any(np.signbit(linear))
+        m = _oiio_u16_floats().astype(np.float64)
+        every = np.arange(65536)
+        spread = np.unique(np.r_[0, 1, 2, 65534, 65535, every[::4099]])
+        a_codes = np.asarray(check_alphas if alpha_ch >= 0 else [65535])
+        for a_set, c_set in ((a_codes, every), (every if alpha_ch >= 0 else a_codes, spread)):
+            if not ok:
+                break
+            pix = np.zeros((len(a_set), len(c_set), nch), np.float64)   # rows: alpha code, columns: colour
+            for ch in set(colour_ch):
+                pix[..., ch] = m[c_set][None, :]
+            if alpha_ch >= 0:
+                pix[..., alpha_ch] = m[a_set][:, None]
+            codes = np.zeros(pix.shape[:2] + (4,), np.uint16)
+            codes[..., :3] = c_set[None, :, None]
+            codes[..., 3] = a_set[:, None]
+            codes[..., :3] *= (codes[..., 3:] != 0)
+            want = _convert(pix, spec, False, associated)
+            got = decode_u16(codes, tables, (0, 0, len(c_set), len(a_set)))
+            ok = np.array_equal(want.view(np.uint32), got.view(np.uint32))
+        _U16_TABLES[key] = tables if ok else None
+    return _U16_TABLES[key]
 
 
 def _box(nz: np.ndarray, y0: int):

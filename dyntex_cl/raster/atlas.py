@@ -27,12 +27,12 @@ Examples
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields as dataclass_fields
+from dataclasses import dataclass, field, fields as dataclass_fields, replace as dataclasses_replace
 
 import numpy as np
 
 from ..color import srgb8_code, visible_texels
-from .params import LUT8_ALPHA, TEX_BORDER
+from .params import LUT8_ALPHA, LUT16_ALPHA, TEX_BORDER
 
 TEXTURE_FLOAT_BUDGET_BYTES = 1 << 30   # float4 textures up to 1 GiB (and a quarter of the device)
 WINDOW_EPS = 1.0 / 64.0          # px of slack around a triangle's sample window (rounding of u is ~1e-4)
@@ -129,27 +129,42 @@ def srgb8_texels(texture: np.ndarray, lut: np.ndarray, filled: np.ndarray) -> np
     return np.concatenate([c, a[..., None]], axis=-1).astype(np.uint8)
 
 
-def texel_report(textures) -> str:
+TEXEL_LABELS = {"srgb8": "srgb8 (uchar4, exact)", "srgb16": "srgb16 (ushort4, exact)",
+                "float": "float (float4, exact)", "half": "half (half4)", "empty": "empty"}
+
+
+def texel_report(textures, fp64: bool = True) -> str:
     """How :func:`build_atlas` (precision "auto") stores each layer, for ``dyntex check``.
 
-    8-bit layers (:func:`srgb8_texels`) as uchar4; the others as float4 while they fit
-    ``TEXTURE_FLOAT_BUDGET_BYTES`` (a device with less than 4x that memory may still pick half4).
+    ``textures``: per layer an ``io.images.ImageTexels`` (what the reader read: 8-bit and 16-bit codes
+    are seen as such) or an array of float texels. 8-bit layers as uchar4 ("srgb8"), 16-bit sRGB
+    straight-alpha layers as ushort4 ("srgb16", on a device with ``fp64``); the others as float4
+    ("float") while they fit ``TEXTURE_FLOAT_BUDGET_BYTES`` (a device with less than 4x that memory may
+    still pick "half").
     """
     lut, filled = new_lut8()
     kinds, other = [], 0
     for tex in textures:
-        box = support_box(tex)
+        read = tex if hasattr(tex, "codes") else None
+        box = support_box(tex) if read is None else read.box
         if box is None:
             kinds.append("empty")
             continue
         x0, y0, x1, y1 = box
-        if srgb8_texels(np.asarray(tex)[y0:y1, x0:x1], lut, filled) is not None:
-            kinds.append("8-bit sRGB (uchar4, exact)")
+        if read is not None and read.bits == 16 and fp64:
+            kinds.append("srgb16")
+            continue
+        if read is not None and read.bits == 8 and reader_codes(read.codes, read.tables, lut, filled) is not None:
+            kinds.append("srgb8")
+            continue
+        floats = np.asarray(tex if read is None else read.texels)
+        if srgb8_texels(floats[y0:y1, x0:x1], lut, filled) is not None:
+            kinds.append("srgb8")
         else:
             kinds.append(None)
             other += (x1 - x0 + 2 * TEX_BORDER) * (y1 - y0 + 2 * TEX_BORDER)
-    rest = "float4 (exact)" if 16 * other <= TEXTURE_FLOAT_BUDGET_BYTES else "half4"
-    kinds = [k or rest for k in kinds]
+    rest = "float" if 16 * other <= TEXTURE_FLOAT_BUDGET_BYTES else "half"
+    kinds = [TEXEL_LABELS[k or rest] for k in kinds]
     groups = {}
     for i, k in enumerate(kinds):
         groups.setdefault(k, []).append(i)
@@ -276,13 +291,22 @@ class TextureAtlas:
     layer_offset : ndarray (L, 2) float64
         Each layer's offset in the output frame, pixels.
     tex_info : ndarray (max(L, 1), 8) int32
-        Per layer ``(base texel, crop x0, crop y0, crop width, crop height, is_8bit, 0, 0)`` (raster.h).
+        Per layer ``(base texel, crop x0, crop y0, crop width, crop height, codes, 0, 0)`` (raster.h):
+        ``codes`` 0 for float / half texels, 1 for 8-bit (base indexes ``texels8``), 2 for 16-bit
+        (base indexes ``texels16``).
     texels : ndarray (N, 4) float32 or float16
         The packed crops of the layers not kept 8-bit, premultiplied linear RGBA, in ``precision``.
     texels8 : ndarray (M, 4) uint8
         The packed crops of the 8-bit layers, decoded by ``lut8``.
     lut8 : ndarray (LUT8_ALPHA + 256,) float32
         The exact decode table of the 8-bit texels (:func:`srgb8_texels`).
+    texels16 : ndarray (K, 4) uint16
+        The packed crops of the 16-bit layers: straight colour codes and the alpha code.
+    lut16 : ndarray (2 * LUT16_ALPHA,) float64, or empty without 16-bit layers
+        Their exact decode: ``lut16[c]`` the linear colour of colour code ``c``, ``lut16[LUT16_ALPHA + a]``
+        the alpha of alpha code ``a``; a texel is ``float32(lut16[c] * lut16[LUT16_ALPHA + a])`` (colour)
+        and ``float32(lut16[LUT16_ALPHA + a])`` (alpha), the reader's float32 texels bit for bit
+        (``io.images.u16_decode_tables``). The kernel computes it in double precision (``cl_khr_fp64``).
     triangles : ndarray (T, 4) int32
         The drawing list: ``(i0, i1, i2, layer)``, global vertex indices (layers' vertices
         concatenated in layer order), in drawing order.
@@ -292,7 +316,7 @@ class TextureAtlas:
     precision : str
         ``"float"`` or ``"half"``: the texels of the layers not kept 8-bit.
     layer_texels : list of str
-        Per layer ``"srgb8"``, ``"float"``, ``"half"`` or ``"empty"``.
+        Per layer ``"srgb8"``, ``"srgb16"``, ``"float"``, ``"half"`` or ``"empty"``.
     """
 
     layer_offset: np.ndarray
@@ -304,6 +328,8 @@ class TextureAtlas:
     tri_window: np.ndarray
     precision: str
     layer_texels: list
+    texels16: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.uint16))
+    lut16: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
 
     _FIELDS = ("precision", "layer_texels")
 
@@ -313,11 +339,28 @@ class TextureAtlas:
 
     @property
     def texel_count(self) -> int:
-        return len(self.texels) + len(self.texels8)
+        return len(self.texels) + len(self.texels8) + len(self.texels16)
 
     @property
     def texture_bytes(self) -> int:
-        return int(self.texels.nbytes + self.texels8.nbytes)
+        return int(self.texels.nbytes + self.texels8.nbytes + self.texels16.nbytes)
+
+    def without_srgb16(self) -> "TextureAtlas":
+        """This atlas with its 16-bit layers decoded into its float / half texels (the same values: the
+        decode is exact), for a device without double precision; itself when it has none."""
+        if "srgb16" not in self.layer_texels:
+            return self
+        tex_info = np.array(self.tex_info, copy=True)
+        parts, base = [np.asarray(self.texels)], len(self.texels)
+        for i, kind in enumerate(self.layer_texels):
+            if kind == "srgb16":
+                b, w, h = (int(v) for v in tex_info[i, [0, 3, 4]])
+                parts.append(decode_srgb16(self.texels16[b:b + w * h], self.lut16).astype(self.texels.dtype))
+                tex_info[i, 0], tex_info[i, 5] = base, 0
+                base += w * h
+        kinds = [self.precision if k == "srgb16" else k for k in self.layer_texels]
+        return dataclasses_replace(self, tex_info=tex_info, texels=np.concatenate(parts), layer_texels=kinds,
+                                   texels16=np.zeros((0, 4), np.uint16), lut16=np.zeros(0, np.float64))
 
     def to_arrays(self) -> tuple[dict, dict]:
         """``(arrays, fields)``: every array by name, and the plain fields (JSON-friendly)."""
@@ -373,12 +416,33 @@ def reader_codes(codes: np.ndarray, tables, lut: np.ndarray, filled: np.ndarray)
     return c
 
 
-def _pack_layers(textures, precision: str, float_budget: int, eight_bit=None):
-    """Crop and pack every layer; return ``(tex_info, texels, texels8, lut8, precision, layer_texels)``."""
+def decode_srgb16(codes: np.ndarray, lut16: np.ndarray) -> np.ndarray:
+    """Float32 texels of 16-bit ``codes`` (n, 4) by ``lut16`` (raster.h dt_texel16, on the host)."""
+    c = np.asarray(codes, np.intp)
+    a = np.asarray(lut16, np.float64)[LUT16_ALPHA + c[:, 3]]
+    out = np.empty(c.shape, np.float32)
+    out[:, :3] = lut16[c[:, :3]] * a[:, None]
+    out[:, 3] = a
+    return out
+
+
+def _srgb16_tables(read, lut16):
+    """The ``lut16`` of a 16-bit read (its tables, which every 16-bit sRGB file shares), or None when it
+    differs from the one already in use."""
+    mine = np.concatenate([read.tables.linear, read.tables.alpha]).astype(np.float64)
+    if lut16 is not None and not np.array_equal(lut16.view(np.uint64), mine.view(np.uint64)):
+        return None
+    return mine
+
+
+def _pack_layers(textures, precision: str, float_budget: int, eight_bit=None, fp64: bool = False):
+    """Crop and pack every layer; return ``(tex_info, texels, texels8, lut8, precision, layer_texels,
+    texels16, lut16)``."""
     tex_info = np.zeros((max(len(textures), 1), 8), np.int32)
     lut8, filled = new_lut8()
-    crops, texels8, kinds = [], [], []
-    base = base8 = 0
+    lut16 = None
+    crops, texels8, texels16, kinds = [], [], [], []
+    base = base8 = base16 = 0
     eight_bit = list(eight_bit) if eight_bit is not None else [None] * len(textures)
     for i, tex in enumerate(textures):
         read = eight_bit[i]
@@ -392,7 +456,18 @@ def _pack_layers(textures, precision: str, float_budget: int, eight_bit=None):
         cw, ch = x1 - x0 + 2 * TEX_BORDER, y1 - y0 + 2 * TEX_BORDER
         floats = tex if read is None else None
         found = None
-        if precision == "auto" and read is not None:
+        if precision == "auto" and read is not None and read.bits == 16:
+            table = _srgb16_tables(read, lut16) if fp64 else None
+            if table is not None:
+                lut16 = table
+                crop = np.zeros((ch, cw, 4), np.uint16)          # the border decodes to zero (alpha code 0)
+                crop[TEX_BORDER:TEX_BORDER + y1 - y0, TEX_BORDER:TEX_BORDER + x1 - x0] = read.codes[y0:y1, x0:x1]
+                texels16.append(crop.reshape(-1, 4))
+                kinds.append("srgb16")
+                tex_info[i] = (base16, cx0, cy0, cw, ch, 2, 0, 0)
+                base16 += cw * ch
+                continue
+        elif precision == "auto" and read is not None:
             found = reader_codes(read.codes[y0:y1, x0:x1], read.tables, lut8, filled)
         if precision == "auto" and found is None:
             floats = np.asarray(tex if read is None else read.texels)
@@ -416,7 +491,9 @@ def _pack_layers(textures, precision: str, float_budget: int, eight_bit=None):
     if precision == "half":
         texels = texels.astype(np.float16)     # round to nearest even, as vstore_half4_rte
     texels8 = np.concatenate(texels8) if texels8 else np.zeros((0, 4), np.uint8)
-    return tex_info, texels, texels8, lut8, precision, [k or precision for k in kinds]
+    texels16 = np.concatenate(texels16) if texels16 else np.zeros((0, 4), np.uint16)
+    lut16 = lut16 if lut16 is not None else np.zeros(0, np.float64)
+    return tex_info, texels, texels8, lut8, precision, [k or precision for k in kinds], texels16, lut16
 
 
 def _drawing_list(meshes, textures):
@@ -439,7 +516,7 @@ def _drawing_list(meshes, textures):
 
 
 def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_bytes: int | None = None,
-                eight_bit=None) -> TextureAtlas:
+                eight_bit=None, coded=None, fp64: bool = False) -> TextureAtlas:
     """The texture atlas of ``scene``'s layers.
 
     Parameters
@@ -456,11 +533,15 @@ def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_byte
         "half": every layer so.
     memory_bytes : int, optional
         The device's memory: "auto" keeps float4 textures within a quarter of it, too.
-    eight_bit : list of (io.images.ImageTexels or None), optional
-        Per layer, what the reader read of an 8-bit file (its codes and their decode), else None. Such a
-        layer's entry in ``textures`` may be those codes instead of floats (colour codes 0 where the
-        alpha code is, so only its visible texels are non-zero, which is all the drawing list reads);
-        it is stored 8-bit from its codes (:func:`reader_codes`), its floats decoded only if needed.
+    coded : list of (io.images.ImageTexels or None), optional
+        Per layer, what the reader read of an 8-bit or 16-bit file (its codes and their decode), else
+        None. Such a layer's entry in ``textures`` may be those codes instead of floats (colour codes 0
+        where the alpha code is, so only its visible texels are non-zero, which is all the drawing list
+        reads); it is stored from its codes (8-bit: :func:`reader_codes`; 16-bit: as they are, with
+        ``fp64``), its floats decoded only if needed. ``eight_bit`` is the same argument's older name.
+    fp64 : bool
+        Whether the device computes in double precision (``cl_khr_fp64``): 16-bit layers are stored
+        16-bit only then (their decode is a float64 product), else as float / half texels.
 
     Returns
     -------
@@ -472,9 +553,11 @@ def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_byte
         raise ValueError(f"need one texture and one mesh per layer: {len(scene.layers)} layers, "
                          f"{len(textures)} textures, {len(meshes)} meshes")
     budget = TEXTURE_FLOAT_BUDGET_BYTES if memory_bytes is None else min(memory_bytes // 4, TEXTURE_FLOAT_BUDGET_BYTES)
-    tex_info, texels, texels8, lut8, precision, kinds = _pack_layers(textures, precision, budget, eight_bit)
+    coded = coded if coded is not None else eight_bit
+    tex_info, texels, texels8, lut8, precision, kinds, texels16, lut16 = _pack_layers(
+        textures, precision, budget, coded, fp64)
     triangles, tri_window = _drawing_list(meshes, textures)
     return TextureAtlas(
         layer_offset=np.array([layer.offset for layer in scene.layers], np.float64).reshape(-1, 2),
         tex_info=tex_info, texels=texels, texels8=texels8, lut8=lut8, triangles=triangles,
-        tri_window=tri_window, precision=precision, layer_texels=kinds)
+        tri_window=tri_window, precision=precision, layer_texels=kinds, texels16=texels16, lut16=lut16)

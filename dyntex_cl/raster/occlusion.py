@@ -44,6 +44,8 @@ def skip_is_exact(atlas, bg_colour, bg_image, tri_count: int) -> bool:
     are 8-bit layers, when their decode gives exactly +0 in every channel for alpha code 0
     (:func:`tap_classes` relies on it; alpha 1 it reads from the table itself).
     """
+    if len(getattr(atlas, "texels16", ())):
+        return False                   # no tap classes for 16-bit texels: they are never skipped
     lut = np.asarray(atlas.lut8, np.float32)
     if len(atlas.texels8) and (lut[:256].view(np.uint32).any() or lut[LUT8_ALPHA:LUT8_ALPHA + 1].view(np.uint32).any()):
         return False

@@ -16,6 +16,7 @@ SUBPIXEL_LOG2 = 8           # fractional bits of the fixed-point screen position
 SUBPIXEL = 1 << SUBPIXEL_LOG2
 CODE_SHIFT = 15             # float32 bits dropped to find an 8-bit encoder bucket (dt_code8)
 LUT8_ALPHA = 65536          # where the alpha entries start in the 8-bit texel decode table
+LUT16_ALPHA = 65536         # where the alpha entries start in the 16-bit texel decode table (float64)
 OUTPUT_CODES = {"float": 0, "srgb8": 1, "half": 2}   # raster_tile.cl DT_OUTPUT per encoding
 
 # The fields of dt_raster_params, in raster.h's order and with its C layout: the float4 first, so
@@ -33,7 +34,7 @@ PARAMS_DTYPE = np.dtype({
 def raster_defines(**extra) -> dict:
     """The ``-D`` constants of every raster kernel build, plus ``extra``."""
     out = dict(DT_TEX_BORDER=TEX_BORDER, DT_SUBPIXEL_LOG2=SUBPIXEL_LOG2, DT_CODE_SHIFT=CODE_SHIFT,
-               DT_LUT8_ALPHA=LUT8_ALPHA, DT_OUT_FLOAT=OUTPUT_CODES["float"],
+               DT_LUT8_ALPHA=LUT8_ALPHA, DT_LUT16_ALPHA=LUT16_ALPHA, DT_TEX16=0, DT_OUT_FLOAT=OUTPUT_CODES["float"],
                DT_OUT_SRGB8=OUTPUT_CODES["srgb8"], DT_OUT_HALF=OUTPUT_CODES["half"])
     out.update(extra)
     return out

@@ -39,7 +39,13 @@
  * and an alpha code w, decoded by lut8[(w << 8) + code] (premultiplied linear
  * colour) and lut8[DT_LUT8_ALPHA + w] (alpha), the float32 values the host
  * reader gives, bit for bit, before any filtering: frames are identical to
- * float4 texels at a quarter of the bytes. Each crop is the layer's non-transparent
+ * float4 texels at a quarter of the bytes. A 16-bit sRGB straight-alpha layer
+ * (tex_info[l].s5 = 2, s0 indexing the ushort4 buffer tex16; only built with
+ * DT_TEX16 = 1, on a device with cl_khr_fp64) holds straight colour codes x, y, z
+ * and an alpha code w, decoded in double precision by two float64 tables:
+ * colour (float)(lut16[code] * lut16[DT_LUT16_ALPHA + w]), alpha
+ * (float)lut16[DT_LUT16_ALPHA + w], the host reader's float32 texels bit for bit
+ * (it rounds the same float64 product once) at half the bytes of float4. Each crop is the layer's non-transparent
  * box plus a DT_TEX_BORDER-texel border of zeros, so clamping a bilinear tap
  * to the crop reads zeros: the texture is transparent outside its crop.
  */
@@ -66,6 +72,15 @@
 #endif
 #ifndef DT_LUT8_ALPHA
 #error "DT_LUT8_ALPHA must be defined by the host (raster/params.py)"
+#endif
+#if !defined(DT_LUT16_ALPHA) || !defined(DT_TEX16)
+#error "DT_LUT16_ALPHA and DT_TEX16 must be defined by the host (raster/params.py, raster/rasterizer.py)"
+#endif
+#if DT_TEX16
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#define DT_LUT16_T double
+#else
+#define DT_LUT16_T float            /* unused: no layer is 16-bit */
 #endif
 #if !defined(DT_OUT_FLOAT) || !defined(DT_OUT_SRGB8) || !defined(DT_OUT_HALF)
 #error "DT_OUT_FLOAT, DT_OUT_SRGB8 and DT_OUT_HALF must be defined by the host (raster/params.py)"
@@ -147,8 +162,42 @@ DT_INLINE float4 dt_texel8(__global const uchar4 *tex8, __global const float *lu
     return (float4)(lut8[row + t.x], lut8[row + t.y], lut8[row + t.z], lut8[DT_LUT8_ALPHA + t.w]);
 }
 
+#if DT_TEX16
+/* The exact float texel of a 16-bit texel: one float64 product per colour channel, rounded once. */
+DT_INLINE float4 dt_texel16(__global const ushort4 *tex16, __global const double *lut16, int i) {
+    const ushort4 t = tex16[i];
+    const double a = lut16[DT_LUT16_ALPHA + t.w];
+    return (float4)((float)(lut16[t.x] * a), (float)(lut16[t.y] * a), (float)(lut16[t.z] * a), (float)a);
+}
+#define DT_TAPS16(tex16, lut16, info, i00, w, t00, t10, t01, t11)                       \
+    if ((info).s5 == 2) {                                                               \
+        t00 = dt_texel16((tex16), (lut16), (i00));                                      \
+        t10 = dt_texel16((tex16), (lut16), (i00) + 1);                                  \
+        t01 = dt_texel16((tex16), (lut16), (i00) + (w));                                \
+        t11 = dt_texel16((tex16), (lut16), (i00) + (w) + 1);                            \
+    } else
+#else
+#define DT_TAPS16(tex16, lut16, info, i00, w, t00, t10, t01, t11)
+#endif
+
+/* The four taps of a sample from tap index i00 in a crop of width w, of any texel kind. */
+#define DT_TAPS(tex, tex8, lut8, tex16, lut16, info, i00, w, t00, t10, t01, t11)        \
+    DT_TAPS16(tex16, lut16, info, i00, w, t00, t10, t01, t11)                           \
+    if ((info).s5) {                            /* same for every pixel of a triangle */ \
+        t00 = dt_texel8((tex8), (lut8), (i00));                                         \
+        t10 = dt_texel8((tex8), (lut8), (i00) + 1);                                     \
+        t01 = dt_texel8((tex8), (lut8), (i00) + (w));                                   \
+        t11 = dt_texel8((tex8), (lut8), (i00) + (w) + 1);                               \
+    } else {                                                                            \
+        t00 = DT_TEX_LOAD((i00), (tex));                                                \
+        t10 = DT_TEX_LOAD((i00) + 1, (tex));                                            \
+        t01 = DT_TEX_LOAD((i00) + (w), (tex));                                          \
+        t11 = DT_TEX_LOAD((i00) + (w) + 1, (tex));                                      \
+    }
+
 DT_INLINE float4 dt_sample(__global const DT_TEX_T *tex, __global const uchar4 *tex8,
-                           __global const float *lut8, int8 info, float2 u) {
+                           __global const float *lut8, __global const ushort4 *tex16,
+                           __global const DT_LUT16_T *lut16, int8 info, float2 u) {
     const int w = info.s3, h = info.s4;
     /* Texel-centre coordinates in the crop, clamped so int conversion cannot overflow. */
     const float fx = DT_CLAMP(u.x - (float)info.s1 - 0.5f, -1.0f, (float)w);
@@ -162,17 +211,7 @@ DT_INLINE float4 dt_sample(__global const DT_TEX_T *tex, __global const uchar4 *
     const float wy = DT_CLAMP(fy - (float)y0, 0.0f, 1.0f);
     const int i00 = info.s0 + y0 * w + x0;
     float4 t00, t10, t01, t11;
-    if (info.s5) {                                      /* same for every pixel of a triangle */
-        t00 = dt_texel8(tex8, lut8, i00);
-        t10 = dt_texel8(tex8, lut8, i00 + 1);
-        t01 = dt_texel8(tex8, lut8, i00 + w);
-        t11 = dt_texel8(tex8, lut8, i00 + w + 1);
-    } else {
-        t00 = DT_TEX_LOAD(i00, tex);
-        t10 = DT_TEX_LOAD(i00 + 1, tex);
-        t01 = DT_TEX_LOAD(i00 + w, tex);
-        t11 = DT_TEX_LOAD(i00 + w + 1, tex);
-    }
+    DT_TAPS(tex, tex8, lut8, tex16, lut16, info, i00, w, t00, t10, t01, t11)
     const float4 top = t00 + (t10 - t00) * wx;
     const float4 bottom = t01 + (t11 - t01) * wx;
     return top + (bottom - top) * wy;

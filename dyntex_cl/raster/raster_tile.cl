@@ -175,6 +175,8 @@ typedef struct {
     __global const int8 *tex_info;
     __global const uchar4 *tex8;
     __global const float *lut8;
+    __global const ushort4 *tex16;
+    __global const DT_LUT16_T *lut16;
     __global const uchar *class8, *classf;
     __global const int *bin;      /* this tile's sorted bin, n entries */
     int n;
@@ -223,7 +225,7 @@ DT_INLINE void dt_tile_spans(const dt_tile_args *A, float4 *acc)
                 const float px = (float)x + 0.5f;
                 const float2 u = (float2)(m.s0 * px + m.s1 * py + m.s4, m.s2 * px + m.s3 * py + m.s5);
                 const int i = (y - ry0) * DT_RASTER_ITEM_W + (x - rx0);
-                acc[i] = dt_over(dt_sample(A->tex, A->tex8, A->lut8, info, u), acc[i]);   /* back to front */
+                acc[i] = dt_over(dt_sample(A->tex, A->tex8, A->lut8, A->tex16, A->lut16, info, u), acc[i]);   /* back to front */
             }
             row0 += sy0; row1 += sy1; row2 += sy2;
         }
@@ -320,17 +322,7 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
         const int8 info = sinfo[r >> 16];
         const int i00 = F->i00[j], w = info.s3;
         float4 t00, t10, t01, t11;
-        if (info.s5) {                                      /* as dt_sample */
-            t00 = dt_texel8(A->tex8, A->lut8, i00);
-            t10 = dt_texel8(A->tex8, A->lut8, i00 + 1);
-            t01 = dt_texel8(A->tex8, A->lut8, i00 + w);
-            t11 = dt_texel8(A->tex8, A->lut8, i00 + w + 1);
-        } else {
-            t00 = DT_TEX_LOAD(i00, A->tex);
-            t10 = DT_TEX_LOAD(i00 + 1, A->tex);
-            t01 = DT_TEX_LOAD(i00 + w, A->tex);
-            t11 = DT_TEX_LOAD(i00 + w + 1, A->tex);
-        }
+        DT_TAPS(A->tex, A->tex8, A->lut8, A->tex16, A->lut16, info, i00, w, t00, t10, t01, t11)   /* as dt_sample */
         acc[i] = dt_over(dt_bilerp(t00, t10, t01, t11, F->wx[j], F->wy[j]), acc[i]);   /* back to front */
     }
 }
@@ -449,6 +441,7 @@ void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __glo
                   __global int *bins, __global const int *bin_offset, __global const int *bin_count,
                   __global const DT_TEX_T *tex, __global const int8 *tex_info,
                   __global const uchar4 *tex8, __global const float *lut8,
+                  __global const ushort4 *tex16, __global const DT_LUT16_T *lut16,
                   __global const float4 *bg_image, __global const uchar *code_lut,
                   __global const float *code_thr, __global DT_OUT_T *frames,
                   __global const uchar *class8, __global const uchar *classf)
@@ -492,7 +485,7 @@ void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __glo
             acc[(y - ry0) * DT_RASTER_ITEM_W + (x - rx0)] = dt_background(bg_colour, bg_image, x, y, width);
 
     const dt_tile_args A = {tri_edge, tri_c, tri_map, tri_bbox, tri_window, tex, tex_info, tex8, lut8,
-                            class8, classf, bin, n, (size_t)f * tri_count, rx0, ry0, rx1, ry1};
+                            tex16, lut16, class8, classf, bin, n, (size_t)f * tri_count, rx0, ry0, rx1, ry1};
 #if DT_TILE_ALGO == DT_TILE_SPANS
     dt_tile_spans(&A, acc);
 #else
@@ -507,7 +500,8 @@ void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __glo
 
 __kernel void composite_bare(const dt_raster_params P, __global const DT_TEX_T *tex,
                              __global const int8 *tex_info, __global const uchar4 *tex8,
-                             __global const float *lut8, __global const float2 *layer_offset,
+                             __global const float *lut8, __global const ushort4 *tex16,
+                             __global const DT_LUT16_T *lut16, __global const float2 *layer_offset,
                              __global const float4 *bg_image, __global float4 *frame)
 {
     const int layer_count = P.layer_count, width = P.width, height = P.height;
@@ -523,7 +517,7 @@ __kernel void composite_bare(const dt_raster_params P, __global const DT_TEX_T *
         /* Outside its crop a layer is transparent (raster.h), so skip it. */
         if (u.x >= (float)info.s1 && u.x < (float)(info.s1 + info.s3) &&
             u.y >= (float)info.s2 && u.y < (float)(info.s2 + info.s4))
-            acc = dt_over(dt_sample(tex, tex8, lut8, info, u), acc);
+            acc = dt_over(dt_sample(tex, tex8, lut8, tex16, lut16, info, u), acc);
     }
     frame[(size_t)y * width + x] = acc;
 }

@@ -141,7 +141,8 @@ class Rasterizer:
         self.width, self.height = _frame_size(scene_or_size)
         if len(meshes) != atlas.layer_count:
             raise ValueError(f"need one mesh per layer: {atlas.layer_count} layers, {len(meshes)} meshes")
-        self.atlas = atlas
+        # A device without double precision cannot decode 16-bit texels exactly: they become floats.
+        self.atlas = atlas if runtime.has_fp64 else atlas.without_srgb16()
         self.tile_size = 1 << runtime.tunables.tile_log2
         self.tiles_x = -(-self.width // self.tile_size)
         self.tiles_y = -(-self.height // self.tile_size)
@@ -172,6 +173,9 @@ class Rasterizer:
         self.tex_dev = to_device(rt, atlas.texels)
         self.tex8_dev = to_device(rt, atlas.texels8, np.uint8)
         self.lut8_dev = to_device(rt, atlas.lut8, np.float32)
+        self.tex16_dev = to_device(rt, atlas.texels16, np.uint16)
+        self.lut16_dev = to_device(rt, atlas.lut16 if len(atlas.texels16) else np.zeros(1), np.float64
+                                   if len(atlas.texels16) else np.float32)
         self.tex_info_dev = to_device(rt, atlas.tex_info, np.int32)
         self.layer_offset_dev = to_device(rt, atlas.layer_offset, np.float32)
         self.bg_dev = to_device(rt, bg_image if bg_image is not None else np.zeros((0, 4)), np.float32)
@@ -183,13 +187,14 @@ class Rasterizer:
             raise ValueError(f"item_px {item_px} must divide the tile side {self.tile_size}")
         self.item_w = self.item_h = int(item_px)
         self.items_per_tile = (self.tile_size // self.item_w) * (self.tile_size // self.item_h)
-        self._defs = raster_defines(DT_TEX_FLOAT=int(self.atlas.precision == "float"))
+        self._defs = raster_defines(DT_TEX_FLOAT=int(self.atlas.precision == "float"),
+                                    DT_TEX16=int(len(self.atlas.texels16) > 0))
         self.encoder = Encoder(self.rt, **self._defs)
         self.k_setup = self.rt.kernel("raster/raster_setup.cl", "setup_triangles",
                                       arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **self._defs)
         self._item_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
                                DT_BG_IMAGE=int(bg_is_image), **self._defs)
-        self.k_bare = self.rt.kernel("raster/raster_tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 7,
+        self.k_bare = self.rt.kernel("raster/raster_tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 9,
                                      DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, **self._item_defs)
 
     def use_tile_algo(self, tile_algo: str | None = None, skip: bool = False) -> None:
@@ -255,7 +260,7 @@ class Rasterizer:
         """``raster_tiles`` specialised for ``encoding`` (built once, kept)."""
         knl = self._k_tile.get(encoding)
         if knl is None:
-            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 18,
+            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 20,
                                  DT_OUTPUT=OUTPUT_CODES[encoding], **self._tile_defs)
             self._k_tile[encoding] = knl
         return knl
@@ -270,7 +275,7 @@ class Rasterizer:
             data(batch.tri_edge), data(batch.tri_c), data(batch.tri_map), data(batch.tri_bbox),
             data(self.tri_window_dev), data(batch.bins), data(self.binner.offsets_dev), data(batch.bin_count),
             data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
-            data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame),
+            data(self.tex16_dev), data(self.lut16_dev), data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame),
             data(self.class8_dev), data(self.classf_dev))
 
     def download(self, frame_dev, frames: int, encoding: str, out=None) -> np.ndarray:
@@ -334,7 +339,7 @@ class Rasterizer:
         """Enqueue ``composite_bare`` into device array ``frame`` (H, W, 4) float32."""
         self.k_bare(self.queue, (_round_up(self.width, 16), self.height), None, self.params(),
                     data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
-                    data(self.layer_offset_dev), data(self.bg_dev), data(frame))
+                    data(self.tex16_dev), data(self.lut16_dev), data(self.layer_offset_dev), data(self.bg_dev), data(frame))
 
 
 def _tile_algo(requested, is_cpu: bool) -> str:
