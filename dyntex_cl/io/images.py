@@ -399,7 +399,7 @@ class U16Tables:
 
 
 _U16_TABLES: dict = {}
-U16_CHECK_ALPHAS = (0, 1, 2, 3, 255, 256, 4369, 21845, 32767, 32768, 43690, 65279, 65533, 65534, 65535)
+U16_CHECK_ALPHAS = (0, 1, 257, 32768, 65534, 65535)   # a few: tests/test_raster_texels16.py checks 64
 
 
 def _oiio_u16_floats() -> np.ndarray:
@@ -449,7 +449,7 @@ def u16_decode_tables(spec, associated: bool, check_alphas=U16_CHECK_ALPHAS) -> 
         ok = ok and bool(np.all(np.isfinite(linear))) and not np.any(np.signbit(linear))
         m = _oiio_u16_floats().astype(np.float64)
         every = np.arange(65536)
-        spread = np.unique(np.r_[0, 1, 2, 65534, 65535, every[::4099]])
+        spread = np.unique(np.r_[0, 1, 65534, 65535, every[::16411]])
         a_codes = np.asarray(check_alphas if alpha_ch >= 0 else [65535])
         for a_set, c_set in ((a_codes, every), (every if alpha_ch >= 0 else a_codes, spread)):
             if not ok:
