@@ -51,9 +51,9 @@ def code_pairs(seed=3):
 
 def convert_floats(c, a):
     """What ``_convert`` (the conversion every file takes) gives for 16-bit codes, float32 (n, 4)."""
-    from dyntex_cl.io.images import _oiio_u16_floats
+    from dyntex_cl.io.images import _oiio_code_floats
 
-    m = _oiio_u16_floats().astype(np.float64)
+    m = _oiio_code_floats(np.uint16).astype(np.float64)
     out = []
     for k in range(0, len(c), 1 << 20):
         pix = np.stack([m[c[k:k + (1 << 20)]]] * 3 + [m[a[k:k + (1 << 20)]]], axis=-1)[None]

@@ -306,12 +306,34 @@ class U8Tables:
 _U8_TABLES: dict = {}
 
 
-def _oiio_u8_floats() -> np.ndarray:
-    """The float32 OpenImageIO gives for each 8-bit code when asked for floats (its own conversion)."""
+def _oiio_code_floats(dtype) -> np.ndarray:
+    """The float32 OpenImageIO gives for each code of ``dtype`` (uint8 or uint16) when asked for floats
+    (its own conversion, as ``read_scanlines(..., FLOAT)`` applies it)."""
     oiio = _oiio()
-    buf = oiio.ImageBuf(oiio.ImageSpec(256, 1, 1, oiio.UINT8))
-    buf.set_pixels(oiio.ROI(), np.arange(256, dtype=np.uint8).reshape(1, 256, 1))
-    return np.asarray(buf.get_pixels(oiio.FLOAT), np.float32).reshape(256)
+    n = np.iinfo(dtype).max + 1
+    buf = oiio.ImageBuf(oiio.ImageSpec(n, 1, 1, oiio.UINT8 if dtype == np.uint8 else oiio.UINT16))
+    buf.set_pixels(oiio.ROI(), np.arange(n, dtype=dtype).reshape(1, n, 1))
+    return np.asarray(buf.get_pixels(oiio.FLOAT), np.float32).reshape(n)
+
+
+def _alpha_channel(spec) -> int:
+    """The alpha channel :func:`_convert` reads: the file's, else the last of 2 or 4 channels, else -1."""
+    alpha_ch = spec.alpha_channel
+    if alpha_ch < 0 and spec.nchannels in (2, 4):
+        alpha_ch = spec.nchannels - 1
+    return alpha_ch
+
+
+def _coded_layout(spec, associated: bool):
+    """``(alpha_ch, colour_ch)`` of a file whose codes can be decoded by tables, else None: sRGB,
+    straight alpha (or none), one colour channel (repeated as grey) or three."""
+    nch, alpha_ch = spec.nchannels, _alpha_channel(spec)
+    if not _is_srgb(spec, False) or (associated and alpha_ch >= 0) or nch < 1:
+        return None
+    colour_ch = tuple(c for c in range(nch) if c != alpha_ch)[:3]
+    if len(colour_ch) == 2:
+        return None                                  # the third colour channel is a zero, not a code
+    return alpha_ch, colour_ch * 3 if len(colour_ch) == 1 else colour_ch
 
 
 def u8_decode_tables(spec, associated: bool) -> U8Tables | None:
@@ -324,19 +346,13 @@ def u8_decode_tables(spec, associated: bool) -> U8Tables | None:
     alpha before decoding), more than 2 colour channels kept apart, or a texel whose colour or alpha
     is -0.0 or whose zero alpha carries colour (an empty texel must decode to +0.0 everywhere).
     """
-    nch, alpha_ch = spec.nchannels, spec.alpha_channel
-    if alpha_ch < 0 and nch in (2, 4):
-        alpha_ch = nch - 1
-    if not _is_srgb(spec, False) or (associated and alpha_ch >= 0) or nch < 1:
+    layout = _coded_layout(spec, associated)
+    if layout is None:
         return None
-    colour_ch = tuple(c for c in range(nch) if c != alpha_ch)[:3]
-    if len(colour_ch) == 2:
-        return None                                  # the third colour channel is a zero, not a code
-    if len(colour_ch) == 1:
-        colour_ch = colour_ch * 3
+    (alpha_ch, colour_ch), nch = layout, spec.nchannels
     key = (nch, alpha_ch, colour_ch)
     if key not in _U8_TABLES:
-        m = _oiio_u8_floats().astype(np.float64)
+        m = _oiio_code_floats(np.uint8).astype(np.float64)
         pix = np.zeros((256, 256, nch), np.float64)     # rows: alpha code, columns: colour code
         for ch in set(colour_ch):
             pix[..., ch] = m[None, :]
@@ -402,19 +418,11 @@ _U16_TABLES: dict = {}
 U16_CHECK_ALPHAS = (0, 1, 257, 32768, 65534, 65535)   # a few: tests/test_raster_texels16.py checks 64
 
 
-def _oiio_u16_floats() -> np.ndarray:
-    """The float32 OpenImageIO gives for each 16-bit code when asked for floats (its own conversion)."""
-    oiio = _oiio()
-    buf = oiio.ImageBuf(oiio.ImageSpec(65536, 1, 1, oiio.UINT16))
-    buf.set_pixels(oiio.ROI(), np.arange(65536, dtype=np.uint16).reshape(1, 65536, 1))
-    return np.asarray(buf.get_pixels(oiio.FLOAT), np.float32).reshape(65536)
-
-
 def u16_linear_alpha() -> tuple:
     """``(linear, alpha)`` float64 (65,536,) each: per 16-bit code, the sRGB decode of its OpenImageIO
     float (clipped to [0, 1]) and that float clipped to [0, 1], the very operations of :func:`_convert`."""
     if "linear" not in _U16_TABLES:
-        m = _oiio_u16_floats().astype(np.float64)
+        m = _oiio_code_floats(np.uint16).astype(np.float64)
         alpha = np.clip(m, 0.0, 1.0)
         _U16_TABLES["linear"] = (np.ascontiguousarray(srgb_to_linear(np.clip(m, 0.0, 1.0)), np.float64), alpha)
     return _U16_TABLES["linear"]
@@ -431,23 +439,17 @@ def u16_decode_tables(spec, associated: bool, check_alphas=U16_CHECK_ALPHAS) -> 
     (tests/test_images.py checks more). None when the file is not sRGB, has associated alpha, keeps 2
     colour channels apart, or when any check fails (then the file is read as floats).
     """
-    nch, alpha_ch = spec.nchannels, spec.alpha_channel
-    if alpha_ch < 0 and nch in (2, 4):
-        alpha_ch = nch - 1
-    if not _is_srgb(spec, False) or (associated and alpha_ch >= 0) or nch < 1:
+    layout = _coded_layout(spec, associated)
+    if layout is None:
         return None
-    colour_ch = tuple(c for c in range(nch) if c != alpha_ch)[:3]
-    if len(colour_ch) == 2:
-        return None
-    if len(colour_ch) == 1:
-        colour_ch = colour_ch * 3
+    (alpha_ch, colour_ch), nch = layout, spec.nchannels
     key = (nch, alpha_ch, colour_ch, tuple(check_alphas))
     if key not in _U16_TABLES:
         linear, alpha = u16_linear_alpha()
         tables = U16Tables(linear, alpha, colour_ch, alpha_ch)
         ok = alpha[65535] == 1.0 and alpha[0] == 0.0 and bool(np.all(alpha[1:] > 0))
         ok = ok and bool(np.all(np.isfinite(linear))) and not np.any(np.signbit(linear))
-        m = _oiio_u16_floats().astype(np.float64)
+        m = _oiio_code_floats(np.uint16).astype(np.float64)
         every = np.arange(65536)
         spread = np.unique(np.r_[0, 1, 65534, 65535, every[::16411]])
         a_codes = np.asarray(check_alphas if alpha_ch >= 0 else [65535])
@@ -496,9 +498,7 @@ def _store_box(out: np.ndarray, y0: int, band: np.ndarray):
 def _convert(pix: np.ndarray, spec, is_float: bool, associated: bool) -> np.ndarray:
     """Texels of ``pix`` (rows, W, C) float64 as stored -> float32 (rows, W, 4) premultiplied linear RGBA."""
     nch = spec.nchannels
-    alpha_ch = spec.alpha_channel
-    if alpha_ch < 0 and nch in (2, 4):
-        alpha_ch = nch - 1
+    alpha_ch = _alpha_channel(spec)
     colour = [c for c in range(nch) if c != alpha_ch][:3]
     rgb = pix[..., colour]
     if rgb.shape[-1] == 1:
