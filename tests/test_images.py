@@ -310,6 +310,25 @@ def _every_code_pair(channels: int) -> np.ndarray:
     return (rgb if channels == 3 else np.concatenate([rgb, a[..., None]], axis=-1)).astype(np.uint8)
 
 
+def _coded_equals_float_path(images, monkeypatch, path, table_maker: str, channels: int, px, top: float):
+    """Read ``path`` by its codes and again with ``table_maker`` refusing (the float path): the same texels
+    bit for bit, the same box, codes 0 exactly where a texel is empty, and (RGBA) the float64 reference
+    within the reader's float32 rounding. Returns the coded read."""
+    fast = images.read_image_texels(path)
+    assert fast.codes is not None
+    with monkeypatch.context() as m:
+        m.setattr(images, table_maker, lambda spec, associated: None)
+        slow = images.read_image_texels(path)
+    assert slow.codes is None
+    assert fast.box == slow.box
+    assert np.array_equal(fast.texels.view(np.uint32), slow.texels.view(np.uint32))
+    assert np.array_equal((fast.codes != 0).any(axis=-1), (slow.texels != 0).any(axis=-1))
+    if channels == 4:
+        ref = premultiplied_ref(px[..., :3] / top, px[..., 3] / top)
+        np.testing.assert_allclose(fast.texels, ref, atol=TOL)
+    return fast
+
+
 @pytest.mark.parametrize("ext,channels", [(".png", 4), (".png", 2), (".png", 3), (".png", 1), (".tif", 4),
                                           (".tga", 4)])
 def test_8bit_files_decode_by_table_exactly_as_the_float_path(tmp_path, monkeypatch, ext, channels):
@@ -323,19 +342,8 @@ def test_8bit_files_decode_by_table_exactly_as_the_float_path(tmp_path, monkeypa
     px = np.concatenate([px, rng.integers(0, 256, (37,) + px.shape[1:], dtype=np.uint8)], axis=0)
     path = tmp_path / f"all{ext}"
     write_image(path, px, unassociated=True)
-    fast = images.read_image_texels(path)
-    assert fast.codes is not None and fast.tables is not None
-    with monkeypatch.context() as m:
-        m.setattr(images, "u8_decode_tables", lambda spec, associated: None)
-        slow = images.read_image_texels(path)
-    assert slow.codes is None
-    assert fast.box == slow.box
-    assert np.array_equal(fast.texels.view(np.uint32), slow.texels.view(np.uint32))
-    assert np.array_equal((fast.codes != 0).any(axis=-1), (slow.texels != 0).any(axis=-1))
-    # and against the independent float64 reference, to the reader's float32 rounding
-    if channels == 4:
-        ref = premultiplied_ref(px[..., :3] / 255.0, px[..., 3] / 255.0)
-        np.testing.assert_allclose(fast.texels, ref, atol=TOL)
+    fast = _coded_equals_float_path(images, monkeypatch, path, "u8_decode_tables", channels, px, 255.0)
+    assert fast.tables is not None
 
 
 def test_8bit_table_is_not_used_where_it_cannot_be_exact(tmp_path):
@@ -377,19 +385,9 @@ def test_16bit_files_decode_by_tables_exactly_as_the_float_path(tmp_path, monkey
     px = _every_16bit_code(channels)
     path = tmp_path / f"all{ext}"
     write_image(path, px, unassociated=True)
-    fast = images.read_image_texels(path)
+    fast = _coded_equals_float_path(images, monkeypatch, path, "u16_decode_tables", channels, px, 65535.0)
     assert fast.bits == 16 and isinstance(fast.tables, images.U16Tables)
     assert fast.codes.nbytes == 8 * px.shape[0] * px.shape[1]           # half float32 texels' bytes
-    with monkeypatch.context() as m:
-        m.setattr(images, "u16_decode_tables", lambda spec, associated: None)
-        slow = images.read_image_texels(path)
-    assert slow.codes is None
-    assert fast.box == slow.box
-    assert np.array_equal(fast.texels.view(np.uint32), slow.texels.view(np.uint32))
-    assert np.array_equal((fast.codes != 0).any(axis=-1), (slow.texels != 0).any(axis=-1))
-    if channels == 4:
-        ref = premultiplied_ref(px[..., :3] / 65535.0, px[..., 3] / 65535.0)
-        np.testing.assert_allclose(fast.texels, ref, atol=TOL)
 
 
 def test_16bit_tables_refuse_what_they_cannot_decode_exactly(tmp_path):

@@ -371,11 +371,7 @@ def _typed_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_nam
                               key=skey)
         if sk is None:
             sk = _skeleton_table(ctx, _typed_table(b), skey, f"{lname}-{js}", il, fps)
-        if sk.name in skel_names:
-            ctx.fail(f"{skey}.name", f"'{sk.name}' is already the name of {skel_names[sk.name]}; "
-                     "expected unique skeleton names")
-        skel_names[sk.name] = skey
-        out.append(sk)
+        out.append(_unique(ctx, sk, skey, skel_names))
     return tuple(out)
 
 
@@ -517,12 +513,17 @@ def _layer_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_nam
     for js, st in enumerate(sk_doc):
         skey = f"{layer.key}.skeletons[{js}]"
         sk = _skeleton_table(ctx, st, skey, f"{layer.name}-{js}", il, fps)
-        if sk.name in skel_names:
-            ctx.fail(f"{skey}.name", f"'{sk.name}' is already the name of {skel_names[sk.name]}; "
-                     "expected unique skeleton names")
-        skel_names[sk.name] = skey
-        out.append(sk)
+        out.append(_unique(ctx, sk, skey, skel_names))
     return tuple(out)
+
+
+def _unique(ctx: _Ctx, sk: Skeleton, skey: str, skel_names: dict) -> Skeleton:
+    """``sk``, its name recorded in ``skel_names``; an error when another skeleton has it already."""
+    if sk.name in skel_names:
+        ctx.fail(f"{skey}.name", f"'{sk.name}' is already the name of {skel_names[sk.name]}; "
+                 "expected unique skeleton names")
+    skel_names[sk.name] = skey
+    return sk
 
 
 def _check_parents(ctx: _Ctx, skeletons) -> None:
