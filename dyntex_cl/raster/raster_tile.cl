@@ -118,6 +118,17 @@ DT_INLINE float4 dt_background(const float4 bg_colour, __global const float4 *bg
 #endif
 }
 
+/* The three edge functions (raster.h) at the centre of pixel (xa, ya), in subpixels: both tile
+ * algorithms start a triangle's rows from here. */
+DT_INLINE void dt_edges_at(const int8 e, const long4 c, const int xa, const int ya, long *r0, long *r1, long *r2)
+{
+    const long px0 = (long)xa * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
+    const long py0 = (long)ya * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
+    *r0 = e.s0 * px0 + e.s3 * py0 + c.x;
+    *r1 = e.s1 * px0 + e.s4 * py0 + c.y;
+    *r2 = e.s2 * px0 + e.s5 * py0 + c.z;
+}
+
 /* Narrow [*lo, *hi] to the pixels x = xa + k of a row where the edge function
  * E = e + s k (e at x = xa, s per pixel) is >= 0: x >= xa + ceil(-e / s) for
  * s > 0, x <= xa + floor(e / -s) for s < 0, all or none for s = 0. Exact
@@ -206,11 +217,8 @@ DT_INLINE void dt_tile_spans(const dt_tile_args *A, float4 *acc)
         const float4 win = A->tri_window[t];                /* rest positions of non-zero samples */
         const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
         /* Edge functions at the first pixel centre of the box, stepped a row at a time. */
-        const long px0 = (long)xa * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
-        const long py0 = (long)ya * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
-        long row0 = e.s0 * px0 + e.s3 * py0 + c.x;
-        long row1 = e.s1 * px0 + e.s4 * py0 + c.y;
-        long row2 = e.s2 * px0 + e.s5 * py0 + c.z;
+        long row0, row1, row2;
+        dt_edges_at(e, c, xa, ya, &row0, &row1, &row2);
         const long sx0 = (long)e.s0 * DT_SUBPIXEL, sx1 = (long)e.s1 * DT_SUBPIXEL, sx2 = (long)e.s2 * DT_SUBPIXEL;
         const long sy0 = (long)e.s3 * DT_SUBPIXEL, sy1 = (long)e.s4 * DT_SUBPIXEL, sy2 = (long)e.s5 * DT_SUBPIXEL;
         for (int y = ya; y <= yb; ++y) {
@@ -351,11 +359,8 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
     const float8 m = A->tri_map[rec];
     const float4 win = A->tri_window[t];
     const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
-    const long px0 = (long)xa * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
-    const long py0 = (long)ya * DT_SUBPIXEL + DT_HALF_SUBPIXEL;
-    long row0 = e.s0 * px0 + e.s3 * py0 + c.x;
-    long row1 = e.s1 * px0 + e.s4 * py0 + c.y;
-    long row2 = e.s2 * px0 + e.s5 * py0 + c.z;
+    long row0, row1, row2;
+    dt_edges_at(e, c, xa, ya, &row0, &row1, &row2);
     const dt_intv lane = DT_LANE_IDS;
     const dt_longv lanel = dt_convert_longv(lane);
     const dt_floatv lanef = dt_convert_floatv(lane);
