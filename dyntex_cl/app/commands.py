@@ -159,6 +159,7 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
 
 #: ``dyntex serve`` sets a dict here: device stages kept per prepared-rig key across its jobs
 RENDERER_CACHE: dict | None = None
+KEEP_RENDERERS = 2               # prepared rigs whose device stages a server keeps
 
 
 def _renderer_for(rt, prepared, cache) -> Renderer:
@@ -172,7 +173,7 @@ def _renderer_for(rt, prepared, cache) -> Renderer:
     else:
         renderer.timings = {k: 0.0 for k in renderer.timings}
     RENDERER_CACHE[key] = renderer                 # most recently used last
-    while len(RENDERER_CACHE) > 2:
+    while len(RENDERER_CACHE) > KEEP_RENDERERS:
         RENDERER_CACHE.pop(next(iter(RENDERER_CACHE)))
     return renderer
 

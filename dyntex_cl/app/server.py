@@ -11,9 +11,9 @@ local render writes, bit for bit; a task that finds no server renders itself.
 
 One job at a time, in the main thread (the render's own signal handling applies); a client that goes
 away or is cancelled stops its job between frames, as a signal would. Device stages are kept per
-prepared rig (at most ``KEEP_RENDERERS``), so a scene's second chunk starts at its first frame. The
-socket is a Unix socket made private to the user (0600 in a folder of its own choosing); the server
-leaves after ``--idle-timeout`` seconds without a job, on ``dyntex serve --stop`` and on SIGTERM.
+prepared rig (at most ``commands.KEEP_RENDERERS``), so a scene's second chunk starts at its first
+frame. The socket is a Unix socket made private to the user (0600 in a folder of its own choosing);
+the server leaves after ``--idle-timeout`` seconds without a job, on ``dyntex serve --stop`` and on SIGTERM.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ import time
 from ..errors import InputError
 from .client import DEVICE_ENV, FORWARDED_ENV
 
-KEEP_RENDERERS = 2
 SOCKET_PATH_MAX = 107           # bytes of sun_path, less its NUL
 
 
@@ -197,6 +196,7 @@ def serve(path: str, *, idle_timeout: float, run, ready=None) -> int:
     ``main``, told (``cli.IN_SERVER``) not to hand the job to a server again.
     """
     from ..device.runtime import Runtime
+    from ..io.writer import signal_received
     from . import commands
 
     Runtime.get()                                 # the platform and device, before the first job
@@ -221,8 +221,6 @@ def serve(path: str, *, idle_timeout: float, run, ready=None) -> int:
                 if _handle(conn, run):
                     break
             last = time.monotonic()
-            from ..io.writer import signal_received
-
             if signal_received():                 # a real SIGINT/SIGTERM reached a job: leave too
                 break
     finally:
