@@ -637,15 +637,6 @@ class _Grid:
     ext: np.ndarray         # (eh, ew) bool, non-transparent texels over that extent
 
 
-def _opaque_mask(texture) -> np.ndarray:
-    """Texels with any channel non-zero; a channel loop beats ``any(axis=-1)`` about 4x."""
-    texture = np.asarray(texture)
-    mask = texture[..., 0] != 0
-    for ch in range(1, texture.shape[-1]):
-        mask |= texture[..., ch] != 0
-    return mask
-
-
 def _grid(mask: np.ndarray, cell_px: int, margin_px: int) -> _Grid:
     """Cells aligned to texel corners, kept where their footprint dilated by the margin touches paint."""
     h, w = mask.shape
