@@ -678,17 +678,24 @@ def png8_layer(tmp_path, rng, h, w, name, hole=False):
     a soft rim, transparent outside; ``hole``: a transparent disc in the middle too."""
     from dyntex_cl.io.images import read_image
 
+    write_image(tmp_path / name, _rim_layer(rng, h, w, hole, np.uint8), unassociated=True)
+    return read_image(tmp_path / name)
+
+
+def _rim_layer(rng, h, w, hole, dtype):
+    """Straight sRGB codes of ``dtype``: random colour, an opaque interior, a soft rim, transparent outside
+    (colour 0 there), and with ``hole`` a transparent disc in the middle."""
+    top = np.iinfo(dtype).max
     yy, xx = np.mgrid[0:h, 0:w] + 0.5
     d = np.hypot((xx - w / 2) / (0.45 * w), (yy - h / 2) / (0.45 * h))
     alpha = np.clip((1.0 - d) * 4.0, 0.0, 1.0)
     if hole:
         alpha = np.where(d < 0.25, 0.0, alpha)
-    img = np.zeros((h, w, 4), np.uint8)
-    img[..., :3] = rng.integers(0, 256, (h, w, 3))
-    img[..., 3] = np.round(alpha * 255)
+    img = np.zeros((h, w, 4), dtype)
+    img[..., :3] = rng.integers(0, top + 1, (h, w, 3))
+    img[..., 3] = np.round(alpha * top)
     img[img[..., 3] == 0] = 0
-    write_image(tmp_path / name, img, unassociated=True)
-    return read_image(tmp_path / name)
+    return img
 
 
 def png16_layer(tmp_path, rng, h, w, name, hole=False, channels=4):
@@ -696,15 +703,7 @@ def png16_layer(tmp_path, rng, h, w, name, hole=False, channels=4):
     read back as the renderer reads layers (``io.images.ImageTexels`` with its 16-bit codes)."""
     from dyntex_cl.io.images import read_image_texels
 
-    yy, xx = np.mgrid[0:h, 0:w] + 0.5
-    d = np.hypot((xx - w / 2) / (0.45 * w), (yy - h / 2) / (0.45 * h))
-    alpha = np.clip((1.0 - d) * 4.0, 0.0, 1.0)
-    if hole:
-        alpha = np.where(d < 0.25, 0.0, alpha)
-    img = np.zeros((h, w, 4), np.uint16)
-    img[..., :3] = rng.integers(0, 65536, (h, w, 3))
-    img[..., 3] = np.round(alpha * 65535)
-    img[img[..., 3] == 0] = 0
+    img = _rim_layer(rng, h, w, hole, np.uint16)
     write_image(tmp_path / name, np.ascontiguousarray(img[..., :channels]), unassociated=True)
     read = read_image_texels(tmp_path / name)
     assert read.bits == 16
