@@ -8,6 +8,7 @@ Every device output a test reads is pre-filled with NaN (or a sentinel) so an un
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -758,20 +759,95 @@ def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels
     meshes, verts, layers = overlapping_layers(rng, textures, W, H)
     scene = make_scene(W, H, [(0, 0)] * len(textures), background=(0.1, 0.2, 0.3, 1.0))
     outs = {}
-    for algo, skip in (("spans", False), ("fragments", False), ("fragments", True)):
-        ra, outs[algo, skip] = frames_of(rt, scene, textures, meshes, verts, item_px=item_px,
-                                         tile_algo=algo, skip=skip, texture_precision="auto", coded=coded)
+    for algo, skip, cells, compress in (("spans", False, True, True), ("fragments", False, False, True),
+                                        ("fragments", False, True, True), ("fragments", False, True, False),
+                                        ("fragments", True, True, True)):
+        ra, outs[algo, skip, cells, compress] = frames_of(
+            rt, scene, textures, meshes, verts, item_px=item_px, tile_algo=algo, skip=skip, cells=cells,
+            compress=compress, texture_precision="auto", coded=coded)
         assert ra.tile_algo == algo and ra.skip == (algo == "fragments" and skip and texels != "16-bit")
+        assert ra.cells == (algo == "fragments" and cells and texels != "16-bit")
         assert (ra.atlas.layer_texels[0] == "srgb8") == (texels == "8-bit")
         assert (ra.atlas.layer_texels[0] == "srgb16") == (texels == "16-bit" and rt.has_fp64)
     if texels == "16-bit":            # and the same bits as float4 texels of the reader's floats
         _, outs["float4"] = frames_of(rt, scene, textures, meshes, verts, item_px=item_px, texture_precision="float")
-    base = outs["spans", False]
+    base = outs["spans", False, True, True]
     for key, out in outs.items():
         assert np.array_equal(out.view(np.uint32), base.view(np.uint32)), f"{key} differs from spans"
     ref = reference_raster(W, H, scene.background, layers)
     err = np.abs(base[1] - ref).max()
     assert err < 2e-4, f"max error {err:.3g} against reference_raster"
+
+
+def test_window_cells_drop_only_zero_samples(rt, tmp_path):
+    """support_cells clears the cells of a window whose samples are all zero (here: layers with a hole
+    and soft rims, so some cells are clear), and the fragments dropped there change no pixel, with the
+    compress-store path and the portable one; the kernel reads the cells: clearing them all blanks
+    the layers, so the comparison above could fail."""
+    W, H = 40, 34
+    rng = np.random.default_rng(29)
+    textures = [png8_layer(tmp_path, rng, 30 + 2 * i, 30 - i, f"c{i}.png", hole=True) for i in range(4)]
+    meshes, verts, _ = overlapping_layers(rng, textures, W, H, nframes=2)
+    scene = make_scene(W, H, [(0, 0)] * len(textures), background=(0.1, 0.2, 0.3, 1.0))
+    _, spans = frames_of(rt, scene, textures, meshes, verts, tile_algo="spans")
+    ra, frags = frames_of(rt, scene, textures, meshes, verts, tile_algo="fragments")
+    assert ra.cells
+    bits = ra.atlas.tri_cells[:, 0].astype(np.uint64) | (ra.atlas.tri_cells[:, 1].astype(np.uint64) << np.uint64(32))
+    assert (bits != np.uint64(2**64 - 1)).any(), "no clear cell: the test would not exercise them"
+    assert np.array_equal(frags.view(np.uint32), spans.view(np.uint32))
+    for compress in (True, False):
+        ra.use_tile_algo("fragments", cells=True, compress=compress)
+        cleared = dataclasses.replace(ra.atlas, tri_cells=ra.atlas.tri_cells * np.array([0, 0, 1, 1], np.uint32))
+        ra2 = Rasterizer(rt, scene, cleared, meshes, load_background(scene), tile_algo="fragments",
+                         compress=compress)
+        blank = run_stages(ra2, upload(rt, verts), len(verts))[1]
+        background = np.broadcast_to(np.float32(ra2.bg_colour), blank.shape)
+        assert np.array_equal(blank, background)
+
+
+def test_support_cells_are_conservative():
+    """Every rest position the kernel would put in a clear cell (its float32 cell index, emulated here)
+    has four transparent taps; and cells are clear where the window holds no visible texel."""
+    from dyntex_cl.raster.atlas import CELLS, support_cells
+
+    rng = np.random.default_rng(31)
+    h, w = 60, 70
+    mask = np.zeros((h, w), bool)
+    for _ in range(6):                                       # thin diagonal strokes: mostly empty boxes
+        x, y = rng.uniform(0, w), rng.uniform(0, h)
+        d = rng.uniform(-1, 1, 2)
+        for t in np.linspace(0, 25, 200):
+            xi, yi = int(x + d[0] * t), int(y + d[1] * t)
+            if 0 <= xi < w and 0 <= yi < h:
+                mask[yi, xi] = True
+    vy, vx = np.nonzero(mask)
+    pick = rng.integers(0, len(vx), 300)                   # windows about visible texels, and at the edges
+    size = rng.uniform(0.3, 14, (300, 2))
+    lo = np.column_stack([vx[pick], vy[pick]]) + 0.5 - size * rng.uniform(0, 1, (300, 2))
+    lo[:40] = rng.uniform(-3, 3, (40, 2))
+    window = np.column_stack([lo, lo + size]).astype(np.float32)
+    cells, scale = support_cells(window, mask)
+    assert cells.dtype == np.uint64 and scale.dtype == np.float32
+    padded = np.zeros((h + 4, w + 4), bool)                 # two transparent texels around the layer
+    padded[2:-2, 2:-2] = mask
+    clear = 0
+    for t in range(len(window)):
+        wx0, wy0, wx1, wy1 = window[t]
+        u = np.column_stack([rng.uniform(wx0, wx1, 6000), rng.uniform(wy0, wy1, 6000)]).astype(np.float32)
+        # The kernel: clamp((int)((u - w0) * scale), 0, CELLS - 1) in float32.
+        cx = np.clip(((u[:, 0] - wx0) * scale[t, 0]).astype(np.int64), 0, CELLS - 1)
+        cy = np.clip(((u[:, 1] - wy0) * scale[t, 1]).astype(np.int64), 0, CELLS - 1)
+        on = (cells[t] >> (cy * CELLS + cx).astype(np.uint64)) & np.uint64(1)
+        tx = np.clip(np.floor(u[:, 0].astype(np.float64) - 0.5).astype(np.int64), -2, w) + 2   # taps tx, tx + 1
+        ty = np.clip(np.floor(u[:, 1].astype(np.float64) - 0.5).astype(np.int64), -2, h) + 2
+        taps = padded[ty, tx] | padded[ty, tx + 1] | padded[ty + 1, tx] | padded[ty + 1, tx + 1]
+        assert not (taps & (on == 0)).any(), f"triangle {t}: a clear cell holds a visible tap"
+        clear += int((on == 0).sum())
+        x0, y0 = max(int(np.floor(wx0 - 0.5)), 0), max(int(np.floor(wy0 - 0.5)), 0)
+        x1, y1 = int(np.floor(wx1 - 0.5)) + 2, int(np.floor(wy1 - 0.5)) + 2
+        if not mask[y0:y1, x0:x1].any():
+            assert cells[t] == 0
+    assert clear > 10000, "the windows should have clear cells"
 
 
 def test_skipping_only_where_it_is_exact(rt, tmp_path, monkeypatch):

@@ -217,7 +217,77 @@ def _row_scans(mask: np.ndarray) -> tuple:
     return first_after, last_before
 
 
-def support_windows(rest, triangles, texture) -> np.ndarray:
+CELLS = 8                        # a triangle's sample window is cut into CELLS x CELLS cells (one bit each)
+CELL_EPS = 1.0 / 64.0            # px of slack around each cell (the kernel's cell index is rounded, ~1e-5)
+
+
+def support_cells(window: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per triangle, which cells of its sample window can give a non-zero sample (``raster_tile.cl``).
+
+    The window ``(u_x0, u_y0, u_x1, u_y1)`` (rest positions, layer pixels; :func:`support_windows`
+    widened) is cut into ``CELLS`` x ``CELLS`` cells of ``1 / scale`` px: a rest position ``u`` falls in
+    cell ``(clamp(int((u_x - u_x0) * scale_x), 0, CELLS - 1), ...)``, which the kernel computes in
+    float32 from the ``scale`` given here. Bit ``CELLS * cy + cx`` is set when some ``u`` of the cell,
+    widened by ``CELL_EPS`` px on every side (the kernel's index is rounded), has a bilinear tap on a
+    visible texel: its taps are the texels ``floor(u - 1/2)`` and ``+ 1`` on each axis. A sample in a
+    cell whose bit is clear reads four transparent texels and is exactly zero, so the rasterizer drops
+    it (a thin slanted blade's window box is mostly empty: about 60% of the zero samples the window
+    lets through in the 20,000-skeleton demo). Positions outside the window sample zero anyway, so the
+    clamped first and last cells need not cover them.
+
+    Parameters
+    ----------
+    window : ndarray (T, 4) float32
+        The triangles' sample windows, as stored.
+    mask : ndarray (h, w) bool
+        The layer's visible texels (:func:`dyntex_cl.color.visible_texels`).
+
+    Returns
+    -------
+    cells : ndarray (T,) uint64
+        Bit ``CELLS * cy + cx`` per cell that can be non-zero.
+    scale : ndarray (T, 2) float32
+        Cells per pixel along x and y, ``CELLS / (u_x1 - u_x0)`` rounded to float32 (0 for an empty
+        extent: every position then falls in the first cell).
+    """
+    w64 = np.asarray(window, np.float32).astype(np.float64).reshape(-1, 4)
+    T = len(w64)
+    h, w = mask.shape
+    extent = w64[:, 2:] - w64[:, :2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(extent > 0, CELLS / np.where(extent > 0, extent, 1.0), 0.0).astype(np.float32)
+    if T == 0:
+        return np.zeros(0, np.uint64), scale
+    sat = np.zeros((h + 1, w + 1), np.int32)                       # visible texels in [0, y) x [0, x)
+    np.cumsum(np.cumsum(mask, axis=0, dtype=np.int32), axis=1, out=sat[1:, 1:])
+    k = np.arange(CELLS, dtype=np.float64)
+
+    def tap_ranges(axis, size):
+        """Per triangle and cell along ``axis``, the half-open texel range its taps can read, (T, CELLS)."""
+        lo, hi = w64[:, axis], w64[:, axis + 2]
+        step = np.where(scale[:, axis] > 0, 1.0 / np.where(scale[:, axis] > 0, scale[:, axis], 1.0), 0.0)
+        a = np.maximum(lo[:, None] + k * step[:, None] - CELL_EPS, lo[:, None])
+        b = np.minimum(lo[:, None] + (k + 1) * step[:, None] + CELL_EPS, hi[:, None])
+        b = np.where(k == CELLS - 1, hi[:, None], b)            # the last cell takes the rest
+        a0 = np.clip(np.floor(a - 0.5), 0, size).astype(np.int64)
+        b1 = np.clip(np.floor(b - 0.5) + 2, 0, size).astype(np.int64)
+        return a0, np.maximum(b1, a0)
+
+    x0, x1 = tap_ranges(0, w)
+    y0, y1 = tap_ranges(1, h)
+    stride = w + 1
+    flat = sat.ravel()
+    nonzero = np.empty((T, CELLS, CELLS), bool)
+    for j in range(CELLS):                                        # one cell row at a time: (T, CELLS)
+        r0, r1 = (y0[:, j] * stride)[:, None], (y1[:, j] * stride)[:, None]
+        lo, hi = flat[r1 + x0] - flat[r0 + x0], flat[r1 + x1] - flat[r0 + x1]
+        np.greater(hi, lo, out=nonzero[:, j])                     # visible texels in the cell's taps
+    # Bit CELLS * cy + cx: little-endian bytes of the 64 flags.
+    cells = np.packbits(nonzero.reshape(T, CELLS * CELLS), axis=1, bitorder="little").view("<u8").ravel()
+    return cells.astype(np.uint64), scale
+
+
+def support_windows(rest, triangles, texture, mask=None) -> np.ndarray:
     """Per triangle, the box of the non-zero texels its pixels can sample.
 
     A covered pixel samples the rest position ``u`` inside its triangle, whose bilinear taps are
@@ -236,6 +306,8 @@ def support_windows(rest, triangles, texture) -> np.ndarray:
     triangles : ndarray (T, 3) int
     texture : ndarray (h, w, 4)
         Premultiplied RGBA (non-zero texels: :func:`dyntex_cl.color.visible_texels`).
+    mask : ndarray (h, w) bool, optional
+        ``visible_texels(texture)``, when the caller has it.
 
     Returns
     -------
@@ -246,7 +318,7 @@ def support_windows(rest, triangles, texture) -> np.ndarray:
     triangles = np.asarray(triangles, np.int64).reshape(-1, 3)
     T = len(triangles)
     out = np.full((T, 4), -1, np.int64)
-    mask = visible_texels(texture)
+    mask = visible_texels(texture) if mask is None else mask
     h, w = mask.shape
     if T == 0 or not mask.any():
         return out
@@ -313,6 +385,11 @@ class TextureAtlas:
     tri_window : ndarray (T, 4) float32
         Per drawn triangle, the rest positions ``(u_x0, u_y0, u_x1, u_y1)`` outside which its
         samples are zero.
+    tri_cells : ndarray (T, 4) uint32
+        Per drawn triangle, which cells of its window can sample non-zero texels
+        (:func:`support_cells`): the 64 cell bits as low and high words, then the bits of the
+        float32 cell scales along x and y. Empty (0 rows) in an atlas made without them: the
+        rasterizer then uses no cells.
     precision : str
         ``"float"`` or ``"half"``: the texels of the layers not kept 8-bit.
     layer_texels : list of str
@@ -330,6 +407,7 @@ class TextureAtlas:
     layer_texels: list
     texels16: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.uint16))
     lut16: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
+    tri_cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.uint32))
 
     _FIELDS = ("precision", "layer_texels")
 
@@ -499,20 +577,44 @@ def _pack_layers(textures, precision: str, float_budget: int, eight_bit=None, fp
 def _drawing_list(meshes, textures):
     """Every layer's triangles that can draw something, in drawing order, with their sample windows."""
     offsets = np.concatenate([[0], np.cumsum([len(m.rest) for m in meshes], dtype=np.int64)])
-    tris, windows = [], []
-    for i, (m, tex) in enumerate(zip(meshes, textures)):
-        box = support_windows(m.rest, m.triangles, tex)
+
+    def layer(i):
+        m, tex = meshes[i], textures[i]
+        mask = visible_texels(tex)
+        box = support_windows(m.rest, m.triangles, tex, mask)
         keep = box[:, 0] >= 0
-        tris.append(np.column_stack([np.asarray(m.triangles)[keep].astype(np.int64) + offsets[i],
-                                     np.full(int(keep.sum()), i, np.int64)]).reshape(-1, 4))
+        tri = np.column_stack([np.asarray(m.triangles)[keep].astype(np.int64) + offsets[i],
+                               np.full(int(keep.sum()), i, np.int64)]).reshape(-1, 4)
         # The rest-position window in which a sample can be non-zero, widened by 1/64 px so
         # float rounding of u can never cut off a pixel that samples a non-zero texel.
         b = box[keep].astype(np.float64)
-        windows.append(np.column_stack([b[:, :2] - 0.5, b[:, 2:] + 1.5]) + [-WINDOW_EPS, -WINDOW_EPS,
-                                                                             WINDOW_EPS, WINDOW_EPS])
+        win = (np.column_stack([b[:, :2] - 0.5, b[:, 2:] + 1.5])
+               + [-WINDOW_EPS, -WINDOW_EPS, WINDOW_EPS, WINDOW_EPS]).astype(np.float32).reshape(-1, 4)
+        return (tri, win) + support_cells(win, mask)
+
+    # NumPy releases the GIL in these array passes: two threads take ~0.6 of one's time (20k demo).
+    if len(meshes) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="dyntex-atlas") as pool:
+            parts = list(pool.map(layer, range(len(meshes))))
+    else:
+        parts = [layer(i) for i in range(len(meshes))]
+    tris, windows, cells, scales = (list(p) for p in zip(*parts)) if parts else ([], [], [], [])
     triangles = np.ascontiguousarray(np.concatenate(tris) if tris else np.zeros((0, 4)), np.int32)
     window = np.ascontiguousarray(np.concatenate(windows) if windows else np.zeros((0, 4)), np.float32)
-    return triangles, window.reshape(-1, 4)
+    cells = np.concatenate(cells) if cells else np.zeros(0, np.uint64)
+    scale = np.concatenate(scales) if scales else np.zeros((0, 2), np.float32)
+    return triangles, window.reshape(-1, 4), _cell_records(cells, scale)
+
+
+def _cell_records(cells: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """``tri_cells`` rows (T, 4) uint32: the cell bits' low and high words, then the two scales' bits."""
+    out = np.empty((len(cells), 4), np.uint32)
+    out[:, 0] = (cells & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+    out[:, 1] = (cells >> np.uint64(32)).astype(np.uint32)
+    out[:, 2:] = np.ascontiguousarray(scale, np.float32).reshape(-1, 2).view(np.uint32)
+    return np.ascontiguousarray(out)
 
 
 def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_bytes: int | None = None,
@@ -556,8 +658,9 @@ def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_byte
     coded = coded if coded is not None else eight_bit
     tex_info, texels, texels8, lut8, precision, kinds, texels16, lut16 = _pack_layers(
         textures, precision, budget, coded, fp64)
-    triangles, tri_window = _drawing_list(meshes, textures)
+    triangles, tri_window, tri_cells = _drawing_list(meshes, textures)
     return TextureAtlas(
         layer_offset=np.array([layer.offset for layer in scene.layers], np.float64).reshape(-1, 2),
         tex_info=tex_info, texels=texels, texels8=texels8, lut8=lut8, triangles=triangles,
-        tri_window=tri_window, precision=precision, layer_texels=kinds, texels16=texels16, lut16=lut16)
+        tri_window=tri_window, precision=precision, layer_texels=kinds, texels16=texels16, lut16=lut16,
+        tri_cells=tri_cells)

@@ -92,6 +92,9 @@
 #if DT_TILE_ALGO == DT_TILE_FRAGMENTS && (!defined(DT_FRAG_CAP) || !defined(DT_SLOT_CAP))
 #error "DT_FRAG_CAP and DT_SLOT_CAP must be defined by the host for DT_TILE_FRAGMENTS"
 #endif
+#if !defined(DT_CELLS) || !defined(DT_COMPRESS)
+#error "DT_CELLS and DT_COMPRESS must be defined by the host (raster/rasterizer.py)"
+#endif
 
 #if DT_OUTPUT == DT_OUT_FLOAT
 #define DT_OUT_T float4
@@ -190,6 +193,7 @@ typedef struct {
     __global const ushort4 *tex16;
     __global const DT_LUT16_T *lut16;
     __global const uchar *class8, *classf;
+    __global const uint4 *tri_cells;
     __global const int *bin;      /* this tile's sorted bin, n entries */
     int n;
     size_t rec0;                  /* f * tri_count: this frame's setup records */
@@ -265,6 +269,35 @@ typedef float8 dt_floatv_u __attribute__((aligned(4)));
 #define dt_convert_intv convert_int8
 #define dt_convert_floatv convert_float8
 #define dt_convert_longv convert_long8
+/* Appending the lanes of a mask (bit l: lane l) to the fragment list, in lane order: with AVX-512 on
+ * clang (PoCL on such a CPU) one compress-store per array, else lane by lane (every lane stored at
+ * the list's end, which moves on only for the lanes of the mask). */
+#if DT_COMPRESS && defined(__clang__) && defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__)
+#define DT_HAVE_COMPRESS 1
+#define DT_POPCOUNT(mk) __builtin_popcount(mk)
+typedef int dt_iv8 __attribute__((ext_vector_type(8)));
+typedef float dt_fv8 __attribute__((ext_vector_type(8)));
+#define DT_LANE_MASK(ok) ((uint)(uchar)__builtin_ia32_cvtd2mask256((dt_iv8)(ok)))
+#define DT_APPEND_I(v, mk, p) __builtin_ia32_compressstoresi256_mask((dt_iv8 *)(p), (dt_iv8)(v), (uchar)(mk))
+#define DT_APPEND_F(v, mk, p) __builtin_ia32_compressstoresf256_mask((dt_fv8 *)(p), (dt_fv8)(v), (uchar)(mk))
+#else
+#define DT_HAVE_COMPRESS 0
+#define DT_POPCOUNT(mk) popcount(mk)
+#define DT_LANE_MASK(ok) ((uint)dt_hsum((ok) & (int8)(1, 2, 4, 8, 16, 32, 64, 128)))
+#define DT_APPEND_LANES(T, STORE, v, mk, p)                                            \
+    {                                                                                  \
+        T dt_lanes_[DT_LANES];                                                         \
+        STORE((v), dt_lanes_);                                                         \
+        int dt_k_ = 0;                                                                 \
+        for (int l_ = 0; l_ < DT_LANES; ++l_) {                                        \
+            (p)[dt_k_] = dt_lanes_[l_];                                                \
+            dt_k_ += ((mk) >> l_) & 1;                                                 \
+        }                                                                              \
+    }
+#define DT_APPEND_I(v, mk, p) DT_APPEND_LANES(int, DT_STOREV_I, v, mk, p)
+#define DT_APPEND_F(v, mk, p) DT_APPEND_LANES(float, DT_STOREV_F, v, mk, p)
+#endif
+
 /* Sum and minimum of the lanes (written out: PoCL's vector builtins are calls). */
 DT_INLINE int dt_hsum(const int8 a) { const int4 b = a.lo + a.hi; const int2 c = b.lo + b.hi; return c.x + c.y; }
 DT_INLINE int dt_hmin(const int8 a) {
@@ -347,6 +380,24 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
     }
 }
 
+/* dt_sample's tap index and weights for the lanes' rest positions (ux, uy): its operations, in its
+ * order, lane by lane. */
+DT_INLINE void dt_lane_taps(const dt_floatv ux, const dt_floatv uy, const float ox, const float oy,
+                            const float twf, const float thf, const int tw, const int th, const int base,
+                            dt_floatv *wx, dt_floatv *wy, dt_intv *i00)
+{
+    const dt_floatv fx = DT_CLAMP(ux - ox - 0.5f, (dt_floatv)(-1.0f), (dt_floatv)(twf));
+    const dt_floatv fy = DT_CLAMP(uy - oy - 0.5f, (dt_floatv)(-1.0f), (dt_floatv)(thf));
+    dt_intv x0 = dt_convert_intv(fx), y0 = dt_convert_intv(fy);    /* truncates towards zero */
+    x0 = fx < dt_convert_floatv(x0) ? x0 - 1 : x0;                  /* ... so this is floor */
+    y0 = fy < dt_convert_floatv(y0) ? y0 - 1 : y0;
+    x0 = DT_CLAMP(x0, (dt_intv)(0), (dt_intv)(tw - 2));
+    y0 = DT_CLAMP(y0, (dt_intv)(0), (dt_intv)(th - 2));
+    *wx = DT_CLAMP(fx - dt_convert_floatv(x0), (dt_floatv)(0.0f), (dt_floatv)(1.0f));
+    *wy = DT_CLAMP(fy - dt_convert_floatv(y0), (dt_floatv)(0.0f), (dt_floatv)(1.0f));
+    *i00 = base + y0 * tw + x0;
+}
+
 /* Pass 1 for one triangle over the block: its fragments appended to F from F[*nf], tagged with
  * slot. The covered pixels of a row are one run (each edge bounds it on one side, and so does each
  * window bound); a chunk of DT_LANES pixels holds a part of it, found from the lanes that pass. */
@@ -361,6 +412,12 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
     const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
     long row0, row1, row2;
     dt_edges_at(e, c, xa, ya, &row0, &row1, &row2);
+#if DT_CELLS
+    /* The window's cells that can sample a visible texel (raster/atlas.py support_cells). */
+    const uint4 cr = A->tri_cells[t];
+    const dt_longv cell_bits = (dt_longv)((long)(((ulong)cr.y << 32) | cr.x));
+    const float cell_sx = as_float(cr.z), cell_sy = as_float(cr.w);
+#endif
     const dt_intv lane = DT_LANE_IDS;
     const dt_longv lanel = dt_convert_longv(lane);
     const dt_floatv lanef = dt_convert_floatv(lane);
@@ -385,25 +442,42 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
             const dt_floatv xf = (float)cx + lanef;
             const dt_intv ok = (lane <= xb - cx) & dt_convert_intv(ev >= 0) & (xf >= bx.x) & (xf <= bx.y)
                                & (xf >= by.x) & (xf <= by.y);
+#if DT_CELLS
+            /* Each lane at its own pixel: the run's lanes in an empty cell are dropped too, so the
+             * lanes left need not be one run; they are appended by mask. */
+            const dt_floatv px = xf + 0.5f;
+            const dt_floatv ux = m.s0 * px + m.s1 * py + m.s4, uy = m.s2 * px + m.s3 * py + m.s5;
+            const dt_intv cx_ = DT_CLAMP(dt_convert_intv((ux - win.x) * cell_sx), (dt_intv)(0), (dt_intv)(7));
+            const dt_intv cy_ = DT_CLAMP(dt_convert_intv((uy - win.y) * cell_sy), (dt_intv)(0), (dt_intv)(7));
+            const dt_longv in_cell = (cell_bits >> dt_convert_longv(cy_ * 8 + cx_)) & 1;
+            const uint mk = DT_LANE_MASK(ok & dt_convert_intv(in_cell != 0));
+            if (mk == 0)
+                continue;
+            dt_floatv wx, wy;
+            dt_intv i00;
+            dt_lane_taps(ux, uy, ox, oy, twf, thf, tw, th, info.s0, &wx, &wy, &i00);
+            DT_APPEND_F(wx, mk, F->wx + n);
+            DT_APPEND_F(wy, mk, F->wy + n);
+            DT_APPEND_I(i00, mk, F->i00 + n);
+            DT_APPEND_I(lane + (tag + y * DT_RASTER_ITEM_W + cx), mk, F->pix + n);
+            n += DT_POPCOUNT(mk);
+#else
             const int count = -dt_hsum(ok);
             if (count == 0)
                 continue;
             const int first = dt_hmin(ok ? lane : (dt_intv)(DT_LANES));
-            /* dt_sample's tap index and weights, lane l for pixel cx + first + l: its operations, in its order. */
+            /* Lane l for pixel cx + first + l, so the run's lanes are the first count: stored whole. */
             const dt_floatv px = ((float)(cx + first) + lanef) + 0.5f;
             const dt_floatv ux = m.s0 * px + m.s1 * py + m.s4, uy = m.s2 * px + m.s3 * py + m.s5;
-            const dt_floatv fx = DT_CLAMP(ux - ox - 0.5f, (dt_floatv)(-1.0f), (dt_floatv)(twf));
-            const dt_floatv fy = DT_CLAMP(uy - oy - 0.5f, (dt_floatv)(-1.0f), (dt_floatv)(thf));
-            dt_intv x0 = dt_convert_intv(fx), y0 = dt_convert_intv(fy);    /* truncates towards zero */
-            x0 = fx < dt_convert_floatv(x0) ? x0 - 1 : x0;                  /* ... so this is floor */
-            y0 = fy < dt_convert_floatv(y0) ? y0 - 1 : y0;
-            x0 = DT_CLAMP(x0, (dt_intv)(0), (dt_intv)(tw - 2));
-            y0 = DT_CLAMP(y0, (dt_intv)(0), (dt_intv)(th - 2));
-            DT_STOREV_F(DT_CLAMP(fx - dt_convert_floatv(x0), (dt_floatv)(0.0f), (dt_floatv)(1.0f)), F->wx + n);
-            DT_STOREV_F(DT_CLAMP(fy - dt_convert_floatv(y0), (dt_floatv)(0.0f), (dt_floatv)(1.0f)), F->wy + n);
-            DT_STOREV_I(info.s0 + y0 * tw + x0, F->i00 + n);
+            dt_floatv wx, wy;
+            dt_intv i00;
+            dt_lane_taps(ux, uy, ox, oy, twf, thf, tw, th, info.s0, &wx, &wy, &i00);
+            DT_STOREV_F(wx, F->wx + n);
+            DT_STOREV_F(wy, F->wy + n);
+            DT_STOREV_I(i00, F->i00 + n);
             DT_STOREV_I(lane + (tag + y * DT_RASTER_ITEM_W + cx + first), F->pix + n);
             n += count;
+#endif
         }
     }
     *nf = n;
@@ -461,7 +535,7 @@ void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __glo
                   __global const ushort4 *tex16, __global const DT_LUT16_T *lut16,
                   __global const float4 *bg_image, __global const uchar *code_lut,
                   __global const float *code_thr, __global DT_OUT_T *frames,
-                  __global const uchar *class8, __global const uchar *classf)
+                  __global const uchar *class8, __global const uchar *classf, __global const uint4 *tri_cells)
 {
     const int tri_count = P.tri_count, bin_total = P.bin_total, tiles_x = P.tiles_x, tile_count = P.tile_count;
     const int width = P.width, height = P.height;
@@ -502,7 +576,8 @@ void raster_tiles(const dt_raster_params P, __global const int8 *tri_edge, __glo
             acc[(y - ry0) * DT_RASTER_ITEM_W + (x - rx0)] = dt_background(bg_colour, bg_image, x, y, width);
 
     const dt_tile_args A = {tri_edge, tri_c, tri_map, tri_bbox, tri_window, tex, tex_info, tex8, lut8,
-                            tex16, lut16, class8, classf, bin, n, (size_t)f * tri_count, rx0, ry0, rx1, ry1};
+                            tex16, lut16, class8, classf, tri_cells, bin, n, (size_t)f * tri_count,
+                            rx0, ry0, rx1, ry1};
 #if DT_TILE_ALGO == DT_TILE_SPANS
     dt_tile_spans(&A, acc);
 #else

@@ -131,11 +131,13 @@ class Rasterizer:
         :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). Off by default:
         on PoCL the pass that finds them costs what it saves (measured on the 1,000- and
         20,000-skeleton demos, docs/DESIGN.md), and its tables cost start-up time.
+    cells, compress : bool, optional
+        See :meth:`use_tile_algo`; on by default (``self.cells`` tells whether cells are used).
     """
 
     def __init__(self, runtime, scene_or_size, atlas, meshes, background=None, *,
                  batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None,
-                 tile_algo: str | None = None, skip: bool = False):
+                 tile_algo: str | None = None, skip: bool = False, cells: bool = True, compress: bool = True):
         self.rt = runtime
         self.queue = runtime.queue
         self.width, self.height = _frame_size(scene_or_size)
@@ -156,7 +158,7 @@ class Rasterizer:
         self.bg_colour, self._bg_image = _background(scene_or_size, background, self.width, self.height)
         self._upload(self._bg_image)
         self._build_kernels(item_px, self._bg_image is not None)
-        self.use_tile_algo(tile_algo, skip)
+        self.use_tile_algo(tile_algo, skip, cells, compress)
         self.binner = Binner(runtime, self.width, self.height, self.tile_size, self.rest_vertices(),
                              self.triangles, self._defs)
         self.frame_bytes = (self.tri_count * _TRI_RECORD_BYTES + self.width * self.height * 16
@@ -169,6 +171,9 @@ class Rasterizer:
         rt, atlas = self.rt, self.atlas
         self.triangles_dev = to_device(rt, self.triangles, np.int32)
         self.tri_window_dev = to_device(rt, atlas.tri_window, np.float32)
+        cells = np.asarray(atlas.tri_cells, np.uint32).reshape(-1, 4)
+        self._has_cells = len(cells) == len(atlas.triangles) and len(cells) > 0
+        self.tri_cells_dev = to_device(rt, cells if self._has_cells else np.zeros((1, 4)), np.uint32)
         self.rest_dev = to_device(rt, self.rest, np.float32)
         self.tex_dev = to_device(rt, atlas.texels)
         self.tex8_dev = to_device(rt, atlas.texels8, np.uint8)
@@ -195,21 +200,31 @@ class Rasterizer:
         self._item_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
                                DT_BG_IMAGE=int(bg_is_image), **self._defs)
         self.k_bare = self.rt.kernel("raster/raster_tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 9,
-                                     DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, **self._item_defs)
+                                     DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, DT_CELLS=0, DT_COMPRESS=0,
+                                     **self._item_defs)
 
-    def use_tile_algo(self, tile_algo: str | None = None, skip: bool = False) -> None:
+    def use_tile_algo(self, tile_algo: str | None = None, skip: bool = False, cells: bool = True,
+                      compress: bool = True) -> None:
         """Set how the tile stage walks its triangles (see the class; frames stay the same bit for bit).
 
-        Sets ``tile_algo`` and ``skip`` (True only where :func:`.occlusion.skip_is_exact` holds),
-        uploads the tap classes skipping reads; benchmarks switch with it to time both in one process.
+        Sets ``tile_algo``, ``skip`` and ``cells`` (both True only where
+        :func:`.occlusion.skip_is_exact` holds, for "fragments"), uploads the tap classes skipping
+        reads; benchmarks switch with it to time each in one process. ``cells``: drop the samples of
+        a triangle's empty window cells (:func:`.atlas.support_cells`). ``compress``: let the kernel
+        use the CPU's compress-store instructions where the OpenCL compiler offers them (AVX-512 on
+        PoCL); False takes the portable lane-by-lane path (tests compare the two).
         """
         self.tile_algo = _tile_algo(tile_algo, self.rt.is_cpu)
-        self.skip = bool(skip) and self.tile_algo == "fragments" and skip_is_exact(
-            self.atlas, self.bg_colour, self._bg_image, self.tri_count)
+        frags = self.tile_algo == "fragments"
+        exact = frags and skip_is_exact(self.atlas, self.bg_colour, self._bg_image, self.tri_count)
+        self.skip = bool(skip) and exact
+        # Dropping the samples of a triangle's empty window cells is exact where skipping is.
+        self.cells = bool(cells) and exact and self._has_cells
         class8, classf = tap_classes(self.atlas) if self.skip else (np.zeros(0), np.zeros(0))
         self.class8_dev = to_device(self.rt, class8, np.uint8)
         self.classf_dev = to_device(self.rt, classf, np.uint8)
-        self._tile_defs = dict(DT_TILE_ALGO=TILE_ALGOS[self.tile_algo], DT_SKIP=int(self.skip), **self._item_defs)
+        self._tile_defs = dict(DT_TILE_ALGO=TILE_ALGOS[self.tile_algo], DT_SKIP=int(self.skip),
+                               DT_CELLS=int(self.cells), DT_COMPRESS=int(bool(compress)), **self._item_defs)
         if self.tile_algo == "fragments":
             small = self.item_w * self.item_h < 64                   # the GPU layout: little private memory
             self._tile_defs.update(DT_FRAG_CAP=64 if small else FRAG_CAP, DT_SLOT_CAP=64 if small else SLOT_CAP)
@@ -260,7 +275,7 @@ class Rasterizer:
         """``raster_tiles`` specialised for ``encoding`` (built once, kept)."""
         knl = self._k_tile.get(encoding)
         if knl is None:
-            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 20,
+            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
                                  DT_OUTPUT=OUTPUT_CODES[encoding], **self._tile_defs)
             self._k_tile[encoding] = knl
         return knl
@@ -276,7 +291,7 @@ class Rasterizer:
             data(self.tri_window_dev), data(batch.bins), data(self.binner.offsets_dev), data(batch.bin_count),
             data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
             data(self.tex16_dev), data(self.lut16_dev), data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame),
-            data(self.class8_dev), data(self.classf_dev))
+            data(self.class8_dev), data(self.classf_dev), data(self.tri_cells_dev))
 
     def download(self, frame_dev, frames: int, encoding: str, out=None) -> np.ndarray:
         """Copy ``frames`` frames of encoded pixels from device array ``frame_dev`` into ``out`` (frames, H, W, 4)."""
