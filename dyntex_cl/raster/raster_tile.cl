@@ -269,33 +269,47 @@ typedef float8 dt_floatv_u __attribute__((aligned(4)));
 #define dt_convert_intv convert_int8
 #define dt_convert_floatv convert_float8
 #define dt_convert_longv convert_long8
-/* Appending the lanes of a mask (bit l: lane l) to the fragment list, in lane order: with AVX-512 on
+/* The cells path of pass 1 (DT_CELLS) works on two rows of DT_LANES pixels at once, DT_LANES2 lanes,
+ * and appends the lanes of a mask (bit l: lane l) to the fragment list in lane order: with AVX-512 on
  * clang (PoCL on such a CPU) one compress-store per array, else lane by lane (every lane stored at
  * the list's end, which moves on only for the lanes of the mask). */
-#if DT_COMPRESS && defined(__clang__) && defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__)
+#define DT_LANES2 16
+typedef long16 dt_longw;
+typedef int16 dt_intw;
+typedef float16 dt_floatw;
+#define DT_COL_IDS ((int16)(0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3, 4, 5, 6, 7))
+#define DT_ROW_IDS ((int16)(0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1))
+#if DT_COMPRESS && defined(__clang__) && defined(__AVX512F__) && defined(__AVX512DQ__)
 #define DT_HAVE_COMPRESS 1
+typedef int dt_iv16 __attribute__((ext_vector_type(16)));
+typedef float dt_fv16 __attribute__((ext_vector_type(16)));
+#define DT_LANE_MASK(ok) ((uint)(ushort)__builtin_ia32_cvtd2mask512((dt_iv16)(ok)))
+#define DT_APPEND_I(v, mk, p) __builtin_ia32_compressstoresi512_mask((dt_iv16 *)(p), (dt_iv16)(v), (ushort)(mk))
+#define DT_APPEND_F(v, mk, p) __builtin_ia32_compressstoresf512_mask((dt_fv16 *)(p), (dt_fv16)(v), (ushort)(mk))
 #define DT_POPCOUNT(mk) __builtin_popcount(mk)
-typedef int dt_iv8 __attribute__((ext_vector_type(8)));
-typedef float dt_fv8 __attribute__((ext_vector_type(8)));
-#define DT_LANE_MASK(ok) ((uint)(uchar)__builtin_ia32_cvtd2mask256((dt_iv8)(ok)))
-#define DT_APPEND_I(v, mk, p) __builtin_ia32_compressstoresi256_mask((dt_iv8 *)(p), (dt_iv8)(v), (uchar)(mk))
-#define DT_APPEND_F(v, mk, p) __builtin_ia32_compressstoresf256_mask((dt_fv8 *)(p), (dt_fv8)(v), (uchar)(mk))
 #else
 #define DT_HAVE_COMPRESS 0
-#define DT_POPCOUNT(mk) popcount(mk)
-#define DT_LANE_MASK(ok) ((uint)dt_hsum((ok) & (int8)(1, 2, 4, 8, 16, 32, 64, 128)))
-#define DT_APPEND_LANES(T, STORE, v, mk, p)                                            \
+DT_INLINE uint dt_lane_mask(const int16 ok) {
+    const int16 b = ok & (int16)(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768);
+    const int8 c = b.lo | b.hi;
+    const int4 d = c.lo | c.hi;
+    const int2 e = d.lo | d.hi;
+    return (uint)(e.x | e.y);
+}
+#define DT_LANE_MASK(ok) dt_lane_mask(ok)
+#define DT_APPEND_LANES(T, v, mk, p)                                                   \
     {                                                                                  \
-        T dt_lanes_[DT_LANES];                                                         \
-        STORE((v), dt_lanes_);                                                         \
+        T dt_v_[DT_LANES2];                                                            \
+        vstore16((v), 0, dt_v_);                                                       \
         int dt_k_ = 0;                                                                 \
-        for (int l_ = 0; l_ < DT_LANES; ++l_) {                                        \
-            (p)[dt_k_] = dt_lanes_[l_];                                                \
+        for (int l_ = 0; l_ < DT_LANES2; ++l_) {                                       \
+            (p)[dt_k_] = dt_v_[l_];                                                    \
             dt_k_ += ((mk) >> l_) & 1;                                                 \
         }                                                                              \
     }
-#define DT_APPEND_I(v, mk, p) DT_APPEND_LANES(int, DT_STOREV_I, v, mk, p)
-#define DT_APPEND_F(v, mk, p) DT_APPEND_LANES(float, DT_STOREV_F, v, mk, p)
+#define DT_APPEND_I(v, mk, p) DT_APPEND_LANES(int, v, mk, p)
+#define DT_APPEND_F(v, mk, p) DT_APPEND_LANES(float, v, mk, p)
+#define DT_POPCOUNT(mk) popcount(mk)
 #endif
 
 /* Sum and minimum of the lanes (written out: PoCL's vector builtins are calls). */
@@ -309,10 +323,10 @@ DT_INLINE int dt_hmin(const int8 a) {
 /* The fragment list: per fragment the tap index i00 and weights of dt_sample, the texel row stride
  * of its layer, and (slot << 16) | pixel, slot indexing the triangles of the flush. */
 typedef struct {
-    int i00[DT_FRAG_CAP + DT_LANES];
-    float wx[DT_FRAG_CAP + DT_LANES];
-    float wy[DT_FRAG_CAP + DT_LANES];
-    int pix[DT_FRAG_CAP + DT_LANES];
+    int i00[DT_FRAG_CAP + DT_LANES2];     /* room for a whole chunk's stores past the last fragment */
+    float wx[DT_FRAG_CAP + DT_LANES2];
+    float wy[DT_FRAG_CAP + DT_LANES2];
+    int pix[DT_FRAG_CAP + DT_LANES2];
 } dt_frags;
 
 /* dt_window's bounds before it rounds them: pixel x of the row passes iff lo <= x <= hi, the same
@@ -380,23 +394,102 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
     }
 }
 
-/* dt_sample's tap index and weights for the lanes' rest positions (ux, uy): its operations, in its
+/* dt_sample's tap index i00 and weights wx, wy for the lanes' rest positions (ux, uy), vectors of
+ * float type VF and int type VI (8 or 16 lanes), converted by CVT_I / CVT_F: its operations, in its
  * order, lane by lane. */
-DT_INLINE void dt_lane_taps(const dt_floatv ux, const dt_floatv uy, const float ox, const float oy,
-                            const float twf, const float thf, const int tw, const int th, const int base,
-                            dt_floatv *wx, dt_floatv *wy, dt_intv *i00)
+#define DT_LANE_TAPS(VF, VI, CVT_I, CVT_F, ux, uy, ox, oy, twf, thf, tw, th, base, wx, wy, i00)         \
+    {                                                                                              \
+        const VF fx_ = DT_CLAMP((ux) - (ox) - 0.5f, (VF)(-1.0f), (VF)(twf));                        \
+        const VF fy_ = DT_CLAMP((uy) - (oy) - 0.5f, (VF)(-1.0f), (VF)(thf));                        \
+        VI x0_ = CVT_I(fx_), y0_ = CVT_I(fy_);                  /* truncates towards zero */        \
+        x0_ = fx_ < CVT_F(x0_) ? x0_ - 1 : x0_;                  /* ... so this is floor */          \
+        y0_ = fy_ < CVT_F(y0_) ? y0_ - 1 : y0_;                                                    \
+        x0_ = DT_CLAMP(x0_, (VI)(0), (VI)((tw) - 2));                                              \
+        y0_ = DT_CLAMP(y0_, (VI)(0), (VI)((th) - 2));                                              \
+        wx = DT_CLAMP(fx_ - CVT_F(x0_), (VF)(0.0f), (VF)(1.0f));                                   \
+        wy = DT_CLAMP(fy_ - CVT_F(y0_), (VF)(0.0f), (VF)(1.0f));                                   \
+        i00 = (base) + y0_ * (tw) + x0_;                                                           \
+    }
+
+#if DT_CELLS
+/* Pass 1 for one triangle over the block, with its window cells (raster/atlas.py support_cells):
+ * rows y and y + 1 at once, DT_LANES columns each, every lane at its own pixel; a lane is kept where
+ * the edges and the window accept its pixel (the same tests as dt_span and dt_window) and its rest
+ * position falls in a cell that can sample a visible texel. The kept lanes need not be one run: they
+ * are appended by mask. */
+DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa, const int xb, const int ya,
+                               const int yb, const int slot, const int8 info, dt_frags *F, int *nf)
 {
-    const dt_floatv fx = DT_CLAMP(ux - ox - 0.5f, (dt_floatv)(-1.0f), (dt_floatv)(twf));
-    const dt_floatv fy = DT_CLAMP(uy - oy - 0.5f, (dt_floatv)(-1.0f), (dt_floatv)(thf));
-    dt_intv x0 = dt_convert_intv(fx), y0 = dt_convert_intv(fy);    /* truncates towards zero */
-    x0 = fx < dt_convert_floatv(x0) ? x0 - 1 : x0;                  /* ... so this is floor */
-    y0 = fy < dt_convert_floatv(y0) ? y0 - 1 : y0;
-    x0 = DT_CLAMP(x0, (dt_intv)(0), (dt_intv)(tw - 2));
-    y0 = DT_CLAMP(y0, (dt_intv)(0), (dt_intv)(th - 2));
-    *wx = DT_CLAMP(fx - dt_convert_floatv(x0), (dt_floatv)(0.0f), (dt_floatv)(1.0f));
-    *wy = DT_CLAMP(fy - dt_convert_floatv(y0), (dt_floatv)(0.0f), (dt_floatv)(1.0f));
-    *i00 = base + y0 * tw + x0;
+    const size_t rec = A->rec0 + t;
+    const int8 e = A->tri_edge[rec];
+    const long4 c = A->tri_c[rec];
+    const float8 m = A->tri_map[rec];
+    const float4 win = A->tri_window[t];
+    const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
+    const uint4 cr = A->tri_cells[t];
+    const dt_longw cell_bits = (dt_longw)((long)(((ulong)cr.y << 32) | cr.x));
+    const float cell_sx = as_float(cr.z), cell_sy = as_float(cr.w);
+    long row0, row1, row2;
+    dt_edges_at(e, c, xa, ya, &row0, &row1, &row2);
+    const dt_intw col = DT_COL_IDS, rowi = DT_ROW_IDS;
+    const dt_floatw colf = convert_float16(col);
+    const dt_longw coll = convert_long16(col), rowl = convert_long16(rowi);
+    const long sy0 = (long)e.s3 * DT_SUBPIXEL, sy1 = (long)e.s4 * DT_SUBPIXEL, sy2 = (long)e.s5 * DT_SUBPIXEL;
+    /* Each lane's edge offsets from the first pixel of its chunk (column, then row). */
+    const dt_longw o0 = coll * ((long)e.s0 * DT_SUBPIXEL) + rowl * sy0;
+    const dt_longw o1 = coll * ((long)e.s1 * DT_SUBPIXEL) + rowl * sy1;
+    const dt_longw o2 = coll * ((long)e.s2 * DT_SUBPIXEL) + rowl * sy2;
+    const long cs0 = (long)e.s0 * (DT_SUBPIXEL * DT_LANES), cs1 = (long)e.s1 * (DT_SUBPIXEL * DT_LANES);
+    const long cs2 = (long)e.s2 * (DT_SUBPIXEL * DT_LANES);
+    const int tw = info.s3, th = info.s4;
+    const float ox = (float)info.s1, oy = (float)info.s2, twf = (float)tw, thf = (float)th;
+    const dt_intw pix0 = col + rowi * DT_RASTER_ITEM_W + ((slot << 16) - A->rx0 - A->ry0 * DT_RASTER_ITEM_W);
+    int n = *nf;
+    for (int y = ya; y <= yb; y += 2) {
+        const float py0 = (float)y + 0.5f, py1 = (float)(y + 1) + 0.5f;
+        const float2 bx0 = dt_window_bounds(m.s0, inv_x, m.s1 * py0 + m.s4, win.x, win.z);
+        const float2 by0 = dt_window_bounds(m.s2, inv_y, m.s3 * py0 + m.s5, win.y, win.w);
+        const float2 bx1 = dt_window_bounds(m.s0, inv_x, m.s1 * py1 + m.s4, win.x, win.z);
+        const float2 by1 = dt_window_bounds(m.s2, inv_y, m.s3 * py1 + m.s5, win.y, win.w);
+        /* Lanes 0-7: row y; lanes 8-15: row y + 1 (none past the box). */
+        const dt_floatw bxl = (dt_floatw)((float8)(bx0.x), (float8)(bx1.x));
+        const dt_floatw bxh = (dt_floatw)((float8)(bx0.y), (float8)(bx1.y));
+        const dt_floatw byl = (dt_floatw)((float8)(by0.x), (float8)(by1.x));
+        const dt_floatw byh = (dt_floatw)((float8)(by0.y), (float8)(by1.y));
+        const dt_floatw py = (dt_floatw)((float8)(py0), (float8)(py1));
+        const dt_intw rows_in = rowi <= yb - y;
+        const int pixy = y * DT_RASTER_ITEM_W;
+        long c0 = row0, c1 = row1, c2 = row2;
+        row0 += 2 * sy0; row1 += 2 * sy1; row2 += 2 * sy2;
+        for (int cx = xa; cx <= xb; cx += DT_LANES) {
+            const dt_longw ev = (c0 + o0) | (c1 + o1) | (c2 + o2);           /* sign bit: some edge < 0 */
+            c0 += cs0; c1 += cs1; c2 += cs2;
+            const dt_floatw xf = (float)cx + colf;
+            const dt_floatw px = xf + 0.5f;
+            const dt_floatw ux = m.s0 * px + m.s1 * py + m.s4, uy = m.s2 * px + m.s3 * py + m.s5;
+            const dt_intw ccx = DT_CLAMP(convert_int16((ux - win.x) * cell_sx), (dt_intw)(0), (dt_intw)(7));
+            const dt_intw ccy = DT_CLAMP(convert_int16((uy - win.y) * cell_sy), (dt_intw)(0), (dt_intw)(7));
+            const dt_longw in_cell = (cell_bits >> convert_long16(ccy * 8 + ccx)) & 1;
+            const dt_intw ok = rows_in & (col <= xb - cx) & convert_int16(ev >= 0) & (xf >= bxl) & (xf <= bxh)
+                               & (xf >= byl) & (xf <= byh) & convert_int16(in_cell != 0);
+            const uint mk = DT_LANE_MASK(ok);
+            if (mk == 0)
+                continue;
+            dt_floatw wx, wy;
+            dt_intw i00;
+            DT_LANE_TAPS(dt_floatw, dt_intw, convert_int16, convert_float16, ux, uy, ox, oy, twf, thf, tw, th,
+                         info.s0, wx, wy, i00)
+            DT_APPEND_F(wx, mk, F->wx + n);
+            DT_APPEND_F(wy, mk, F->wy + n);
+            DT_APPEND_I(i00, mk, F->i00 + n);
+            DT_APPEND_I(pix0 + (pixy + cx), mk, F->pix + n);
+            n += DT_POPCOUNT(mk);
+        }
+    }
+    *nf = n;
 }
+
+#else /* !DT_CELLS */
 
 /* Pass 1 for one triangle over the block: its fragments appended to F from F[*nf], tagged with
  * slot. The covered pixels of a row are one run (each edge bounds it on one side, and so does each
@@ -412,12 +505,6 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
     const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
     long row0, row1, row2;
     dt_edges_at(e, c, xa, ya, &row0, &row1, &row2);
-#if DT_CELLS
-    /* The window's cells that can sample a visible texel (raster/atlas.py support_cells). */
-    const uint4 cr = A->tri_cells[t];
-    const dt_longv cell_bits = (dt_longv)((long)(((ulong)cr.y << 32) | cr.x));
-    const float cell_sx = as_float(cr.z), cell_sy = as_float(cr.w);
-#endif
     const dt_intv lane = DT_LANE_IDS;
     const dt_longv lanel = dt_convert_longv(lane);
     const dt_floatv lanef = dt_convert_floatv(lane);
@@ -442,26 +529,6 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
             const dt_floatv xf = (float)cx + lanef;
             const dt_intv ok = (lane <= xb - cx) & dt_convert_intv(ev >= 0) & (xf >= bx.x) & (xf <= bx.y)
                                & (xf >= by.x) & (xf <= by.y);
-#if DT_CELLS
-            /* Each lane at its own pixel: the run's lanes in an empty cell are dropped too, so the
-             * lanes left need not be one run; they are appended by mask. */
-            const dt_floatv px = xf + 0.5f;
-            const dt_floatv ux = m.s0 * px + m.s1 * py + m.s4, uy = m.s2 * px + m.s3 * py + m.s5;
-            const dt_intv cx_ = DT_CLAMP(dt_convert_intv((ux - win.x) * cell_sx), (dt_intv)(0), (dt_intv)(7));
-            const dt_intv cy_ = DT_CLAMP(dt_convert_intv((uy - win.y) * cell_sy), (dt_intv)(0), (dt_intv)(7));
-            const dt_longv in_cell = (cell_bits >> dt_convert_longv(cy_ * 8 + cx_)) & 1;
-            const uint mk = DT_LANE_MASK(ok & dt_convert_intv(in_cell != 0));
-            if (mk == 0)
-                continue;
-            dt_floatv wx, wy;
-            dt_intv i00;
-            dt_lane_taps(ux, uy, ox, oy, twf, thf, tw, th, info.s0, &wx, &wy, &i00);
-            DT_APPEND_F(wx, mk, F->wx + n);
-            DT_APPEND_F(wy, mk, F->wy + n);
-            DT_APPEND_I(i00, mk, F->i00 + n);
-            DT_APPEND_I(lane + (tag + y * DT_RASTER_ITEM_W + cx), mk, F->pix + n);
-            n += DT_POPCOUNT(mk);
-#else
             const int count = -dt_hsum(ok);
             if (count == 0)
                 continue;
@@ -471,17 +538,19 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
             const dt_floatv ux = m.s0 * px + m.s1 * py + m.s4, uy = m.s2 * px + m.s3 * py + m.s5;
             dt_floatv wx, wy;
             dt_intv i00;
-            dt_lane_taps(ux, uy, ox, oy, twf, thf, tw, th, info.s0, &wx, &wy, &i00);
+            DT_LANE_TAPS(dt_floatv, dt_intv, dt_convert_intv, dt_convert_floatv, ux, uy, ox, oy, twf, thf, tw,
+                         th, info.s0, wx, wy, i00)
             DT_STOREV_F(wx, F->wx + n);
             DT_STOREV_F(wy, F->wy + n);
             DT_STOREV_I(i00, F->i00 + n);
             DT_STOREV_I(lane + (tag + y * DT_RASTER_ITEM_W + cx + first), F->pix + n);
             n += count;
-#endif
         }
     }
     *nf = n;
 }
+
+#endif /* DT_CELLS */
 
 /* The two passes over the bin, flushing the fragment list whenever the next triangle might not fit. */
 DT_INLINE void dt_tile_fragments(const dt_tile_args *A, float4 *acc)
