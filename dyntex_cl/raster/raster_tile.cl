@@ -284,8 +284,14 @@ typedef float16 dt_floatw;
 typedef int dt_iv16 __attribute__((ext_vector_type(16)));
 typedef float dt_fv16 __attribute__((ext_vector_type(16)));
 #define DT_LANE_MASK(ok) ((uint)(ushort)__builtin_ia32_cvtd2mask512((dt_iv16)(ok)))
-#define DT_APPEND_I(v, mk, p) __builtin_ia32_compressstoresi512_mask((dt_iv16 *)(p), (dt_iv16)(v), (ushort)(mk))
-#define DT_APPEND_F(v, mk, p) __builtin_ia32_compressstoresf512_mask((dt_fv16 *)(p), (dt_fv16)(v), (ushort)(mk))
+/* Compressed in a register, then stored whole (the list has room past its end): the store form of
+ * vpcompressd is several times slower on Intel cores. */
+typedef int dt_iv16_u __attribute__((ext_vector_type(16), aligned(4)));
+typedef float dt_fv16_u __attribute__((ext_vector_type(16), aligned(4)));
+#define DT_APPEND_I(v, mk, p) \
+    (*(dt_iv16_u *)(p) = __builtin_ia32_compresssi512_mask((dt_iv16)(v), (dt_iv16)(0), (ushort)(mk)))
+#define DT_APPEND_F(v, mk, p) \
+    (*(dt_fv16_u *)(p) = __builtin_ia32_compresssf512_mask((dt_fv16)(v), (dt_fv16)(0.0f), (ushort)(mk)))
 #define DT_POPCOUNT(mk) __builtin_popcount(mk)
 #else
 #define DT_HAVE_COMPRESS 0
@@ -441,6 +447,15 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
     const dt_longw o2 = coll * ((long)e.s2 * DT_SUBPIXEL) + rowl * sy2;
     const long cs0 = (long)e.s0 * (DT_SUBPIXEL * DT_LANES), cs1 = (long)e.s1 * (DT_SUBPIXEL * DT_LANES);
     const long cs2 = (long)e.s2 * (DT_SUBPIXEL * DT_LANES);
+    /* Where every edge value the lanes can meet (columns xa .. xb + DT_LANES - 1, rows ya .. yb + 1) fits
+     * in 32 bits, the edges are tested in int lanes (half the vector work of long lanes): a small
+     * triangle's always do. */
+    const long span_x = (long)(xb - xa + DT_LANES) * DT_SUBPIXEL, span_y = (long)(yb - ya + 2) * DT_SUBPIXEL;
+    const ulong reach = DT_MAX(DT_MAX(abs(row0) + abs((long)e.s0) * span_x + abs((long)e.s3) * span_y,
+                                     abs(row1) + abs((long)e.s1) * span_x + abs((long)e.s4) * span_y),
+                              abs(row2) + abs((long)e.s2) * span_x + abs((long)e.s5) * span_y);
+    const int narrow = reach < 0x7FFFFFFFUL;
+    const dt_intw n0 = convert_int16(o0), n1 = convert_int16(o1), n2 = convert_int16(o2);
     const int tw = info.s3, th = info.s4;
     const float ox = (float)info.s1, oy = (float)info.s2, twf = (float)tw, thf = (float)th;
     const dt_intw pix0 = col + rowi * DT_RASTER_ITEM_W + ((slot << 16) - A->rx0 - A->ry0 * DT_RASTER_ITEM_W);
@@ -462,7 +477,13 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
         long c0 = row0, c1 = row1, c2 = row2;
         row0 += 2 * sy0; row1 += 2 * sy1; row2 += 2 * sy2;
         for (int cx = xa; cx <= xb; cx += DT_LANES) {
-            const dt_longw ev = (c0 + o0) | (c1 + o1) | (c2 + o2);           /* sign bit: some edge < 0 */
+            dt_intw edges_in;                                               /* all three edges >= 0 */
+            if (narrow) {
+                edges_in = (((int)c0 + n0) | ((int)c1 + n1) | ((int)c2 + n2)) >= 0;
+            } else {
+                const dt_longw ev = (c0 + o0) | (c1 + o1) | (c2 + o2);       /* sign bit: some edge < 0 */
+                edges_in = convert_int16(ev >= 0);
+            }
             c0 += cs0; c1 += cs1; c2 += cs2;
             const dt_floatw xf = (float)cx + colf;
             const dt_floatw px = xf + 0.5f;
@@ -470,7 +491,7 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
             const dt_intw ccx = DT_CLAMP(convert_int16((ux - win.x) * cell_sx), (dt_intw)(0), (dt_intw)(7));
             const dt_intw ccy = DT_CLAMP(convert_int16((uy - win.y) * cell_sy), (dt_intw)(0), (dt_intw)(7));
             const dt_longw in_cell = (cell_bits >> convert_long16(ccy * 8 + ccx)) & 1;
-            const dt_intw ok = rows_in & (col <= xb - cx) & convert_int16(ev >= 0) & (xf >= bxl) & (xf <= bxh)
+            const dt_intw ok = rows_in & (col <= xb - cx) & edges_in & (xf >= bxl) & (xf <= bxh)
                                & (xf >= byl) & (xf <= byh) & convert_int16(in_cell != 0);
             const uint mk = DT_LANE_MASK(ok);
             if (mk == 0)
