@@ -805,6 +805,25 @@ def test_window_cells_drop_only_zero_samples(rt, tmp_path):
         assert np.array_equal(blank, background)
 
 
+def test_huge_triangles_give_the_same_frames(rt, tmp_path):
+    """Triangles blown up 400x about the frame's centre (edge values far past 32 bits inside the frame,
+    so "fragments" tests their edges in long lanes) render the same frames by "spans" and "fragments",
+    with cells and without."""
+    W, H = 40, 34
+    rng = np.random.default_rng(37)
+    textures = [png8_layer(tmp_path, rng, 30, 28, "h.png", hole=True), blob_texture(rng, 26, 30)]
+    meshes, verts, _ = overlapping_layers(rng, textures, W, H, nframes=2)
+    centre = np.array([W / 2, H / 2], np.float32)
+    verts = (centre + (verts - centre) * 400.0).astype(np.float32)
+    scene = make_scene(W, H, [(0, 0)] * len(textures), background=(0.1, 0.2, 0.3, 1.0))
+    _, spans = frames_of(rt, scene, textures, meshes, verts, tile_algo="spans")
+    assert not np.array_equal(spans, np.broadcast_to(np.float32([0.1, 0.2, 0.3, 1.0]), spans.shape))
+    for cells in (True, False):
+        ra, frags = frames_of(rt, scene, textures, meshes, verts, tile_algo="fragments", cells=cells)
+        assert ra.cells == cells
+        assert np.array_equal(frags.view(np.uint32), spans.view(np.uint32))
+
+
 def test_support_cells_are_conservative():
     """Every rest position the kernel would put in a clear cell (its float32 cell index, emulated here)
     has four transparent taps; and cells are clear where the window holds no visible texel."""
