@@ -184,7 +184,9 @@ def tunables_for(device) -> Tunables:
         # recurrence scalar (docs/DESIGN.md, PoCL notes). Use the native float width.
         width = int(device.preferred_vector_width_float or 4)
         width = max(w for w in (1, 2, 4, 8, 16) if w <= max(width, 1))
-        return Tunables(vec_width=width, tile_log2=4)
+        # 32 x 32 tiles: a triangle meets fewer tiles, so the tile stage pays its per-triangle setup
+        # less often (x1.13 CPU time on the 20,000-skeleton demo, x1.02 at 1,000, frames the same).
+        return Tunables(vec_width=width, tile_log2=5)
     return Tunables(vec_width=1, tile_log2=4)
 
 

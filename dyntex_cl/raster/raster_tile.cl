@@ -493,9 +493,8 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
             const dt_longw in_cell = (cell_bits >> convert_long16(ccy * 8 + ccx)) & 1;
             const dt_intw ok = rows_in & (col <= xb - cx) & edges_in & (xf >= bxl) & (xf <= bxh)
                                & (xf >= byl) & (xf <= byh) & convert_int16(in_cell != 0);
+            /* No branch on an empty mask (half the chunks, unpredictably): appending none is a no-op. */
             const uint mk = DT_LANE_MASK(ok);
-            if (mk == 0)
-                continue;
             dt_floatw wx, wy;
             dt_intw i00;
             DT_LANE_TAPS(dt_floatw, dt_intw, convert_int16, convert_float16, ux, uy, ox, oy, twf, thf, tw, th,
