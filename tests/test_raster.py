@@ -306,6 +306,10 @@ def test_setup_records_match_numpy(rt):
             err = np.abs(M @ v[i].astype(np.float32) + c - rest[i]).max()
             tol = 1e-4
             assert err < tol, f"triangle {t} vertex {i}: map error {err:.3g} / tolerance {tol:.3g}"
+        # The reciprocals of m00 and m10 the tile stage's row windows use (0 for 0), in float32.
+        with np.errstate(divide="ignore"):
+            inv = np.where(mp[t, [0, 2]] != 0, np.float32(1) / mp[t, [0, 2]], np.float32(0))
+        assert np.allclose(mp[t, 6:8], inv, rtol=3e-7, atol=0), f"triangle {t}: reciprocals {mp[t, 6:8]}"
 
 
 def covered_centres(edge, c, x0, x1, y0, y1):

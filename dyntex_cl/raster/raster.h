@@ -22,8 +22,9 @@
  *                    E_i(p) = A_i px + B_i py + C_i with p in subpixels;
  *                    the pixel is covered when E_0, E_1, E_2 are all >= 0.
  *   tri_c     long4  (C0, C1, C2, 0), top-left bias already applied.
- *   tri_map   float8 (m00, m01, m10, m11, c0, c1, 0, 0): rest position in
- *                    layer pixels u = M p + c for a screen point p in pixels.
+ *   tri_map   float8 (m00, m01, m10, m11, c0, c1, 1/m00, 1/m10): rest position
+ *                    in layer pixels u = M p + c for a screen point p in pixels,
+ *                    and the reciprocals of m00 and m10 (0 where they are 0).
  *   tri_bbox  int4   (x0, y0, x1, y1) inclusive pixel range whose centres the
  *                    triangle may cover, clipped to the frame; x0 > x1 means
  *                    the triangle covers nothing (culled) and is not binned.

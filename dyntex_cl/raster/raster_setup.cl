@@ -128,6 +128,8 @@ __kernel void setup_triangles(const dt_raster_params P, __global const float2 *v
 
     tri_edge[out] = (int8)(A0, A1, A2, B0, B1, B2, tri.w, 0);
     tri_c[out] = (long4)(C0, C1, C2, 0);
-    tri_map[out] = (float8)(m00, m01, m10, m11, c0, c1, 0.0f, 0.0f);
+    /* 1 / m00 and 1 / m10 (0 for 0): the tile stage's window bounds along a row divide by them. */
+    const float i00 = m00 != 0.0f ? 1.0f / m00 : 0.0f, i10 = m10 != 0.0f ? 1.0f / m10 : 0.0f;
+    tri_map[out] = (float8)(m00, m01, m10, m11, c0, c1, i00, i10);
     tri_bbox[out] = box;
 }

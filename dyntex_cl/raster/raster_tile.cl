@@ -219,7 +219,7 @@ DT_INLINE void dt_tile_spans(const dt_tile_args *A, float4 *acc)
         const float8 m = A->tri_map[rec];
         const int8 info = A->tex_info[e.s6];
         const float4 win = A->tri_window[t];                /* rest positions of non-zero samples */
-        const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
+        const float inv_x = m.s6, inv_y = m.s7;                  /* 1 / m.s0, 1 / m.s2 (setup) */
         /* Edge functions at the first pixel centre of the box, stepped a row at a time. */
         long row0, row1, row2;
         dt_edges_at(e, c, xa, ya, &row0, &row1, &row2);
@@ -431,9 +431,8 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
     const long4 c = A->tri_c[rec];
     const float8 m = A->tri_map[rec];
     const float4 win = A->tri_window[t];
-    const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
+    const float inv_x = m.s6, inv_y = m.s7;                  /* 1 / m.s0, 1 / m.s2 (setup) */
     const uint4 cr = A->tri_cells[t];
-    const dt_longw cell_bits = (dt_longw)((long)(((ulong)cr.y << 32) | cr.x));
     const float cell_sx = as_float(cr.z), cell_sy = as_float(cr.w);
     long row0, row1, row2;
     dt_edges_at(e, c, xa, ya, &row0, &row1, &row2);
@@ -490,9 +489,11 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
             const dt_floatw ux = m.s0 * px + m.s1 * py + m.s4, uy = m.s2 * px + m.s3 * py + m.s5;
             const dt_intw ccx = DT_CLAMP(convert_int16((ux - win.x) * cell_sx), (dt_intw)(0), (dt_intw)(7));
             const dt_intw ccy = DT_CLAMP(convert_int16((uy - win.y) * cell_sy), (dt_intw)(0), (dt_intw)(7));
-            const dt_longw in_cell = (cell_bits >> convert_long16(ccy * 8 + ccx)) & 1;
+            const dt_intw cell = ccy * 8 + ccx;                              /* bit of the 64 */
+            const uint16 cell_word = cell < 32 ? (uint16)(cr.x) : (uint16)(cr.y);
+            const dt_intw in_cell = as_int16((cell_word >> as_uint16(cell & 31)) & 1u);
             const dt_intw ok = rows_in & (col <= xb - cx) & edges_in & (xf >= bxl) & (xf <= bxh)
-                               & (xf >= byl) & (xf <= byh) & convert_int16(in_cell != 0);
+                               & (xf >= byl) & (xf <= byh) & (in_cell != 0);
             /* No branch on an empty mask (half the chunks, unpredictably): appending none is a no-op. */
             const uint mk = DT_LANE_MASK(ok);
             dt_floatw wx, wy;
@@ -522,7 +523,7 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
     const long4 c = A->tri_c[rec];
     const float8 m = A->tri_map[rec];
     const float4 win = A->tri_window[t];
-    const float inv_x = m.s0 != 0.0f ? 1.0f / m.s0 : 0.0f, inv_y = m.s2 != 0.0f ? 1.0f / m.s2 : 0.0f;
+    const float inv_x = m.s6, inv_y = m.s7;                  /* 1 / m.s0, 1 / m.s2 (setup) */
     long row0, row1, row2;
     dt_edges_at(e, c, xa, ya, &row0, &row1, &row2);
     const dt_intv lane = DT_LANE_IDS;
