@@ -20,7 +20,8 @@ a kernel change against the old kernel in the same process where it can be switc
 ``--tile-algos spans,fragments`` times each tile algorithm of ``raster_tile.cl`` (the rasterizer's
 ``use_tile_algo``; the frames are the same bit for bit) in the same process, the runs interleaved, one
 column each, with the ratio of the first to each other; ``fragments-skip`` also drops transparent and
-hidden samples where that is exact (``raster/occlusion.py``).
+hidden samples where that is exact (``raster/occlusion.py``), ``fragments-nocells`` does without the
+window cells (``raster/atlas.py`` ``support_cells``).
 
     python bench/profile_raster.py DIR [DIR ...] [--frames 16] [--batch 8] [--repeats 5]
                                    [--tile-algos spans,fragments]
@@ -45,9 +46,13 @@ def _timed(fn, queue) -> float:
 
 
 def use(ra, algo: str) -> None:
-    """Switch ``ra``'s tile stage to ``algo`` ("spans", "fragments" or "fragments-skip")."""
-    name, _, skip = algo.partition("-")
-    ra.use_tile_algo(name, skip=skip == "skip")
+    """Switch ``ra``'s tile stage to ``algo``: "spans" or "fragments", the latter optionally followed by
+    "-skip" (drop transparent and hidden samples) and / or "-nocells" (no window cells)."""
+    name, *options = algo.split("-")
+    unknown = set(options) - {"skip", "nocells"}
+    if unknown:
+        raise SystemExit(f"--tile-algos: unknown option(s) {sorted(unknown)} in {algo!r}")
+    ra.use_tile_algo(name, skip="skip" in options, cells="nocells" not in options)
 
 
 def profile(renderer, frames: int, batch: int, repeats: int, algos=(None,)) -> dict:
@@ -99,7 +104,7 @@ def main():
     ap.add_argument("--device", default=None)
     ap.add_argument("--tile-algos", default=None,
                     help="comma-separated tile algorithms to compare in this process: spans, fragments, "
-                         "fragments-skip (default: the rasterizer's own)")
+                         "fragments-skip, fragments-nocells (default: the rasterizer's own)")
     args = ap.parse_args()
     algos = tuple(args.tile_algos.split(",")) if args.tile_algos else (None,)
 

@@ -960,3 +960,24 @@ def test_tile_algo_is_chosen_by_argument_environment_or_device(rt, monkeypatch):
     assert make_rasterizer(*args, tile_algo="fragments").tile_algo == "fragments"
     with pytest.raises(ValueError, match="tile_algo"):
         make_rasterizer(*args, tile_algo="scanline")
+
+
+def test_profile_raster_tile_algo_names():
+    """bench/profile_raster.py's --tile-algos names map onto use_tile_algo (and a typo is refused)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("profile_raster", Path(__file__).parents[1] / "bench" / "profile_raster.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    calls = []
+
+    class Fake:
+        def use_tile_algo(self, name, skip=False, cells=True):
+            calls.append((name, skip, cells))
+
+    for algo in ("spans", "fragments", "fragments-skip", "fragments-nocells", "fragments-skip-nocells"):
+        mod.use(Fake(), algo)
+    assert calls == [("spans", False, True), ("fragments", False, True), ("fragments", True, True),
+                     ("fragments", False, False), ("fragments", True, False)]
+    with pytest.raises(SystemExit, match="nocell"):
+        mod.use(Fake(), "fragments-nocell")
