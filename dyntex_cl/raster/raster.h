@@ -116,7 +116,7 @@ typedef struct {
 #endif
 #if DT_TEX_FLOAT
 #define DT_TEX_T float
-#define DT_TEX_LOAD(i, p) vload4((i), (p))
+#define DT_TEX_LOAD(i, p) (((__global const float4 *)(p))[i])   /* aligned: PoCL's vload4 is a call */
 #define DT_TEX_STORE(v, i, p) vstore4((v), (i), (p))
 #else
 #define DT_TEX_T half

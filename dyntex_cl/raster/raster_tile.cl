@@ -450,10 +450,11 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
      * in 32 bits, the edges are tested in int lanes (half the vector work of long lanes): a small
      * triangle's always do. */
     const long span_x = (long)(xb - xa + DT_LANES) * DT_SUBPIXEL, span_y = (long)(yb - ya + 2) * DT_SUBPIXEL;
-    const ulong reach = DT_MAX(DT_MAX(abs(row0) + abs((long)e.s0) * span_x + abs((long)e.s3) * span_y,
-                                     abs(row1) + abs((long)e.s1) * span_x + abs((long)e.s4) * span_y),
-                              abs(row2) + abs((long)e.s2) * span_x + abs((long)e.s5) * span_y);
-    const int narrow = reach < 0x7FFFFFFFUL;
+#define DT_LABS(v) ((v) < 0 ? -(v) : (v))                       /* PoCL's abs(long) is a call */
+    const long reach = DT_MAX(DT_MAX(DT_LABS(row0) + DT_LABS((long)e.s0) * span_x + DT_LABS((long)e.s3) * span_y,
+                                     DT_LABS(row1) + DT_LABS((long)e.s1) * span_x + DT_LABS((long)e.s4) * span_y),
+                              DT_LABS(row2) + DT_LABS((long)e.s2) * span_x + DT_LABS((long)e.s5) * span_y);
+    const int narrow = reach < 0x7FFFFFFFL;
     const dt_intw n0 = convert_int16(o0), n1 = convert_int16(o1), n2 = convert_int16(o2);
     const int tw = info.s3, th = info.s4;
     const float ox = (float)info.s1, oy = (float)info.s2, twf = (float)tw, thf = (float)th;
