@@ -420,8 +420,8 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
 #if DT_CELLS
 /* Pass 1 for one triangle over the block, with its window cells (raster/atlas.py support_cells):
  * rows y and y + 1 at once, DT_LANES columns each, every lane at its own pixel; a lane is kept where
- * the edges and the window accept its pixel (the same tests as dt_span and dt_window) and its rest
- * position falls in a cell that can sample a visible texel. The kept lanes need not be one run: they
+ * the edges accept its pixel (the same test as dt_span), and its rest position lies in the window and
+ * in a cell that can sample a visible texel (the samples dropped are zero: exact where cells are on). The kept lanes need not be one run: they
  * are appended by mask. */
 DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa, const int xb, const int ya,
                                const int yb, const int slot, const int8 info, dt_frags *F, int *nf)
@@ -431,7 +431,6 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
     const long4 c = A->tri_c[rec];
     const float8 m = A->tri_map[rec];
     const float4 win = A->tri_window[t];
-    const float inv_x = m.s6, inv_y = m.s7;                  /* 1 / m.s0, 1 / m.s2 (setup) */
     const uint4 cr = A->tri_cells[t];
     const float cell_sx = as_float(cr.z), cell_sy = as_float(cr.w);
     long row0, row1, row2;
@@ -462,15 +461,7 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
     int n = *nf;
     for (int y = ya; y <= yb; y += 2) {
         const float py0 = (float)y + 0.5f, py1 = (float)(y + 1) + 0.5f;
-        const float2 bx0 = dt_window_bounds(m.s0, inv_x, m.s1 * py0 + m.s4, win.x, win.z);
-        const float2 by0 = dt_window_bounds(m.s2, inv_y, m.s3 * py0 + m.s5, win.y, win.w);
-        const float2 bx1 = dt_window_bounds(m.s0, inv_x, m.s1 * py1 + m.s4, win.x, win.z);
-        const float2 by1 = dt_window_bounds(m.s2, inv_y, m.s3 * py1 + m.s5, win.y, win.w);
         /* Lanes 0-7: row y; lanes 8-15: row y + 1 (none past the box). */
-        const dt_floatw bxl = (dt_floatw)((float8)(bx0.x), (float8)(bx1.x));
-        const dt_floatw bxh = (dt_floatw)((float8)(bx0.y), (float8)(bx1.y));
-        const dt_floatw byl = (dt_floatw)((float8)(by0.x), (float8)(by1.x));
-        const dt_floatw byh = (dt_floatw)((float8)(by0.y), (float8)(by1.y));
         const dt_floatw py = (dt_floatw)((float8)(py0), (float8)(py1));
         const dt_intw rows_in = rowi <= yb - y;
         const int pixy = y * DT_RASTER_ITEM_W;
@@ -493,8 +484,10 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
             const dt_intw cell = ccy * 8 + ccx;                              /* bit of the 64 */
             const uint16 cell_word = cell < 32 ? (uint16)(cr.x) : (uint16)(cr.y);
             const dt_intw in_cell = as_int16((cell_word >> as_uint16(cell & 31)) & 1u);
-            const dt_intw ok = rows_in & (col <= xb - cx) & edges_in & (xf >= bxl) & (xf <= bxh)
-                               & (xf >= byl) & (xf <= byh) & (in_cell != 0);
+            /* The window tested on each lane's own rest position: outside it the sample is zero,
+             * so this drops no more than cells may (dt_window's pixel bounds need a setup per row). */
+            const dt_intw ok = rows_in & (col <= xb - cx) & edges_in & (ux >= win.x) & (ux <= win.z)
+                               & (uy >= win.y) & (uy <= win.w) & (in_cell != 0);
             /* No branch on an empty mask (half the chunks, unpredictably): appending none is a no-op. */
             const uint mk = DT_LANE_MASK(ok);
             dt_floatw wx, wy;
