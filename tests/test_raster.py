@@ -771,6 +771,7 @@ def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels
             compress=compress, texture_precision="auto", coded=coded)
         assert ra.tile_algo == algo and ra.skip == (algo == "fragments" and skip and texels != "16-bit")
         assert ra.cells == (algo == "fragments" and cells and texels != "16-bit")
+        assert ra._tile_defs["DT_ONLY8"] == int(texels == "8-bit")
         assert (ra.atlas.layer_texels[0] == "srgb8") == (texels == "8-bit")
         assert (ra.atlas.layer_texels[0] == "srgb16") == (texels == "16-bit" and rt.has_fp64)
     if texels == "16-bit":            # and the same bits as float4 texels of the reader's floats

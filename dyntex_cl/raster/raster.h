@@ -182,9 +182,14 @@ DT_INLINE float4 dt_texel16(__global const ushort4 *tex16, __global const double
 #endif
 
 /* The four taps of a sample from tap index i00 in a crop of width w, of any texel kind. */
+/* DT_ONLY8 1: every layer the tile stage samples is 8-bit (the host passes it for raster_tiles when
+ * the atlas has no other texels), so the taps skip the branch on the texel kind. */
+#ifndef DT_ONLY8
+#define DT_ONLY8 0
+#endif
 #define DT_TAPS(tex, tex8, lut8, tex16, lut16, info, i00, w, t00, t10, t01, t11)        \
     DT_TAPS16(tex16, lut16, info, i00, w, t00, t10, t01, t11)                           \
-    if ((info).s5) {                            /* same for every pixel of a triangle */ \
+    if (DT_ONLY8 || (info).s5) {                /* same for every pixel of a triangle */ \
         t00 = dt_texel8((tex8), (lut8), (i00));                                         \
         t10 = dt_texel8((tex8), (lut8), (i00) + 1);                                     \
         t01 = dt_texel8((tex8), (lut8), (i00) + (w));                                   \

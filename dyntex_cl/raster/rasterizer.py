@@ -173,6 +173,8 @@ class Rasterizer:
         self.tri_window_dev = to_device(rt, atlas.tri_window, np.float32)
         cells = np.asarray(atlas.tri_cells, np.uint32).reshape(-1, 4)
         self._has_cells = len(cells) == len(atlas.triangles) and len(cells) > 0
+        # Every texel 8-bit: the tile stage's taps need no branch on the texel kind (raster.h DT_ONLY8).
+        self.only8 = len(atlas.texels8) > 0 and len(atlas.texels) == 0 and len(atlas.texels16) == 0
         self.tri_cells_dev = to_device(rt, cells if self._has_cells else np.zeros((1, 4)), np.uint32)
         self.rest_dev = to_device(rt, self.rest, np.float32)
         self.tex_dev = to_device(rt, atlas.texels)
@@ -224,7 +226,8 @@ class Rasterizer:
         self.class8_dev = to_device(self.rt, class8, np.uint8)
         self.classf_dev = to_device(self.rt, classf, np.uint8)
         self._tile_defs = dict(DT_TILE_ALGO=TILE_ALGOS[self.tile_algo], DT_SKIP=int(self.skip),
-                               DT_CELLS=int(self.cells), DT_COMPRESS=int(bool(compress)), **self._item_defs)
+                               DT_CELLS=int(self.cells), DT_COMPRESS=int(bool(compress)),
+                               DT_ONLY8=int(self.only8), **self._item_defs)
         if self.tile_algo == "fragments":
             small = self.item_w * self.item_h < 64                   # the GPU layout: little private memory
             self._tile_defs.update(DT_FRAG_CAP=64 if small else FRAG_CAP, DT_SLOT_CAP=64 if small else SLOT_CAP)
