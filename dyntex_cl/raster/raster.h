@@ -130,6 +130,7 @@ typedef struct {
 #define DT_MIN(a, b) ((a) < (b) ? (a) : (b))
 #define DT_MAX(a, b) ((a) > (b) ? (a) : (b))
 #define DT_CLAMP(x, lo, hi) DT_MIN(DT_MAX((x), (lo)), (hi))
+#define DT_LABS(v) ((v) < 0 ? -(v) : (v))               /* abs of a long (PoCL's abs(long) is a call) */
 
 /* 8-bit encoding (dt_encode_srgb8): a value x in [0, 1] falls in bucket
  * as_uint(x) >> DT_CODE_SHIFT; the host builds the tables so that a bucket
@@ -181,12 +182,13 @@ DT_INLINE float4 dt_texel16(__global const ushort4 *tex16, __global const double
 #define DT_TAPS16(tex16, lut16, info, i00, w, t00, t10, t01, t11)
 #endif
 
-/* The four taps of a sample from tap index i00 in a crop of width w, of any texel kind. */
 /* DT_ONLY8 1: every layer the tile stage samples is 8-bit (the host passes it for raster_tiles when
  * the atlas has no other texels), so the taps skip the branch on the texel kind. */
 #ifndef DT_ONLY8
 #define DT_ONLY8 0
 #endif
+
+/* The four taps of a sample from tap index i00 in a crop of width w, of any texel kind. */
 #define DT_TAPS(tex, tex8, lut8, tex16, lut16, info, i00, w, t00, t10, t01, t11)        \
     DT_TAPS16(tex16, lut16, info, i00, w, t00, t10, t01, t11)                           \
     if (DT_ONLY8 || (info).s5) {                /* same for every pixel of a triangle */ \

@@ -280,7 +280,6 @@ typedef float16 dt_floatw;
 #define DT_COL_IDS ((int16)(0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3, 4, 5, 6, 7))
 #define DT_ROW_IDS ((int16)(0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1))
 #if DT_COMPRESS && defined(__clang__) && defined(__AVX512F__) && defined(__AVX512DQ__)
-#define DT_HAVE_COMPRESS 1
 typedef int dt_iv16 __attribute__((ext_vector_type(16)));
 typedef float dt_fv16 __attribute__((ext_vector_type(16)));
 #define DT_LANE_MASK(ok) ((uint)(ushort)__builtin_ia32_cvtd2mask512((dt_iv16)(ok)))
@@ -294,7 +293,6 @@ typedef float dt_fv16_u __attribute__((ext_vector_type(16), aligned(4)));
     (*(dt_fv16_u *)(p) = __builtin_ia32_compresssf512_mask((dt_fv16)(v), (dt_fv16)(0.0f), (ushort)(mk)))
 #define DT_POPCOUNT(mk) __builtin_popcount(mk)
 #else
-#define DT_HAVE_COMPRESS 0
 DT_INLINE uint dt_lane_mask(const int16 ok) {
     const int16 b = ok & (int16)(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768);
     const int8 c = b.lo | b.hi;
@@ -421,8 +419,8 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
 /* Pass 1 for one triangle over the block, with its window cells (raster/atlas.py support_cells):
  * rows y and y + 1 at once, DT_LANES columns each, every lane at its own pixel; a lane is kept where
  * the edges accept its pixel (the same test as dt_span), and its rest position lies in the window and
- * in a cell that can sample a visible texel (the samples dropped are zero: exact where cells are on). The kept lanes need not be one run: they
- * are appended by mask. */
+ * in a cell that can sample a visible texel (the samples dropped are zero: exact where cells are on).
+ * The kept lanes need not be one run: they are appended by mask. */
 DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa, const int xb, const int ya,
                                const int yb, const int slot, const int8 info, dt_frags *F, int *nf)
 {
@@ -449,7 +447,6 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
      * in 32 bits, the edges are tested in int lanes (half the vector work of long lanes): a small
      * triangle's always do. */
     const long span_x = (long)(xb - xa + DT_LANES) * DT_SUBPIXEL, span_y = (long)(yb - ya + 2) * DT_SUBPIXEL;
-#define DT_LABS(v) ((v) < 0 ? -(v) : (v))                       /* PoCL's abs(long) is a call */
     const long reach = DT_MAX(DT_MAX(DT_LABS(row0) + DT_LABS((long)e.s0) * span_x + DT_LABS((long)e.s3) * span_y,
                                      DT_LABS(row1) + DT_LABS((long)e.s1) * span_x + DT_LABS((long)e.s4) * span_y),
                               DT_LABS(row2) + DT_LABS((long)e.s2) * span_x + DT_LABS((long)e.s5) * span_y);

@@ -173,6 +173,7 @@ class Rasterizer:
         self.tri_window_dev = to_device(rt, atlas.tri_window, np.float32)
         cells = np.asarray(atlas.tri_cells, np.uint32).reshape(-1, 4)
         self._has_cells = len(cells) == len(atlas.triangles) and len(cells) > 0
+        self._drop_exact = None                  # occlusion.skip_is_exact, on first use_tile_algo
         # Every texel 8-bit: the tile stage's taps need no branch on the texel kind (raster.h DT_ONLY8).
         self.only8 = len(atlas.texels8) > 0 and len(atlas.texels) == 0 and len(atlas.texels16) == 0
         self.tri_cells_dev = to_device(rt, cells if self._has_cells else np.zeros((1, 4)), np.uint32)
@@ -218,7 +219,9 @@ class Rasterizer:
         """
         self.tile_algo = _tile_algo(tile_algo, self.rt.is_cpu)
         frags = self.tile_algo == "fragments"
-        exact = frags and skip_is_exact(self.atlas, self.bg_colour, self._bg_image, self.tri_count)
+        if frags and self._drop_exact is None:       # the atlas and background are fixed: check once
+            self._drop_exact = skip_is_exact(self.atlas, self.bg_colour, self._bg_image, self.tri_count)
+        exact = frags and bool(self._drop_exact)
         self.skip = bool(skip) and exact
         # Dropping the samples of a triangle's empty window cells is exact where skipping is.
         self.cells = bool(cells) and exact and self._has_cells
