@@ -5,7 +5,7 @@ a 60 s loop at 30 fps (7,200 integration steps at 4 substeps per frame), the
 unit-gain pass that the planner runs twice (METHOD.md sections 2-4). For each
 S in 100, 1,000, 10,000 and 100,000:
 
-* ``opencl``: one launch of ``integrate`` (dyntex_cl/dynamics/oscillator.cl) over the
+* ``opencl``: one launch of ``integrate`` (kernels/dynamics/oscillator.cl) over the
   whole loop, the wind drag computed in the kernel;
 * ``numpy``: the same recurrence, float32, vectorised over all oscillators
   with a Python loop over the steps (drag from the same tables and delays);

@@ -32,7 +32,7 @@ encoded to 8-bit the same way.
 
 With ``--spans`` ours is also timed with the tile stage's older algorithm (``Rasterizer.use_tile_algo
 ("spans")``, the same frames bit for bit) in the same run, a column "ours 8-bit, spans ms": the A/B of
-the fragment-list tile stage (raster_tile.cl) against the walk it replaced.
+the fragment-list tile stage (tile.cl) against the walk it replaced.
 
     python bench/bench_peers.py [--cases 1000:1280x720,20000:1920x1080] [--frames 16] [--repeats 3] [--spans]
 

@@ -13,7 +13,7 @@ Baselines, measured in the same run on the same meshes and vertices:
   mask, written into the layer, layers composited "over" in NumPy (float32 premultiplied);
 * ``skimage-PWA``: per layer, ``skimage.transform.PiecewiseAffineTransform`` from the deformed to the
   rest vertices and ``warp`` (bilinear) over the layer's bounding box, composited "over";
-* ``bare-pass``: ``composite_bare`` (dyntex_cl/raster/raster_tile.cl): every pixel samples every layer at its
+* ``bare-pass``: ``composite_bare`` (kernels/raster/tile.cl): every pixel samples every layer at its
   rest position and composites, then the same 8-bit resolve and copy to the host: no geometry at all,
   the floor of sample-and-composite on this device.
 

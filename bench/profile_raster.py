@@ -5,8 +5,8 @@ batches, as ``dyntex render`` does. The poses of every frame come from the pipel
 skin) once, before timing; then each stage of :class:`~dyntex_cl.raster.rasterizer.Rasterizer` is
 enqueued alone and waited for, batch after batch:
 
-* ``setup``     ``raster_setup.cl``: edge functions, boxes, rest maps per triangle and frame;
-* ``bin``       ``raster_bin.cl`` with its overflow check (:class:`~dyntex_cl.raster.binner.Binner`);
+* ``setup``     ``setup.cl``: edge functions, boxes, rest maps per triangle and frame;
+* ``bin``       ``bin.cl`` with its overflow check (:class:`~dyntex_cl.raster.binner.Binner`);
 * ``tile``      ``raster_tiles`` writing float pixels (no encoding), ordering of the bins included;
 * ``encode``    ``raster_tiles`` writing 8-bit sRGB minus ``tile``: the cost of the 8-bit encoding;
 * ``download``  the 8-bit frames copied to the host;
@@ -17,7 +17,7 @@ warm-up run (kernel builds), and the share of ``frame``. ``encode`` is a differe
 on a loaded machine it can even come out negative: compare medians of runs made close together, and
 a kernel change against the old kernel in the same process where it can be switched.
 
-``--tile-algos spans,fragments`` times each tile algorithm of ``raster_tile.cl`` (the rasterizer's
+``--tile-algos spans,fragments`` times each tile algorithm of ``tile.cl`` (the rasterizer's
 ``use_tile_algo``; the frames are the same bit for bit) in the same process, the runs interleaved, one
 column each, with the ratio of the first to each other; ``fragments-skip`` also drops transparent and
 hidden samples where that is exact (``raster/occlusion.py``), ``fragments-nocells`` does without the

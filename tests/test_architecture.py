@@ -123,17 +123,42 @@ def test_units_are_small():
     assert not big, "\n".join(big)
 
 
-@pytest.mark.parametrize("source", sorted(p.relative_to(PACKAGE).as_posix() for p in PACKAGE.rglob("*.c[lh]")
+KERNELS = PACKAGE.parent / "kernels"
+
+
+@pytest.mark.parametrize("source", sorted(p.relative_to(KERNELS).as_posix() for p in KERNELS.rglob("*")
                                           if p.suffix in (".cl", ".h")) or ["none"])
-def test_each_kernel_sits_beside_a_module_that_builds_it(source):
-    folder = (PACKAGE / source).parent
+def test_each_kernel_is_built_by_a_module_of_its_stage(source):
+    """kernels/<stage>/X.cl is built by a module of dyntex_cl/<stage>/ (it names "<stage>/X.cl");
+    a header is included by a kernel of its stage, or is common.h (every build's include path)."""
+    path = KERNELS / source
+    stage = path.parent.name
+    assert (PACKAGE / stage / "__init__.py").is_file(), f"kernels/{stage}/ names no stage of dyntex_cl"
     if source.endswith(".h"):
-        return                                 # headers are included, not built
-    users = [p for p in folder.glob("*.py") if f'"{source}"' in p.read_text()]
-    assert users, f"no module in {folder.name}/ builds {source}"
+        if source != "device/common.h":
+            users = [p for p in KERNELS.rglob("*.c[lh]") if p != path and f'#include "{path.name}"' in p.read_text()]
+            assert users, f"no kernel includes {source}"
+        return
+    users = [p for p in (PACKAGE / stage).glob("*.py") if f'"{source}"' in p.read_text()]
+    assert users, f"no module in dyntex_cl/{stage}/ builds kernels/{source}"
+
+
+def test_no_kernel_source_inside_the_package():
+    stray = sorted(str(p) for p in PACKAGE.rglob("*") if p.suffix in (".cl", ".h"))
+    assert not stray, f"kernel sources belong in kernels/<stage>/: {stray}"
+
+
+def test_setup_cfg_lists_every_subpackage():
+    import configparser
+
+    cfg = configparser.ConfigParser()
+    cfg.read(PACKAGE.parent / "setup.cfg")
+    listed = set(cfg["options"]["packages"].split())
+    found = {".".join(p.parent.relative_to(PACKAGE.parent).parts) for p in PACKAGE.rglob("__init__.py")}
+    assert found | {"dyntex_cl.kernels"} == listed
 
 
 def test_no_path_outside_the_repository_is_cited():
-    bad = [str(p) for p in list(PACKAGE.rglob("*.py")) + list(PACKAGE.rglob("*.cl")) + list(PACKAGE.rglob("*.h"))
+    bad = [str(p) for p in list(PACKAGE.rglob("*.py")) + list(KERNELS.rglob("*.cl")) + list(KERNELS.rglob("*.h"))
            if "shared/docs" in p.read_text() or "STYLE.md" in p.read_text()]
     assert not bad, bad

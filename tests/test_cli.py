@@ -140,15 +140,16 @@ def test_simulate_with_mesh(tiny_scene, tmp_path):
 
 
 def test_kernels_ship_with_the_package():
-    """Every .cl/.h source sits beside the module that launches it and is found through the package
-    (package data), from an installed copy as from a checkout (CI runs ``python -P``: the installed copy)."""
-    from dyntex_cl.device.runtime import PACKAGE_DIR, kernel_path
+    """Every .cl/.h source lies in kernels/<stage>/ and is found through the package, from an installed
+    copy (the wheel ships it as dyntex_cl/kernels) as from a checkout (CI runs ``python -P``: the
+    installed copy)."""
+    from dyntex_cl.device.runtime import KERNEL_DIR, kernel_path
 
     for needed in ("device/common.h", "dynamics/oscillator.cl", "dynamics/periodic.cl", "pose/pose.cl",
-                   "mesh/skin.cl", "raster/raster.h", "raster/raster_setup.cl", "raster/raster_bin.cl",
-                   "raster/raster_tile.cl", "raster/resolve.cl"):
-        assert kernel_path(needed).is_file(), (needed, PACKAGE_DIR)
-        assert kernel_path(needed).parent.joinpath("__init__.py").is_file(), needed   # inside a subpackage
+                   "mesh/skin.cl", "raster/raster.h", "raster/setup.cl", "raster/bin.cl",
+                   "raster/tile.cl", "raster/resolve.cl"):
+        assert kernel_path(needed).is_file(), (needed, KERNEL_DIR)
+        assert KERNEL_DIR.name == "kernels", KERNEL_DIR
 
 
 def test_bad_background_leaves_no_output_folder(tmp_path):

@@ -1,4 +1,4 @@
-"""The oscillator kernel (dyntex_cl/dynamics/oscillator.cl) against float64 references.
+"""The oscillator kernel (kernels/dynamics/oscillator.cl) against float64 references.
 
 A small harness below fills the kernel's buffers exactly as its header
 documents, so these tests check the kernel's own contract, independent of

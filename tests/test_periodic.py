@@ -1,4 +1,4 @@
-"""The periodic solution (METHOD.md eq. 3, section 4): dyntex_cl/dynamics/periodic.cl and the loop it closes.
+"""The periodic solution (METHOD.md eq. 3, section 4): kernels/dynamics/periodic.cl and the loop it closes.
 
 * The sketch's truncated sum of N shifted responses converges to the closed
   form (I - Phi_T)^-1 x(T) as N grows, geometrically at the rate |Phi_T|.

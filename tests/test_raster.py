@@ -1,4 +1,4 @@
-"""The rasterizer stages (raster_setup.cl, raster_bin.cl, raster_tile.cl, resolve.cl) against plain
+"""The rasterizer stages (setup.cl, bin.cl, tile.cl, resolve.cl) against plain
 float64 NumPy references, and the invariants of METHOD.md section 7: watertight shared edges (a mesh
 that tiles the frame at alpha 0.5 gives exactly uniform alpha) and a rest pose that reproduces the
 still composite.
@@ -142,7 +142,7 @@ def bilinear(tex, u):
 
 
 def snap(v):
-    """The device's fixed-point snap (raster_setup.cl dt_snap), mirrored in float32."""
+    """The device's fixed-point snap (setup.cl dt_snap), mirrored in float32."""
     s = np.clip(np.nan_to_num(np.asarray(v, np.float32)) * np.float32(256), np.float32(-2 ** 23), np.float32(2 ** 23))
     return np.trunc(s + np.where(s >= 0, np.float32(0.5), np.float32(-0.5)).astype(np.float32)).astype(np.int64)
 
@@ -324,7 +324,7 @@ def covered_centres(edge, c, x0, x1, y0, y1):
 
 
 def edge_misses_box(edge, c, x0, x1, y0, y1):
-    """raster_bin.cl's test: some edge function negative at all four corners of the box of pixel centres."""
+    """bin.cl's test: some edge function negative at all four corners of the box of pixel centres."""
     for i in range(3):
         a, b = int(edge[i]), int(edge[3 + i])
         if max(a * (x * 256 + 128) + b * (y * 256 + 128) + int(c[i]) for x in (x0, x1) for y in (y0, y1)) < 0:
@@ -616,11 +616,11 @@ def test_launch_params_struct_matches_its_numpy_dtype(rt):
     src = ('#include "raster.h"\n#define offsetof(t, f) ((size_t)&(((t *)0)->f))\n'
            "__kernel void layout(__global int *out) {\n"
            f"    out[0] = (int)sizeof(dt_raster_params);\n{body}\n}}\n")
-    from dyntex_cl.device.runtime import DEVICE_DIR, PACKAGE_DIR
+    from dyntex_cl.device.runtime import DEVICE_DIR, KERNEL_DIR
 
     defs = dict(rt.tunables.defines())
     defs.update(raster_defines(DT_TEX_FLOAT=1))
-    opts = [f"-I{DEVICE_DIR}", f"-I{PACKAGE_DIR / 'raster'}"] + [f"-D{k}={v}" for k, v in defs.items()]
+    opts = [f"-I{DEVICE_DIR}", f"-I{KERNEL_DIR / 'raster'}"] + [f"-D{k}={v}" for k, v in defs.items()]
     prg = cl.Program(rt.ctx, src).build(options=opts)
     out = empty(rt, (len(names) + 1,), np.int32, fill=-1)
     prg.layout(rt.queue, (1,), None, out.data)
@@ -631,12 +631,12 @@ def test_launch_params_struct_matches_its_numpy_dtype(rt):
 
 
 def test_raster_h_refuses_a_build_without_a_shared_constant(rt):
-    from dyntex_cl.device.runtime import DEVICE_DIR, PACKAGE_DIR
+    from dyntex_cl.device.runtime import DEVICE_DIR, KERNEL_DIR
 
     defs = dict(rt.tunables.defines())
     defs.update(raster_defines(DT_TEX_FLOAT=1))
     del defs["DT_CODE_SHIFT"]
-    opts = [f"-I{DEVICE_DIR}", f"-I{PACKAGE_DIR / 'raster'}"] + [f"-D{k}={v}" for k, v in defs.items()]
+    opts = [f"-I{DEVICE_DIR}", f"-I{KERNEL_DIR / 'raster'}"] + [f"-D{k}={v}" for k, v in defs.items()]
     with pytest.raises(cl.RuntimeError, match="DT_CODE_SHIFT"):
         cl.Program(rt.ctx, '#include "raster.h"\n__kernel void k(void) {}\n').build(options=opts)
 

@@ -79,7 +79,7 @@ def test_the_kernel_decodes_every_checked_pair_as_the_host(rt):
     ``code_pairs``: 4.2M colour codes under 64 alpha codes, 1M alpha codes, 2M random pairs."""
     if not rt.has_fp64:
         pytest.skip("the device has no double precision: 16-bit layers are stored as floats")
-    from dyntex_cl.device.runtime import DEVICE_DIR, PACKAGE_DIR
+    from dyntex_cl.device.runtime import DEVICE_DIR, KERNEL_DIR
 
     c, a = code_pairs()
     rng = np.random.default_rng(4)
@@ -95,7 +95,7 @@ def test_the_kernel_decodes_every_checked_pair_as_the_host(rt):
            "    if (i < n) out[i] = dt_texel16(tex16, lut16, i);\n}\n")
     defs = dict(rt.tunables.defines())
     defs.update(raster_defines(DT_TEX_FLOAT=1, DT_TEX16=1))
-    opts = [f"-I{DEVICE_DIR}", f"-I{PACKAGE_DIR / 'raster'}"] + [f"-D{k}={v}" for k, v in defs.items()]
+    opts = [f"-I{DEVICE_DIR}", f"-I{KERNEL_DIR / 'raster'}"] + [f"-D{k}={v}" for k, v in defs.items()]
     prg = cl.Program(rt.ctx, src).build(options=opts)
     out = empty(rt, (len(codes), 4), np.float32, fill=np.nan)
     n = len(codes)

@@ -24,7 +24,7 @@ from ..errors import DyntexError, InputError
 from ..io.prepared import FORMAT, CorruptEntry, RigStore, file_sha256, flatten, unflatten
 from ..io.writer import scene_inputs
 from ..pipeline import PreparedRig, prepare
-from ..device.runtime import selected_device_identity
+from ..device.runtime import kernel_sources_digest, selected_device_identity
 from ..scene.parse import load_scene, scene_file_of
 
 DEFAULT_MAX_BYTES = 20 << 30          # the store prunes itself to this (DYNTEX_CACHE_MAX, dyntex cache prune)
@@ -91,8 +91,8 @@ def open_scene(scene_path, args) -> tuple:
     except (OSError, ValueError):
         return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)   # load_scene says why
     device_id = selected_device_identity(spec)   # plans are float32 results of that device
-    ctx = CacheContext(RigStore(root), scene_file, _digest(FORMAT, __version__, device_id, scene_file,
-                                                           scene_bytes), device_id, spec)
+    ctx = CacheContext(RigStore(root), scene_file, _digest(FORMAT, __version__, device_id,
+                                                           kernel_sources_digest(), scene_file, scene_bytes), device_id, spec)
     prepared = _warm(ctx)
     if prepared is not None:
         return prepared.scene, prepared, ctx
@@ -147,7 +147,7 @@ def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext, *, back
     except OSError as exc:
         ctx.note = f"the prepared rig was not stored ({exc}); rendering without the store"
         return prepared
-    ctx.key = _digest(FORMAT, __version__, ctx.device_id, *[f"{p}={h}" for p, h in sorted(inputs)])
+    ctx.key = _digest(FORMAT, __version__, ctx.device_id, kernel_sources_digest(), *[f"{p}={h}" for p, h in sorted(inputs)])
     if background:
         import threading
 

@@ -2,10 +2,11 @@
 
 Device choice, in order: the ``--device`` option, the ``PYOPENCL_CTX``
 variable, the first GPU, the first CPU. Programs are built from the ``.cl``
-files that sit beside the modules launching them (``dynamics/oscillator.cl``
-beside ``dynamics/``'s Python), with ``-I`` on ``device/`` (``common.h``) and
-on the kernel's own folder, memoized per runtime (one runtime per context) and
-per set of ``-D`` constants; kernels are fetched once and kept.
+files of the ``kernels/`` folder, one subfolder per stage named as the
+subpackage that launches them (``kernels/dynamics/oscillator.cl`` for
+``dyntex_cl/dynamics/``), with ``-I`` on ``kernels/device/`` (``common.h``)
+and on the kernel's own folder, memoized per runtime (one runtime per context)
+and per set of ``-D`` constants; kernels are fetched once and kept.
 
 Examples
 --------
@@ -32,16 +33,46 @@ _NO_PLATFORM_HELP = (
 )
 
 
-PACKAGE_DIR = Path(__file__).resolve().parent.parent   # dyntex_cl/: kernels sit beside the modules that launch them
-DEVICE_DIR = Path(__file__).resolve().parent           # dyntex_cl/device/: common.h
+PACKAGE_DIR = Path(__file__).resolve().parent.parent   # dyntex_cl/
+
+
+def _kernel_dir() -> Path:
+    """``kernels/``: inside the installed package (the wheel ships it as ``dyntex_cl/kernels``), else
+    beside the package in a checkout (the repository's top level, next to ``setup.cfg``)."""
+    installed = PACKAGE_DIR / "kernels"
+    checkout = PACKAGE_DIR.parent / "kernels"
+    if not installed.is_dir() and (PACKAGE_DIR.parent / "setup.cfg").is_file() and checkout.is_dir():
+        return checkout
+    return installed
+
+
+KERNEL_DIR = _kernel_dir()          # kernels/<stage>/*.cl, one folder per stage
+DEVICE_DIR = KERNEL_DIR / "device"  # common.h, on every build's include path
 
 
 def kernel_path(name: str) -> Path:
-    """The source file ``name`` ('stage/file.cl'), relative to the package; raise if it is missing."""
-    path = PACKAGE_DIR / name
+    """The source file ``name`` ('stage/file.cl', relative to ``kernels/``); raise if it is missing."""
+    path = KERNEL_DIR / name
     if not path.is_file():
         raise DeviceError(f"kernel source {path} is missing; reinstall dyntex-cl")
     return path
+
+
+_SOURCES_DIGEST: list = []
+
+
+def kernel_sources_digest() -> str:
+    """sha256 over every kernel source and header (names and bytes): what a result of the device
+    depends on besides its inputs, so stores keyed by it miss when a kernel's text changes."""
+    if not _SOURCES_DIGEST:
+        import hashlib
+
+        h = hashlib.sha256()
+        for path in sorted(KERNEL_DIR.rglob("*")):
+            if path.suffix in (".cl", ".h") and path.is_file():
+                h.update(path.relative_to(KERNEL_DIR).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+        _SOURCES_DIGEST.append(h.hexdigest())
+    return _SOURCES_DIGEST[0]
 
 
 def binary_store() -> Path | None:
@@ -232,9 +263,9 @@ class Runtime:
         return f"{self.device.name.strip()} [{self.platform.name.strip()}, {self.platform_index}:{self.device_index}]"
 
     def program(self, filename: str, **extra_defines):
-        """Build ``filename`` ('stage/file.cl', relative to the package; memoized per set of defines).
+        """Build ``filename`` ('stage/file.cl', relative to ``kernels/``; memoized per set of defines).
 
-        The include path holds ``device/`` (common.h) and the kernel's own folder (its stage header).
+        The include path holds ``kernels/device/`` (common.h) and the kernel's own folder (its stage header).
         A failed build raises with its log.
         """
         import pyopencl as cl

@@ -222,7 +222,7 @@ CELL_EPS = 1.0 / 64.0            # px of slack around each cell (the kernel's ce
 
 
 def support_cells(window: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per triangle, which cells of its sample window can give a non-zero sample (``raster_tile.cl``).
+    """Per triangle, which cells of its sample window can give a non-zero sample (``tile.cl``).
 
     The window ``(u_x0, u_y0, u_x1, u_y1)`` (rest positions, layer pixels; :func:`support_windows`
     widened) is cut into ``CELLS`` x ``CELLS`` cells of ``1 / scale`` px: a rest position ``u`` falls in

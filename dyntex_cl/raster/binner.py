@@ -1,4 +1,4 @@
-"""The binner: set-up triangles appended to the bins of the screen tiles they touch (``raster_bin.cl``).
+"""The binner: set-up triangles appended to the bins of the screen tiles they touch (``bin.cl``).
 
 Bins have a fixed capacity per tile, planned from the rest pose (twice the rest count plus
 ``BIN_SLACK``). The kernel keeps counting past a full bin and raises an overflow flag, so the host
@@ -22,7 +22,7 @@ BIN_SLACK = 16                   # extra bin room per tile on top of twice the r
 
 
 def tile_counts(vertices, triangles, width: int, height: int, tile_size: int) -> np.ndarray:
-    """Triangles per screen tile, (tiles,) int64, from their pixel boxes (as ``raster_bin.cl`` counts them).
+    """Triangles per screen tile, (tiles,) int64, from their pixel boxes (as ``bin.cl`` counts them).
 
     Parameters
     ----------
@@ -88,7 +88,7 @@ class Binner:
     def __init__(self, runtime, width, height, tile_size, rest_vertices, triangles, defines):
         self.rt = runtime
         self.tile_count = -(-width // tile_size) * -(-height // tile_size)
-        self.kernel = runtime.kernel("raster/raster_bin.cl", "bin_triangles",
+        self.kernel = runtime.kernel("raster/bin.cl", "bin_triangles",
                                      arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **defines)
         self.retries = 0
         self.set_capacity(2 * tile_counts(rest_vertices, triangles, width, height, tile_size) + BIN_SLACK)
@@ -111,7 +111,7 @@ class Binner:
         """Bin ``frames`` frames of ``batch``'s setup records; on overflow enlarge the bins and bin again.
 
         A triangle goes to every tile its box touches, less those it provably covers no pixel
-        centre of (``raster_bin.cl``); :func:`tile_counts` (the box count) bounds the need.
+        centre of (``bin.cl``); :func:`tile_counts` (the box count) bounds the need.
 
         ``params`` is the launch's ``dt_raster_params``; its ``bin_total`` is set here. On return
         ``batch.bins`` holds every triangle of every tile it touches, ``batch.bin_count`` the counts.

@@ -2,7 +2,7 @@
 
 ``"float"`` / ``"half"``: float32 / float16 premultiplied linear RGBA (EXR); ``"srgb8"``: uint8
 straight sRGB RGBA by the exact rule of :func:`dyntex_cl.color.encode_srgb8` (8-bit formats). The tile
-stage applies the same encodings as it writes each tile (``raster_tile.cl`` ``DT_OUTPUT``); the
+stage applies the same encodings as it writes each tile (``tile.cl`` ``DT_OUTPUT``); the
 :class:`Encoder` here encodes a float frame already in memory (the bare composite, tests).
 
 Examples

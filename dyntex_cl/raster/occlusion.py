@@ -1,4 +1,4 @@
-"""Exactly transparent and exactly opaque bilinear samples, found before they are taken (``raster_tile.cl``
+"""Exactly transparent and exactly opaque bilinear samples, found before they are taken (``tile.cl``
 ``DT_SKIP``).
 
 A bilinear sample reads the 2x2 texels ``i00, i00 + 1, i00 + w, i00 + w + 1`` of its layer. When all

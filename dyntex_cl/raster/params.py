@@ -17,7 +17,7 @@ SUBPIXEL = 1 << SUBPIXEL_LOG2
 CODE_SHIFT = 15             # float32 bits dropped to find an 8-bit encoder bucket (dt_code8)
 LUT8_ALPHA = 65536          # where the alpha entries start in the 8-bit texel decode table
 LUT16_ALPHA = 65536         # where the alpha entries start in the 16-bit texel decode table (float64)
-OUTPUT_CODES = {"float": 0, "srgb8": 1, "half": 2}   # raster_tile.cl DT_OUTPUT per encoding
+OUTPUT_CODES = {"float": 0, "srgb8": 1, "half": 2}   # tile.cl DT_OUTPUT per encoding
 
 # The fields of dt_raster_params, in raster.h's order and with its C layout: the float4 first, so
 # that the int fields follow without padding; the struct is padded to the float4's 16-byte alignment.

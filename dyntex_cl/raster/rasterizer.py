@@ -5,14 +5,14 @@ Stage order (docs/DESIGN.md): scene -> rig -> dynamics -> pose -> skin -> **rast
 The device work is a column of stages in the shape of cudaraster, one kernel
 file each, beside this module:
 
-1. ``raster_setup.cl``  per triangle and frame: fixed-point edge functions with
+1. ``setup.cl``  per triangle and frame: fixed-point edge functions with
    the top-left fill rule, pixel bounding box, inverse-affine map to the rest
    position in the layer texture;
-2. ``raster_bin.cl``    per triangle and frame: append to the bin of every screen
+2. ``bin.cl``    per triangle and frame: append to the bin of every screen
    tile its box touches (:mod:`.binner`: fixed capacity per tile, planned from the
    rest pose; an overflow is detected, the bins enlarged and the batch binned
    again: nothing is dropped);
-3. ``raster_tile.cl``   per tile and frame: sort the bin into drawing order
+3. ``tile.cl``   per tile and frame: sort the bin into drawing order
    (layer, then triangle), then for each covered pixel the bilinear sample of
    the layer texture composited "over" the pixels behind, and the pixel
    encoded for the output format as the tile is written. Two ways
@@ -52,7 +52,7 @@ from .occlusion import skip_is_exact, tap_classes
 from .params import OUTPUT_CODES, PARAMS_DTYPE, new_params, raster_defines
 
 DEFAULT_BATCH_BYTES = 256 * 2**20
-TILE_ALGOS = {"spans": 0, "fragments": 1}    # raster_tile.cl DT_TILE_ALGO
+TILE_ALGOS = {"spans": 0, "fragments": 1}    # tile.cl DT_TILE_ALGO
 TILE_ALGO_ENV = "DYNTEX_RASTER_TILE"       # overrides the default tile_algo (A/B timing)
 FRAG_CAP = 2048                            # fragments one flush of "fragments" holds (per work item)
 SLOT_CAP = 512                             # triangles one flush holds
@@ -124,7 +124,7 @@ class Rasterizer:
         faster on PoCL than a row per item and 6x faster than a pixel per item) and one pixel on
         a GPU.
     tile_algo : {"spans", "fragments"}, optional
-        How the tile stage walks its triangles (``raster_tile.cl``; the same frames bit for bit).
+        How the tile stage walks its triangles (``tile.cl``; the same frames bit for bit).
         By default ``$DYNTEX_RASTER_TILE`` if set, else "fragments" on a CPU and "spans" on a GPU.
     skip : bool, optional
         Let "fragments" drop transparent and hidden samples; only honoured where
@@ -198,11 +198,11 @@ class Rasterizer:
         self._defs = raster_defines(DT_TEX_FLOAT=int(self.atlas.precision == "float"),
                                     DT_TEX16=int(len(self.atlas.texels16) > 0))
         self.encoder = Encoder(self.rt, **self._defs)
-        self.k_setup = self.rt.kernel("raster/raster_setup.cl", "setup_triangles",
+        self.k_setup = self.rt.kernel("raster/setup.cl", "setup_triangles",
                                       arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **self._defs)
         self._item_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
                                DT_BG_IMAGE=int(bg_is_image), **self._defs)
-        self.k_bare = self.rt.kernel("raster/raster_tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 9,
+        self.k_bare = self.rt.kernel("raster/tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 9,
                                      DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, DT_CELLS=0, DT_COMPRESS=0,
                                      **self._item_defs)
 
@@ -281,7 +281,7 @@ class Rasterizer:
         """``raster_tiles`` specialised for ``encoding`` (built once, kept)."""
         knl = self._k_tile.get(encoding)
         if knl is None:
-            knl = self.rt.kernel("raster/raster_tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
+            knl = self.rt.kernel("raster/tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
                                  DT_OUTPUT=OUTPUT_CODES[encoding], **self._tile_defs)
             self._k_tile[encoding] = knl
         return knl

@@ -1,4 +1,4 @@
-/* raster_setup.cl: first stage of the rasterizer (METHOD.md sections 7 and 8).
+/* setup.cl: first stage of the rasterizer (METHOD.md sections 7 and 8).
  *
  * setup_triangles: per triangle and frame, snaps the deformed vertices to
  *   fixed point, orients the triangle, and writes

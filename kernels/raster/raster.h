@@ -1,5 +1,5 @@
 /* raster.h: geometry constants and helpers shared by the rasterizer stages
- * (raster_setup.cl -> raster_bin.cl -> raster_tile.cl -> resolve.cl), in the
+ * (setup.cl -> bin.cl -> tile.cl -> resolve.cl), in the
  * shape of cudaraster (Laine & Karras 2011): one header holds the geometry
  * constants as log2 values with derived sizes.
  *
@@ -141,7 +141,7 @@ typedef struct {
 #define DT_TILES_Y(height) (((height) + DT_TILE_SIZE - 1) >> DT_TILE_LOG2)
 
 /* x / y, exactly 1 when x == y: OpenCL allows 2.5 ulp for a float division,
- * and the rest pose needs M = I exactly (raster_setup.cl). */
+ * and the rest pose needs M = I exactly (setup.cl). */
 DT_INLINE float dt_exact_div(float x, float y) { return x == y ? 1.0f : x / y; }
 
 /* Premultiplied "over": src in front of dst. */

@@ -1,4 +1,4 @@
-/* raster_bin.cl: second stage of the rasterizer (METHOD.md section 8, "bin
+/* bin.cl: second stage of the rasterizer (METHOD.md section 8, "bin
  * triangles to screen tiles").
  *
  * bin_triangles: one work item per (triangle, frame) appends the triangle's

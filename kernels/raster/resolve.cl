@@ -3,7 +3,7 @@
  * device, so the host only writes files. The host reference is
  * dyntex_cl/color.py encode_srgb8.
  *
- * raster_tile.cl applies the same encodings (raster.h) as it writes each
+ * tile.cl applies the same encodings (raster.h) as it writes each
  * tile, so a render never stores float frames it does not need; these kernels
  * encode a float frame that is already in memory (the bare composite of
  * bench/bench_raster.py, tests).

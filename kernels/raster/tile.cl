@@ -1,4 +1,4 @@
-/* raster_tile.cl: third stage of the rasterizer (METHOD.md sections 7 and 8).
+/* tile.cl: third stage of the rasterizer (METHOD.md sections 7 and 8).
  *
  * raster_tiles: one work group per DT_TILE_SIZE^2 screen tile and frame. The
  *   group sorts its bin back into drawing order (layer, then triangle: the
@@ -60,7 +60,7 @@
  *
  * Buffers: the setup records and textures of raster.h; tri_window float4 (T)
  * (u_x0, u_y0, u_x1, u_y1) per triangle, the rest positions in layer pixels
- * outside which its samples are zero; bins as in raster_bin.cl; frames
+ * outside which its samples are zero; bins as in bin.cl; frames
  * (F, H, W) pixels of the DT_OUTPUT type; class8, classf the two-bit tap
  * classes of the tex8 and tex texels (raster/occlusion.py tap_classes: texel
  * i in bits 2 (i % 4) of byte i / 4; 1: the 2x2 taps from i all zero, 2: all
