@@ -1,4 +1,4 @@
-"""Real artwork in (issue 6): automatic skeletons, SVG rigs and the rig overlay, against plain baselines.
+"""Real artwork in: automatic skeletons, SVG rigs and the rig overlay, against plain baselines.
 
 User scenarios, each timed on the host (these stages run on the CPU by design):
 

@@ -1,6 +1,6 @@
 """Mesh building speed: ``build_meshes`` on the 1,000- and 20,000-skeleton demos, against the old code.
 
-User scenario: the cold start of a render (issue 11). Everything ``build_meshes(scene, rig, textures)``
+User scenario: the cold start of a render. Everything ``build_meshes(scene, rig, textures)``
 does is timed: visible texels, grids, sprites (labels and k-d trees), skeleton ownership and blend
 weights, and the bisection that puts every binding in its skeleton's frame. The inputs (scene, rig,
 layer textures) are loaded once per scene, as ``pipeline.prepare`` loads them, and are not timed.

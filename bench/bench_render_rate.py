@@ -1,4 +1,4 @@
-"""Render-only rate of a scene, optionally alternating with another checkout of dyntex-cl (issue 12).
+"""Render-only rate of a scene, optionally alternating with another checkout of dyntex-cl.
 
 User scenario: a render job on the 20,000-skeleton demo (``dyntex demo DIR --skeletons 20000 --size
 1920x1080``): ``Renderer.render`` of 16 frames to 8-bit frames in host memory in the renderer's own

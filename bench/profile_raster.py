@@ -1,4 +1,4 @@
-"""Per-stage cost of the rasterizer on the device: where a frame's time goes (issue 12, "profile, then cut").
+"""Per-stage cost of the rasterizer on the device: where a frame's time goes (profile, then cut).
 
 User scenario: rendering a demo scene (``python3 -m dyntex_cl demo DIR --skeletons N --size WxH``) in
 batches, as ``dyntex render`` does. The poses of every frame come from the pipeline (dynamics, pose,

@@ -440,7 +440,7 @@ def tip_vectors(rig, r_max: int) -> np.ndarray:
     secant slopes telescope and ``e_r = V_r(1) n``; for a curved one each
     segment turns about its own direction and ``e_r`` is neither ``V_r(1)``
     long nor along the chord normal. This is what the gains of
-    ``dynamics.calibration`` calibrate (issue 3 follow-up). A child's ``e_r`` is
+    ``dynamics.calibration`` calibrate. A child's ``e_r`` is
     in its own frame, which its parent carries.
 
     Parameters

@@ -44,7 +44,7 @@ PERIODIC_PARAMS = np.dtype([("n", _I4), ("n_shifts", _I4)])
 STRUCTS = {"dt_integrate_params": INTEGRATE_PARAMS, "dt_base_params": BASE_PARAMS,
            "dt_periodic_params": PERIODIC_PARAMS}
 
-# Issue 9: a periodic state x0 = (I - Phi_T)^-1 x(T) amplified more than this is float32 noise, not
+# A periodic state x0 = (I - Phi_T)^-1 x(T) amplified more than this is float32 noise, not
 # motion: the loop leaves the mode unchanged (undamped at a harmonic of 1 / period, or so slow a
 # creep that its decay over the loop rounds away). 1.7e5 is what a lightly damped harmonic gives.
 MAX_PERIODIC_GAIN = 1.0e7

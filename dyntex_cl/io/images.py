@@ -213,13 +213,13 @@ def read_image_texels(path, subimage: str | None = None, *, opacity_of=None) -> 
     Grey, grey+alpha and RGB inputs are expanded; missing alpha means opaque.
     ``opacity_of(index)``, when given, is the opacity (0..1) to multiply into
     subimage ``index > 0``: :mod:`dyntex_cl.io.layered` passes a PSD layer's, which
-    OpenImageIO does not apply (issue 6).
+    OpenImageIO does not apply.
 
     An 8-bit sRGB file (PNG, TIFF, ...) is read as its codes and decoded by a table
     (:func:`u8_decode_tables`) made by the very conversion every other file takes, applied to every
-    pair of codes: the same float32 texels bit for bit, without a ``pow`` per texel (issue 11).
+    pair of codes: the same float32 texels bit for bit, without a ``pow`` per texel.
 
-    Scanline files are read in bands of ``READ_BAND_BYTES`` (issue 9): each band
+    Scanline files are read in bands of ``READ_BAND_BYTES`` (a bounded peak memory): each band
     is converted on its own (every conversion is per texel, so the values are
     those of a whole-file read) and only its box of non-zero texels is stored
     into an array that starts as untouched zero pages. A huge, mostly
@@ -546,7 +546,7 @@ def date_time_attribute() -> str:
 
     OpenImageIO stamps TIFF (DateTime and XMP CreateDate) and EXR (capDate) with the
     clock unless ``DateTime`` is set; an empty one writes no date at all, so the same
-    frame gives the same bytes in any run (issue 11). ``SOURCE_DATE_EPOCH`` (the
+    frame gives the same bytes in any run. ``SOURCE_DATE_EPOCH`` (the
     reproducible-builds convention) asks for a fixed date instead.
     """
     import time

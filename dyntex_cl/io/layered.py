@@ -1,4 +1,4 @@
-"""Layered artwork files: every layer of a PSD, multi-page TIFF, multi-part EXR or OpenRaster file (issue 6).
+"""Layered artwork files: every layer of a PSD, multi-page TIFF, multi-part EXR or OpenRaster file.
 
 Artists paint in Photoshop, Krita or GIMP and save one file with many layers.
 :func:`list_layers` tells what a file holds, back to front; :func:`read_layer`
@@ -299,7 +299,7 @@ def _ora_zip(path: Path) -> zipfile.ZipFile:
         raise InputError(f"{path}: not an OpenRaster file (it is not a valid zip archive: {exc})") from exc
 
 
-# Issue 9: stack.xml figures that float32 layer positions and the renderer's budgets can honour.
+# stack.xml figures that float32 layer positions and the renderer's budgets can honour.
 ORA_MAX_COORD_PX = 1.0e6
 ORA_MAX_CANVAS_PX = 1 << 20
 ORA_MAX_DEPTH = 64          # nested <stack>s; deeper is no painting but a hostile file
@@ -535,7 +535,7 @@ def read_layer_texels(path, ref: str | None = None) -> ImageTexels:
     suffix = path.suffix.lower()
     if suffix == ".ora":
         return _read_ora(path, ref)
-    # OpenImageIO ignores a PSD layer's opacity; a layer should look as it does in Photoshop (issue 6)
+    # OpenImageIO ignores a PSD layer's opacity; a layer should look as it does in Photoshop
     return read_image_texels(path, ref, opacity_of=partial(layer_opacity, path) if suffix in _PSD else None)
 
 
@@ -564,7 +564,7 @@ def read_layer(path, ref: str | None = None) -> np.ndarray:
 def probe_layer(path, ref: str | None = None) -> tuple:
     """(width, height, channels) of what :func:`read_layer` reads, from headers only."""
     if Path(path).suffix.lower() == ".ora":
-        # OpenRaster is a zip of PNGs that OpenImageIO cannot open (issue 6)
+        # OpenRaster is a zip of PNGs that OpenImageIO cannot open
         return _probe_ora(path, "0" if ref is None else ref)
     return probe(path, ref)
 

@@ -74,7 +74,7 @@ def _open_member(zf: zipfile.ZipFile, name: str):
 def _copy_spooled(zf: zipfile.ZipFile, spool: dict) -> None:
     """Members spooled to files, copied in through members opened like every other one (fixed 1980
     date, no file mode): ``zf.write`` would stamp each spool file's clock time, and the cache's bytes
-    must not depend on when it was written (issue 11)."""
+    must not depend on when it was written."""
     for name, file in spool.items():
         with open(file, "rb") as src, _open_member(zf, name) as dst:
             shutil.copyfileobj(src, dst, 8 << 20)
@@ -168,7 +168,7 @@ def write_motion_cache(path, scene, rig, motion, poser, frames, extra_arrays=Non
     from .writer import WriteError, remove_stale_temps, temp_name
 
     remove_stale_temps(path)
-    tmp = temp_name(path)                             # per host, process and thread (issue 9)
+    tmp = temp_name(path)                             # per host, process and thread
     spool = {name: tmp.with_name(f"{tmp.stem}.{name}.npy") for name in spooled}
     try:
         if spooled:

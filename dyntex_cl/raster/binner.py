@@ -48,7 +48,7 @@ def tile_counts(vertices, triangles, width: int, height: int, tile_size: int) ->
     s = tile_size
     tx0, tx1, ty0, ty1 = x0[ok] // s, x1[ok] // s, y0[ok] // s, y1[ok] // s
     # Count every tile of each box with a 2D difference array (corner counts by bincount: np.add.at is
-    # several times slower, and this runs at every start, issue 11).
+    # several times slower, and this runs at every start).
     w, n = tiles_x + 1, counts.size
 
     def corners(y, x):

@@ -1,4 +1,4 @@
-"""Found skeletons: a tree of polylines per sprite, from the layer's alpha (issue 6).
+"""Found skeletons: a tree of polylines per sprite, from the layer's alpha.
 
 Segmented layers make automatic skeletons easy (the sketch says so): each
 sprite's medial axis is a good skeleton. A layer with ``skeletons = "auto"``
@@ -82,7 +82,7 @@ RIG_DEFAULTS = {
     "simplify": 1.0,            # px, auto skeletons: polyline tolerance
     "alpha_threshold": 0.5,     # auto skeletons: texels this opaque (relative to the layer's peak) make the shape
 }
-# Issue 9: the ranges of the numeric rig keys; the skeletons they make are then checked by the
+# The ranges of the numeric rig keys; the skeletons they make are then checked by the
 # scene's own ranges (README, "Scene file"). length_exponent within 4 keeps L ** -exponent finite.
 RIG_RANGES = {
     "frequency": (1e-3, 1e3, " Hz"), "amplitude": (0.0, 1e6, " px"), "damping_time": (1e-3, 1e4, " s"),
@@ -524,7 +524,7 @@ def scene_toml(scene, out_path) -> str:
 def write_scene(scene, out_path) -> None:
     """Write :func:`scene_toml` to ``out_path`` (a temporary name, then renamed)."""
     out_path = Path(out_path)
-    # issue 9: a private temporary, every write checked, fsync, rename; removed on failure
+    # a private temporary, every write checked, fsync, rename; removed on failure
     write_bytes_atomic(out_path, scene_toml(scene, out_path).encode("utf-8"))
 
 

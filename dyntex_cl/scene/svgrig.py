@@ -1,4 +1,4 @@
-"""Drawn rigs: skeletons read from an SVG drawn over the artwork in any vector editor (issue 6).
+"""Drawn rigs: skeletons read from an SVG drawn over the artwork in any vector editor.
 
 A layer with ``skeletons = "rig.svg"`` takes its skeletons from the
 ``<polyline>``, ``<line>`` and ``<path>`` elements of that file: one skeleton
@@ -119,7 +119,7 @@ class SvgRig:
 _NUM = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 
 
-# Issue 9: figures a drawn rig may use. Coordinates, lengths and transform arguments within
+# Figures a drawn rig may use. Coordinates, lengths and transform arguments within
 # SVG_MAX_NUMBER; the accumulated transform scales by at most SVG_MAX_SCALE and moves by at most
 # SVG_MAX_TRANSLATE px, so that a curve's samples (which grow with its size in pixels) stay few and
 # every point stays finite; the scene then holds the points to its own +-1e6 px.
@@ -210,7 +210,7 @@ def _viewport(root, path) -> tuple:
     """(matrix from user units to pixels, (width_px, height_px)) of the outermost <svg>.
 
     As a browser maps them (SVG 1.1, 7.8 and 7.10); written here for the checked lengths and the
-    messages of issue 9, and for the matrix of :func:`parse_transform`'s form.
+    messages of the range checks, and for the matrix of :func:`parse_transform`'s form.
     """
     w = _length_px(root.get("width"), path, "width")
     h = _length_px(root.get("height"), path, "height")
@@ -668,4 +668,4 @@ def write_svg_rig(path, size_px, layers) -> None:
 
     buf = io.BytesIO()
     ET.ElementTree(root).write(buf, encoding="utf-8", xml_declaration=True)
-    write_bytes_atomic(path, buf.getvalue())   # issue 9: checked writes, fsync, rename; nothing left on failure
+    write_bytes_atomic(path, buf.getvalue())   # checked writes, fsync, rename; nothing left on failure

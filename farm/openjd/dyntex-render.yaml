@@ -5,7 +5,7 @@
 #
 # The Prepare step builds the prepared rig once (scene parsed, layers read, meshes built, keyed by
 # content) into CacheDir, shared storage the render nodes see; every Render task then starts from it
-# instead of preparing again (issue 11), handing its chunk to the session's warm 'dyntex serve' (a step
+# instead of preparing again, handing its chunk to the session's warm 'dyntex serve' (a step
 # environment) when it answers. Each task renders one contiguous chunk of frames with
 # --skip-existing, so a requeued or interrupted task resumes where it stopped; frames appear only when
 # complete. An empty CacheDir means each node's DYNTEX_CACHE, else its user cache folder.
@@ -56,7 +56,7 @@ steps:
       - dependsOn: Prepare
     stepEnvironments:
       # One warm dyntex process per session renders the session's chunks: a task then pays for a
-      # small client, not for a Python with NumPy, OpenCL and the kernels (issue 11). A task that
+      # small client, not for a Python with NumPy, OpenCL and the kernels. A task that
       # finds no server (it failed to start, or died) renders in its own process, the same files.
       - name: DyntexServer
         script:
