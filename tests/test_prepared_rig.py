@@ -174,7 +174,9 @@ def test_racing_tasks_on_one_key(tiny_scene, tmp_path, n):
     assert not any((store / "tmp").iterdir()) if (store / "tmp").is_dir() else True
     first = frames_of(tmp_path / "o0")
     assert all(frames_of(tmp_path / f"o{i}") == first for i in range(n))
-    RigStore(store).load(entries(store)[0])         # the surviving entry verifies
+    key = entries(store)[0]
+    inputs = [tuple(i) for i in json.loads((store / "rigs" / key / "manifest.json").read_text())["inputs"]]
+    assert RigStore(store).load(key, inputs) is not None      # the surviving entry verifies
 
 
 def test_prepare_command_prints_the_size_and_prune_removes(tiny_scene, tmp_path):
@@ -197,13 +199,15 @@ def test_prepare_command_prints_the_size_and_prune_removes(tiny_scene, tmp_path)
 
 def test_prune_keeps_the_most_recently_used(tmp_path):
     store = RigStore(tmp_path / "s")
-    for i, key in enumerate(["k1", "k2", "k3"]):
-        store.save(key, {"i": i}, {"a": np.full(1000, i, np.float64)})
+    inputs = [("/x/scene.toml", "0" * 64)]
+    k1, k2, k3 = ("1" * 64, "2" * 64, "3" * 64)
+    for i, key in enumerate([k1, k2, k3]):
+        store.save(key, {"i": i}, {"a": np.full(1000, i, np.float64)}, inputs)
         os.utime(store.entry_dir(key) / "manifest.json", (1000 + i, 1000 + i))
-    store.load("k1")                                    # k1 used last
-    size = RigStore.size_of(store.entry_dir("k1"))
-    removed, _ = store.prune(max_bytes=size)
-    assert removed == 2 and [e[0] for e in store.entries()] == ["k1"]
+    store.load(k1, inputs)                              # k1 used last
+    size = RigStore.size_of(store.entry_dir(k1))
+    removed, _, failed = store.prune(max_bytes=size)
+    assert removed == 2 and not failed and [e[0] for e in store.entries()] == [k1]
 
 
 def test_an_unwritable_store_costs_a_note_not_the_render(tiny_scene, tmp_path):

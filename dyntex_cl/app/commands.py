@@ -372,8 +372,9 @@ def prepare_command(args) -> int:
     check_scene(scene, max_memory=getattr(args, "max_memory", None))
     was_stored = prepared is not None
     prepared_rig(scene, prepared, cache)
-    if cache.note:
-        raise DyntexError(cache.note)
+    if cache.store_error:
+        raise DyntexError(cache.store_error)
+    print_note(cache, args.quiet)
     if not args.quiet:
         state = "already stored" if was_stored else "stored"
         print(f"{state}: {describe(cache)}; {prepared_summary(scene)} in {time.perf_counter() - t0:.2f} s")
@@ -411,8 +412,13 @@ def cache_command(args) -> int:
     if args.older_than is not None and not args.older_than >= 0:
         raise InputError(f"--older-than: got {args.older_than:g}; expected days >= 0")
     older = None if args.older_than is None else args.older_than * 86400.0
-    removed, freed = store.prune(max_bytes=limit, older_than_s=older)
+    removed, freed, failed = store.prune(max_bytes=limit, older_than_s=older)
     print(f"{store.root}: removed {removed} prepared rig(s), {freed / 2**20:.1f} MiB freed")
+    if failed:
+        for path, exc in failed:
+            print(f"dyntex cache prune: could not remove {path}: {getattr(exc, 'strerror', None) or exc}",
+                  file=sys.stderr)
+        raise DyntexError(f"cache prune: {len(failed)} removal(s) failed, the first {failed[0][0]}")
     # compiled programs: those unused for --older-than days, else for KERNEL_UNUSED_DAYS
     days = KERNEL_UNUSED_DAYS if args.older_than is None else args.older_than
     k_removed, k_freed = prune_binaries(days * 86400.0)

@@ -14,14 +14,18 @@ device (platform, device, driver). A scene whose inputs moved or changed gets a 
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from .._version import __version__
 from ..errors import DyntexError, InputError
-from ..io.prepared import FORMAT, CorruptEntry, RigStore, file_sha256, flatten, unflatten
+from ..io.prepared import (FORMAT, CorruptEntry, ForeignRecord, RigStore, check_types, file_sha256, flatten,
+                           unflatten)
 from ..io.writer import scene_inputs
 from ..pipeline import PreparedRig, prepare
 from ..device.runtime import kernel_sources_digest, selected_device_identity
@@ -42,7 +46,10 @@ class CacheContext:
     hit: bool = False
     key: str = ""
     entry_bytes: int = 0
-    note: str = ""
+    note: str = ""                  # a record of the store found foreign or damaged, and rebuilt
+    store_error: str = ""           # why the rig was not stored (then ``stored`` stays False)
+    prune_note: str = ""            # a removal the automatic prune could not make
+    stored: bool = False            # the entry and its index record are in the store
     pending: object = None          # the thread storing the entry (prepared_rig(background=True))
 
 
@@ -99,33 +106,102 @@ def open_scene(scene_path, args) -> tuple:
     return load_scene(scene_path), None, ctx
 
 
+def _key(ctx: CacheContext, inputs: list) -> str:
+    """The key of an entry: its format, the dyntex-cl version, the device, the kernels and its inputs."""
+    return _digest(FORMAT, __version__, ctx.device_id, kernel_sources_digest(),
+                   *[f"{p}={h}" for p, h in sorted(inputs)])
+
+
 def _warm(ctx: CacheContext) -> PreparedRig | None:
-    index = ctx.store.index_get(ctx.index_id)
+    """The stored prepared rig of the scene, when its index record, its inputs and its entry all check.
+
+    A record the store cannot have written (a link, off its schema, a key that is not the digest of
+    its inputs), a damaged entry or a tree off its classes is a note and a rebuild, never a failure.
+    """
+    try:
+        index = ctx.store.index_get(ctx.index_id)
+    except ForeignRecord as exc:
+        ctx.note = f"the prepared-rig store held a record it did not write ({exc}); rebuilding it"
+        return None
     if index is None:
         return None
-    for path, sha in index.get("inputs", []):
+    inputs = index["inputs"]
+    if str(ctx.scene_file) not in (p for p, _ in inputs):
+        ctx.note = "the prepared-rig store's index record does not name the scene among its inputs; rebuilding it"
+        return None
+    for path, sha in inputs:
         try:
             if file_sha256(Path(path)) != sha:
-                return None
+                return None                   # an input changed: a new key
         except OSError:
             return None
+    key = index["key"]
+    if key != _key(ctx, inputs):
+        ctx.note = f"the prepared-rig store's index names {key[:12]}, not the key of the scene's inputs; rebuilding it"
+        return None
     try:
-        loaded = ctx.store.load(index["key"])
+        loaded = ctx.store.load(key, inputs)
+        if loaded is None:
+            return None
+        prepared = unflatten(loaded[0], loaded[1], PreparedRig.classes())
+        check_loaded(prepared, ctx.scene_file)
     except CorruptEntry as exc:
-        ctx.note = f"the stored prepared rig {index['key'][:12]} was damaged ({exc}); rebuilding it"
+        ctx.store.discard(key)
+        ctx.note = f"the stored prepared rig {key[:12]} was damaged or foreign ({exc}); rebuilding it"
         return None
-    if loaded is None:
-        return None
-    tree, arrays = loaded
-    try:
-        prepared = unflatten(tree, arrays, PreparedRig.classes())
-    except (CorruptEntry, TypeError, KeyError) as exc:
-        ctx.store.discard(index["key"])
-        ctx.note = f"the stored prepared rig {index['key'][:12]} did not load ({exc}); rebuilding it"
-        return None
-    ctx.hit, ctx.key = True, index["key"]
+    ctx.hit, ctx.key, ctx.stored = True, key, True
     ctx.entry_bytes = RigStore.size_of(ctx.store.entry_dir(ctx.key))
     return prepared
+
+
+def _in(values, lo, hi) -> bool:
+    """Every value finite and within [lo, hi] (NaN fails every comparison)."""
+    a = np.asarray(values, np.float64)
+    return bool(np.all((a >= lo) & (a <= hi)))
+
+
+def check_loaded(prepared, scene_file: Path) -> None:
+    """The rules ``dyntex check`` applies, on the values a stored prepared rig carries (CorruptEntry
+    naming the first that fails): the classes and types of its tree, the scene's size, rate and loop,
+    the wind, and every skeleton's figures and points."""
+    from ..scene import model as m
+
+    if type(prepared) is not PreparedRig:
+        raise CorruptEntry(f"the tree is a {type(prepared).__name__}, not a prepared rig")
+    check_types(prepared)
+    sc, rig, plan = prepared.scene, prepared.rig, prepared.plan
+    if Path(sc.path) != scene_file:
+        raise CorruptEntry(f"made for the scene {str(sc.path)[:80]}")
+    w = sc.wind
+    checks = [
+        ("scene.width/height", 1 <= sc.width <= m.MAX_SIZE_PX and 1 <= sc.height <= m.MAX_SIZE_PX),
+        ("scene.fps", _in(sc.fps, 1e-300, m.MAX_FPS)),
+        ("scene.period", _in(sc.period_s, 1e-300, math.inf) and 1 <= sc.loop_frames <= m.MAX_LOOP_FRAMES),
+        ("the plan's loop", plan.loop_frames == sc.loop_frames and plan.fps == sc.fps),
+        ("wind", _in(w.speed_px_s, 0.0, m.MAX_SPEED_PX_S) and _in(w.gust_size_px, 0.0, m.MAX_SPEED_PX_S)
+         and _in(w.direction_deg, -m.MAX_DIRECTION_DEG, m.MAX_DIRECTION_DEG)
+         and _in(w.turbulence, 0.0, m.MAX_TURBULENCE) and _in(w.strength, 0.0, m.MAX_STRENGTH)),
+        ("skeleton counts", len(rig.names) == len(sc.skeletons) and rig.offsets.shape == (len(rig.names) + 1,)),
+    ]
+    for what, ok in checks:
+        if not ok:
+            raise CorruptEntry(f"{what} off the scene's rules")
+    S, off = len(rig.names), rig.offsets
+    P = int(off[-1]) if off.size else 0
+    if off.size and (off[0] != 0 or np.any(np.diff(off) < 1)) or rig.rest_points.shape != (P, 2):
+        raise CorruptEntry("the rig's skeleton offsets do not match its points")
+    per_skeleton = ("freq_hz", "amplitude_px", "damping_time_s", "lean_px", "modes", "base_excitation")
+    if any(getattr(rig, n).shape != (S,) for n in per_skeleton):
+        raise CorruptEntry("the rig's per-skeleton arrays do not match its skeletons")
+    lim = m.MAX_COORD_PX
+    if not (_in(rig.rest_points, -lim, lim) and _in(rig.freq_hz, m.MIN_FREQ_HZ, sc.fps / 2)
+            and _in(rig.amplitude_px, 0.0, lim) and _in(rig.damping_time_s, m.MIN_DAMPING_S, m.MAX_DAMPING_S)
+            and _in(rig.lean_px, -lim, lim) and _in(rig.modes, 1, m.MAX_MODES)
+            and _in(rig.base_excitation, 0.0, m.MAX_BASE_EXCITATION)):
+        raise CorruptEntry("a skeleton's figures off the scene's rules")
+    bg = prepared.background
+    if bg is not None and (bg.shape != (sc.height, sc.width, 4) or bg.dtype != np.float32):
+        raise CorruptEntry("the background image does not match the frame")
 
 
 def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext, *, background: bool = False) -> PreparedRig:
@@ -145,9 +221,9 @@ def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext, *, back
     try:
         inputs = [(str(p), file_sha256(p)) for p in scene_inputs(scene)]
     except OSError as exc:
-        ctx.note = f"the prepared rig was not stored ({exc}); rendering without the store"
+        ctx.store_error = f"the prepared rig was not stored ({exc}); rendering without the store"
         return prepared
-    ctx.key = _digest(FORMAT, __version__, ctx.device_id, kernel_sources_digest(), *[f"{p}={h}" for p, h in sorted(inputs)])
+    ctx.key = _key(ctx, inputs)
     if background:
         import threading
 
@@ -163,11 +239,20 @@ def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext, *, back
 def _store(prepared: PreparedRig, inputs: list, ctx: CacheContext) -> None:
     try:
         tree, arrays = flatten(prepared)
-        _, ctx.entry_bytes = ctx.store.save(ctx.key, tree, arrays)
-        ctx.store.index_put(ctx.index_id, {"scene": str(ctx.scene_file), "inputs": inputs, "key": ctx.key})
-        ctx.store.prune(max_bytes=max_bytes(), keep=(ctx.key,))
+        _, ctx.entry_bytes = ctx.store.save(ctx.key, tree, arrays, inputs)
+        ctx.store.index_put(ctx.index_id, {"scene": str(ctx.scene_file), "inputs": [list(i) for i in inputs],
+                                           "key": ctx.key})
+    except (OSError, DyntexError, InputError, ForeignRecord) as exc:
+        ctx.store_error = f"the prepared rig was not stored ({exc}); rendering without the store"
+        return
+    ctx.stored = True
+    try:
+        _, _, failed = ctx.store.prune(max_bytes=max_bytes(), keep=(ctx.key,))
     except (OSError, DyntexError, InputError) as exc:
-        ctx.note = f"the prepared rig was not stored ({exc}); rendering without the store"
+        failed = [(str(ctx.store.root), exc)]
+    if failed:
+        path, exc = failed[0]
+        ctx.prune_note = f"the prepared-rig store could not remove {path} ({getattr(exc, 'strerror', None) or exc})"
 
 
 def finish_store(ctx: CacheContext | None) -> None:
@@ -183,10 +268,18 @@ def describe(ctx: CacheContext) -> str:
         return "prepared rig: not stored (--no-cache)"
     if ctx.pending is not None:
         return f"prepared rig {ctx.key[:12]} being stored in {ctx.store.root}"
+    if not ctx.stored:
+        return f"prepared rig {ctx.key[:12]}: not stored in {ctx.store.root}"
     state = "loaded from" if ctx.hit else "stored in"
     return f"prepared rig {ctx.key[:12]} ({ctx.entry_bytes / 2**20:.1f} MiB) {state} {ctx.store.root}"
 
 
+def notes(ctx: CacheContext) -> list:
+    """What the store did otherwise than asked: a foreign record rebuilt, a rig not stored, a prune that failed."""
+    return [n for n in (ctx.note, ctx.store_error, ctx.prune_note) if n]
+
+
 def print_note(ctx: CacheContext, quiet: bool) -> None:
-    if ctx.note and not quiet:
-        print(f"note: {ctx.note}", file=sys.stderr)
+    if not quiet:
+        for note in notes(ctx):
+            print(f"note: {note}", file=sys.stderr)

@@ -21,13 +21,19 @@ aside and removed, and the caller rebuilds it. ``prune`` removes the least recen
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import json
 import math
+import mmap
 import os
+import re
 import shutil
 import socket
+import stat
 import time
+import types
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +42,7 @@ from .._version import __version__
 from ..errors import DyntexError
 from .writer import write_bytes_atomic
 
-FORMAT = 4                 # bump when the layout of an entry or of any stored class changes
+FORMAT = 5                 # bump when the layout of an entry or of any stored class changes
 ARRAYS_FILE = "arrays.bin"  # every array of an entry, one after the other, each at a 64-byte boundary
 ARRAY_ALIGN = 64
 HASH_CHUNK = 8 << 20
@@ -252,12 +258,122 @@ def unflatten(tree, arrays: dict, classes: dict):
 
     try:
         return dec(tree)
-    except (IndexError, TypeError, KeyError) as exc:
-        raise CorruptEntry(f"unreadable tree ({type(exc).__name__}: {exc})") from None
+    except CorruptEntry:
+        raise
+    except Exception as exc:           # a tree off its schema, whatever it breaks: never a traceback
+        raise CorruptEntry(f"unreadable tree ({type(exc).__name__}: {str(exc)[:120]})") from None
+
+
+def _type_ok(t: type, hint) -> bool:
+    """True when a value of type ``t`` fits the annotation ``hint`` (ints for floats; no bool for an int)."""
+    if hint is object or hint is typing.Any:
+        return True
+    args = typing.get_args(hint)
+    if args and (isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union):
+        return any(_type_ok(t, h) for h in args)
+    if hint is float:
+        return t is float or t is int
+    if hint is int:
+        return t is int
+    origin = typing.get_origin(hint) or hint
+    return isinstance(origin, type) and issubclass(t, origin)
+
+
+def check_types(obj) -> None:
+    """Every field of every dataclass object in ``obj`` holds the type its class declares (CorruptEntry
+    naming the first that does not): a tree of the right shape whose values are of the wrong kinds
+    fails here, not in the middle of a render. A tuple of many objects of one class is checked by
+    columns (a set of types per field), so 20,000 skeletons cost milliseconds."""
+    hints: dict = {}
+    seen: set = set()
+    todo = [(obj,)]
+    while todo:
+        group = todo.pop()
+        cls = type(group[0])
+        if not dataclasses.is_dataclass(cls):
+            continue
+        if any(type(v) is not cls for v in group):
+            raise CorruptEntry(f"a tuple mixes {cls.__name__} with other objects")
+        if cls not in hints:
+            hints[cls] = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            col = [v.__dict__.get(f.name, dataclasses.MISSING) for v in group]
+            for t in set(map(type, col)):
+                if not _type_ok(t, hints[cls].get(f.name, object)):
+                    raise CorruptEntry(f"{cls.__name__}.{f.name} holds a {t.__name__}")
+            for v in col:
+                if id(v) in seen:
+                    continue
+                if dataclasses.is_dataclass(v):
+                    seen.add(id(v))
+                    todo.append((v,))
+                elif type(v) in (tuple, list) and v and dataclasses.is_dataclass(v[0]):
+                    seen.add(id(v))
+                    todo.append(tuple(v))
 
 
 # --------------------------------------------------------------------------------------------------
 # the store
+
+OWN_NAME = re.compile(r"[0-9a-f]{64}")      # every key and index id the store writes: a sha256, in hex
+_PRIVATE = re.compile(r"(?:trash-)?[0-9a-f]{64}-(?P<host>.+)-(?P<pid>\d+)-\d+")   # RigStore._private
+INDEX_LIMIT = 64 << 20                     # bytes: an index record or a manifest larger than this is not ours
+MANIFEST_KEYS = {"format", "dyntex_cl", "key", "inputs", "tree", "arrays_bytes", "arrays"}
+ARRAY_KEYS = {"offset", "dtype", "shape", "bytes", "xxh3_128"}
+ARRAY_KINDS = "biuf"                       # bool, signed and unsigned integers, floats: all a rig holds
+
+
+class ForeignRecord(Exception):
+    """A record the store did not write (a name not of its form, a link, a record off its schema)."""
+
+
+def own_name(name) -> bool:
+    """True for a name of the store's own form (64 lowercase hex digits)."""
+    return type(name) is str and OWN_NAME.fullmatch(name) is not None
+
+
+def _kind(mode: int) -> str:
+    for test, what in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISREG, "a regular file")):
+        if test(mode):
+            return what
+    return "something else"
+
+
+def _open_regular(path, *, follow: bool = False) -> int:
+    """A read-only descriptor of ``path`` when it is a regular file: no link followed (unless ``follow``),
+    and a FIFO or a device is never waited on (opened non-blocking, then refused)."""
+    flags = os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC | (0 if follow else os.O_NOFOLLOW)
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OSError(errno.ELOOP, "a symbolic link (not followed)", str(path)) from None
+        raise
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        raise OSError(errno.EINVAL, f"{_kind(mode)}, not a regular file", str(path))
+    return fd
+
+
+def read_regular(path, limit: int | None = None, *, follow: bool = False) -> bytes:
+    """The bytes of the regular file ``path`` (see :func:`_open_regular`); at most ``limit`` of them."""
+    fd = _open_regular(path, follow=follow)
+    try:
+        size = os.fstat(fd).st_size
+        if limit is not None and size > limit:
+            raise OSError(errno.EFBIG, f"{size} bytes, more than a record of the store holds", str(path))
+        chunks = []
+        while True:
+            chunk = os.read(fd, HASH_CHUNK)
+            if not chunk:
+                return b"".join(chunks)
+            chunks.append(chunk)
+    finally:
+        os.close(fd)
+
 
 def array_digest(buf) -> str:
     """The checksum of an array's bytes in an entry: XXH3-128, ten times sha256's speed (14 against
@@ -269,8 +385,10 @@ def array_digest(buf) -> str:
 
 
 def file_sha256(path: Path) -> str:
+    """sha256 of a scene input: a regular file (links followed: inputs are the user's), never a FIFO."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    fd = _open_regular(path, follow=True)
+    with os.fdopen(fd, "rb") as f:
         while True:
             chunk = f.read(HASH_CHUNK)
             if not chunk:
@@ -278,14 +396,54 @@ def file_sha256(path: Path) -> str:
             h.update(chunk)
 
 
+def _real_dir(path) -> bool:
+    """True when ``path`` is a folder itself, not a link to one."""
+    try:
+        return stat.S_ISDIR(os.lstat(path).st_mode)
+    except OSError:
+        return False
+
+
+def _lexists(path) -> bool:
+    try:
+        os.lstat(path)
+    except OSError:
+        return False
+    return True
+
+
+def remove_tree(path) -> list:
+    """Remove ``path`` without following any link: a link or a file is unlinked (its target untouched), a
+    folder removed with everything in it (links inside unlinked, never followed). Returns the
+    ``(path, OSError)`` of every removal that failed."""
+    failed = []
+    if not _lexists(path):
+        return failed
+    if not _real_dir(path):
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+        except OSError as exc:
+            failed.append((str(path), exc))
+        return failed
+
+    def note(_func, p, info):
+        if not isinstance(info[1], FileNotFoundError):
+            failed.append((p, info[1]))
+
+    shutil.rmtree(path, onerror=note)        # fd-based on Linux: links inside are unlinked, not followed
+    return failed
+
+
 def _dead_writer(name: str) -> bool:
     """True when private folder ``name`` (``RigStore._private``) belongs to a process of this host that
     is gone (killed while storing an entry)."""
-    prefix, pid, _ = (name.rsplit("-", 2) + ["", ""])[:3]
-    if not pid.isdigit() or not prefix.endswith("-" + socket.gethostname()) or int(pid) == os.getpid():
+    m = _PRIVATE.fullmatch(name)
+    if m is None or m.group("host") != socket.gethostname() or int(m.group("pid")) == os.getpid():
         return False
     try:
-        os.kill(int(pid), 0)
+        os.kill(int(m.group("pid")), 0)
     except ProcessLookupError:
         return True
     except (OSError, OverflowError):
@@ -293,48 +451,165 @@ def _dead_writer(name: str) -> bool:
     return False
 
 
+def _nonneg_int(v) -> bool:
+    return type(v) is int and v >= 0
+
+
+def check_inputs(inputs) -> list:
+    """``[(path, sha256), ...]`` of a record's ``inputs``; ForeignRecord when off the schema."""
+    if type(inputs) is not list or not inputs:
+        raise ForeignRecord(f"'inputs' is {type(inputs).__name__}, not a list of [path, sha256] pairs")
+    out = []
+    for item in inputs:
+        if type(item) is not list or len(item) != 2 or type(item[0]) is not str or not item[0] \
+                or "\0" in item[0] or not own_name(item[1]):
+            raise ForeignRecord("an item of 'inputs' is not a [path, sha256] pair")
+        out.append((item[0], item[1]))
+    return out
+
+
+def check_index(data, index_id: str) -> dict:
+    """An index record checked against its schema; ForeignRecord naming what is off."""
+    if type(data) is not dict:
+        raise ForeignRecord(f"the record is a JSON {type(data).__name__}, not an object")
+    if set(data) != {"format", "scene", "inputs", "key"}:
+        raise ForeignRecord(f"the record holds the keys {sorted(data)[:8]}")
+    if type(data["format"]) is not int or data["format"] != FORMAT:
+        raise ForeignRecord(f"format {data['format']!r}, not {FORMAT}")
+    if type(data["scene"]) is not str or not own_name(data["key"]):
+        raise ForeignRecord("'scene' is not a path or 'key' not a key of the store")
+    return {"scene": data["scene"], "inputs": check_inputs(data["inputs"]), "key": data["key"]}
+
+
+def check_manifest(meta, key: str, size: int) -> dict:
+    """The array table of a manifest checked against its schema and ``arrays.bin``'s ``size``;
+    CorruptEntry naming what is off."""
+    if type(meta) is not dict:
+        raise CorruptEntry(f"the manifest is a JSON {type(meta).__name__}, not an object")
+    if set(meta) != MANIFEST_KEYS:
+        raise CorruptEntry(f"the manifest holds the keys {sorted(map(str, meta))[:10]}, not {sorted(MANIFEST_KEYS)}")
+    if type(meta["format"]) is not int or meta["format"] != FORMAT or meta["dyntex_cl"] != __version__ \
+            or meta["key"] != key:
+        raise CorruptEntry(f"entry of format {meta['format']!r} / dyntex-cl {meta['dyntex_cl']!r}")
+    if not _nonneg_int(meta["arrays_bytes"]) or meta["arrays_bytes"] != size:
+        raise CorruptEntry(f"{ARRAYS_FILE} is {size} bytes, not {meta['arrays_bytes']!r}")
+    try:
+        check_inputs(meta["inputs"])
+    except ForeignRecord as exc:
+        raise CorruptEntry(str(exc)) from None
+    table = meta["arrays"]
+    if type(table) is not dict:
+        raise CorruptEntry("'arrays' is not an object")
+    out = {}
+    for name, info in table.items():
+        if type(info) is not dict or set(info) != ARRAY_KEYS:
+            raise CorruptEntry(f"array {name[:40]!r}: not an object of {sorted(ARRAY_KEYS)}")
+        off, nbytes, shape, dt = info["offset"], info["bytes"], info["shape"], info["dtype"]
+        if not (_nonneg_int(off) and _nonneg_int(nbytes) and type(shape) is list and len(shape) <= 8
+                and all(_nonneg_int(n) for n in shape) and type(dt) is str and len(dt) <= 8
+                and type(info["xxh3_128"]) is str):
+            raise CorruptEntry(f"array {name[:40]!r}: a value of the wrong type")
+        try:
+            dtype = np.dtype(dt)
+        except (TypeError, ValueError):
+            raise CorruptEntry(f"array {name[:40]!r}: dtype {dt!r}") from None
+        if dtype.kind not in ARRAY_KINDS or dtype.fields is not None or dtype.subdtype is not None \
+                or off + nbytes > size or nbytes != dtype.itemsize * math.prod(shape):
+            raise CorruptEntry(f"array {name[:40]!r}: {dtype}{tuple(shape)} at {off}+{nbytes} does not fit "
+                               f"{ARRAYS_FILE}")
+        out[name] = (off, nbytes, dtype, tuple(shape), info["xxh3_128"])
+    return out
+
+
 class RigStore:
-    """A folder of prepared rigs (see the module docstring for the layout)."""
+    """A folder of prepared rigs (see the module docstring for the layout).
+
+    Every name it builds from what it reads is checked to be of its own form first, it opens regular
+    files only and follows no link when it deletes, renames, prunes or touches times: whatever lies in
+    the store, nothing outside its folder is read, changed or removed.
+    """
 
     def __init__(self, root):
         self.root = Path(root)
 
     # ------------------------------------------------------------------ paths
     def entry_dir(self, key: str) -> Path:
+        if not own_name(key):
+            raise ForeignRecord(f"{str(key)[:80]!r} is not a key of the store")
         return self.root / "rigs" / key
 
     def index_path(self, index_id: str) -> Path:
+        if not own_name(index_id):
+            raise ForeignRecord(f"{str(index_id)[:80]!r} is not an index id of the store")
         return self.root / "index" / f"{index_id}.json"
 
+    def _folder(self, name: str, *, create: bool) -> Path:
+        """``root/name`` when it is a folder itself (made when ``create``); ForeignRecord for a link or a file."""
+        path = self.root / name
+        if create:
+            try:
+                path.mkdir(parents=True, exist_ok=True)
+            except FileExistsError:
+                pass
+        if _lexists(path) and not _real_dir(path):
+            raise ForeignRecord(f"{path} is {_kind(os.lstat(path).st_mode)}, not a folder of the store; "
+                                "the store does not use it")
+        return path
+
     def _private(self, what: str) -> Path:
-        return self.root / "tmp" / f"{what}-{socket.gethostname()}-{os.getpid()}-{time.monotonic_ns()}"
+        tmp = self._folder("tmp", create=True)
+        return tmp / f"{what}-{socket.gethostname()}-{os.getpid()}-{time.monotonic_ns()}"
 
     # ------------------------------------------------------------------ index
     def index_get(self, index_id: str) -> dict | None:
-        try:
-            data = json.loads(self.index_path(index_id).read_text())
-        except (OSError, ValueError):
+        """The index record ``index_id`` checked against its schema, or None when there is none.
+
+        Raises ForeignRecord for a record the store cannot have written (a link, not a regular file,
+        not JSON, off the schema): the caller rebuilds and :meth:`index_put` replaces it.
+        """
+        path = self.index_path(index_id)
+        if not _lexists(path):
             return None
-        return data if isinstance(data, dict) and data.get("format") == FORMAT else None
+        self._folder("index", create=False)
+        try:
+            data = json.loads(read_regular(path, INDEX_LIMIT))
+        except OSError as exc:
+            raise ForeignRecord(f"index record {path.name}: {exc.strerror or exc}") from None
+        except (ValueError, RecursionError) as exc:
+            raise ForeignRecord(f"index record {path.name} is not JSON ({str(exc)[:80]})") from None
+        try:
+            return check_index(data, index_id)
+        except ForeignRecord as exc:
+            raise ForeignRecord(f"index record {path.name}: {exc}") from None
 
     def index_put(self, index_id: str, data: dict) -> None:
         path = self.index_path(index_id)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        self._folder("index", create=True)
+        if _lexists(path) and not stat.S_ISREG(os.lstat(path).st_mode) and not stat.S_ISLNK(os.lstat(path).st_mode):
+            raise OSError(errno.EEXIST, f"{_kind(os.lstat(path).st_mode)} lies there", str(path))
+        # a rename replaces a link itself, never its target
         write_bytes_atomic(path, json.dumps({"format": FORMAT, **data}, indent=1).encode())
 
     # ------------------------------------------------------------------ entries
-    def save(self, key: str, tree, arrays: dict) -> tuple:
-        """Store an entry; return ``(folder, bytes)``. A racing writer's entry, if first, is kept."""
+    def save(self, key: str, tree, arrays: dict, inputs: list) -> tuple:
+        """Store an entry made from ``inputs`` (``(path, sha256)`` pairs); return ``(folder, bytes)``.
+        A racing writer's entry, if first, is kept."""
         final = self.entry_dir(key)
-        if final.is_dir():
-            return final, self.size_of(final)
-        tmp = self._private(key)
-        tmp.mkdir(parents=True)
+        try:
+            self._folder("rigs", create=True)
+            if _real_dir(final):
+                return final, self.size_of(final)
+            if _lexists(final):
+                self.discard(key)                  # a link or a file under the entry's name: not an entry
+            tmp = self._private(key)
+            tmp.mkdir()
+        except (OSError, ForeignRecord) as exc:
+            raise DyntexError(f"cannot store the prepared rig in {self.root}: {exc}") from exc
         try:
             table, chunks, offset = {}, [], 0
             for name, a in arrays.items():
                 a = np.ascontiguousarray(a)
-                if a.dtype.hasobject or a.dtype.fields is not None:
+                if a.dtype.kind not in ARRAY_KINDS or a.dtype.fields is not None:
                     raise TypeError(f"cannot store a {a.dtype} array in a prepared rig")
                 pad = -offset % ARRAY_ALIGN
                 if pad:
@@ -346,134 +621,161 @@ class RigStore:
                                "xxh3_128": array_digest(view)}
                 offset += len(view)
             write_bytes_atomic(tmp / ARRAYS_FILE, chunks)
-            manifest = json.dumps({"format": FORMAT, "dyntex_cl": __version__, "key": key, "tree": tree,
+            manifest = json.dumps({"format": FORMAT, "dyntex_cl": __version__, "key": key,
+                                   "inputs": [list(i) for i in inputs], "tree": tree,
                                    "arrays_bytes": offset, "arrays": table},
                                   separators=(",", ":")).encode()   # not sorted: the tree's order numbers its objects
             write_bytes_atomic(tmp / "manifest.json", manifest)
             write_bytes_atomic(tmp / "manifest.sha256", hashlib.sha256(manifest).hexdigest().encode())
-            final.parent.mkdir(parents=True, exist_ok=True)
             try:
                 os.rename(tmp, final)              # atomic: the entry appears whole or not at all
             except OSError:
-                if not final.is_dir():
+                if not _real_dir(final):
                     raise
                 # another task won the race with the same content: use its entry
         except OSError as exc:
             raise DyntexError(f"cannot store the prepared rig in {self.root}: {exc}") from exc
         finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
+            remove_tree(tmp)
         return final, self.size_of(final)
 
-    def load(self, key: str) -> tuple | None:
-        """``(tree, arrays)`` of a verified entry (arrays memory-mapped), or None when there is none.
+    def load(self, key: str, inputs: list) -> tuple | None:
+        """``(tree, arrays)`` of a verified entry made from ``inputs`` (arrays memory-mapped), or None
+        when there is none.
 
         Raises :class:`CorruptEntry` (after removing the entry) when it fails any check.
         """
         folder = self.entry_dir(key)
-        if not folder.is_dir():
+        if not _lexists(folder):
             return None
         try:
-            tree, arrays = self._verified(folder, key)
+            if not _real_dir(folder):
+                raise CorruptEntry(f"{_kind(os.lstat(folder).st_mode)} in place of the entry")
+            tree, arrays = self._verified(folder, key, inputs)
         except CorruptEntry:
             self.discard(key)
             raise
         try:
-            os.utime(folder / "manifest.json")     # last use, for prune
+            os.utime(folder / "manifest.json", follow_symlinks=False)     # last use, for prune
         except OSError:
             pass
         return tree, arrays
 
-    def _verified(self, folder: Path, key: str) -> tuple:
+    def _verified(self, folder: Path, key: str, inputs: list) -> tuple:
         try:
-            manifest = (folder / "manifest.json").read_bytes()
-            digest = (folder / "manifest.sha256").read_text().strip()
+            manifest = read_regular(folder / "manifest.json", INDEX_LIMIT)
+            digest = read_regular(folder / "manifest.sha256", 1024).decode("ascii", "replace").strip()
         except OSError as exc:
-            raise CorruptEntry(f"manifest unreadable: {exc}") from exc
+            raise CorruptEntry(f"manifest unreadable: {exc.strerror or exc}") from exc
         if hashlib.sha256(manifest).hexdigest() != digest:
             raise CorruptEntry("manifest checksum mismatch")
         try:
             meta = json.loads(manifest)
-        except ValueError as exc:
-            raise CorruptEntry(f"manifest is not JSON: {exc}") from exc
-        if meta.get("format") != FORMAT or meta.get("dyntex_cl") != __version__ or meta.get("key") != key:
-            raise CorruptEntry(f"entry of format {meta.get('format')} / dyntex-cl {meta.get('dyntex_cl')}")
-        arrays = {}
-        path = folder / ARRAYS_FILE
+        except (ValueError, RecursionError) as exc:
+            raise CorruptEntry(f"manifest is not JSON: {str(exc)[:80]}") from exc
         try:
-            size = path.stat().st_size
-            if size != meta.get("arrays_bytes"):
-                raise CorruptEntry(f"{ARRAYS_FILE} is {size} bytes, not {meta.get('arrays_bytes')}")
-            blob = np.memmap(path, np.uint8, mode="r") if size else np.zeros(0, np.uint8)
+            fd = _open_regular(folder / ARRAYS_FILE)
+        except OSError as exc:
+            raise CorruptEntry(f"{ARRAYS_FILE}: {exc.strerror or exc}") from exc
+        try:
+            size = os.fstat(fd).st_size
+            table = check_manifest(meta, key, size)
+            if [tuple(i) for i in meta["inputs"]] != [tuple(i) for i in inputs]:
+                raise CorruptEntry("made from other inputs than the scene's")
+            blob = np.frombuffer(mmap.mmap(fd, size, access=mmap.ACCESS_READ), np.uint8) if size \
+                else np.zeros(0, np.uint8)
         except (OSError, ValueError) as exc:
             raise CorruptEntry(f"{ARRAYS_FILE}: {exc}") from exc
-        for name, info in meta["arrays"].items():
-            try:
-                off, nbytes, dtype = int(info["offset"]), int(info["bytes"]), np.dtype(info["dtype"])
-                shape = tuple(int(n) for n in info["shape"])
-            except (KeyError, TypeError, ValueError) as exc:
-                raise CorruptEntry(f"array {name}: unreadable entry ({exc})") from exc
-            if dtype.hasobject or off < 0 or off + nbytes > size or nbytes != dtype.itemsize * math.prod(shape):
-                raise CorruptEntry(f"array {name}: {dtype}{shape} at {off}+{nbytes} does not fit {ARRAYS_FILE}")
+        finally:
+            os.close(fd)                           # the mapping stays valid
+        arrays = {}
+        for name, (off, nbytes, dtype, shape, digest) in table.items():
             part = blob[off:off + nbytes]
-            if array_digest(part) != info.get("xxh3_128"):
-                raise CorruptEntry(f"array {name} checksum mismatch")
+            if array_digest(part) != digest:
+                raise CorruptEntry(f"array {name[:40]!r} checksum mismatch")
             arrays[name] = part.view(dtype).reshape(shape) if nbytes else np.zeros(shape, dtype)
         return meta["tree"], arrays
 
-    def discard(self, key: str) -> None:
-        """Move an entry aside (atomic), then remove it; racing discards are harmless."""
+    def discard(self, key: str) -> list:
+        """Move an entry aside (atomic), then remove it, following no link; racing discards are harmless.
+        Returns the removals that failed (see :func:`remove_tree`)."""
         folder = self.entry_dir(key)
-        trash = self._private(f"trash-{key}")
-        trash.parent.mkdir(parents=True, exist_ok=True)
+        if not _lexists(folder):
+            return []
         try:
-            os.rename(folder, trash)
-        except OSError:
-            return
-        shutil.rmtree(trash, ignore_errors=True)
+            trash = self._private(f"trash-{key}")
+            os.rename(folder, trash)               # renames the link or the folder itself, never a target
+        except FileNotFoundError:
+            return []                              # another process discarded it first
+        except (OSError, ForeignRecord):
+            return remove_tree(folder)             # no private folder to move it to: removed in place
+        return remove_tree(trash)
 
     # ------------------------------------------------------------------ size and prune
     @staticmethod
     def size_of(folder: Path) -> int:
-        return sum(p.stat().st_size for p in folder.iterdir() if p.is_file())
+        total = 0
+        with os.scandir(folder) as it:
+            for e in it:
+                if e.is_file(follow_symlinks=False):
+                    total += e.stat(follow_symlinks=False).st_size
+        return total
 
     def entries(self) -> list:
-        """``(key, bytes, last_used_time)`` of every entry, least recently used first."""
+        """``(key, bytes, last_used_time)`` of every entry, least recently used first; anything in
+        ``rigs/`` that is not an entry of the store's (a foreign name, a link) is left out."""
         rigs = self.root / "rigs"
         out = []
-        if rigs.is_dir():
+        if _real_dir(rigs):
             for folder in rigs.iterdir():
+                if not own_name(folder.name) or not _real_dir(folder):
+                    continue
                 try:
-                    out.append((folder.name, self.size_of(folder), (folder / "manifest.json").stat().st_mtime))
+                    out.append((folder.name, self.size_of(folder), os.lstat(folder / "manifest.json").st_mtime))
                 except OSError:
                     continue
         return sorted(out, key=lambda e: e[2])
 
     def prune(self, *, max_bytes: int | None = None, older_than_s: float | None = None, keep=()) -> tuple:
-        """Remove entries unused for ``older_than_s`` and then the least recently used past ``max_bytes``.
+        """Remove entries unused for ``older_than_s`` and then the least recently used past ``max_bytes``,
+        and the private folders of dead writers.
 
-        Returns ``(entries removed, bytes freed)``. Entries named in ``keep`` stay.
+        Returns ``(entries removed, bytes freed, failed)``: ``failed`` lists the ``(path, OSError)`` of
+        each removal that did not happen. Entries named in ``keep`` stay.
         """
         entries = self.entries()
         total = sum(e[1] for e in entries)
         now = time.time()
         removed = freed = 0
+        failed = []
         for key, size, used in entries:
             if key in keep:
                 continue
             old = older_than_s is not None and now - used > older_than_s
             big = max_bytes is not None and total > max_bytes
             if old or big:
-                self.discard(key)
-                total -= size
-                removed += 1
-                freed += size
+                errors = self.discard(key)
+                failed.extend(errors)
+                if not errors:
+                    total -= size
+                    removed += 1
+                    freed += size
+        failed.extend(self._sweep(now))
+        return removed, freed, failed
+
+    def _sweep(self, now: float) -> list:
+        """Remove leftovers of killed writers in ``tmp/``: private folders of the store's own naming, of a
+        dead process of this host or a day old. A ``tmp`` that is a link is not looked into."""
         tmp = self.root / "tmp"
-        if tmp.is_dir():       # leftovers of killed writers: of a dead process of this host, or a day old
-            for p in tmp.iterdir():
-                try:
-                    if now - p.stat().st_mtime > 86400 or _dead_writer(p.name):
-                        shutil.rmtree(p, ignore_errors=True)
-                except OSError:
-                    continue
-        return removed, freed
+        failed = []
+        if not _real_dir(tmp):
+            return failed
+        for p in tmp.iterdir():
+            if _PRIVATE.fullmatch(p.name) is None:
+                continue
+            try:
+                if now - os.lstat(p).st_mtime > 86400 or _dead_writer(p.name):
+                    failed.extend(remove_tree(p))
+            except OSError:
+                continue
+        return failed
