@@ -341,6 +341,7 @@ def cmd_serve(args) -> int:
         return server.stop(args.socket)
     if not args.idle_timeout > 0:
         raise InputError(f"--idle-timeout: got {args.idle_timeout:g}; expected seconds > 0")
+    server.check_socket_path(args.socket)
     global IN_SERVER
     IN_SERVER = True                 # its jobs run here, never handed to a server again
     if args.detach:

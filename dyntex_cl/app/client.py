@@ -7,9 +7,12 @@ This module imports nothing heavy and nothing else of dyntex-cl, so that ``dynte
 before it imports the rest.
 
 Protocol: one JSON object per line, over a Unix socket. The client sends ``{"argv", "cwd", "env"}``
-and, when a signal asks it to stop, ``{"cancel": 15}``; the server answers ``{"out": text}`` and
-``{"err": text}`` as the render prints, then ``{"exit": status}``, or ``{"fallback": reason}`` when it
-cannot take the job (another device set, a server going down): the task then renders here.
+and, when a signal asks it to stop, ``{"cancel": 15}``; the server answers ``{"accepted": true}`` once
+it has read and checked the request, ``{"out": text}`` and ``{"err": text}`` as the render prints,
+then ``{"exit": status}``, or ``{"fallback": reason}`` when it cannot take the job (another device
+set, a server going down): the task then renders here, as it does when the server does not connect
+or answer within ``DYNTEX_SERVER_TIMEOUT`` (10) seconds. A malformed request is answered ``{"err"}``
+and ``{"exit": 2}``.
 """
 
 from __future__ import annotations
@@ -38,6 +41,19 @@ def server_path(argv: list) -> str | None:
     return os.environ.get("DYNTEX_SERVER") or None
 
 
+#: seconds a server has to connect and to take a job (its first reply) before the task renders itself
+ANSWER_S = 10.0
+
+
+def answer_limit() -> float:
+    """``DYNTEX_SERVER_TIMEOUT`` seconds when set to a number > 0, else :data:`ANSWER_S`."""
+    try:
+        value = float(os.environ.get("DYNTEX_SERVER_TIMEOUT", ""))
+    except ValueError:
+        return ANSWER_S
+    return value if 0 < value < 1e6 else ANSWER_S
+
+
 def env_of_job() -> dict:
     return {k: os.environ.get(k) for k in FORWARDED_ENV + DEVICE_ENV}
 
@@ -50,10 +66,13 @@ def forward(path: str, argv: list) -> int | None:
     (128 + the signal, as a local render's).
     """
     quiet = "--quiet" in argv
+    limit = answer_limit()
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.settimeout(limit)
         sock.connect(path)
     except OSError as exc:
+        sock.close()
         if not quiet:
             print(f"note: no dyntex server at {path} ({exc.strerror or exc}); rendering in this process",
                   file=sys.stderr)
@@ -69,7 +88,12 @@ def forward(path: str, argv: list) -> int | None:
     old = {sig: signal.signal(sig, cancel) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         stream.write(json.dumps({"argv": argv, "cwd": os.getcwd(), "env": env_of_job()}).encode() + b"\n")
-        return _relay(stream, path, quiet)
+        return _relay(stream, sock, path, quiet, limit)
+    except (socket.timeout, TimeoutError):
+        if not quiet:
+            print(f"note: the dyntex server at {path} did not answer within {limit:g} s; rendering in this process",
+                  file=sys.stderr)
+        return None
     except OSError as exc:
         if not quiet:
             print(f"note: the dyntex server at {path} failed ({exc.strerror or exc}); rendering in this process",
@@ -81,11 +105,16 @@ def forward(path: str, argv: list) -> int | None:
         sock.close()
 
 
-def _relay(stream, path: str, quiet: bool) -> int | None:
+def _relay(stream, sock, path: str, quiet: bool, limit: float) -> int | None:
+    """Relay the server's replies; the first within ``limit`` seconds (socket.timeout otherwise), the
+    rest, once it took the job, as long as the render takes."""
     for line in stream:
+        sock.settimeout(None)
         try:
             msg = json.loads(line)
         except ValueError:
+            continue
+        if not isinstance(msg, dict):
             continue
         if "out" in msg:
             sys.stdout.write(msg["out"])

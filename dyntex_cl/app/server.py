@@ -21,8 +21,10 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import queue
 import signal
 import socket
+import stat
 import sys
 import threading
 import time
@@ -31,6 +33,8 @@ from ..errors import InputError
 from .client import DEVICE_ENV, FORWARDED_ENV
 
 SOCKET_PATH_MAX = 107           # bytes of sun_path, less its NUL
+FIRST_LINE_S = 10.0             # a client has this long to send its request line
+LINE_MAX = 1 << 20              # bytes: a longer request line is refused
 
 
 class _Relay:
@@ -51,30 +55,64 @@ class _Relay:
         return False
 
 
-def _bind(path: str) -> socket.socket:
+def check_socket_path(path: str) -> None:
+    """Refuse (InputError, exit 2) a socket path the server may not take: empty, abstract, too long, or
+    with anything but a dead socket there. A regular file, a link, a folder or anything else there is
+    left alone, as is a socket a live server answers at."""
+    if not path:
+        raise InputError("--socket: an empty path; expected the path of a Unix socket file")
+    if path[0] in ("\0", "@"):
+        raise InputError(f"--socket: {path!r} names an abstract socket, which has no file permissions (any "
+                         "local user could connect); expected the path of a socket file")
+    if "\0" in path:
+        raise InputError(f"--socket: {path!r} holds a NUL byte")
     raw = os.fsencode(path)
     if len(raw) > SOCKET_PATH_MAX:
         raise InputError(f"--socket: {path} is {len(raw)} bytes; a Unix socket path holds at most "
                          f"{SOCKET_PATH_MAX} (pick a shorter folder)")
-    if os.path.exists(path):
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            probe.connect(path)
-        except OSError:
-            os.unlink(path)                       # a dead server's socket
-        else:
-            probe.close()
-            raise InputError(f"--socket: a dyntex server already answers at {path}")
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise InputError(f"--socket: cannot look at {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISSOCK(mode):
+        from ..io.prepared import file_kind
+
+        raise InputError(f"--socket: {path} is {file_kind(mode)}, not a socket; it is left alone (pick another path)")
+    if _answers(path):
+        raise InputError(f"--socket: a dyntex server already answers at {path}")
+
+
+def _answers(path: str) -> bool:
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(2.0)
+    try:
+        probe.connect(path)
+    except OSError:
+        return False
+    finally:
+        probe.close()
+    return True
+
+
+def _bind(path: str) -> tuple:
+    """``(listening socket, (st_dev, st_ino) of its file)`` at ``path`` (see :func:`check_socket_path`)."""
+    check_socket_path(path)
+    if os.path.lexists(path):
+        os.unlink(path)                           # a dead server's socket (checked: a socket, nobody answers)
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     old = os.umask(0o177)                         # the socket is the user's alone
     try:
         sock.bind(path)
     except OSError as exc:
+        sock.close()
         raise InputError(f"--socket: cannot listen at {path}: {exc.strerror or exc}") from None
     finally:
         os.umask(old)
-    sock.listen(16)
-    return sock
+    st = os.lstat(path)
+    sock.listen(64)
+    return sock, (st.st_dev, st.st_ino)
 
 
 @contextlib.contextmanager
@@ -83,13 +121,13 @@ def _job_context(req: dict, send):
     cwd, env = os.getcwd(), {k: os.environ.get(k) for k in FORWARDED_ENV}
     out, err = sys.stdout, sys.stderr
     try:
-        os.chdir(req.get("cwd") or cwd)
+        os.chdir(req["cwd"])
         for k in FORWARDED_ENV:
-            v = (req.get("env") or {}).get(k)
+            v = req["env"].get(k)
             if v is None:
                 os.environ.pop(k, None)
             else:
-                os.environ[k] = str(v)
+                os.environ[k] = v
         sys.stdout, sys.stderr = _Relay(send, "out"), _Relay(send, "err")
         yield
     finally:
@@ -102,138 +140,261 @@ def _job_context(req: dict, send):
                 os.environ[k] = v
 
 
-def _watch(conn_file, on_cancel) -> threading.Thread:
-    """Read the client's further lines on a thread: a cancel, or its going away, stops the job."""
+def check_request(req) -> str | None:
+    """What is wrong with a request line's object (None: a valid job or stop request)."""
+    if type(req) is not dict:
+        return f"a request is a JSON object, not a JSON {type(req).__name__}"
+    if "stop" in req:
+        return None if req == {"stop": True} else "a stop request is {\"stop\": true} alone"
+    if set(req) != {"argv", "cwd", "env"}:
+        return f"a request holds the keys argv, cwd and env; got {sorted(map(str, req))[:6]}"
+    argv, cwd, env = req["argv"], req["cwd"], req["env"]
+    if type(argv) is not list or not argv or not all(type(a) is str and "\0" not in a for a in argv):
+        return "argv: expected a list of strings"
+    if argv[0] != "render":
+        return "argv: a dyntex server runs 'dyntex render ...' command lines only"
+    if type(cwd) is not str or not cwd or "\0" in cwd or not os.path.isdir(cwd):
+        return f"cwd: {str(cwd)[:200]!r} is not an existing folder"
+    if type(env) is not dict or not all(type(k) is str and (v is None or type(v) is str and "\0" not in v)
+                                        for k, v in env.items()):
+        return "env: expected an object of strings (or null for unset)"
+    return None
 
-    def run():
+
+class _Job:
+    """One connection: its request, its replies (one writer at a time) and its cancel."""
+
+    def __init__(self, conn: socket.socket):
+        self.conn, self.req, self.lock = conn, None, threading.Lock()
+        self.cancelled = None            # the signal its client asked to stop with (or went away)
+        self.running = self.done = False
+
+    def send(self, msg: dict) -> None:
+        data = json.dumps(msg).encode() + b"\n"
+        with self.lock:
+            try:
+                self.conn.sendall(data)
+            except OSError:
+                pass                     # the client left: its job stops between frames
+
+    def refuse(self, why: str) -> None:
+        self.send({"err": f"dyntex: error: {why}\n"})
+        self.send({"exit": 2})
+        self.close()
+
+    def cancel(self, signum: int) -> None:
+        from ..io.writer import request_stop
+
+        with self.lock:
+            if self.done or self.cancelled is not None:
+                return
+            self.cancelled = signum
+            if self.running:
+                request_stop(signum)
+
+    def close(self) -> None:
+        with self.lock:
+            self.done = True
+        with contextlib.suppress(OSError):
+            self.conn.shutdown(socket.SHUT_RDWR)
+        with contextlib.suppress(OSError):
+            self.conn.close()
+
+
+def _read_line(conn: socket.socket, limit: int) -> tuple:
+    """``(line, rest)``: the first line (without its newline) and what followed it; OSError or
+    socket.timeout when the client is silent, ValueError when the line is too long or missing."""
+    buf = b""
+    while b"\n" not in buf:
+        chunk = conn.recv(65536)
+        if not chunk:
+            raise ValueError("the client sent no whole request line")
+        buf += chunk
+        if len(buf) > limit and b"\n" not in buf[:limit + 1]:
+            raise ValueError(f"a request line longer than {limit} bytes")
+    line, _, rest = buf.partition(b"\n")
+    return line, rest
+
+
+def _watch(job: _Job, rest: bytes) -> None:
+    """Read a queued or running job's further lines: only ``{"cancel": N}`` counts; the client's going
+    away cancels too. Anything else is ignored; nothing here can end the server."""
+    buf = rest
+    while True:
+        while b"\n" in buf:
+            line, _, buf = buf.partition(b"\n")
+            try:
+                msg = json.loads(line)
+                sig = msg["cancel"] if type(msg) is dict and "cancel" in msg else None
+            except (ValueError, RecursionError):
+                continue
+            if sig is not None:
+                job.cancel(sig if type(sig) is int and sig in (signal.SIGINT, signal.SIGTERM) else signal.SIGTERM)
+        if len(buf) > LINE_MAX:
+            buf = b""
         try:
-            for line in conn_file:
-                try:
-                    msg = json.loads(line)
-                except ValueError:
-                    continue
-                if "cancel" in msg:
-                    on_cancel(int(msg["cancel"]) if str(msg["cancel"]).isdigit() else signal.SIGTERM)
-            on_cancel(signal.SIGTERM)             # end of stream: the client is gone
+            chunk = job.conn.recv(65536)
         except OSError:
-            on_cancel(signal.SIGTERM)
+            chunk = b""
+        if not chunk:
+            job.cancel(signal.SIGTERM)            # end of stream: the client is gone (a done job ignores it)
+            return
+        buf += chunk
 
-    t = threading.Thread(target=run, name="dyntex-serve-watch", daemon=True)
-    t.start()
-    return t
 
-
-def _run_job(req: dict, send, run) -> int:
-    argv = req.get("argv")
-    if not isinstance(argv, list) or not argv or argv[0] != "render" or not all(isinstance(a, str) for a in argv):
-        return _refuse(send, "a dyntex server runs 'dyntex render ...' command lines only")
-    mismatch = [k for k in DEVICE_ENV if (req.get("env") or {}).get(k) != os.environ.get(k)]
-    if mismatch:
-        send({"fallback": f"the job sets {', '.join(mismatch)} otherwise than the server"})
-        return -1
-    with _job_context(req, send):
+def _reader(conn: socket.socket, jobs: queue.Queue) -> None:
+    """A connection's thread: read and check its request within FIRST_LINE_S, refuse a bad one (exit 2),
+    queue a good one for the main thread, then watch for its cancel."""
+    job = _Job(conn)
+    try:
+        conn.settimeout(FIRST_LINE_S)
         try:
-            return int(run(argv) or 0)
-        except SystemExit as exc:                 # --help and --version
-            return exc.code if isinstance(exc.code, int) else 0
+            line, rest = _read_line(conn, LINE_MAX)
+        except (socket.timeout, TimeoutError):
+            return job.refuse(f"no request line within {FIRST_LINE_S:g} s")
+        except ValueError as exc:
+            return job.refuse(str(exc))
+        try:
+            req = json.loads(line)
+        except (ValueError, RecursionError):
+            return job.refuse("a request is one line of JSON")
+        why = check_request(req)
+        if why is not None:
+            return job.refuse(why)
+        conn.settimeout(None)
+        job.req = req
+        if "argv" in req:
+            job.send({"accepted": True})          # the client knows the server took it
+        jobs.put(job)
+        if "argv" in req:
+            _watch(job, rest)
+    except Exception as exc:                      # never the server's end
+        with contextlib.suppress(Exception):
+            job.refuse(f"the server could not read the request ({type(exc).__name__})")
 
 
-def _refuse(send, why: str) -> int:
-    send({"err": f"dyntex: error: {why}\n"})
-    return 2
-
-
-def _handle(conn: socket.socket, run) -> bool:
-    """Serve one connection; True when it asked the server to stop."""
+def _run_job(job: _Job, run) -> int:
+    """Run a queued job in the main thread (the render's signals, folder and environment are the
+    process's own); its exit status, or -1 when it went back to the client (a fallback)."""
     from ..io.writer import request_stop
 
-    lock = threading.Lock()
-    reader = conn.makefile("rb")
-
-    def send(msg: dict) -> None:
-        data = json.dumps(msg).encode() + b"\n"
-        with lock:
-            try:
-                conn.sendall(data)
-            except OSError:
-                pass                              # the client left: its job stops between frames
-
-    try:
-        req = json.loads(reader.readline() or b"{}")
-    except ValueError:
-        req = {}
-    if not isinstance(req, dict):
-        req = {}
-    if req.get("stop"):
-        send({"exit": 0})
-        return True
-    job = object()
-    _current[:] = [job]
-
-    def cancel(signum):                           # only while this connection's job runs
-        if _current and _current[0] is job:
-            request_stop(signum)
-
+    req = job.req
+    mismatch = [k for k in DEVICE_ENV if req["env"].get(k) != os.environ.get(k)]
+    if mismatch:
+        job.send({"fallback": f"the job sets {', '.join(mismatch)} otherwise than the server"})
+        return -1
     request_stop(None)
-    _watch(reader, cancel)
+    with job.lock:
+        if job.cancelled is not None:
+            return 128 + int(job.cancelled)       # cancelled while queued: never started
+        job.running = True
     try:
-        status = _run_job(req, send, run)
+        with _job_context(req, job.send):
+            try:
+                return int(run(req["argv"]) or 0)
+            except SystemExit as exc:             # --help and --version
+                return exc.code if isinstance(exc.code, int) else 0
+    except OSError as exc:                        # its folder went away before it started
+        job.send({"err": f"dyntex: error: cwd: {req['cwd']}: {exc.strerror or exc}\n"})
+        return 2
+    except Exception as exc:                      # one job's failure is never the server's end
+        job.send({"err": f"dyntex: internal error in the server ({type(exc).__name__}: {exc})\n"})
+        return 1
     finally:
-        _current.clear()
+        with job.lock:
+            job.running = False
         request_stop(None)
-    if status >= 0:
-        send({"exit": status})
-    return False
 
 
-_current: list = []               # the job running now (a watcher of an older one must not stop it)
+def _accept(sock: socket.socket, jobs: queue.Queue, closing: threading.Event) -> None:
+    """The listening thread: a reader thread per connection, so no client waits behind another's request."""
+    while not closing.is_set():
+        try:
+            conn, _ = sock.accept()
+        except (socket.timeout, InterruptedError):
+            continue
+        except OSError:
+            if closing.is_set():
+                return
+            time.sleep(0.1)                       # out of descriptors: try again shortly
+            continue
+        threading.Thread(target=_reader, args=(conn, jobs), name="dyntex-serve-conn", daemon=True).start()
 
 
 def serve(path: str, *, idle_timeout: float, run, ready=None) -> int:
     """Listen at ``path`` and run render jobs until stopped, idle for ``idle_timeout`` s, or SIGTERM.
 
     ``run(argv)`` runs one command line and returns its exit status: the ``dyntex`` command's own
-    ``main``, told (``cli.IN_SERVER``) not to hand the job to a server again.
+    ``main``, told (``cli.IN_SERVER``) not to hand the job to a server again. Connections are read
+    on their own threads; renders run one at a time, here, in the main thread.
     """
     from ..device.runtime import Runtime
     from ..io.writer import signal_received
     from . import commands
 
+    check_socket_path(path)
     Runtime.get()                                 # the platform and device, before the first job
-    sock = _bind(path)
-    stopping = []
+    sock, ident = _bind(path)
+    stopping, jobs, closing = [], queue.Queue(), threading.Event()
     commands.RENDERER_CACHE = {}
     old_term = signal.signal(signal.SIGTERM, lambda s, f: stopping.append(s))
+    sock.settimeout(1.0)
+    acceptor = threading.Thread(target=_accept, args=(sock, jobs, closing), name="dyntex-serve-accept", daemon=True)
+    acceptor.start()
     try:
         if ready is not None:
             ready()
         last = time.monotonic()
-        sock.settimeout(1.0)
         while not stopping and time.monotonic() - last < idle_timeout:
             try:
-                conn, _ = sock.accept()
-            except (socket.timeout, InterruptedError):
+                job = jobs.get(timeout=1.0)
+            except queue.Empty:
                 continue
             except KeyboardInterrupt:             # Ctrl-C between jobs: leave quietly
                 break
-            with conn:
-                conn.settimeout(None)
-                if _handle(conn, run):
-                    break
+            if "stop" in job.req:
+                job.send({"exit": 0})
+                job.close()
+                break
+            try:
+                status = _run_job(job, run)
+                if status >= 0:
+                    job.send({"exit": status})
+            finally:
+                job.close()
             last = time.monotonic()
             if signal_received():                 # a real SIGINT/SIGTERM reached a job: leave too
                 break
     finally:
+        closing.set()
         signal.signal(signal.SIGTERM, old_term)
         sock.close()
+        _drain(jobs)
         with contextlib.suppress(OSError):
-            os.unlink(path)
+            st = os.lstat(path)
+            if (st.st_dev, st.st_ino) == ident:   # still this server's socket file: nothing else is removed
+                os.unlink(path)
     return 0
+
+
+def _drain(jobs: queue.Queue) -> None:
+    """Jobs still queued when the server leaves go back to their clients, which render them."""
+    while True:
+        try:
+            job = jobs.get_nowait()
+        except queue.Empty:
+            return
+        if "argv" in job.req:
+            job.send({"fallback": "the server is going down"})
+        else:
+            job.send({"exit": 0})
+        job.close()
 
 
 def start_detached(path: str, *, idle_timeout: float, run) -> int:
     """Fork a server into the background (its own session, no terminal, stdio on /dev/null) and return
     once it listens, so that a step environment's enter action ends when the server is ready."""
+    check_socket_path(path)                       # exit 2 here, before the fork, for a path it may not take
     r, w = os.pipe()
     pid = os.fork()                               # before any OpenCL: a forked OpenCL is undefined
     if pid == 0:

@@ -332,7 +332,8 @@ def own_name(name) -> bool:
     return type(name) is str and OWN_NAME.fullmatch(name) is not None
 
 
-def _kind(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """What a file of ``st_mode`` ``mode`` is, in words ("a symbolic link", "a FIFO"...)."""
     for test, what in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),
                        (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
                        (stat.S_ISBLK, "a block device"), (stat.S_ISREG, "a regular file")):
@@ -354,7 +355,7 @@ def _open_regular(path, *, follow: bool = False) -> int:
     mode = os.fstat(fd).st_mode
     if not stat.S_ISREG(mode):
         os.close(fd)
-        raise OSError(errno.EINVAL, f"{_kind(mode)}, not a regular file", str(path))
+        raise OSError(errno.EINVAL, f"{file_kind(mode)}, not a regular file", str(path))
     return fd
 
 
@@ -552,7 +553,7 @@ class RigStore:
             except FileExistsError:
                 pass
         if _lexists(path) and not _real_dir(path):
-            raise ForeignRecord(f"{path} is {_kind(os.lstat(path).st_mode)}, not a folder of the store; "
+            raise ForeignRecord(f"{path} is {file_kind(os.lstat(path).st_mode)}, not a folder of the store; "
                                 "the store does not use it")
         return path
 
@@ -586,7 +587,7 @@ class RigStore:
         path = self.index_path(index_id)
         self._folder("index", create=True)
         if _lexists(path) and not stat.S_ISREG(os.lstat(path).st_mode) and not stat.S_ISLNK(os.lstat(path).st_mode):
-            raise OSError(errno.EEXIST, f"{_kind(os.lstat(path).st_mode)} lies there", str(path))
+            raise OSError(errno.EEXIST, f"{file_kind(os.lstat(path).st_mode)} lies there", str(path))
         # a rename replaces a link itself, never its target
         write_bytes_atomic(path, json.dumps({"format": FORMAT, **data}, indent=1).encode())
 
@@ -650,7 +651,7 @@ class RigStore:
             return None
         try:
             if not _real_dir(folder):
-                raise CorruptEntry(f"{_kind(os.lstat(folder).st_mode)} in place of the entry")
+                raise CorruptEntry(f"{file_kind(os.lstat(folder).st_mode)} in place of the entry")
             tree, arrays = self._verified(folder, key, inputs)
         except CorruptEntry:
             self.discard(key)
