@@ -106,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--fps", type=float, default=None, help="keyframe rate (default: the scene's)")
     x.add_argument("--quiet", action="store_true")
     device_opt(x)
+    memory_opt(x)
     cache_opt(x)
 
     pr = sub.add_parser("prepare", help="build and store the prepared rig of a scene (everything "

@@ -45,7 +45,7 @@ import numpy as np
 
 from ..color import encode_srgb8
 from ..device.arrays import to_device
-from ..io.writer import check_output_folder, refuse_inputs
+from ..io.writer import check_output_folder, refuse_folder, refuse_inputs
 from ..errors import DyntexError, InputError
 from ..io.layered import load_background
 
@@ -499,6 +499,55 @@ def _key_motion(rt, scene, motion, poser, skinner, keys, loop, key_fps, chunk=64
     return np.concatenate(pts_out), np.concatenate(verts_out)
 
 
+def _safe(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
+
+
+def texture_name(stem: str, idx: int, name: str) -> str:
+    """The file name of texture ``idx`` (named ``name``) beside ``STEM.gltf``."""
+    return f"{stem}_{idx}_{_safe(name)}.png"
+
+
+def refuse_texture_folders(out: Path, scene) -> None:
+    """Exit 2 when a folder lies where a texture of ``out`` (a .gltf) would be written: any
+    ``STEM_N_NAME.png`` for the background or a layer's name, whichever index it gets."""
+    folder = out.parent if str(out.parent) else Path(".")
+    names = {_safe("background")} | {_safe(layer.name) for layer in scene.layers}
+    head = f"{out.stem}_"
+    try:
+        it = list(os.scandir(folder))
+    except OSError:
+        return                                      # no folder yet: nothing lies there
+    for entry in it:
+        n = entry.name
+        if not (n.startswith(head) and n.endswith(".png")):
+            continue
+        idx, _, name = n[len(head):-4].partition("_")
+        if idx.isdigit() and name in names and entry.is_dir():
+            raise InputError(f"-o: '{entry.path}' is a folder where the export writes a texture; expected "
+                             "no folder there")
+
+
+EXPORT_BYTES_PER_VERTEX_KEY = 48     # host bytes per vertex and key: the kernel's and the skin's vertices
+EXPORT_BYTES_PER_POINT_KEY = 384     # per skeleton point (~ a joint) and key: polylines, joint TRS, matrices
+
+
+def export_estimate(scene, rig, keys: int):
+    """The render's estimate (budget.estimate) and the keyframes an export holds at once on the host:
+    ``keys`` x (vertices and skeleton points). An upper estimate, about twice the growth measured per
+    key (docs/DESIGN.md, "Export")."""
+    from ..budget import Item, estimate
+    from ..scene.rig import build_rig
+
+    rig = build_rig(scene) if rig is None else rig
+    est = estimate(scene, rig)
+    vertices = sum(max(layer.width * layer.height // 64, 4) for layer in scene.layers)
+    per_key = EXPORT_BYTES_PER_VERTEX_KEY * vertices + EXPORT_BYTES_PER_POINT_KEY * rig.point_count
+    est.items.append(Item("export keyframes", f"--frames: {keys:,} keyframes x ({vertices:,} vertices and "
+                          f"{rig.point_count:,} skeleton points)", host=keys * per_key))
+    return est
+
+
 def export_command(args) -> int:
     """``dyntex export SCENE -o LOOP.glb|LOOP.gltf [--frames RANGE] [--fps N]``."""
     from ..dynamics.motion import Motion
@@ -507,6 +556,7 @@ def export_command(args) -> int:
     from ..device.runtime import Runtime
     from ..io.layered import read_layer
     from ..mesh.skin import Skinner
+    from ..budget import check
     from .rigcache import open_scene, prepared_rig, print_note
 
     t0 = time.perf_counter()
@@ -533,9 +583,16 @@ def export_command(args) -> int:
     check_output_folder(out, "-o")
     stem = out.stem
     targets = [out] + ([out.with_suffix(".bin")] if ext == ".gltf" else [])
+    for tpath in targets:
+        refuse_folder("-o", tpath)                 # a folder there: exit 2 before any work
+    if ext == ".gltf":
+        refuse_texture_folders(out, scene)
     refuse_inputs(scene, [("-o", tpath) for tpath in targets])   # the scene, its images, rigs: never outputs
+    est = export_estimate(scene, prepared.rig if prepared is not None else None, frames.size + 1)
+    check(est, getattr(args, "max_memory", None))  # a range too long for memory: exit 2 with the figure
 
     rt = Runtime.get(args.device)
+    check(est, getattr(args, "max_memory", None), rt.memory_bytes())
     prepared = prepared_rig(scene, prepared, cache)
     print_note(cache, args.quiet)
     rig = prepared.rig
@@ -814,8 +871,7 @@ def _write(out: Path, doc, blob, images, stem, scene) -> dict:
         doc.buffers[0].uri = bin_path.name
         files[bin_path] = bytes(blob)
         for idx, name, png in images:
-            safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
-            p = folder / f"{stem}_{idx}_{safe}.png"
+            p = folder / texture_name(stem, idx, name)
             doc.images[idx].uri = p.name
             doc.images[idx].mimeType = None
             files[p] = png
@@ -858,13 +914,32 @@ def _write(out: Path, doc, blob, images, stem, scene) -> dict:
                 if tmp.read_bytes() != data:
                     raise DyntexError(f"export: {tmp} did not read back whole")
             g.GLTF2.from_json(tmps[out].read_text())
-        sizes = {}
-        # the .gltf last: when it appears, everything it names is already in place
-        for p in sorted(tmps, key=lambda p: p == out):
-            os.replace(tmps[p], p)
-            sizes[p] = p.stat().st_size
-        return sizes
+        return _replace_set(out, tmps, folder / f".{out.name}.old{tag}")
     except BaseException:
         for tmp in tmps.values():
             Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _replace_set(out: Path, tmps: dict, aside: Path) -> dict:
+    """Rename the written files (``final -> temp``) into place as one asset: an old ``.gltf`` leaves
+    first (moved aside), the side files come in, the new ``.gltf`` last. Stopped anywhere (kill -9
+    included), no ``.gltf`` names a side file of another export: there is the old set, no ``.gltf``,
+    or the new set. Returns each final path's size."""
+    moved = False
+    if len(tmps) > 1 and os.path.lexists(out):
+        os.replace(out, aside)
+        moved = True
+    replaced = False
+    try:
+        for p in sorted(tmps, key=lambda p: p == out):   # the .gltf last: what it names is in place
+            os.replace(tmps[p], p)
+            replaced = True
+    except BaseException:
+        if moved and not replaced:
+            os.replace(aside, out)                # nothing of the old set changed: it stays whole
+        raise
+    finally:
+        if os.path.lexists(aside):
+            Path(aside).unlink(missing_ok=True)
+    return {p: p.stat().st_size for p in tmps}
