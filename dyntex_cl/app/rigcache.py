@@ -269,7 +269,7 @@ def describe(ctx: CacheContext) -> str:
     if ctx.pending is not None:
         return f"prepared rig {ctx.key[:12]} being stored in {ctx.store.root}"
     if not ctx.stored:
-        return f"prepared rig {ctx.key[:12]}: not stored in {ctx.store.root}"
+        return f"prepared rig {ctx.key[:12]} not stored (store {ctx.store.root})"
     state = "loaded from" if ctx.hit else "stored in"
     return f"prepared rig {ctx.key[:12]} ({ctx.entry_bytes / 2**20:.1f} MiB) {state} {ctx.store.root}"
 
