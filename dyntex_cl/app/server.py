@@ -145,7 +145,7 @@ def check_request(req) -> str | None:
     if type(req) is not dict:
         return f"a request is a JSON object, not a JSON {type(req).__name__}"
     if "stop" in req:
-        return None if req == {"stop": True} else "a stop request is {\"stop\": true} alone"
+        return None if len(req) == 1 and req["stop"] is True else "a stop request is {\"stop\": true} alone"
     if set(req) != {"argv", "cwd", "env"}:
         return f"a request holds the keys argv, cwd and env; got {sorted(map(str, req))[:6]}"
     argv, cwd, env = req["argv"], req["cwd"], req["env"]
