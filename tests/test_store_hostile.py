@@ -133,6 +133,28 @@ def test_a_store_tmp_that_is_a_link_is_never_looked_into(world, tmp_path):
     assert snapshot(canary) == before and (store / "tmp").is_symlink()
 
 
+@pytest.mark.parametrize("name", ["rigs", "index"])
+def test_a_store_folder_that_is_a_link_is_not_looked_into(world, tmp_path, name):
+    """``rigs/`` or ``index/`` replaced by a link to a copy of themselves, then the entry damaged: the
+    render notes it and renders without the store; nothing in the link's target is moved or removed."""
+    scene, reference = world
+    store = warm_store(world, tmp_path)
+    canary = tmp_path / "canary"
+    shutil.copytree(store / name, canary)
+    shutil.rmtree(store / name)
+    (store / name).symlink_to(canary)
+    for p in canary.rglob("manifest.json"):
+        p.write_text("[]")                                       # damaged: the store would discard it
+    before = snapshot(canary)
+    for run in ("a", "b"):
+        proc = render(scene, tmp_path / run, store)
+        assert "Traceback" not in proc.stderr and "note:" in proc.stderr, proc.stderr
+        assert frames_of(tmp_path / run) == reference
+        assert snapshot(canary) == before
+    assert run_cli("cache", "prune", "--max-size", "1", "--cache", store).returncode == 0
+    assert snapshot(canary) == before
+
+
 def test_an_index_record_that_is_a_link_is_replaced_not_followed(world, tmp_path):
     store = warm_store(world, tmp_path)
     canary = tmp_path / "canary"

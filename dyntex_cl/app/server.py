@@ -9,8 +9,12 @@ and every task's ``dyntex render ... --server SOCKET`` hands its command line to
 task's working folder and environment, and relays its output and exit status. The files are those a
 local render writes, bit for bit; a task that finds no server renders itself.
 
-One job at a time, in the main thread (the render's own signal handling applies); a client that goes
-away or is cancelled stops its job between frames, as a signal would. Device stages are kept per
+Each connection is read on a thread of its own, which has ``FIRST_LINE_S`` to send one request line;
+every field is checked there and a bad request answered (exit 2) without waiting for anything, so a
+silent, slow or malformed client delays no one. Renders run one job at a time, in the main thread (a
+render sets the process's folder, environment, output streams and signal handlers, and the device
+and its caches are not shared between threads); a client that goes away or is cancelled stops its
+job between frames, as a signal would, and any other line it sends is ignored. Device stages are kept per
 prepared rig (at most ``commands.KEEP_RENDERERS``), so a scene's second chunk starts at its first
 frame. The socket is a Unix socket made private to the user (0600 in a folder of its own choosing);
 the server leaves after ``--idle-timeout`` seconds without a job, on ``dyntex serve --stop`` and on SIGTERM.
@@ -80,17 +84,24 @@ def check_socket_path(path: str) -> None:
         from ..io.prepared import file_kind
 
         raise InputError(f"--socket: {path} is {file_kind(mode)}, not a socket; it is left alone (pick another path)")
-    if _answers(path):
+    alive = _answers(path)
+    if alive is True:
         raise InputError(f"--socket: a dyntex server already answers at {path}")
+    if alive is not False:
+        raise InputError(f"--socket: {path} is a socket that may be in use ({alive}); it is left alone")
 
 
-def _answers(path: str) -> bool:
+def _answers(path: str):
+    """True when something listens at the socket ``path``, False when nothing does (connection
+    refused: a dead server's socket), else the error that leaves it unknown (busy, no permission)."""
     probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     probe.settimeout(2.0)
     try:
         probe.connect(path)
-    except OSError:
+    except ConnectionRefusedError:
         return False
+    except OSError as exc:
+        return exc.strerror or str(exc) or type(exc).__name__
     finally:
         probe.close()
     return True
@@ -425,6 +436,7 @@ def stop(path: str) -> int:
     """Ask the server at ``path`` to leave; 0 also when none answers there (nothing to stop)."""
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(60.0)
             s.connect(path)
             s.sendall(json.dumps({"stop": True}).encode() + b"\n")
             s.makefile("rb").readline()

@@ -7,7 +7,8 @@ may be shared farm storage).
 
 Layout of a store (``--cache DIR``, ``DYNTEX_CACHE`` or the user cache folder)::
 
-    rigs/KEY/manifest.json     format, versions, the tree, and per array: offset, dtype, shape, bytes, XXH3-128
+    rigs/KEY/manifest.json     format, versions, key, inputs, the tree, and per array: offset, dtype, shape,
+                               bytes, XXH3-128
     rigs/KEY/manifest.sha256   sha256 of manifest.json
     rigs/KEY/arrays.bin        the arrays' bytes (C order, 64-byte aligned), memory-mapped on load
     index/ID.json              scene file -> the inputs it read (with their sha256) and the KEY
@@ -16,6 +17,12 @@ An entry is written whole into a private folder and renamed into place, so many 
 on one key are safe: the first rename wins and the others use the winner's entry. Every file of an
 entry is checked against its checksum before use; a corrupt, truncated or foreign-format entry is moved
 aside and removed, and the caller rebuilds it. ``prune`` removes the least recently used entries.
+
+A store may be shared storage anyone could have written into, so it trusts nothing it reads: names
+built from records must be of its own form (:func:`own_name`), only regular files are opened
+(:func:`read_regular`), no link is followed when it removes, renames or sets times
+(:func:`remove_tree`), and index records and manifests are checked against their schemas
+(:func:`check_index`, :func:`check_manifest`) and the tree against its classes (:func:`check_types`).
 """
 
 from __future__ import annotations
@@ -569,9 +576,9 @@ class RigStore:
         not JSON, off the schema): the caller rebuilds and :meth:`index_put` replaces it.
         """
         path = self.index_path(index_id)
+        self._folder("index", create=False)       # a link in place of index/: not read
         if not _lexists(path):
             return None
-        self._folder("index", create=False)
         try:
             data = json.loads(read_regular(path, INDEX_LIMIT))
         except OSError as exc:
@@ -647,6 +654,10 @@ class RigStore:
         Raises :class:`CorruptEntry` (after removing the entry) when it fails any check.
         """
         folder = self.entry_dir(key)
+        try:
+            self._folder("rigs", create=False)
+        except ForeignRecord as exc:
+            raise CorruptEntry(str(exc)) from None
         if not _lexists(folder):
             return None
         try:
@@ -701,6 +712,10 @@ class RigStore:
         """Move an entry aside (atomic), then remove it, following no link; racing discards are harmless.
         Returns the removals that failed (see :func:`remove_tree`)."""
         folder = self.entry_dir(key)
+        try:
+            self._folder("rigs", create=False)      # a link in place of rigs/: nothing in it is touched
+        except ForeignRecord as exc:
+            return [(str(self.root / "rigs"), OSError(errno.ENOTDIR, str(exc)))]
         if not _lexists(folder):
             return []
         try:
