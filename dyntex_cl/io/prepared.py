@@ -33,6 +33,7 @@ import hashlib
 import json
 import math
 import mmap
+import operator
 import os
 import re
 import shutil
@@ -289,34 +290,42 @@ def _type_ok(t: type, hint) -> bool:
 def check_types(obj) -> None:
     """Every field of every dataclass object in ``obj`` holds the type its class declares (CorruptEntry
     naming the first that does not): a tree of the right shape whose values are of the wrong kinds
-    fails here, not in the middle of a render. A tuple of many objects of one class is checked by
-    columns (a set of types per field), so 20,000 skeletons cost milliseconds."""
+    fails here, not in the middle of a render. Objects are checked once each, by columns (the set of
+    types a field holds across all objects of a class met together), so 20,000 skeletons cost
+    milliseconds, not a Python call per field."""
     hints: dict = {}
-    seen: set = set()
+    seen = {id(obj)}
     todo = [(obj,)]
     while todo:
         group = todo.pop()
         cls = type(group[0])
-        if not dataclasses.is_dataclass(cls):
-            continue
-        if any(type(v) is not cls for v in group):
-            raise CorruptEntry(f"a tuple mixes {cls.__name__} with other objects")
         if cls not in hints:
             hints[cls] = typing.get_type_hints(cls)
+        nested: list = []
         for f in dataclasses.fields(cls):
-            col = [v.__dict__.get(f.name, dataclasses.MISSING) for v in group]
-            for t in set(map(type, col)):
+            try:
+                col = list(map(operator.attrgetter(f.name), group))
+            except AttributeError:
+                raise CorruptEntry(f"a {cls.__name__} without its field {f.name}") from None
+            kinds = set(map(type, col))
+            for t in kinds:
                 if not _type_ok(t, hints[cls].get(f.name, object)):
                     raise CorruptEntry(f"{cls.__name__}.{f.name} holds a {t.__name__}")
-            for v in col:
-                if id(v) in seen:
-                    continue
-                if dataclasses.is_dataclass(v):
-                    seen.add(id(v))
-                    todo.append((v,))
-                elif type(v) in (tuple, list) and v and dataclasses.is_dataclass(v[0]):
-                    seen.add(id(v))
-                    todo.append(tuple(v))
+            if any(dataclasses.is_dataclass(t) for t in kinds):
+                nested.extend(v for v in col if dataclasses.is_dataclass(v))
+            if tuple in kinds or list in kinds:
+                seqs = [v for v in col if type(v) in (tuple, list) and v]
+                if any(dataclasses.is_dataclass(t) for t in {type(v[0]) for v in seqs}):
+                    items = [w for v in seqs for w in v]
+                    if not all(dataclasses.is_dataclass(t) for t in set(map(type, items))):
+                        raise CorruptEntry(f"{cls.__name__}.{f.name} mixes objects with other values")
+                    nested.extend(items)
+        by_class: dict = {}
+        for w in nested:
+            if id(w) not in seen:
+                seen.add(id(w))
+                by_class.setdefault(type(w), []).append(w)
+        todo.extend(tuple(g) for g in by_class.values())
 
 
 # --------------------------------------------------------------------------------------------------
