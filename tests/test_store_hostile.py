@@ -305,3 +305,32 @@ def test_names_not_of_the_store_form_are_refused():
             store.entry_dir(bad)
         with pytest.raises(ForeignRecord):
             store.index_path(bad)
+
+
+def test_the_log_says_what_happened_to_the_rig(world, tmp_path, monkeypatch, capsys):
+    """A rig stored whose automatic prune then fails: "stored in" and a note on the prune, no "not stored";
+    a rig that could not be stored: "not stored", no "stored in"."""
+    from dyntex_cl.app import cli
+    from dyntex_cl.io import prepared
+
+    scene, reference = world
+    monkeypatch.setattr(prepared.RigStore, "prune",
+                        lambda self, **k: (0, 0, [("/store/rigs/x", PermissionError(13, "Permission denied"))]))
+    argv = ["render", str(scene), "-o", str(tmp_path / "a" / "f.####.exr"), "--frames", "0-3", "--exr-float",
+            "--cache", str(tmp_path / "store")]
+    assert cli.main(argv) == 0
+    out, err = capsys.readouterr()
+    assert "stored in" in out and "not stored" not in out + err, (out, err)
+    assert "could not remove /store/rigs/x (Permission denied)" in err
+    assert frames_of(tmp_path / "a") == reference
+
+    def refuse(self, *a, **k):
+        raise prepared.DyntexError("cannot store the prepared rig: disk full")
+
+    monkeypatch.setattr(prepared.RigStore, "save", refuse)
+    argv[3] = str(tmp_path / "b" / "f.####.exr")
+    argv[-1] = str(tmp_path / "store2")
+    assert cli.main(argv) == 0
+    out, err = capsys.readouterr()
+    assert "not stored" in out and "stored in" not in out and "disk full" in err, (out, err)
+    assert frames_of(tmp_path / "b") == reference
