@@ -106,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--fps", type=float, default=None, help="keyframe rate (default: the scene's)")
     x.add_argument("--quiet", action="store_true")
     device_opt(x)
+    memory_opt(x)
     cache_opt(x)
 
     pr = sub.add_parser("prepare", help="build and store the prepared rig of a scene (everything "
@@ -341,6 +342,7 @@ def cmd_serve(args) -> int:
         return server.stop(args.socket)
     if not args.idle_timeout > 0:
         raise InputError(f"--idle-timeout: got {args.idle_timeout:g}; expected seconds > 0")
+    server.check_socket_path(args.socket)
     global IN_SERVER
     IN_SERVER = True                 # its jobs run here, never handed to a server again
     if args.detach:
