@@ -12,6 +12,30 @@ import pytest
 
 from dyntex_cl.io.writer import write_image
 
+POCL = "Portable Computing Language"
+
+
+def _pin_suite_device() -> str | None:
+    """The suite runs on PoCL (docs/DESIGN.md): ``PYOPENCL_CTX`` is set, for this process and the CLI
+    subprocesses, to the first usable PoCL device (by platform name); ``DYNTEX_TEST_DEVICE`` names
+    another device instead (any ``--device`` form). None: no usable PoCL, the default choice stands."""
+    chosen = os.environ.get("DYNTEX_TEST_DEVICE", "").strip()
+    if not chosen:
+        from dyntex_cl.device.runtime import list_devices, probe
+        from dyntex_cl.errors import DeviceError
+
+        try:
+            if any(p.name.strip() == POCL and probe(p, d).usable for _, _, p, d in list_devices()):
+                chosen = POCL
+        except DeviceError:
+            return None
+    if chosen:
+        os.environ["PYOPENCL_CTX"] = chosen
+    return chosen or None
+
+
+SUITE_DEVICE = _pin_suite_device()
+
 
 def paint_bar(width, height, x0, x1, y0, y1, rgb=(200, 120, 40)) -> np.ndarray:
     """uint8 straight sRGB RGBA image, transparent but for an opaque bar [x0,x1) x [y0,y1)."""

@@ -45,7 +45,10 @@ def cache_opt(sp):     # issue 11: prepared rigs kept, keyed by content (app/rig
 
 def device_opt(sp):
     sp.add_argument("--device", help="OpenCL device: 'PLATFORM:DEVICE' indices or part of its name "
-                    "(default: PYOPENCL_CTX, else the first GPU, else the first CPU)")
+                    "(default: PYOPENCL_CTX, else the first usable GPU, else the fastest usable CPU "
+                    "implementation; 'dyntex devices' lists them)")
+    sp.add_argument("--verbose", action="store_true", help="print the device chosen and the compilers' "
+                    "output (also DYNTEX_VERBOSE=1)")
 
 
 def _render_parser(sub) -> None:
@@ -243,9 +246,14 @@ def cmd_check(args) -> int:
 
 
 def cmd_devices(args) -> int:
+    """Every device, usable or not (and why), the chosen one marked; exit 1 with the fix when none is."""
     from ..device.runtime import describe_devices
 
-    print(describe_devices(args.device))
+    text, problem = describe_devices(args.device)
+    print(text)
+    if problem is not None:
+        sys.stdout.flush()
+        raise problem
     return 0
 
 
@@ -373,6 +381,8 @@ def main(argv=None) -> int:
         if not args.command:
             parser.print_help()
             return 2
+        if getattr(args, "verbose", False):
+            os.environ["DYNTEX_VERBOSE"] = "1"     # read by the device layer (and the processes it starts)
         if args.command in ("render", "demo"):
             from ..io.images import date_time_attribute
 

@@ -23,7 +23,8 @@ import sys
 #: environment variables that change what a render does: sent with the job, set on the server for it
 FORWARDED_ENV = ("DYNTEX_CACHE", "DYNTEX_CACHE_MAX", "SOURCE_DATE_EPOCH", "CI")
 #: those that pick the device or its program store: a server started with others does not take the job
-DEVICE_ENV = ("PYOPENCL_CTX", "DYNTEX_KERNEL_CACHE", "PYOPENCL_NO_CACHE")
+DEVICE_ENV = ("PYOPENCL_CTX", "DYNTEX_KERNEL_CACHE", "PYOPENCL_NO_CACHE", "DYNTEX_OPENCL_ICD", "OCL_ICD_VENDORS",
+              "DYNTEX_TEST_REFUSE_BUILD")
 
 
 def server_path(argv: list) -> str | None:

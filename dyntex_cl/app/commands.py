@@ -13,7 +13,7 @@ import os
 import platform
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -73,6 +73,8 @@ class RenderResult:
     workers: int
     encode_s: float
     elapsed_s: float
+    implementation: str = ""
+    compiler_output: list = field(default_factory=list)
 
 
 def plan_render(scene: Scene, args) -> RenderJob:
@@ -232,7 +234,8 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
     return RenderResult(written=writer.written, hashes=writer.hashes, interrupted=interrupted,
                         device_text=rt.description, timings=renderer.timings, batch=batch,
                         workers=writer.workers, encode_s=writer.encode_seconds,
-                        elapsed_s=time.perf_counter() - t_render)
+                        elapsed_s=time.perf_counter() - t_render, implementation=rt.implementation,
+                        compiler_output=list(rt.compiler_output))
 
 
 def _render_on_dask(job: RenderJob, args, progress, prepared, cache) -> RenderResult:
@@ -273,7 +276,9 @@ def _report(job: RenderJob, result: RenderResult, total_s: float) -> dict:
     done = len(result.written)
     return {
         "dyntex_cl": __version__, "python": sys.version.split()[0], "platform": platform.platform(),
-        "device": result.device_text, "scene": str(job.scene.path), "scene_sha256": scene_hash(job.scene),
+        "device": result.device_text, "opencl_implementation": result.implementation,
+        # non-empty build logs of the programs this run built from source (warm runs load stored binaries)
+        "compiler_output": result.compiler_output, "scene": str(job.scene.path), "scene_sha256": scene_hash(job.scene),
         "frames_requested": len(job.frames), "frames_written": done, "frames_skipped": job.skipped,
         "interrupted_by_signal": result.interrupted, "seconds_total": total_s,
         "seconds_render_and_write": result.elapsed_s, "seconds_encoding_threads": result.encode_s,

@@ -18,6 +18,11 @@
 #error "DT_TILE_LOG2 must be defined by the host (-D DT_TILE_LOG2=n)"
 #endif
 
+/* Test-only (DYNTEX_TEST_REFUSE_BUILD): a build that fails on purpose, as on a broken driver. */
+#ifdef DT_REFUSE_BUILD
+#error "DT_REFUSE_BUILD: this build is refused on purpose (DYNTEX_TEST_REFUSE_BUILD)"
+#endif
+
 #define DT_TILE_SIZE (1 << DT_TILE_LOG2)
 #define DT_TILE_PIXELS (DT_TILE_SIZE * DT_TILE_SIZE)
 
