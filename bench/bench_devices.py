@@ -77,7 +77,7 @@ def run_case(runtimes, scene_path: Path, frames: int, repeats: int):
     rows = []
     for k, (spec, rt) in enumerate(runtimes):
         d = np.abs(firsts[k].astype(np.int16) - ref)
-        rows.append(dict(spec=spec, impl=rt.implementation, ms=statistics.median(times[k]) * 1e3,
+        rows.append(dict(spec=spec, impl=f"{rt.short_implementation} ({spec})", ms=statistics.median(times[k]) * 1e3,
                          runs=[round(t * 1e3, 1) for t in times[k]], maxd=int(d.max()),
                          differing=int(np.count_nonzero(d.max(axis=-1)))))
     return rows

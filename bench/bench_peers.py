@@ -298,7 +298,8 @@ def main():
     ap.add_argument("--cases", default="1000:1280x720,20000:1920x1080", help="SKELETONS:WxH,...")
     ap.add_argument("--frames", type=int, default=16, help="frames per timed run (ours) / timed frames (peer)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of ours")
-    ap.add_argument("--device", default=None)
+    ap.add_argument("--device", default=None, help="OpenCL device of ours, as dyntex's --device (default: "
+                    "dyntex's choice; 'dyntex devices' lists them)")
     ap.add_argument("--spans", action="store_true", help="also time ours with the 'spans' tile algorithm")
     args = ap.parse_args()
 
@@ -309,7 +310,7 @@ def main():
     ctx = moderngl.create_context(standalone=True, backend="egl")
     renderer = ctx.info["GL_RENDERER"]
     rt = Runtime.get(args.device)
-    print(f"ours: {rt.description}")
+    print(f"ours: {rt.description}, {rt.implementation}")
     print(f"peer: moderngl {moderngl.__version__}, GL_RENDERER {renderer}, GL_VERSION {ctx.info['GL_VERSION']}")
     if "llvmpipe" not in renderer:
         print(f"warning: the GL renderer is {renderer!r}, not llvmpipe", file=sys.stderr)
@@ -333,12 +334,12 @@ def main():
         print()
     print(f"\nmarginal ms per frame, readback included in every column; ours: median of {args.repeats} runs of "
           f"{args.frames} frames; llvmpipe: median of {args.frames} frames; |d|: 8-bit codes vs ours 8-bit, frame 0")
-    print("| case | triangles | ours 8-bit ms | ours half ms | llvmpipe 8-bit sRGB ms (/ ours 8-bit) "
+    print("| case | ours on | triangles | ours 8-bit ms | ours half ms | llvmpipe 8-bit sRGB ms (/ ours 8-bit) "
           "| llvmpipe 8-bit UNORM ms (/ ours 8-bit) | llvmpipe half ms (/ ours half) "
           "| \\|d\\| max / mean: 8-bit sRGB | 8-bit UNORM | half |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
-        print(f"| {r['case']} | {r['triangles'] / 1e3:.1f}k | {r['ours8'] * 1e3:.1f} | {r['oursh'] * 1e3:.1f} "
+        print(f"| {r['case']} | {rt.short_implementation} | {r['triangles'] / 1e3:.1f}k | {r['ours8'] * 1e3:.1f} | {r['oursh'] * 1e3:.1f} "
               f"| {r['peer8'] * 1e3:.1f} ({r['peer8'] / r['ours8']:.2f}x) "
               f"| {r['peer8u'] * 1e3:.1f} ({r['peer8u'] / r['ours8']:.2f}x) "
               f"| {r['peerhalf'] * 1e3:.1f} ({r['peerhalf'] / r['oursh']:.2f}x) "

@@ -225,7 +225,8 @@ def main():
     ap.add_argument("--slow-s", type=float, default=20.0)
     ap.add_argument("--skimage-max", type=int, default=1000,
                     help="skip scikit-image above this many skeletons (about 100 s a frame at 1,000)")
-    ap.add_argument("--device", default=None)
+    ap.add_argument("--device", default=None, help="OpenCL device, as dyntex's --device (default: dyntex's "
+                    "choice; 'dyntex devices' lists them)")
     args = ap.parse_args()
 
     from dyntex_cl.device.arrays import to_device
@@ -235,9 +236,9 @@ def main():
     size = tuple(int(v) for v in args.size.split("x"))
     baselines = [b for b in args.baselines.split(",") if b]
     tmp = Path(tempfile.mkdtemp(prefix="dyntex-bench-raster-"))
-    device = rt.device.name.strip()[:28]
-    print(f"device: {rt.description}")
-    print(f"{'case':28s} {'device':28s} {'method':18s} {'ms/frame':>10s} {'frames/s':>9s} {'N':>4s} "
+    device = rt.short_implementation[:28]                  # the implementation column of the table
+    print(f"device: {rt.description}, {rt.implementation}")
+    print(f"{'case':28s} {'implementation':28s} {'method':18s} {'ms/frame':>10s} {'frames/s':>9s} {'N':>4s} "
           f"{'x dyntex':>9s} {'mean|d|':>9s}")
     try:
         for n in (int(v) for v in args.skeletons.split(",")):

@@ -9,13 +9,16 @@ diff the two outputs:
 Each line: demo size, frame, format, sha256 of the decoded pixels (OpenImageIO, native type), not of the
 file bytes (headers may legitimately change).
 """
-import hashlib, subprocess, sys, tempfile
+import hashlib, os, subprocess, sys, tempfile
 from pathlib import Path
 
 import numpy as np
 import OpenImageIO as oiio
 
 FRAMES = "0-2,37,211"
+# The reference (demo_hashes.pocl.txt) is PoCL's: pin it, whatever else is installed (the [cpu] extra's
+# Intel runtime is the default where usable); DEMO_HASH_DEVICE names another device.
+ENV = dict(os.environ, PYOPENCL_CTX=os.environ.get("DEMO_HASH_DEVICE", "Portable Computing Language"))
 
 
 def decoded_sha(path: Path) -> str:
@@ -37,7 +40,7 @@ def main() -> int:
             for ext in ("png", "exr"):
                 out = tmp / f"out{n}" / f"f.####.{ext}"
                 subprocess.run([sys.executable, "-m", "dyntex_cl", "render", str(scene_dir / "scene.toml"),
-                                "-o", str(out), "--frames", FRAMES, "--quiet"], check=True)
+                                "-o", str(out), "--frames", FRAMES, "--quiet"], check=True, env=ENV)
                 for f in sorted(out.parent.glob(f"*.{ext}")):
                     print(f"demo{n} {f.name} {decoded_sha(f)}", flush=True)
     return 0

@@ -87,13 +87,17 @@ def test_the_suite_runs_on_pocl():
     assert Runtime.get().platform.name.strip() == POCL
 
 
-def test_devices_marks_each_device_usable_and_the_verdict_is_kept(tmp_path):
+def test_devices_marks_each_device_usable_or_not_and_the_verdict_is_kept(tmp_path):
     store = tmp_path / "kernels"
     p = run_cli("devices", env=dict(DEFAULT, DYNTEX_KERNEL_CACHE=str(store)), check=True)
     lines = [ln for ln in p.stdout.splitlines() if ln[:3].strip() in ("", "*") and ":" in ln[:8]]
-    assert lines and all(ln.rstrip().endswith("usable") for ln in lines), p.stdout
+    assert len(lines) == len(list_devices()), p.stdout
+    for ln, e in zip(lines, list_devices()):
+        verdict = probe(e[2], e[3])
+        assert ln.rstrip().endswith("]  usable") if verdict.usable else ln.endswith(f"NOT usable: {verdict.reason}")
+    assert sum(ln.startswith(" * ") for ln in lines) == 1
     verdicts = [json.loads(f.read_text()) for f in (store / "probes").glob("*.json")]
-    assert len(verdicts) == len(list_devices()) and all(v["usable"] for v in verdicts)
+    assert sorted(v["usable"] for v in verdicts) == sorted(probe(e[2], e[3]).usable for e in list_devices())
     assert {v["device"].split("|")[0] for v in verdicts} == {e[2].name.strip() for e in list_devices()}
 
 

@@ -100,6 +100,14 @@ def implementation(platform) -> str:
     return f"{platform.name.strip()} ({version})"
 
 
+def short_implementation(platform) -> str:
+    """'PoCL 3.0-rc2', 'Intel(R) OpenCL 3.1': a table column's worth of :func:`implementation`."""
+    words = platform.version.split()
+    if "PoCL" in words and words.index("PoCL") + 1 < len(words):
+        return f"PoCL {words[words.index('PoCL') + 1]}"
+    return f"{platform.name.strip()} {words[1] if len(words) > 1 else ''}".strip()
+
+
 @dataclass(frozen=True)
 class Tunables:
     """Per-device compile-time constants (passed to every build as ``-D``)."""
@@ -149,7 +157,7 @@ def _probe_key(platform, device) -> str:
 
     h = hashlib.sha256()
     for part in (device_identity(platform, device), kernel_sources_digest(), __version__, cl.VERSION_TEXT,
-                 repr(PROBE_BUILDS), str(refused(platform.name))):
+                 repr(PROBE_BUILDS), str(refused(platform))):
         h.update(part.encode() + b"\0")
     return h.hexdigest()
 
@@ -169,7 +177,7 @@ def _run_probe(platform, device) -> Usability:
             path = kernel_path(name)
             try:
                 cl.Program(ctx, path.read_text()).build(options=build_options(path, dict(tunables, **extra),
-                                                                              platform.name))
+                                                                              platform))
             except cl.Error as exc:
                 return Usability(False, f"{name}: {first_meaningful_line(exc)}")
     return Usability(True)

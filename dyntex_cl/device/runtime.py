@@ -25,7 +25,7 @@ from pathlib import Path
 from ..errors import DeviceError
 from .choice import (CPU_PREFERENCE, FIX_HELP, PROBE_BUILDS, Tunables, Usability, _select_device,  # noqa: F401
                      describe_devices, device_identity, implementation, list_devices, probe, ranked,
-                     selected_device_identity, tunables_for)
+                     selected_device_identity, short_implementation, tunables_for)
 from .sources import (DEVICE_DIR, KERNEL_DIR, PACKAGE_DIR, binary_store, binary_store_usage,  # noqa: F401
                       build_options, kernel_path, kernel_sources_digest, prune_binaries, verbose)
 
@@ -76,6 +76,11 @@ class Runtime:
         return implementation(self.platform)
 
     @property
+    def short_implementation(self) -> str:
+        """'PoCL 3.0-rc2', 'Intel(R) OpenCL 3.1' (:func:`.choice.short_implementation`)."""
+        return short_implementation(self.platform)
+
+    @property
     def description(self) -> str:
         return f"{self.device.name.strip()} [{self.platform.name.strip()}, {self.platform_index}:{self.device_index}]"
 
@@ -96,7 +101,7 @@ class Runtime:
                 return prg
             path = kernel_path(filename)
             source = path.read_text()
-            options = build_options(path, defines, self.platform.name)
+            options = build_options(path, defines, self.platform)
             with warnings.catch_warnings():        # a non-empty log is kept in compiler_output instead
                 warnings.simplefilter("ignore", cl.CompilerWarning)
                 prg = self._cached_build(source, options, [str(DEVICE_DIR), str(path.parent)])

@@ -103,16 +103,18 @@ def prune_binaries(older_than_s: float) -> tuple:
 
 
 
-#: test-only: every build on a platform whose name holds this text (``*``: every platform) gets
+#: test-only: every build on a platform whose name and version hold this text (``*``: every platform;
+#: ``PoCL 3.0-rc2``: the pyopencl wheel's PoCL only) gets
 #: ``-DDT_REFUSE_BUILD=1``, which ``common.h`` turns into an ``#error``: a device that really fails to
 #: build (tests/test_devices.py, ``.ci/run``)
 REFUSE_ENV = "DYNTEX_TEST_REFUSE_BUILD"
 
 
-def refused(platform_name: str) -> bool:
-    """Whether :data:`REFUSE_ENV` names (part of) ``platform_name``, or is ``*``."""
+def refused(platform) -> bool:
+    """Whether :data:`REFUSE_ENV` is ``*`` or part of the name or version of ``platform`` (an OpenCL one)."""
     text = os.environ.get(REFUSE_ENV, "").strip().lower()
-    return bool(text) and (text == "*" or text in platform_name.strip().lower())
+    about = f"{platform.name.strip()} {' '.join(platform.version.split())}".lower()
+    return bool(text) and (text == "*" or text in about)
 
 
 def verbose() -> bool:
@@ -120,7 +122,7 @@ def verbose() -> bool:
     return os.environ.get("DYNTEX_VERBOSE", "").strip().lower() in ("1", "true", "yes", "on")
 
 
-def build_options(path: Path, defines: dict, platform_name: str) -> list:
+def build_options(path: Path, defines: dict, platform) -> list:
     """The options of a build of ``path``: include path, OpenCL C 1.2, the ``-D`` constants.
 
     ``-w`` (no warnings) unless :func:`verbose`: PoCL's clang prints "N warnings generated." on the
@@ -131,6 +133,6 @@ def build_options(path: Path, defines: dict, platform_name: str) -> list:
 
     options = [f"-I{DEVICE_DIR}", f"-I{path.parent}", "-cl-std=CL1.2"] + ([] if verbose() else ["-w"])
     options += [f"-D{k}={int(v) if isinstance(v, (bool, np.bool_)) else v}" for k, v in sorted(defines.items())]
-    if refused(platform_name):
+    if refused(platform):
         options.append("-DDT_REFUSE_BUILD=1")
     return options
