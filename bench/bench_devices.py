@@ -6,8 +6,9 @@ CPU farm node that has more than one OpenCL implementation (PoCL, and Intel's CP
 ``Renderer.render`` of ``--frames`` frames to 8-bit frames in host memory, in the renderer's own batches
 (as ``bench_peers.py`` times ours); the implementations take turns run by run (after a warm-up run each
 that absorbs kernel builds), so a drift of the shared machine hits all of them. The table gives the
-median ms per frame, the ratio against PoCL's in the same process, and the largest difference of frame
-0 and of frame F/2 against PoCL's in 8-bit codes.
+median ms per frame, its ratio to PoCL's median and the median of the ratios of runs taken back to back
+(the steadier figure on a loaded machine), and the largest difference of frames 0 and F/2 against
+PoCL's in 8-bit codes.
 
     python bench/bench_devices.py [--cases 1000:1280x720,20000:1920x1080] [--frames 16] [--repeats 5]
 """
@@ -77,7 +78,9 @@ def run_case(runtimes, scene_path: Path, frames: int, repeats: int):
     rows = []
     for k, (spec, rt) in enumerate(runtimes):
         d = np.abs(firsts[k].astype(np.int16) - ref)
+        pair = statistics.median(t / t0 for t, t0 in zip(times[k], times[0]))   # runs back to back
         rows.append(dict(spec=spec, impl=f"{rt.short_implementation} ({spec})", ms=statistics.median(times[k]) * 1e3,
+                         pair=pair,
                          runs=[round(t * 1e3, 1) for t in times[k]], maxd=int(d.max()),
                          differing=int(np.count_nonzero(d.max(axis=-1)))))
     return rows
@@ -99,8 +102,9 @@ def main():
         print(f"  {spec}: {rt.description} -- {rt.implementation}, tunables {rt.tunables}")
     print(f"\nms per frame, median of {args.repeats} alternating runs of {args.frames} frames (8-bit, readback "
           "included); max |d| in 8-bit codes of frames 0 and F/2 against PoCL's\n")
-    print("| case | implementation | ms per frame | / PoCL | runs (ms) | max abs diff | pixels differing |")
-    print("| --- | --- | ---: | ---: | --- | ---: | ---: |")
+    print("| case | implementation | ms per frame | / PoCL (medians) | / PoCL (median of run pairs) | runs (ms) "
+          "| max abs diff | pixels differing |")
+    print("| --- | --- | ---: | ---: | ---: | --- | ---: | ---: |")
     with tempfile.TemporaryDirectory(prefix="dyntex-devbench") as tmp:
         for case in args.cases.split(","):
             n, size = case.split(":")
@@ -109,7 +113,7 @@ def main():
             rows = run_case(runtimes, scene, args.frames, args.repeats)
             for r in rows:
                 print(f"| {n} at {w}x{h} | {r['impl']} | {r['ms']:.1f} | {r['ms'] / rows[0]['ms']:.2f} | "
-                      f"{r['runs']} | {r['maxd']} | {r['differing']} |", flush=True)
+                      f"{r['pair']:.2f} | {r['runs']} | {r['maxd']} | {r['differing']} |", flush=True)
 
 
 if __name__ == "__main__":
