@@ -156,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("devices", help="list OpenCL platforms and devices and which one is used")
     device_opt(v)
+    from .preview import add_parser as preview_parser
+
+    preview_parser(sub)
     return p
 
 
@@ -350,7 +353,13 @@ def cmd_serve(args) -> int:
     return server.serve(args.socket, idle_timeout=args.idle_timeout, run=main)
 
 
-COMMANDS = {"serve": cmd_serve, "render": cmd_render, "simulate": cmd_simulate, "export": cmd_export, "demo": cmd_demo, "check": cmd_check,
+def cmd_preview(args) -> int:
+    from .preview import preview_command
+
+    return preview_command(args, demo_path=lambda: _demo_scene_path(True))
+
+
+COMMANDS = {"preview": cmd_preview, "serve": cmd_serve, "render": cmd_render, "simulate": cmd_simulate, "export": cmd_export, "demo": cmd_demo, "check": cmd_check,
             "devices": cmd_devices, "skeletonize": cmd_skeletonize, "prepare": cmd_prepare, "cache": cmd_cache}
 
 

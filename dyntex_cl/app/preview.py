@@ -1,0 +1,105 @@
+"""``dyntex preview [SCENE]``: the loop live in a browser, the rig edited in place (CONTRACT.md).
+
+The scene is loaded and validated, its stages built on the device, then a local HTTP server
+(loopback unless ``--host``; a free port unless ``--port``) serves the page and the JSON API under a
+random token. The first line of output is the page's address, ``preview: http://HOST:PORT/?token=T``.
+SIGINT or SIGTERM stops the server: exit status 128 + the signal. Without SCENE, the built-in demo,
+which Save does not overwrite.
+"""
+
+from __future__ import annotations
+
+import secrets
+import signal
+import sys
+import threading
+
+from ..errors import InputError
+
+DEMO_READ_ONLY = ("the built-in demo is read-only; write a scene of your own with 'dyntex demo DIR' "
+                  "(or 'dyntex demo DIR --skeletons 1000'), then 'dyntex preview DIR/scene.toml' to edit and save it")
+
+
+def add_parser(sub) -> None:
+    """The ``preview`` subcommand's options."""
+    pv = sub.add_parser("preview", help="the loop live in a browser, the rig edited in place (no SCENE: the "
+                        "built-in demo, read-only)")
+    pv.add_argument("scene", nargs="?", help="scene.toml (or a folder holding one); default: the built-in demo")
+    pv.add_argument("--port", type=int, default=0, help="port to listen on [a free one]")
+    pv.add_argument("--host", default="127.0.0.1", help="address to listen on [127.0.0.1, this machine only]")
+    pv.add_argument("--no-open", action="store_true", help="do not open a browser")
+    pv.add_argument("--device", help="OpenCL device: 'PLATFORM:DEVICE' indices or part of its name")
+
+
+def _url_host(host: str) -> str:
+    if host in ("", "0.0.0.0"):
+        return "127.0.0.1"
+    if host == "::":
+        return "[::1]"
+    return f"[{host}]" if ":" in host else host
+
+
+def start(scene_path, *, host: str = "127.0.0.1", port: int = 0, device=None, read_only: str | None = None):
+    """Load the scene, build the engine, bind the server; returns (server, app, url). Not yet serving."""
+    from ..device.runtime import Runtime
+    from ..scene.parse import load_scene
+    from .preview_engine import Engine
+    from .preview_frames import FrameCache
+    from .preview_http import Preview, make_server
+    from .preview_session import SceneSession
+
+    if not 0 <= port <= 65535:
+        raise InputError(f"--port: got {port}; expected 0 (a free port) to 65535")
+    scene = load_scene(scene_path)               # exit 2 with check's message for a bad scene
+    from ..dynamics.plan import check_plan
+
+    check_plan(scene)
+    session = SceneSession(scene.path, read_only=read_only)
+    engine = Engine(Runtime.get(device), session.scene)
+    frames = FrameCache(engine, session.scene.loop_frames)
+    app = Preview(session, engine, frames, secrets.token_urlsafe(24))
+    try:
+        server = make_server(app, host, port)
+    except OSError as exc:
+        frames.stop()
+        raise InputError(f"--host {host} --port {port}: cannot listen there: {exc.strerror or exc}") from None
+    url = f"http://{_url_host(host)}:{server.server_address[1]}/?token={app.token}"
+    return server, app, url
+
+
+def preview_command(args, demo_path=None) -> int:
+    """Serve until SIGINT or SIGTERM; return 128 + the signal."""
+    read_only = DEMO_READ_ONLY if args.scene is None else None
+    scene_path = args.scene if args.scene is not None else demo_path()
+    server, app, url = start(scene_path, host=args.host, port=args.port, device=args.device, read_only=read_only)
+    stop = threading.Event()
+    got = []
+
+    def on_signal(signum, frame):
+        got.append(signum)
+        stop.set()
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
+                              name="dyntex-preview-http", daemon=True)
+    thread.start()
+    print(f"preview: {url}", flush=True)
+    print(f"scene {app.session.path} ({len(app.session.scene.skeletons)} skeletons, "
+          f"{app.session.scene.loop_frames} frames); Ctrl-C stops", flush=True)
+    if not args.no_open:
+        import webbrowser
+
+        threading.Thread(target=webbrowser.open, args=(url,), daemon=True).start()
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+        app.frames.stop()
+        server.shutdown()
+        server.server_close()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    sys.stdout.flush()
+    return 128 + got[0]

@@ -1,0 +1,152 @@
+"""Frames ahead of the page: a per-revision cache of JPEGs (and posed skeletons) filled by one thread.
+
+The page asks for frame N of the loop at its display scale; a frame in the cache is answered at once,
+any other is rendered first, with the frames after it in the same device launch (batches grow from 2
+to 8 frames, so the first frame after an edit comes soon). Between requests the thread renders on from
+the last frame asked for, so the loop is in the cache ahead of the playhead. An edit bumps the
+revision, which empties the cache and starts again from the frame being shown.
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import threading
+
+import numpy as np
+
+FIRST_BATCH, BATCH = 2, 8
+WAIT_S = 20.0
+JPEG_QUALITY = 85
+
+
+def jpeg_bytes(rgba: np.ndarray, scale: float) -> bytes:
+    """A straight-alpha sRGB RGBA frame as JPEG, over mid grey where it is not opaque, scaled."""
+    from PIL import Image
+
+    if rgba.shape[-1] == 4 and not (rgba[..., 3] == 255).all():
+        a = rgba[..., 3:4].astype(np.float32) / 255.0
+        rgb = (rgba[..., :3].astype(np.float32) * a + 128.0 * (1.0 - a) + 0.5).astype(np.uint8)
+    else:
+        rgb = np.ascontiguousarray(rgba[..., :3])
+    img = Image.fromarray(rgb, "RGB")
+    if scale != 1.0:
+        w, h = img.size
+        img = img.resize((max(1, round(w * scale)), max(1, round(h * scale))), Image.BILINEAR)
+    buf = io.BytesIO()
+    img.save(buf, "JPEG", quality=JPEG_QUALITY)
+    return buf.getvalue()
+
+
+class FrameCache:
+    """JPEG frames of the current revision at one scale, rendered ahead by a background thread."""
+
+    def __init__(self, engine, loop_frames: int):
+        self.engine = engine
+        self.cv = threading.Condition()
+        self.revision = 0
+        self.loop_frames = loop_frames
+        self.scale = 1.0
+        self.jpegs: dict = {}                   # frame -> bytes (this revision and scale)
+        self.poses: dict = {}                   # frame -> float32 bytes (this revision)
+        self.waiting = collections.OrderedDict()   # frames asked for, oldest first
+        self.cursor = 0
+        self.batch = FIRST_BATCH
+        self.stopping = False
+        self.rendered = 0
+        self.thread = threading.Thread(target=self._run, name="dyntex-preview-frames", daemon=True)
+        self.thread.start()
+
+    def new_revision(self, revision: int, loop_frames: int) -> None:
+        with self.cv:
+            self.revision, self.loop_frames = revision, loop_frames
+            self.jpegs.clear()
+            self.poses.clear()
+            self.batch = FIRST_BATCH
+            self.cv.notify_all()
+
+    def stop(self) -> None:
+        with self.cv:
+            self.stopping = True
+            self.cv.notify_all()
+
+    def jpeg(self, frame: int, scale: float) -> tuple:
+        """(JPEG bytes, revision) of loop frame ``frame`` at ``scale``; waits for it to be rendered."""
+        frame %= self.loop_frames
+        with self.cv:
+            if scale != self.scale:
+                self.scale = scale
+                self.jpegs.clear()
+            deadline = WAIT_S
+            while frame not in self.jpegs:
+                if self.stopping:
+                    raise TimeoutError("the preview is stopping")
+                self.waiting[frame] = True
+                self.cv.notify_all()
+                if not self.cv.wait(timeout=deadline):
+                    raise TimeoutError(f"frame {frame} was not rendered in {WAIT_S:g} s")
+                frame %= self.loop_frames
+            self.cursor = frame
+            return self.jpegs[frame], self.revision
+
+    def pose(self, frame: int) -> tuple:
+        """(float32 (P, 2) bytes of the posed skeletons, revision) of loop frame ``frame``."""
+        with self.cv:
+            frame %= self.loop_frames
+            rev = self.revision
+            data = self.poses.get(frame)
+        if data is None:
+            data = np.ascontiguousarray(self.engine.render_points([frame])[0], np.float32).tobytes()
+        return data, rev
+
+    def _next_frames(self) -> list:
+        """The frames to render next (called holding the lock): those asked for first, else ahead."""
+        F = self.loop_frames
+        for f in list(self.waiting):
+            if f >= F or f in self.jpegs:
+                del self.waiting[f]
+        start = next(iter(self.waiting), None)
+        if start is None:
+            if len(self.jpegs) >= F:
+                return []
+            start = self.cursor
+        out, f = [], start
+        for _ in range(F):
+            if f not in self.jpegs:
+                out.append(f)
+                if len(out) >= self.batch:
+                    break
+            elif out:
+                break
+            f = (f + 1) % F
+        return out
+
+    def _run(self) -> None:
+        while True:
+            with self.cv:
+                frames = self._next_frames()
+                while not frames and not self.stopping:
+                    self.cv.wait()
+                    frames = self._next_frames()
+                if self.stopping:
+                    return
+                rev, scale = self.revision, self.scale
+                self.batch = min(BATCH, self.batch * 2)
+            try:
+                images, points = self.engine.render_at(frames, rev)
+            except StaleRevision:
+                continue
+            jpegs = [jpeg_bytes(img, scale) for img in images]
+            with self.cv:
+                if rev == self.revision and scale == self.scale:
+                    for f, j, p in zip(frames, jpegs, points):
+                        self.jpegs[f] = j
+                        self.poses[f] = np.ascontiguousarray(p, np.float32).tobytes()
+                        self.waiting.pop(f, None)
+                    self.cursor = (frames[-1] + 1) % self.loop_frames
+                    self.rendered += len(frames)
+                self.cv.notify_all()
+
+
+class StaleRevision(Exception):
+    """The scene changed between choosing frames and rendering them."""
