@@ -21,6 +21,7 @@ from urllib.parse import parse_qs, urlsplit
 from .preview_session import PatchError
 
 MAX_BODY = 1 << 20
+DRAIN_BODY = 16 << 20     # a refused body up to this size is read (and dropped) before the answer
 MAX_FRAME = 10**15
 STATIC = {"/static/preview.js": ("preview.js", "text/javascript; charset=utf-8"),
           "/static/preview.css": ("preview.css", "text/css; charset=utf-8")}
@@ -119,7 +120,8 @@ class Handler(BaseHTTPRequestHandler):
         return self._error(404, f"{path}: not found")
 
     def _body_pending(self) -> bool:
-        return bool(self.headers.get("Content-Length") or self.headers.get("Transfer-Encoding"))
+        length = (self.headers.get("Content-Length") or "").strip()
+        return bool(self.headers.get("Transfer-Encoding")) or (length != "" and length != "0")
 
     def _handle(self, method: str) -> None:
         self._body_read = False
@@ -171,6 +173,8 @@ class Handler(BaseHTTPRequestHandler):
             raise PatchError("malformed Content-Length", "", 400) from None
         if n < 0 or n > MAX_BODY:
             self.close_connection = True
+            if 0 < n <= DRAIN_BODY:            # read, so that the client gets the answer, not a broken pipe
+                self._discard(n)
             raise PatchError(f"request body of {n} bytes; at most {MAX_BODY} accepted", "", 413)
         raw = self.rfile.read(n)
         self._body_read = True
@@ -178,6 +182,15 @@ class Handler(BaseHTTPRequestHandler):
             return json.loads(raw.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
             raise PatchError(f"malformed JSON: {exc}", "", 400) from None
+
+    def _discard(self, n: int) -> None:
+        self.connection.settimeout(10)
+        while n > 0:
+            chunk = self.rfile.read(min(n, 1 << 16))
+            if not chunk:
+                break
+            n -= len(chunk)
+        self._body_read = True
 
     def _page(self, query):
         name, ctype = PAGE
@@ -191,7 +204,8 @@ class Handler(BaseHTTPRequestHandler):
         self._json(200, self.app.patch(body))
 
     def _save(self, query):
-        self._read_json() if self._body_pending() else None
+        if self._body_pending():
+            self._read_json()           # a body is allowed (and ignored) when it is JSON
         with self.app.edit_lock:
             path = self.app.session.save()
             self._json(200, {"saved": path, "revision": self.app.session.revision})

@@ -249,7 +249,8 @@
     const s = selectedSkeleton();
     if (s && P.state.layers[s.layer].editable) {
       const rest = restPoints(s), tol = 8 * pixelsPerScreenPx();
-      const j = rest.findIndex(([x, y]) => Math.hypot(x - p[0], y - p[1]) <= tol);
+      let j = -1, best = tol;
+      rest.forEach(([x, y], i) => { const dd = Math.hypot(x - p[0], y - p[1]); if (dd <= best) { best = dd; j = i; } });
       if (j >= 0) { drag = { name: s.name, index: j, points: rest, moved: false }; ev.preventDefault(); return; }
     }
     select(nearestSkeleton(p));
