@@ -2,8 +2,8 @@
 
 A :class:`~dyntex_cl.pipeline.Renderer` holds the stages of the scene. An edit replaces only what it
 touches: new wind or skeleton parameters re-plan the dynamics (rig, plan, motion, poser, skinner);
-moved points (or a new parent) rebuild the meshes of the layers holding them, then the drawing list
-and the rasterizer; the layer textures are read once and their packed form is kept. Every part is
+moved points (or a new parent) rebuild the meshes of the layers holding them, then their part of the
+drawing list, and the rasterizer; the layer textures are read once and their packed form is kept. Every part is
 what :func:`~dyntex_cl.pipeline.prepare` makes of the edited scene, so the frames are those
 ``dyntex render`` gives for the saved scene.
 """
@@ -69,6 +69,10 @@ class Engine:
         atlas = build_atlas(scene, self.textures, list(meshes), memory_bytes=rt.memory_bytes(), coded=self.coded,
                             fp64=rt.has_fp64)
         self.background = load_background(scene)
+        self.drawing = [_drawing_list([m], [t]) for m, t in zip(meshes, self.textures)]
+        if not all(np.array_equal(a, b) for a, b in zip(self._drawing(meshes), (atlas.triangles, atlas.tri_window,
+                                                                                atlas.tri_cells))):
+            self.drawing = None                # every edit of points redraws the whole list then
         prepared = PreparedRig(scene=scene, rig=rig, meshes=meshes, atlas=atlas, background=self.background,
                                plan=plan_motion(rt, scene, rig))
         self.renderer = Renderer(rt, prepared)
@@ -100,7 +104,12 @@ class Engine:
                     pts = [np.asarray(scene.skeletons[k].points, np.float64) for k in ids]
                     meshes[li] = build_layer_mesh(li, self.textures[li], scene.layers[li].offset, ids, pts, geom)
             if changed:
-                triangles, window, cells = _drawing_list(meshes, self.textures)
+                if self.drawing is not None:
+                    for li in changed:
+                        self.drawing[li] = _drawing_list([meshes[li]], [self.textures[li]])
+                    triangles, window, cells = self._drawing(meshes)
+                else:
+                    triangles, window, cells = _drawing_list(meshes, self.textures)
                 atlas = dataclasses.replace(atlas, triangles=triangles, tri_window=window, tri_cells=cells)
                 self.counts["meshes"] += 1
                 self.counts["layers_meshed"] += len(changed)
@@ -116,6 +125,21 @@ class Engine:
             if changed:
                 r.raster = Rasterizer(rt, scene, atlas, r.meshes, self.background)
             return {"rebuilt": "plan" + (f", meshes of layers {changed}" if changed else "")}
+
+    def _drawing(self, meshes) -> tuple:
+        """The atlas's drawing list (triangles, windows, cells) from the layers' own lists: each layer's
+        triangles moved past the vertices of the layers before it and given its layer index."""
+        base = np.concatenate([[0], np.cumsum([len(m.rest) for m in meshes], dtype=np.int64)])
+        tris = []
+        for li, (tri, _, _) in enumerate(self.drawing):
+            t = np.array(tri, np.int64)
+            t[:, :3] += base[li]
+            t[:, 3] = li
+            tris.append(t)
+        triangles = np.ascontiguousarray(np.concatenate(tris) if tris else np.zeros((0, 4)), np.int32)
+        window = np.ascontiguousarray(np.concatenate([d[1] for d in self.drawing]), np.float32).reshape(-1, 4)
+        cells = np.ascontiguousarray(np.concatenate([d[2] for d in self.drawing]))
+        return triangles, window, cells
 
     # ------------------------------------------------------------------ frames
 

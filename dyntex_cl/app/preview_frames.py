@@ -1,8 +1,9 @@
 """Frames ahead of the page: a per-revision cache of JPEGs (and posed skeletons) filled by one thread.
 
 The page asks for frame N of the loop at its display scale; a frame in the cache is answered at once,
-any other is rendered first, with the frames after it in the same device launch (batches grow from 2
-to 8 frames, so the first frame after an edit comes soon). Between requests the thread renders on from
+any other is rendered first, with the frames after it in the same device launch (batches grow from 1
+to 8 frames, and to no more than about BATCH_S seconds of rendering, so the first frame after an edit
+comes soon and an edit waits little for the device). Between requests the thread renders on from
 the last frame asked for, so the loop is in the cache ahead of the playhead. An edit bumps the
 revision, which empties the cache and starts again from the frame being shown.
 """
@@ -12,10 +13,12 @@ from __future__ import annotations
 import collections
 import io
 import threading
+import time
 
 import numpy as np
 
-FIRST_BATCH, BATCH = 2, 8
+FIRST_BATCH, BATCH = 1, 8
+BATCH_S = 0.25      # a batch takes about this long at most, so that an edit waits little for the device
 WAIT_S = 20.0
 JPEG_QUALITY = 85
 
@@ -32,7 +35,7 @@ def jpeg_bytes(rgba: np.ndarray, scale: float) -> bytes:
     img = Image.fromarray(rgb, "RGB")
     if scale != 1.0:
         w, h = img.size
-        img = img.resize((max(1, round(w * scale)), max(1, round(h * scale))), Image.BILINEAR)
+        img = img.resize((max(1, round(w * scale)), max(1, round(h * scale))), Image.BOX)
     buf = io.BytesIO()
     img.save(buf, "JPEG", quality=JPEG_QUALITY)
     return buf.getvalue()
@@ -131,11 +134,12 @@ class FrameCache:
                 if self.stopping:
                     return
                 rev, scale = self.revision, self.scale
-                self.batch = min(BATCH, self.batch * 2)
+            t0 = time.perf_counter()
             try:
                 images, points = self.engine.render_at(frames, rev)
             except StaleRevision:
                 continue
+            per_frame = (time.perf_counter() - t0) / len(frames)
             jpegs = [jpeg_bytes(img, scale) for img in images]
             with self.cv:
                 if rev == self.revision and scale == self.scale:
@@ -145,6 +149,7 @@ class FrameCache:
                         self.waiting.pop(f, None)
                     self.cursor = (frames[-1] + 1) % self.loop_frames
                     self.rendered += len(frames)
+                    self.batch = max(1, min(BATCH, self.batch * 2, int(BATCH_S / max(per_frame, 1e-6))))
                 self.cv.notify_all()
 
 

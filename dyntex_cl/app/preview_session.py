@@ -39,6 +39,36 @@ def _key_of(message: str, path: Path) -> str:
     return m.group(1) if m else ""
 
 
+def _toml_text(doc: dict) -> str:
+    """``doc`` as TOML text: rtoml (fast) when it reads back to the same values, else tomli-w."""
+    import rtoml
+
+    try:
+        text = rtoml.dumps(doc)
+        if rtoml.loads(text) == doc:
+            return text
+    except Exception:                   # noqa: BLE001 -- any refusal of the fast writer: the careful one
+        pass
+    import tomli_w
+
+    return tomli_w.dumps(doc)
+
+
+def _copy_for(doc: dict, patch: dict) -> dict:
+    """A copy of ``doc`` that ``patch`` may change without touching ``doc``: the tables it can edit are
+    copied, everything else is shared (values are replaced, never changed in place)."""
+    new = dict(doc)
+    for table in ("scene", "wind"):
+        if table in patch and isinstance(doc.get(table), dict):
+            new[table] = dict(doc[table])
+    if any(k in patch for k in ("skeletons", "add", "remove")) and isinstance(doc.get("layers"), list):
+        new["layers"] = [dict(lt) if isinstance(lt, dict) else lt for lt in doc["layers"]]
+        for lt in new["layers"]:
+            if isinstance(lt, dict) and isinstance(lt.get("skeletons"), list):
+                lt["skeletons"] = [dict(st) if isinstance(st, dict) else st for st in lt["skeletons"]]
+    return new
+
+
 class SceneSession:
     """The edited document of one scene file, its revision, and what Save compares the file with.
 
@@ -68,14 +98,12 @@ class SceneSession:
 
     def validate(self, doc: dict):
         """The :class:`Scene` of ``doc``, or :class:`PatchError` with ``dyntex check``'s message."""
-        import tomli_w
-
         from ..dynamics.plan import check_plan
         from ..scene.parse import parse_scene
 
         try:
-            text = tomli_w.dumps(doc)
-        except (TypeError, ValueError) as exc:
+            text = _toml_text(doc)
+        except (TypeError, ValueError, OverflowError) as exc:
             raise PatchError(f"{self.path}: {exc}; expected TOML values (numbers, strings, arrays)", "") from None
         try:
             scene = parse_scene(text, self.path)
@@ -214,7 +242,7 @@ class SceneSession:
         if unknown:
             raise PatchError(f"{unknown[0]}: unknown part; expected scene, wind, skeletons, add or remove",
                              str(unknown[0]))
-        doc = copy.deepcopy(self.doc)
+        doc = _copy_for(self.doc, patch)
         self._apply_tables(doc, patch)
         self._apply_skeletons(doc, patch)
         self._apply_structure(doc, patch)
