@@ -3,7 +3,8 @@
 The page asks for frame N of the loop at its display scale; a frame in the cache is answered at once,
 any other is rendered first, with the frames after it in the same device launch (batches grow from 1
 to 8 frames, and to no more than about BATCH_S seconds of rendering, so the first frame after an edit
-comes soon and an edit waits little for the device). Between requests the thread renders on from
+comes soon and an edit waits little for the device). A second thread makes the JPEGs of one batch while the next one renders. Between requests the
+thread renders on from
 the last frame asked for, so the loop is in the cache ahead of the playhead. An edit bumps the
 revision, which empties the cache and starts again from the frame being shown.
 """
@@ -14,6 +15,7 @@ import collections
 import io
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -57,6 +59,9 @@ class FrameCache:
         self.batch = FIRST_BATCH
         self.stopping = False
         self.rendered = 0
+        self.encoding: set = set()              # frames rendered, their JPEGs being made
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dyntex-preview-jpeg")
+        self._encoder = None
         self.thread = threading.Thread(target=self._run, name="dyntex-preview-frames", daemon=True)
         self.thread.start()
 
@@ -65,6 +70,7 @@ class FrameCache:
             self.revision, self.loop_frames = revision, loop_frames
             self.jpegs.clear()
             self.poses.clear()
+            self.encoding.clear()
             self.batch = FIRST_BATCH
             self.cv.notify_all()
 
@@ -80,6 +86,7 @@ class FrameCache:
             if scale != self.scale:
                 self.scale = scale
                 self.jpegs.clear()
+                self.encoding.clear()
             deadline = WAIT_S
             while frame not in self.jpegs:
                 if self.stopping:
@@ -108,14 +115,15 @@ class FrameCache:
         for f in list(self.waiting):
             if f >= F or f in self.jpegs:
                 del self.waiting[f]
-        start = next(iter(self.waiting), None)
+        busy = self.encoding
+        start = next((f for f in self.waiting if f not in busy), None)
         if start is None:
-            if len(self.jpegs) >= F:
+            if len(self.jpegs) + len(busy) >= F:
                 return []
             start = self.cursor
         out, f = [], start
         for _ in range(F):
-            if f not in self.jpegs:
+            if f not in self.jpegs and f not in busy:
                 out.append(f)
                 if len(out) >= self.batch:
                     break
@@ -132,6 +140,7 @@ class FrameCache:
                     self.cv.wait()
                     frames = self._next_frames()
                 if self.stopping:
+                    self._pool.shutdown(wait=False)
                     return
                 rev, scale = self.revision, self.scale
             t0 = time.perf_counter()
@@ -140,16 +149,29 @@ class FrameCache:
             except StaleRevision:
                 continue
             per_frame = (time.perf_counter() - t0) / len(frames)
-            jpegs = [jpeg_bytes(img, scale) for img in images]
             with self.cv:
+                if rev != self.revision or scale != self.scale:
+                    continue
+                self.encoding.update(frames)
+                self.cursor = (frames[-1] + 1) % self.loop_frames
+                self.rendered += len(frames)
+                self.batch = max(1, min(BATCH, self.batch * 2, int(BATCH_S / max(per_frame, 1e-6))))
+            if self._encoder is not None:
+                self._encoder.result()          # one batch encoding while the next renders
+            self._encoder = self._pool.submit(self._encode, frames, images, points, rev, scale)
+
+    def _encode(self, frames, images, points, rev: int, scale: float) -> None:
+        """JPEGs of a rendered batch, into the cache if the revision and scale still hold."""
+        try:
+            jpegs = [jpeg_bytes(img, scale) for img in images]
+        finally:
+            with self.cv:
+                self.encoding.difference_update(frames)
                 if rev == self.revision and scale == self.scale:
                     for f, j, p in zip(frames, jpegs, points):
                         self.jpegs[f] = j
                         self.poses[f] = np.ascontiguousarray(p, np.float32).tobytes()
                         self.waiting.pop(f, None)
-                    self.cursor = (frames[-1] + 1) % self.loop_frames
-                    self.rendered += len(frames)
-                    self.batch = max(1, min(BATCH, self.batch * 2, int(BATCH_S / max(per_frame, 1e-6))))
                 self.cv.notify_all()
 
 
