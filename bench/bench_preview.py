@@ -110,7 +110,7 @@ def main(argv=None) -> int:
                 time.sleep(3.0)
                 rerender = (p.json("GET", "/api/stats")[1]["rendered"] - r0) / 3.0
                 if args.screenshot:
-                    screenshot(driver, p, sk["name"], args.screenshot)
+                    screenshot(driver, p, args.screenshot)
             finally:
                 driver.quit()
     print(f"dyntex preview, {args.skeletons} skeletons at {args.size}, {F} frames a loop, headless Chromium "
@@ -136,10 +136,17 @@ def driver_scale(st) -> str:
     return f"{min(1.0, 960 / st['scene']['width']):g}"
 
 
-def screenshot(driver, p, name, path) -> None:
+def screenshot(driver, p, path) -> None:
+    """The page playing the cached loop, the longest skeleton selected (its plots shown)."""
+    st = p.json("GET", "/api/scene")[1]
+    longest = max((s for lay in st["layers"] for s in lay["skeletons"]),
+                  key=lambda s: sum(abs(a[1] - b[1]) + abs(a[0] - b[0]) for a, b in zip(s["points"], s["points"][1:])))
     driver.execute_script("const s = document.getElementById('skeletons'); s.value = arguments[0];"
-                          "s.dispatchEvent(new Event('change'));", name)
-    time.sleep(3.0)
+                          "s.dispatchEvent(new Event('change'));", longest["name"])
+    t0 = time.monotonic()
+    while not loop_cached(p, st["frames"]) and time.monotonic() - t0 < 300:
+        time.sleep(0.5)
+    time.sleep(4.0)
     driver.save_screenshot(str(path))
 
 

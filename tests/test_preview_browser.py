@@ -116,7 +116,10 @@ def test_slider_changes_the_motion(page):
     after = motion_of(p, name)
     assert not np.allclose(before, after)
     m = p.json("GET", f"/api/motion/{name}")[1]
-    assert abs(m["peak"] - 4.2) < 0.5                    # the spectrum peaks at the new frequency
+    assert abs(m["peak"] - 4.2) < 0.15 * 4.2             # the resonance peak follows the new frequency
+    spec, freqs = np.array(m["spectrum"]), np.array(m["freqs"])
+    near = (freqs > 3.0) & (freqs < 6.0)
+    assert spec[near].max() > 2 * np.median(spec[(freqs > 1.0) & (freqs < m["fps"] / 2)])
     # a refused value: dyntex check's text beside the field, nothing changed
     d.execute_script("const n = document.getElementById('skeleton-frequency'); n.value = '99';"
                      "n.dispatchEvent(new Event('change'));")

@@ -168,7 +168,8 @@ class Engine:
         return encode_image(images[0], ".png", unassociated=True, options=format_options(".png"))
 
     def motion(self, index: int) -> dict:
-        """Tip sway of skeleton ``index`` over the loop (along the wind) and its amplitude spectrum."""
+        """Tip sway of skeleton ``index`` over the loop (along the wind), its amplitude spectrum and the
+        spectrum's resonance peak."""
         with self.lock:
             r = self.renderer
             scene, rig = r.scene, r.rig
@@ -180,7 +181,11 @@ class Engine:
         across = (pts - pts.mean(axis=0)) @ np.array([-np.sin(th), np.cos(th)])
         spec = np.abs(np.fft.rfft(along)) * (2.0 / max(F, 1))
         freqs = np.arange(len(spec)) * scene.fps / max(F, 1)
-        peak = float(freqs[1 + int(np.argmax(spec[1:]))]) if len(spec) > 1 else 0.0
+        # the resonance: the largest amplitude between half and twice the skeleton's frequency (below
+        # that, the gusts' own slow content, which the stem follows quasi-statically)
+        f0 = float(rig.freq_hz[index])
+        band = np.flatnonzero((freqs >= 0.5 * f0) & (freqs <= 2.0 * f0))
+        peak = float(freqs[band[np.argmax(spec[band])]]) if len(band) else 0.0
         return {"name": rig.names[index], "frames": F, "fps": scene.fps, "frequency": float(rig.freq_hz[index]),
                 "sway": np.round(along, 4).tolist(), "across": np.round(across, 4).tolist(),
                 "freqs": np.round(freqs, 5).tolist(), "spectrum": np.round(spec, 5).tolist(), "peak": peak}

@@ -56,6 +56,7 @@ class FrameCache:
         self.poses: dict = {}                   # frame -> float32 bytes (this revision)
         self.waiting = collections.OrderedDict()   # frames asked for, oldest first
         self.cursor = 0
+        self.playhead = 0                       # the frame the page shows (it says so in its requests)
         self.batch = FIRST_BATCH
         self.stopping = False
         self.rendered = 0
@@ -68,6 +69,7 @@ class FrameCache:
     def new_revision(self, revision: int, loop_frames: int) -> None:
         with self.cv:
             self.revision, self.loop_frames = revision, loop_frames
+            self.cursor = (self.playhead + 1) % loop_frames     # the new motion from the frame after the shown one
             self.jpegs.clear()
             self.poses.clear()
             self.encoding.clear()
@@ -79,10 +81,13 @@ class FrameCache:
             self.stopping = True
             self.cv.notify_all()
 
-    def jpeg(self, frame: int, scale: float) -> tuple:
-        """(JPEG bytes, revision) of loop frame ``frame`` at ``scale``; waits for it to be rendered."""
+    def jpeg(self, frame: int, scale: float, shown: int | None = None) -> tuple:
+        """(JPEG bytes, revision) of loop frame ``frame`` at ``scale``; waits for it to be rendered.
+        ``shown``: the frame the page shows now, where an edit's new frames start."""
         frame %= self.loop_frames
         with self.cv:
+            if shown is not None:
+                self.playhead = shown % self.loop_frames
             if scale != self.scale:
                 self.scale = scale
                 self.jpegs.clear()

@@ -227,7 +227,8 @@ class Handler(BaseHTTPRequestHandler):
         if not 0.05 <= scale <= 1.0:
             raise PatchError(f"scale: got {(query.get('scale') or [''])[0]!r}; expected a number from 0.05 to 1",
                              "scale")
-        data, rev = self.app.frames.jpeg(n, round(scale, 4))
+        shown = (query.get("shown") or [""])[0]
+        data, rev = self.app.frames.jpeg(n, round(scale, 4), int(shown) if shown.isdigit() and len(shown) < 16 else None)
         self._send(200, data, "image/jpeg", {"X-Dyntex-Revision": rev})
 
     def _pose(self, n: int):

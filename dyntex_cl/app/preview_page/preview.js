@@ -123,7 +123,7 @@
     if ((e && e.loading) || inflight >= MAX_INFLIGHT) return;
     const entry = e || { rev: -1 }; entry.loading = true; P.entries.set(n, entry);
     inflight++;
-    fetch(`/api/frame/${n}.jpg?scale=${P.scale}&rev=${P.rev}&token=${encodeURIComponent(token)}`)
+    fetch(`/api/frame/${n}.jpg?scale=${P.scale}&rev=${P.rev}&shown=${P.frame}&token=${encodeURIComponent(token)}`)
       .then(async (r) => {
         if (!r.ok) throw new Error(String(r.status));
         const rev = parseInt(r.headers.get("X-Dyntex-Revision") || "-1", 10);
@@ -193,7 +193,7 @@
     if (!P.state) return;
     const pose = P.pose && P.pose.length === 2 * P.offsets[P.offsets.length - 1] ? P.pose : null;
     if (P.overlay && pose) {
-      g.lineWidth = 1; g.strokeStyle = "rgba(255, 235, 59, 0.75)";
+      g.lineWidth = 1; g.strokeStyle = "rgba(255, 235, 59, 0.45)";
       g.beginPath();
       for (let i = 0; i < P.skel.length; i++) {
         for (let j = P.offsets[i]; j < P.offsets[i + 1]; j++) {
@@ -286,7 +286,7 @@
     const m = r.data, fmax = Math.min(m.fps / 2, Math.max(3 * m.frequency, 2));
     plot($("sway"), m.sway.map((v, i) => [i, v]), null, `${m.name}: ${m.frames} frames`);
     const spec = m.freqs.map((f, i) => [f, m.spectrum[i]]).filter(([f]) => f <= fmax);
-    plot($("spectrum"), spec, m.frequency, `peak ${m.peak.toFixed(3)} Hz, frequency ${m.frequency} Hz`);
+    plot($("spectrum"), spec, m.frequency, `resonance peak ${m.peak.toFixed(3)} Hz; frequency ${m.frequency} Hz`);
   }
   function plot(c, pts, marker, label) {
     const g = c.getContext("2d"), W = c.width, H = c.height, pad = 18;
