@@ -51,10 +51,7 @@ def start(scene_path, *, host: str = "127.0.0.1", port: int = 0, device=None, re
     if not 0 <= port <= 65535:
         raise InputError(f"--port: got {port}; expected 0 (a free port) to 65535")
     scene = load_scene(scene_path)               # exit 2 with check's message for a bad scene
-    from ..dynamics.plan import check_plan
-
-    check_plan(scene)
-    session = SceneSession(scene.path, read_only=read_only)
+    session = SceneSession(scene.path, read_only=read_only)     # and check's other rules
     engine = Engine(Runtime.get(device), session.scene)
     frames = FrameCache(engine, session.scene.loop_frames)
     app = Preview(session, engine, frames, secrets.token_urlsafe(24))

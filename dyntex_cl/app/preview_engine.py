@@ -43,6 +43,22 @@ def _frame_level(scene) -> tuple:
             tuple((lay.image, lay.subimage, lay.width, lay.height) for lay in scene.layers))
 
 
+def _joined(drawing, meshes) -> tuple:
+    """The atlas's drawing list (triangles, windows, cells) joined from the layers' own lists: each layer's
+    triangles moved past the vertices of the layers before it and given its layer index."""
+    base = np.concatenate([[0], np.cumsum([len(m.rest) for m in meshes], dtype=np.int64)])
+    tris = []
+    for li, (tri, _, _) in enumerate(drawing):
+        t = np.array(tri, np.int64)
+        t[:, :3] += base[li]
+        t[:, 3] = li
+        tris.append(t)
+    triangles = np.ascontiguousarray(np.concatenate(tris) if tris else np.zeros((0, 4)), np.int32)
+    window = np.ascontiguousarray(np.concatenate([d[1] for d in drawing]), np.float32).reshape(-1, 4)
+    cells = np.ascontiguousarray(np.concatenate([d[2] for d in drawing]))
+    return triangles, window, cells
+
+
 class Engine:
     """The preview's renderer; every method may be called from any thread (one lock).
 
@@ -70,8 +86,8 @@ class Engine:
                             fp64=rt.has_fp64)
         self.background = load_background(scene)
         self.drawing = [_drawing_list([m], [t]) for m, t in zip(meshes, self.textures)]
-        if not all(np.array_equal(a, b) for a, b in zip(self._drawing(meshes), (atlas.triangles, atlas.tri_window,
-                                                                                atlas.tri_cells))):
+        if not all(np.array_equal(a, b) for a, b in zip(_joined(self.drawing, meshes),
+                                                         (atlas.triangles, atlas.tri_window, atlas.tri_cells))):
             self.drawing = None                # every edit of points redraws the whole list then
         prepared = PreparedRig(scene=scene, rig=rig, meshes=meshes, atlas=atlas, background=self.background,
                                plan=plan_motion(rt, scene, rig))
@@ -82,14 +98,15 @@ class Engine:
         """Make ``scene`` (edit ``revision``) the rendered one, recomputing only what differs; returns what
         was rebuilt."""
         with self.lock:
-            self.revision = revision
             old = self.renderer.prepared
             if _frame_level(scene) != _frame_level(old.scene) or len(scene.layers) != len(old.scene.layers):
                 self._full(scene)
+                self.revision = revision
                 return {"rebuilt": "all"}
             rt = self.runtime
             rig = build_rig(scene)
             meshes, atlas = list(old.meshes), old.atlas
+            drawing = list(self.drawing) if self.drawing is not None else None
             before, after = _layer_geometry(old.scene), _layer_geometry(scene)
             changed = [li for li in range(len(scene.layers)) if before[li] != after[li]]
             same_ids = rig.names == old.rig.names
@@ -104,10 +121,10 @@ class Engine:
                     pts = [np.asarray(scene.skeletons[k].points, np.float64) for k in ids]
                     meshes[li] = build_layer_mesh(li, self.textures[li], scene.layers[li].offset, ids, pts, geom)
             if changed:
-                if self.drawing is not None:
+                if drawing is not None:
                     for li in changed:
-                        self.drawing[li] = _drawing_list([meshes[li]], [self.textures[li]])
-                    triangles, window, cells = self._drawing(meshes)
+                        drawing[li] = _drawing_list([meshes[li]], [self.textures[li]])
+                    triangles, window, cells = _joined(drawing, meshes)
                 else:
                     triangles, window, cells = _drawing_list(meshes, self.textures)
                 atlas = dataclasses.replace(atlas, triangles=triangles, tri_window=window, tri_cells=cells)
@@ -118,28 +135,16 @@ class Engine:
             prepared = PreparedRig(scene=scene, rig=rig, meshes=tuple(meshes), atlas=atlas,
                                    background=self.background, plan=plan)
             r = self.renderer
-            r.prepared, r.scene, r.rig, r.meshes, r.plan = prepared, scene, rig, list(meshes), plan
-            r.motion = Motion(rt, rig, plan)
-            r.poser = Poser(rt, rig, plan.r_max)
-            r.skinner = Skinner(rt, rig, r.meshes)
+            # every new part made before any is swapped in: a failure leaves the renderer as it was
+            parts = {"motion": Motion(rt, rig, plan), "poser": Poser(rt, rig, plan.r_max),
+                     "skinner": Skinner(rt, rig, list(meshes))}
             if changed:
-                r.raster = Rasterizer(rt, scene, atlas, r.meshes, self.background)
+                parts["raster"] = Rasterizer(rt, scene, atlas, list(meshes), self.background)
+            for name, value in parts.items():
+                setattr(r, name, value)
+            r.prepared, r.scene, r.rig, r.meshes, r.plan = prepared, scene, rig, list(meshes), plan
+            self.drawing, self.revision = drawing, revision
             return {"rebuilt": "plan" + (f", meshes of layers {changed}" if changed else "")}
-
-    def _drawing(self, meshes) -> tuple:
-        """The atlas's drawing list (triangles, windows, cells) from the layers' own lists: each layer's
-        triangles moved past the vertices of the layers before it and given its layer index."""
-        base = np.concatenate([[0], np.cumsum([len(m.rest) for m in meshes], dtype=np.int64)])
-        tris = []
-        for li, (tri, _, _) in enumerate(self.drawing):
-            t = np.array(tri, np.int64)
-            t[:, :3] += base[li]
-            t[:, 3] = li
-            tris.append(t)
-        triangles = np.ascontiguousarray(np.concatenate(tris) if tris else np.zeros((0, 4)), np.int32)
-        window = np.ascontiguousarray(np.concatenate([d[1] for d in self.drawing]), np.float32).reshape(-1, 4)
-        cells = np.ascontiguousarray(np.concatenate([d[2] for d in self.drawing]))
-        return triangles, window, cells
 
     # ------------------------------------------------------------------ frames
 

@@ -171,7 +171,10 @@ class Handler(BaseHTTPRequestHandler):
         except ValueError:
             self.close_connection = True
             raise PatchError("malformed Content-Length", "", 400) from None
-        if n < 0 or n > MAX_BODY:
+        if n < 0:
+            self.close_connection = True
+            raise PatchError(f"Content-Length {n}; expected a size in bytes", "", 400)
+        if n > MAX_BODY:
             self.close_connection = True
             if 0 < n <= DRAIN_BODY:            # read, so that the client gets the answer, not a broken pipe
                 self._discard(n)

@@ -90,15 +90,26 @@ class SceneSession:
         self.saved = tomllib.loads(self.base_text)   # the document as the file holds it
         self.doc = copy.deepcopy(self.saved)
         self.revision = 0
+        from ..io.layered import texture_boxes
         from ..scene.parse import parse_scene
 
         self.scene = parse_scene(self.base_text, self.path)
+        self.texels = texture_boxes(self.scene)      # the layers' images are not edited: read once
+        self._check(self.scene)
+
+    def _check(self, scene) -> None:
+        """What ``dyntex check`` asks of a parsed scene: a periodic solution, the memory budgets."""
+        from ..budget import check_scene
+        from ..dynamics.plan import check_plan
+
+        check_plan(scene)
+        check_scene(scene, texels=self.texels)
 
     # ------------------------------------------------------------------ validation
 
     def validate(self, doc: dict):
-        """The :class:`Scene` of ``doc``, or :class:`PatchError` with ``dyntex check``'s message."""
-        from ..dynamics.plan import check_plan
+        """The :class:`Scene` of ``doc``, or :class:`PatchError` with ``dyntex check``'s message (the
+        parser's, then the periodic solution's and the memory budgets', as ``dyntex check`` runs them)."""
         from ..scene.parse import parse_scene
 
         try:
@@ -107,7 +118,7 @@ class SceneSession:
             raise PatchError(f"{self.path}: {exc}; expected TOML values (numbers, strings, arrays)", "") from None
         try:
             scene = parse_scene(text, self.path)
-            check_plan(scene)
+            self._check(scene)
         except InputError as exc:
             raise PatchError(str(exc), _key_of(str(exc), self.path)) from None
         return scene
