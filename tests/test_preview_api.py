@@ -228,3 +228,43 @@ def test_builtin_demo_is_read_only(tmp_path):
         assert status == 409 and "dyntex demo DIR" in body["error"]
         scene = tmp_path / "cache"
         assert not any("speed = 300" in f.read_text() for f in scene.rglob("scene.toml"))
+
+
+def test_moved_points_rebuild_one_layer_and_frames_equal_render(tmp_path):
+    scene = write_tiny_scene(tmp_path / "scene")
+    with PreviewProcess(scene) as p:
+        s0 = p.json("GET", "/api/stats")[1]
+        status, st = p.json("PATCH", "/api/scene", {"skeletons": {"stem-a": {"points": [[20.5, 61], [21, 40], [23, 9]]}}})
+        assert status == 200 and st["rebuilt"] == "plan, meshes of layers [0]"
+        s1 = p.json("GET", "/api/stats")[1]
+        assert (s1["plan"], s1["meshes"], s1["layers_meshed"], s1["full"]) == \
+            (s0["plan"] + 1, s0["meshes"] + 1, s0["layers_meshed"] + 1, s0["full"])
+        status, st = p.json("PATCH", "/api/scene", {"skeletons": {"twig": {"damping_time": 0.9, "lean": 1.0}}})
+        assert status == 200 and st["rebuilt"] == "plan"
+        assert p.json("GET", "/api/stats")[1]["layers_meshed"] == s1["layers_meshed"]
+        assert p.json("POST", "/api/save")[0] == 200
+        for n in (3, 10):
+            assert p.request("GET", f"/api/frame/{n}.png")[2] == render_frame(scene, n, tmp_path), n
+
+
+def test_found_skeletons_are_played_not_edited(tmp_path):
+    scene = write_tiny_scene(tmp_path / "scene")
+    text = scene.read_text()
+    i = text.index("[[layers.skeletons]]")
+    text = text[:i] + text[text.index("[[layers]]", i):]
+    scene.write_text(text.replace('image = "back.png"\n', 'image = "back.png"\nskeletons = "auto"\n', 1))
+    with PreviewProcess(scene) as p:
+        st = p.json("GET", "/api/scene")[1]
+        found = st["layers"][0]["skeletons"]
+        assert found and not st["layers"][0]["editable"] and st["layers"][1]["editable"]
+        status, body = p.json("PATCH", "/api/scene", {"skeletons": {found[0]["name"]: {"frequency": 1.5}}})
+        assert status == 400 and "dyntex skeletonize" in body["error"] and body["key"] == f"skeletons.{found[0]['name']}"
+        assert p.json("PATCH", "/api/scene", {"remove": [found[0]["name"]]})[0] == 400
+        assert p.json("PATCH", "/api/scene", {"add": [{"layer": 0, "points": [[1, 60], [1, 30]]}]})[0] == 400
+        status, st = p.json("PATCH", "/api/scene", {"wind": {"speed": 90}, "skeletons": {"twig": {"frequency": 2.5}}})
+        assert status == 200
+        assert p.json("POST", "/api/save")[0] == 200
+        saved = scene.read_text()
+        assert 'skeletons = "auto"' in saved and "speed = 90" in saved
+        assert run_cli("check", scene).returncode == 0
+        assert p.request("GET", "/api/frame/4.png")[2] == render_frame(scene, 4, tmp_path)

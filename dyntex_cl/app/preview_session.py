@@ -12,7 +12,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import re
-import threading
 from pathlib import Path
 
 import tomllib
@@ -83,7 +82,6 @@ class SceneSession:
     def __init__(self, path: Path, read_only: str | None = None):
         self.path = Path(path)
         self.read_only = read_only
-        self.lock = threading.RLock()
         data = self.path.read_bytes()
         self.base_text = data.decode("utf-8")
         self.disk_sha = hashlib.sha256(data).hexdigest()
@@ -231,10 +229,15 @@ class SceneSession:
             raise PatchError(f"{key}.layer: got {want!r}; expected a layer name or index ({', '.join(names)})",
                              f"{key}.layer")
         lt = layers[il]
-        sk = lt.setdefault("skeletons", [])
+        rig = doc.get("rig")
+        found = "skeletons" not in lt and isinstance(rig, dict) and isinstance(rig.get("skeletons"), str)
+        sk = lt.setdefault("skeletons", []) if not found else None
         if not isinstance(sk, list):
-            self._not_editable(self.scene.layers[il].skeletons[0].name if self.scene.layers[il].skeletons
-                               else "", f"{key}.layer")
+            layer = self.scene.layers[il]
+            raise PatchError(f"{self.path}: {layer.key}.skeletons: the skeletons of layer '{layer.name}' come from "
+                             "'auto', an SVG rig or a side file; the preview adds skeletons to [[layers.skeletons]] "
+                             f"tables only: write them out with 'dyntex skeletonize {self.path.name} -o OUT.toml' "
+                             "and preview OUT.toml", f"{key}.layer")
         table = {k: v for k, v in item.items() if k != "layer"}
         if "name" not in table:
             taken = set(self._skeleton_tables(doc)) | {s.name for s in self.scene.skeletons}
@@ -265,7 +268,7 @@ class SceneSession:
 
     # ------------------------------------------------------------------ state
 
-    def state(self, frames_of=None) -> dict:
+    def state(self) -> dict:
         """The JSON state: ``scene``, ``wind``, ``layers`` with their ``skeletons``, ``frames``, ``revision``."""
         sc = self.scene
         w = sc.wind
