@@ -36,7 +36,8 @@ const t0 = performance.now();
 P.patch(body).then((r) => {
   const t1 = performance.now(), rev = r.data.revision;
   const poll = () => {
-    if (P.shownRev >= rev) done({ patch_ms: t1 - t0, shown_ms: performance.now() - t0, ok: r.ok });
+    if (P.shownRev >= rev) done({ patch_ms: t1 - t0, shown_ms: performance.now() - t0, ok: r.ok,
+                                  validate_ms: 1000 * r.data.timings.validate_s, update_ms: 1000 * r.data.timings.update_s });
     else setTimeout(poll, 2);
   };
   poll();
@@ -125,6 +126,9 @@ def main(argv=None) -> int:
     for kind, rs in rows.items():
         shown = [r["shown_ms"] for r in rs]
         patch = [r["patch_ms"] for r in rs]
+        for label, field in (("validated", "validate_ms"), ("engine updated", "update_ms")):
+            v = [r[field] for r in rs]
+            print(f"| {kind}: {label} | {statistics.median(v):.0f} ms | {', '.join(f'{x:.0f}' for x in v)} |")
         print(f"| {kind}: PATCH answered | {statistics.median(patch):.0f} ms | {', '.join(f'{v:.0f}' for v in patch)} |")
         print(f"| {kind}: new motion on screen | {statistics.median(shown):.0f} ms | "
               f"{', '.join(f'{v:.0f}' for v in shown)} |")

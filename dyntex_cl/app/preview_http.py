@@ -13,6 +13,7 @@ import hmac
 import json
 import re
 import threading
+import time
 import traceback
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
@@ -47,12 +48,16 @@ class Preview:
 
     def patch(self, body) -> dict:
         with self.edit_lock:
+            t0 = time.perf_counter()
             doc, scene = self.session.patch(body)
+            t1 = time.perf_counter()
             rebuilt = self.engine.update(scene, self.session.revision + 1)
+            t2 = time.perf_counter()
             self.session.commit(doc, scene)
             self.frames.new_revision(self.session.revision, scene.loop_frames)
             state = self.session.state()
             state["rebuilt"] = rebuilt["rebuilt"]
+            state["timings"] = {"validate_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4)}
             return state
 
 
