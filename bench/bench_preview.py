@@ -18,6 +18,7 @@ Optionally saves a screenshot of the page (``--screenshot docs/preview.png``).
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -84,6 +85,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--screenshot", help="save a screenshot of the page here (PNG)")
     args = ap.parse_args(argv)
+    load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "demo"
         subprocess.run([sys.executable, "-m", "dyntex_cl", "demo", str(folder), "--skeletons", str(args.skeletons),
@@ -115,7 +117,8 @@ def main(argv=None) -> int:
             finally:
                 driver.quit()
     print(f"dyntex preview, {args.skeletons} skeletons at {args.size}, {F} frames a loop, headless Chromium "
-          f"(page scale {driver_scale(st)}); server start {start_s:.1f} s, first frame on the page {first_s:.1f} s")
+          f"(page scale {driver_scale(st)}); server start {start_s:.1f} s, first frame on the page {first_s:.1f} s; "
+          f"load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end ({os.cpu_count()} CPUs)")
     print()
     print("| measure | median | readings |")
     print("| --- | --- | --- |")

@@ -94,9 +94,9 @@ class Engine:
         self.renderer = Renderer(rt, prepared)
         self.counts["full"] += 1
 
-    def update(self, scene, revision: int) -> dict:
-        """Make ``scene`` (edit ``revision``) the rendered one, recomputing only what differs; returns what
-        was rebuilt."""
+    def update(self, scene, revision: int, rig=None) -> dict:
+        """Make ``scene`` (edit ``revision``; ``rig``: its rig, when built already) the rendered one,
+        recomputing only what differs; returns what was rebuilt."""
         with self.lock:
             old = self.renderer.prepared
             if _frame_level(scene) != _frame_level(old.scene) or len(scene.layers) != len(old.scene.layers):
@@ -104,7 +104,7 @@ class Engine:
                 self.revision = revision
                 return {"rebuilt": "all"}
             rt = self.runtime
-            rig = build_rig(scene)
+            rig = build_rig(scene) if rig is None else rig
             meshes, atlas = list(old.meshes), old.atlas
             drawing = list(self.drawing) if self.drawing is not None else None
             before, after = _layer_geometry(old.scene), _layer_geometry(scene)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import math
 import re
 from pathlib import Path
 
@@ -38,16 +39,72 @@ def _key_of(message: str, path: Path) -> str:
     return m.group(1) if m else ""
 
 
-def _toml_text(doc: dict) -> str:
-    """``doc`` as TOML text: rtoml (fast) when it reads back to the same values, else tomli-w."""
+_BLOCK_KEYS = ("name", "points", "frequency", "amplitude", "damping_time", "lean", "modes", "parent",
+               "base_excitation")
+
+
+def _blocks_text(doc: dict) -> str | None:
+    """``doc`` with each ``[[layers.skeletons]]`` table one ``key = value`` line per key, in the parser's
+    key order (the form its fast path reads); None when the document has another shape."""
     import rtoml
 
-    try:
-        text = rtoml.dumps(doc)
-        if rtoml.loads(text) == doc:
-            return text
-    except Exception:                   # noqa: BLE001 -- any refusal of the fast writer: the careful one
-        pass
+    layers = doc.get("layers")
+    if not isinstance(layers, list) or not all(isinstance(lt, dict) for lt in layers):
+        return None
+    parts = [rtoml.dumps({k: v for k, v in doc.items() if k != "layers"})]
+    for lt in layers:
+        sk = lt.get("skeletons")
+        table = {k: v for k, v in lt.items() if k != "skeletons" or not isinstance(sk, list)}
+        if any(isinstance(v, dict) for v in table.values()):
+            return None
+        parts.append("[[layers]]\n" + rtoml.dumps(table))
+        for st in sk if isinstance(sk, list) else ():
+            if not isinstance(st, dict):
+                return None
+            keys = [k for k in _BLOCK_KEYS if k in st] + [k for k in st if k not in _BLOCK_KEYS]
+            parts.append("[[layers.skeletons]]\n" + "".join(_line(k, st[k]) for k in keys))
+    return "\n".join(parts)
+
+
+_PLAIN = re.compile(r'[^"\\\x00-\x1f\x7f]*\Z')
+
+
+def _value_text(v) -> str | None:
+    """A finite number, a plain string or a list of them as TOML; None for anything else."""
+    t = type(v)
+    if t is float:
+        return repr(v) if math.isfinite(v) else None
+    if t is int:
+        return str(v)
+    if t is str:
+        return f'"{v}"' if _PLAIN.match(v) else None
+    if t is list:
+        items = [_value_text(x) for x in v]
+        return None if None in items else "[" + ", ".join(items) + "]"
+    return None
+
+
+def _line(key: str, v) -> str:
+    text = _value_text(v)
+    if text is None:
+        import rtoml
+
+        return rtoml.dumps({key: v})
+    return f"{key} = {text}\n"
+
+
+def _toml_text(doc: dict) -> str:
+    """``doc`` as TOML text that reads back to the same values: one line per skeleton key when it can
+    (the parser reads such blocks fastest), else rtoml's or tomli-w's whole document."""
+    import rtoml
+
+    for make in (_blocks_text, rtoml.dumps):
+        try:
+            text = make(doc)
+            if text is not None and rtoml.loads(text) == doc:
+                return text
+        except Exception:               # noqa: BLE001 -- any refusal of a fast writer: the careful one
+            pass
     import tomli_w
 
     return tomli_w.dumps(doc)
@@ -95,18 +152,22 @@ class SceneSession:
         self.texels = texture_boxes(self.scene)      # the layers' images are not edited: read once
         self._check(self.scene)
 
-    def _check(self, scene) -> None:
-        """What ``dyntex check`` asks of a parsed scene: a periodic solution, the memory budgets."""
+    def _check(self, scene):
+        """What ``dyntex check`` asks of a parsed scene: a periodic solution, the memory budgets; returns
+        the scene's rig (built once for both, and for the engine)."""
         from ..budget import check_scene
         from ..dynamics.plan import check_plan
+        from ..scene.rig import build_rig
 
-        check_plan(scene)
-        check_scene(scene, texels=self.texels)
+        rig = build_rig(scene)
+        check_plan(scene, rig)
+        check_scene(scene, rig, texels=self.texels)
+        return rig
 
     # ------------------------------------------------------------------ validation
 
     def validate(self, doc: dict):
-        """The :class:`Scene` of ``doc``, or :class:`PatchError` with ``dyntex check``'s message (the
+        """(:class:`Scene`, its rig) of ``doc``, or :class:`PatchError` with ``dyntex check``'s message (the
         parser's, then the periodic solution's and the memory budgets', as ``dyntex check`` runs them)."""
         from ..scene.parse import parse_scene
 
@@ -116,10 +177,10 @@ class SceneSession:
             raise PatchError(f"{self.path}: {exc}; expected TOML values (numbers, strings, arrays)", "") from None
         try:
             scene = parse_scene(text, self.path)
-            self._check(scene)
+            rig = self._check(scene)
         except InputError as exc:
             raise PatchError(str(exc), _key_of(str(exc), self.path)) from None
-        return scene
+        return scene, rig
 
     # ------------------------------------------------------------------ edits
 
@@ -249,7 +310,8 @@ class SceneSession:
         sk.append(table)
 
     def patch(self, patch) -> tuple:
-        """Apply ``patch`` to a copy of the document; (new document, its Scene) or :class:`PatchError`."""
+        """Apply ``patch`` to a copy of the document; (new document, its Scene, its rig) or
+        :class:`PatchError`."""
         if not isinstance(patch, dict):
             raise PatchError("expected a JSON object {\"scene\", \"wind\", \"skeletons\", \"add\", \"remove\"}", "")
         unknown = [k for k in patch if k not in ("scene", "wind", "skeletons", "add", "remove")]
@@ -260,7 +322,7 @@ class SceneSession:
         self._apply_tables(doc, patch)
         self._apply_skeletons(doc, patch)
         self._apply_structure(doc, patch)
-        return doc, self.validate(doc)
+        return (doc,) + self.validate(doc)
 
     def commit(self, doc: dict, scene) -> None:
         self.doc, self.scene = doc, scene
