@@ -3,7 +3,8 @@
 A :class:`~dyntex_cl.pipeline.Renderer` holds the stages of the scene. An edit replaces only what it
 touches: new wind or skeleton parameters re-plan the dynamics (rig, plan, motion, poser, skinner);
 moved points (or a new parent) rebuild the meshes of the layers holding them, then their part of the
-drawing list, and the rasterizer; the layer textures are read once and their packed form is kept. Every part is
+drawing list, and the rasterizer's geometry; the layer textures are read once, and their packed form
+and the background stay on the device. Every part is
 what :func:`~dyntex_cl.pipeline.prepare` makes of the edited scene, so the frames are those
 ``dyntex render`` gives for the saved scene.
 """
@@ -57,6 +58,29 @@ def _joined(drawing, meshes) -> tuple:
     window = np.ascontiguousarray(np.concatenate([d[1] for d in drawing]), np.float32).reshape(-1, 4)
     cells = np.ascontiguousarray(np.concatenate([d[2] for d in drawing]))
     return triangles, window, cells
+
+
+_KEPT = ("tex_dev", "tex8_dev", "lut8_dev", "tex16_dev", "lut16_dev", "tex_info_dev", "bg_dev", "only8")
+
+
+class _SameTextures(Rasterizer):
+    """A rasterizer for new meshes over the same atlas textures and background as ``kept``: it uploads
+    the new geometry and takes ``kept``'s texture and background buffers, which stay on the device."""
+
+    def __init__(self, kept: Rasterizer, *args, **kwargs):
+        self._kept = kept
+        super().__init__(*args, **kwargs)
+
+    def _upload(self, bg_image):
+        full, kept = self.atlas, self._kept
+        self.atlas = dataclasses.replace(full, texels=full.texels[:0], texels8=full.texels8[:0],
+                                         texels16=full.texels16[:0])
+        try:
+            super()._upload(None)
+        finally:
+            self.atlas = full
+        for name in _KEPT:
+            setattr(self, name, getattr(kept, name))
 
 
 class Engine:
@@ -139,7 +163,7 @@ class Engine:
             parts = {"motion": Motion(rt, rig, plan), "poser": Poser(rt, rig, plan.r_max),
                      "skinner": Skinner(rt, rig, list(meshes))}
             if changed:
-                parts["raster"] = Rasterizer(rt, scene, atlas, list(meshes), self.background)
+                parts["raster"] = _SameTextures(r.raster, rt, scene, atlas, list(meshes), self.background)
             for name, value in parts.items():
                 setattr(r, name, value)
             r.prepared, r.scene, r.rig, r.meshes, r.plan = prepared, scene, rig, list(meshes), plan
