@@ -59,6 +59,7 @@ class FrameCache:
         self.playhead = 0                       # the frame the page shows (it says so in its requests)
         self.batch = FIRST_BATCH
         self.stopping = False
+        self.held = False
         self.rendered = 0
         self.encoding: set = set()              # frames rendered, their JPEGs being made
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dyntex-preview-jpeg")
@@ -73,7 +74,14 @@ class FrameCache:
             self.jpegs.clear()
             self.poses.clear()
             self.encoding.clear()
+            self.held = False
             self.batch = FIRST_BATCH
+            self.cv.notify_all()
+
+    def hold(self, on: bool) -> None:
+        """While an edit is validated and built, start no batch: its frames would be stale."""
+        with self.cv:
+            self.held = on
             self.cv.notify_all()
 
     def stop(self) -> None:
@@ -140,10 +148,10 @@ class FrameCache:
     def _run(self) -> None:
         while True:
             with self.cv:
-                frames = self._next_frames()
+                frames = [] if self.held else self._next_frames()
                 while not frames and not self.stopping:
                     self.cv.wait()
-                    frames = self._next_frames()
+                    frames = [] if self.held else self._next_frames()
                 if self.stopping:
                     self._pool.shutdown(wait=False)
                     return

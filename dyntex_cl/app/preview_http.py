@@ -49,10 +49,15 @@ class Preview:
     def patch(self, body) -> dict:
         with self.edit_lock:
             t0 = time.perf_counter()
-            doc, scene, rig = self.session.patch(body)
-            t1 = time.perf_counter()
-            rebuilt = self.engine.update(scene, self.session.revision + 1, rig)
-            t2 = time.perf_counter()
+            self.frames.hold(True)
+            try:
+                doc, scene, rig = self.session.patch(body)
+                t1 = time.perf_counter()
+                rebuilt = self.engine.update(scene, self.session.revision + 1, rig)
+                t2 = time.perf_counter()
+            except BaseException:
+                self.frames.hold(False)
+                raise
             self.session.commit(doc, scene)
             self.frames.new_revision(self.session.revision, scene.loop_frames)
             state = self.session.state()
