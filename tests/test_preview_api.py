@@ -268,3 +268,13 @@ def test_found_skeletons_are_played_not_edited(tmp_path):
         assert 'skeletons = "auto"' in saved and "speed = 90" in saved
         assert run_cli("check", scene).returncode == 0
         assert p.request("GET", "/api/frame/4.png")[2] == render_frame(scene, 4, tmp_path)
+
+
+def test_a_port_in_use_is_exit_2(tmp_path):
+    scene = write_tiny_scene(tmp_path / "scene")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        proc = run_cli("preview", scene, "--no-open", "--port", s.getsockname()[1], timeout=120)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert "cannot listen there" in proc.stderr

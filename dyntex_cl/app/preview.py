@@ -52,14 +52,18 @@ def start(scene_path, *, host: str = "127.0.0.1", port: int = 0, device=None, re
         raise InputError(f"--port: got {port}; expected 0 (a free port) to 65535")
     scene = load_scene(scene_path)               # exit 2 with check's message for a bad scene
     session = SceneSession(scene.path, read_only=read_only)     # and check's other rules
-    engine = Engine(Runtime.get(device), session.scene)
-    frames = FrameCache(engine, session.scene.loop_frames)
-    app = Preview(session, engine, frames, secrets.token_urlsafe(24))
+    app = Preview(session, None, None, secrets.token_urlsafe(24))
     try:
         server = make_server(app, host, port)
-    except OSError as exc:
-        frames.stop()
-        raise InputError(f"--host {host} --port {port}: cannot listen there: {exc.strerror or exc}") from None
+    except (OSError, OverflowError) as exc:
+        raise InputError(f"--host {host} --port {port}: cannot listen there: "
+                         f"{getattr(exc, 'strerror', None) or exc}") from None
+    try:
+        app.engine = Engine(Runtime.get(device), session.scene)
+        app.frames = FrameCache(app.engine, session.scene.loop_frames)
+    except BaseException:
+        server.server_close()
+        raise
     url = f"http://{_url_host(host)}:{server.server_address[1]}/?token={app.token}"
     return server, app, url
 

@@ -85,9 +85,13 @@ class FrameCache:
             self.cv.notify_all()
 
     def stop(self) -> None:
+        """Stop the threads and wait for them: a render left running would outlive the interpreter."""
         with self.cv:
             self.stopping = True
             self.cv.notify_all()
+        if self.thread is not threading.current_thread():
+            self.thread.join(timeout=120)
+        self._pool.shutdown(wait=True)
 
     def jpeg(self, frame: int, scale: float, shown: int | None = None) -> tuple:
         """(JPEG bytes, revision) of loop frame ``frame`` at ``scale``; waits for it to be rendered.
@@ -153,7 +157,6 @@ class FrameCache:
                     self.cv.wait()
                     frames = [] if self.held else self._next_frames()
                 if self.stopping:
-                    self._pool.shutdown(wait=False)
                     return
                 rev, scale = self.revision, self.scale
             t0 = time.perf_counter()
