@@ -337,19 +337,22 @@ class SceneSession:
         layers = []
         for layer in sc.layers:
             layers.append({
-                "name": layer.name, "key": layer.key, "offset": list(layer.offset), "width": layer.width,
+                "name": layer.name, "key": layer.key,
+                "image": str(layer.image) + (f"#{layer.subimage}" if layer.subimage is not None else ""),
+                "offset": list(layer.offset), "width": layer.width,
                 "height": layer.height, "editable": self._layer_editable(layer),
                 "skeletons": [{"name": s.name, "key": s.key, "points": [list(p) for p in s.points],
                                "frequency": s.freq_hz, "amplitude": s.amplitude_px,
                                "damping_time": s.damping_time_s, "lean": s.lean_px, "modes": s.modes,
                                "parent": s.parent, "base_excitation": s.base_excitation}
                               for s in layer.skeletons]})
-        bg = sc.background
+        sc_doc = self.doc.get("scene") if isinstance(self.doc.get("scene"), dict) else {}
+        bg = sc_doc.get("background", [0.0, 0.0, 0.0, 0.0])     # as written: straight linear RGBA, or a path
         return {
             "path": str(sc.path), "read_only": bool(self.read_only), "revision": self.revision,
             "frames": sc.loop_frames, "dirty": self.doc != self.saved,
             "scene": {"width": sc.width, "height": sc.height, "fps": sc.fps, "period": sc.period_s,
-                      "seed": sc.seed, "background": str(bg) if isinstance(bg, Path) else list(bg)},
+                      "seed": sc.seed, "background": bg},
             "wind": {"speed": w.speed_px_s, "direction": w.direction_deg, "turbulence": w.turbulence,
                      "gust_size": w.gust_size_px, "strength": w.strength},
             "layers": layers,
