@@ -1,0 +1,195 @@
+"""Frames ahead of the page: a per-revision cache of JPEGs (and posed skeletons) filled by one thread.
+
+The page asks for frame N of the loop at its display scale; a frame in the cache is answered at once,
+any other is rendered first, with the frames after it in the same device launch (batches grow from 1
+to 8 frames, and to no more than about BATCH_S seconds of rendering, so the first frame after an edit
+comes soon and an edit waits little for the device). A second thread makes the JPEGs of one batch while the next one renders. Between requests the
+thread renders on from
+the last frame asked for, so the loop is in the cache ahead of the playhead. An edit bumps the
+revision, which empties the cache and starts again from the frame being shown.
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+FIRST_BATCH, BATCH = 1, 8
+BATCH_S = 0.25      # a batch takes about this long at most, so that an edit waits little for the device
+WAIT_S = 20.0
+JPEG_QUALITY = 85
+
+
+def jpeg_bytes(rgba: np.ndarray, scale: float) -> bytes:
+    """A straight-alpha sRGB RGBA frame as JPEG, over mid grey where it is not opaque, scaled."""
+    from PIL import Image
+
+    if rgba.shape[-1] == 4 and not (rgba[..., 3] == 255).all():
+        a = rgba[..., 3:4].astype(np.float32) / 255.0
+        rgb = (rgba[..., :3].astype(np.float32) * a + 128.0 * (1.0 - a) + 0.5).astype(np.uint8)
+    else:
+        rgb = np.ascontiguousarray(rgba[..., :3])
+    img = Image.fromarray(rgb, "RGB")
+    if scale != 1.0:
+        w, h = img.size
+        img = img.resize((max(1, round(w * scale)), max(1, round(h * scale))), Image.BOX)
+    buf = io.BytesIO()
+    img.save(buf, "JPEG", quality=JPEG_QUALITY)
+    return buf.getvalue()
+
+
+class FrameCache:
+    """JPEG frames of the current revision at one scale, rendered ahead by a background thread."""
+
+    def __init__(self, engine, loop_frames: int):
+        self.engine = engine
+        self.cv = threading.Condition()
+        self.revision = 0
+        self.loop_frames = loop_frames
+        self.scale = 1.0
+        self.jpegs: dict = {}                   # frame -> bytes (this revision and scale)
+        self.poses: dict = {}                   # frame -> float32 bytes (this revision)
+        self.waiting = collections.OrderedDict()   # frames asked for, oldest first
+        self.cursor = 0
+        self.playhead = 0                       # the frame the page shows (it says so in its requests)
+        self.batch = FIRST_BATCH
+        self.stopping = False
+        self.held = False
+        self.rendered = 0
+        self.encoding: set = set()              # frames rendered, their JPEGs being made
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dyntex-preview-jpeg")
+        self._encoder = None
+        self.thread = threading.Thread(target=self._run, name="dyntex-preview-frames", daemon=True)
+        self.thread.start()
+
+    def new_revision(self, revision: int, loop_frames: int) -> None:
+        with self.cv:
+            self.revision, self.loop_frames = revision, loop_frames
+            self.cursor = (self.playhead + 1) % loop_frames     # the new motion from the frame after the shown one
+            self.jpegs.clear()
+            self.poses.clear()
+            self.encoding.clear()
+            self.held = False
+            self.batch = FIRST_BATCH
+            self.cv.notify_all()
+
+    def hold(self, on: bool) -> None:
+        """While an edit is validated and built, start no batch: its frames would be stale."""
+        with self.cv:
+            self.held = on
+            self.cv.notify_all()
+
+    def stop(self) -> None:
+        """Stop the threads and wait for them: a render left running would outlive the interpreter."""
+        with self.cv:
+            self.stopping = True
+            self.cv.notify_all()
+        if self.thread is not threading.current_thread():
+            self.thread.join(timeout=120)
+        self._pool.shutdown(wait=True)
+
+    def jpeg(self, frame: int, scale: float, shown: int | None = None) -> tuple:
+        """(JPEG bytes, revision) of loop frame ``frame`` at ``scale``; waits for it to be rendered.
+        ``shown``: the frame the page shows now, where an edit's new frames start."""
+        frame %= self.loop_frames
+        with self.cv:
+            if shown is not None:
+                self.playhead = shown % self.loop_frames
+            if scale != self.scale:
+                self.scale = scale
+                self.jpegs.clear()
+                self.encoding.clear()
+            deadline = WAIT_S
+            while frame not in self.jpegs:
+                if self.stopping:
+                    raise TimeoutError("the preview is stopping")
+                self.waiting[frame] = True
+                self.cv.notify_all()
+                if not self.cv.wait(timeout=deadline):
+                    raise TimeoutError(f"frame {frame} was not rendered in {WAIT_S:g} s")
+                frame %= self.loop_frames
+            self.cursor = frame
+            return self.jpegs[frame], self.revision
+
+    def pose(self, frame: int) -> tuple:
+        """(float32 (P, 2) bytes of the posed skeletons, revision) of loop frame ``frame``."""
+        with self.cv:
+            frame %= self.loop_frames
+            rev = self.revision
+            data = self.poses.get(frame)
+        if data is None:
+            data = np.ascontiguousarray(self.engine.render_points([frame])[0], np.float32).tobytes()
+        return data, rev
+
+    def _next_frames(self) -> list:
+        """The frames to render next (called holding the lock): those asked for first, else ahead."""
+        F = self.loop_frames
+        for f in list(self.waiting):
+            if f >= F or f in self.jpegs:
+                del self.waiting[f]
+        busy = self.encoding
+        start = next((f for f in self.waiting if f not in busy), None)
+        if start is None:
+            if len(self.jpegs) + len(busy) >= F:
+                return []
+            start = self.cursor
+        out, f = [], start
+        for _ in range(F):
+            if f not in self.jpegs and f not in busy:
+                out.append(f)
+                if len(out) >= self.batch:
+                    break
+            elif out:
+                break
+            f = (f + 1) % F
+        return out
+
+    def _run(self) -> None:
+        while True:
+            with self.cv:
+                frames = [] if self.held else self._next_frames()
+                while not frames and not self.stopping:
+                    self.cv.wait()
+                    frames = [] if self.held else self._next_frames()
+                if self.stopping:
+                    return
+                rev, scale = self.revision, self.scale
+            t0 = time.perf_counter()
+            try:
+                images, points = self.engine.render_at(frames, rev)
+            except StaleRevision:
+                continue
+            per_frame = (time.perf_counter() - t0) / len(frames)
+            with self.cv:
+                if rev != self.revision or scale != self.scale:
+                    continue
+                self.encoding.update(frames)
+                self.cursor = (frames[-1] + 1) % self.loop_frames
+                self.rendered += len(frames)
+                self.batch = max(1, min(BATCH, self.batch * 2, int(BATCH_S / max(per_frame, 1e-6))))
+            if self._encoder is not None:
+                self._encoder.result()          # one batch encoding while the next renders
+            self._encoder = self._pool.submit(self._encode, frames, images, points, rev, scale)
+
+    def _encode(self, frames, images, points, rev: int, scale: float) -> None:
+        """JPEGs of a rendered batch, into the cache if the revision and scale still hold."""
+        try:
+            jpegs = [jpeg_bytes(img, scale) for img in images]
+        finally:
+            with self.cv:
+                self.encoding.difference_update(frames)
+                if rev == self.revision and scale == self.scale:
+                    for f, j, p in zip(frames, jpegs, points):
+                        self.jpegs[f] = j
+                        self.poses[f] = np.ascontiguousarray(p, np.float32).tobytes()
+                        self.waiting.pop(f, None)
+                self.cv.notify_all()
+
+
+class StaleRevision(Exception):
+    """The scene changed between choosing frames and rendering them."""
