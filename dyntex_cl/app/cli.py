@@ -54,8 +54,13 @@ def _render_parser(sub) -> None:
     r.add_argument("scene", nargs="?", help="scene.toml (or a folder holding one); default: the built-in demo")
     r.add_argument("-o", "--output", default="dyntex_out/frame.####.png",
                    help="output pattern with the frame number as '####', '%%04d' or '$F4'; the extension "
-                   "picks the format (exr, png, tif, jpg) [default: %(default)s]")
+                   "picks the format (exr, png, tif, jpg); or a loop file: loop.mp4, .webm, .gif, .mov (ProRes 4444 "
+                   "with alpha), .mkv (FFV1, lossless, with alpha) [default: %(default)s]")
     r.add_argument("--frames", help="frames to render: 'A-B', 'A', 'A,B,C', 'A-BxS' (default: one loop, 0-(F-1))")
+    r.add_argument("--loops", type=int, default=None, metavar="N", help="loop files (mp4, webm, mov, mkv): "
+                   "the loop N times in one file, encoded once and repeated by stream copy")
+    r.add_argument("--duration", default=None, metavar="LENGTH", help="loop files: this long, in seconds or "
+                   "with a unit (90, 90s, 1.5m, 1h), rounded to the nearest whole number of loops")
     r.add_argument("--skip-existing", action="store_true", help="leave frames whose files exist; render the rest")
     r.add_argument("--quiet", action="store_true", help="print nothing but errors")
     r.add_argument("--report", metavar="FILE", help="write a JSON run report")

@@ -135,6 +135,10 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         from .loopfile import render_video
 
         return render_video(scene, args)
+    for opt in ("loops", "duration"):
+        if getattr(args, opt, None) is not None:
+            raise InputError(f"--{opt}: applies to loop files (-o loop.mp4, .webm, .mov, .mkv), not to "
+                             f"'{args.output}'")
     job = plan_render(scene, args)
     progress = Progress(len(job.todo), quiet=args.quiet)
     t_start = time.perf_counter()
