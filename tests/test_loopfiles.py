@@ -109,6 +109,16 @@ def test_loops_repeat_the_loop_exactly(loop_scene, tmp_path, ext):
     assert len(three) == 3 * F                                          # the exact frame count
     for k in range(3):
         assert np.array_equal(three[k * F:(k + 1) * F], one)            # each repeat decodes as the first
+    # the long file's check counts its packets: a wrong count is a failure
+    import imageio_ffmpeg
+
+    from dyntex_cl.errors import DyntexError
+    from dyntex_cl.io.video import verify_repeats
+
+    exe, path = imageio_ffmpeg.get_ffmpeg_exe(), tmp_path / f"three{ext}"
+    verify_repeats(exe, path, path, 3 * F)
+    with pytest.raises(DyntexError, match=f"holds {3 * F} frames; expected {3 * F + 1}"):
+        verify_repeats(exe, path, path, 3 * F + 1)
     assert not [f for f in tmp_path.iterdir() if f.name.startswith(".")]
 
 

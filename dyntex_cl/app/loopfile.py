@@ -15,7 +15,8 @@ import numpy as np
 
 from ..device.runtime import Runtime
 from ..errors import DyntexError, InputError
-from ..io.video import FORMATS, REPEATABLE, Ffmpeg, composite_on_black, repeat_args, verify_video
+from ..io.video import (FORMATS, REPEATABLE, Ffmpeg, composite_on_black, repeat_args, verify_repeats,
+                        verify_video)
 from ..io.writer import (Interrupt, check_output_path, refuse_folder, refuse_inputs, remove_stale_temps,
                          temp_name)
 from ..pipeline import Renderer
@@ -89,7 +90,7 @@ def _encode_loop(renderer, enc: Ffmpeg, fmt, out: Path, progress, stop) -> bool:
     return transparent
 
 
-def _repeat(exe, imageio_ffmpeg, one: Path, tmp: Path, out: Path, loops: int, frames: int, stop) -> None:
+def _repeat(exe, one: Path, tmp: Path, out: Path, loops: int, frames: int, stop) -> None:
     """Write ``loops`` copies of the verified loop file ``one`` into ``tmp`` by stream copy; verify it."""
     import shutil
 
@@ -103,7 +104,7 @@ def _repeat(exe, imageio_ffmpeg, one: Path, tmp: Path, out: Path, loops: int, fr
     finally:
         rep.kill()
     if not stop.stopped:
-        verify_video(imageio_ffmpeg, tmp, out, frames)
+        verify_repeats(exe, tmp, out, frames, stop)
 
 
 def render_video(scene, args) -> int:
@@ -137,7 +138,7 @@ def render_video(scene, args) -> int:
                 enc.finish(out)
                 verify_video(imageio_ffmpeg, one, out, F)
                 if loops > 1:
-                    _repeat(exe, imageio_ffmpeg, one, tmp, out, loops, loops * F, stop)
+                    _repeat(exe, one, tmp, out, loops, loops * F, stop)
                 interrupted = stop.signum
             if interrupted is None:
                 os.replace(tmp, out)

@@ -191,7 +191,7 @@ def repeat_args(one_loop: Path, loops: int) -> list:
 
 
 def verify_video(imageio_ffmpeg, tmp: Path, out: Path, frames: int) -> None:
-    """The loop file decodes as a container with every frame (read back without decoding pixels)."""
+    """The loop file decodes, every one of its ``frames`` frames."""
     if not tmp.exists() or tmp.stat().st_size == 0:
         raise DyntexError(f"encoding {out} failed: ffmpeg wrote nothing")
     try:
@@ -200,3 +200,34 @@ def verify_video(imageio_ffmpeg, tmp: Path, out: Path, frames: int) -> None:
         raise DyntexError(f"encoding {out} failed: the written file does not read back: {exc}") from exc
     if n != frames:
         raise DyntexError(f"encoding {out} failed: the written file holds {n} frames; expected {frames}")
+
+
+def verify_repeats(exe, tmp: Path, out: Path, frames: int, stop=None) -> None:
+    """A long file of repeats holds ``frames`` frames: its packets counted by a stream copy to nowhere
+    (no decode: each packet is a copy of one of the verified loop's)."""
+    import re
+    import subprocess
+
+    if not tmp.exists() or tmp.stat().st_size == 0:
+        raise DyntexError(f"encoding {out} failed: ffmpeg wrote nothing")
+    count = Ffmpeg(exe, Path("-"), args=["-nostats", "-v", "info", "-i", str(tmp), "-map", "0:v:0", "-c", "copy",
+                                         "-f", "null"])
+    try:
+        count.proc.stdin.close()
+        while count.proc.poll() is None:
+            if stop is not None and stop.stopped:
+                return
+            try:
+                count.proc.wait(timeout=0.2)
+            except subprocess.TimeoutExpired:
+                pass
+        count.log.seek(0)
+        text = count.log.read().decode("utf-8", "replace")
+    finally:
+        count.kill()
+    found = re.findall(r"frame=\s*(\d+)", text)
+    if count.proc.returncode != 0 or not found:
+        raise DyntexError(f"encoding {out} failed: the written file does not read back "
+                          f"(ffmpeg exit {count.proc.returncode})")
+    if int(found[-1]) != frames:
+        raise DyntexError(f"encoding {out} failed: the written file holds {found[-1]} frames; expected {frames}")
