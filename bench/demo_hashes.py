@@ -1,6 +1,6 @@
 """Pixel hashes of demo frames: the proof that a behaviour-preserving change preserved behaviour.
 
-User scenario: a refactor (issue 10) must render the same pixels, bit for bit. Run before and after and
+User scenario: a refactor must render the same pixels, bit for bit. Run before and after and
 diff the two outputs:
 
     python bench/demo_hashes.py > before.txt   # ... change ... then

@@ -16,7 +16,7 @@ from .errors import DeviceError, DyntexError, InputError
 
 # Every other name is loaded on first use (PEP 562), so that ``import dyntex_cl`` costs nothing
 # heavy: the ``dyntex`` command imports this package before it knows whether it needs NumPy at all
-# (a render handed to ``dyntex serve`` does not, issue 11).
+# (a render handed to ``dyntex serve`` does not).
 _LAZY = {
     "Scene": "dyntex_cl.scene.model",
     "load_scene": "dyntex_cl.scene.parse",

@@ -31,7 +31,7 @@ from .scene.rig import Rig, build_rig
 
 @dataclass(frozen=True)
 class PreparedRig:
-    """Everything a render derives from the scene that does not depend on the frame (issue 11).
+    """Everything a render derives from the scene that does not depend on the frame.
 
     A plain value: frozen dataclasses, NumPy arrays and plain fields, no OpenCL object, so that
     ``io/prepared.py`` can store it and a later process can load it (memory-mapped) instead of parsing
@@ -79,7 +79,7 @@ def prepare(scene: Scene, runtime) -> PreparedRig:
     rig = build_rig(scene)
     reads = [read_layer_texels(layer.image, layer.subimage) for layer in scene.layers]
     # An 8-bit or 16-bit layer stays its codes (visible where a code is not 0): meshes and the drawing list read
-    # visibility only, and the atlas stores the codes, so its floats are never decoded (issue 11).
+    # visibility only, and the atlas stores the codes, so its floats are never decoded.
     coded = [r if r.codes is not None else None for r in reads]
     textures = [r.codes if r.codes is not None else r.texels for r in reads]
     meshes = tuple(build_meshes(scene, rig, textures))

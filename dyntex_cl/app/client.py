@@ -2,7 +2,7 @@
 
 A farm task that finds a server (``--server SOCKET`` or ``DYNTEX_SERVER``) pays for a Python start,
 this module and a socket, not for NumPy, PyOpenCL, the device and the kernels: the server has them
-warm, and renders the chunk as ``dyntex render`` would here, the same files bit for bit (issue 11).
+warm, and renders the chunk as ``dyntex render`` would here, the same files bit for bit.
 This module imports nothing heavy and nothing else of dyntex-cl, so that ``dyntex`` can call it
 before it imports the rest.
 

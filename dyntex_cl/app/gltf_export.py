@@ -1,4 +1,4 @@
-"""``dyntex export``: the loop as a glTF 2.0 skinned, animated asset (issue 13, CONTRACT.md "second round").
+"""``dyntex export``: the loop as a glTF 2.0 skinned, animated asset (docs/CONTRACT.md, "glTF frame conventions").
 
 Frame: 1 unit = 1 output pixel, x right, y up; output pixel (x, y) lies at glTF
 (x, H - y); layer k (back to front) at z = 0.01 k; the background, when the

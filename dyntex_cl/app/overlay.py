@@ -1,4 +1,4 @@
-"""Rig overlay: skeletons, roots and mesh edges drawn over rendered frames (issue 6).
+"""Rig overlay: skeletons, roots and mesh edges drawn over rendered frames.
 
 ``dyntex render --overlay`` lets an artist check a rig at a glance: every
 layer's triangle mesh as faint white edges, every deformed skeleton as a line

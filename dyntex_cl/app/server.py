@@ -1,4 +1,4 @@
-"""``dyntex serve``: one warm process that renders the chunks of a farm session (issue 11).
+"""``dyntex serve``: one warm process that renders the chunks of a farm session.
 
 On a farm every chunk is a new process, and a new process pays for the interpreter, NumPy, PyOpenCL,
 the OpenCL platform, the kernels and the device upload of the prepared rig before its first frame

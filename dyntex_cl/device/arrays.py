@@ -47,7 +47,7 @@ def fill_value(arr, value) -> None:
     """Set every element of contiguous device array ``arr`` to ``value``, in order on its queue.
 
     By ``clEnqueueFillBuffer`` with the value's bytes as the pattern: unlike ``Array.fill``, no
-    kernel is generated and built in each process (80 ms of every start-up on PoCL, issue 11).
+    kernel is generated and built in each process (80 ms of every start-up on PoCL).
     """
     import pyopencl as cl
 
