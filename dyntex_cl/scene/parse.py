@@ -231,9 +231,6 @@ def _decode(ctx: _Ctx, text: str) -> dict:
     if not _DATETIME.search(text):
         import rtoml
 
-        doc = _decode_typed(text)
-        if doc is not None:
-            return doc
         try:
             return rtoml.loads(text)
         except (rtoml.TomlParsingError, ValueError):
@@ -248,131 +245,6 @@ def _decode(ctx: _Ctx, text: str) -> dict:
     except ValueError as exc:
         # tomllib lets int() raise a plain ValueError for integers of more than 4300 digits
         ctx.fail("", f"TOML value error: {exc}")
-
-
-# --------------------------------------------------------------------------
-# issue 11: the fast path of a big scene's typed skeletons
-#
-# A 20,000-skeleton scene is 20,000 `[[layers.skeletons]]` blocks of a few `key = value` lines. A block
-# written the way `dyntex demo` (and most people) write one is found by _TYPED_BLOCK in a strict subset
-# of TOML: only the skeleton keys, in the order of _SKEL_KEYS, each at most once, one line each, `=`
-# between single spaces; decimal numbers without underscores or a sign on a zero int, and at most 15
-# integer digits (exact as floats); strings without escapes or control characters; the points as
-# `[[x, y], [x, y], ...]`; then blank and comment lines up to the next header. Every such block is valid
-# TOML whatever surrounds it, so it is cut out of the text, leaving its header: rtoml decodes what is
-# left (the other tables, and the headers' places, which must give one empty table each) and the
-# blocks are validated from their text (_typed_skeletons). Anything else goes the old way: the whole
-# text to rtoml, then to tomllib, which decides and words every syntax error.
-
-_T_NUM = r"(?:-?[1-9][0-9]{0,14}|-?0(?=[.eE])|0)(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?"   # no -0: an int, not -0.0
-_T_INT = r"-?[1-9][0-9]{0,14}|0"
-_T_STR = r'[^"\\\x00-\x1f\x7f\ud800-\udfff]*'
-_T_POINT = rf"\[{_T_NUM}, {_T_NUM}\]"
-_TYPED_HEADER = "[[layers.skeletons]]\n"
-_TYPED_BLOCK = re.compile(
-    r"^\[\[layers\.skeletons\]\]\n"
-    rf'(?:name = "({_T_STR})"\n)?'
-    rf"points = \[({_T_POINT}(?:, {_T_POINT})*)\]\n"
-    rf"(?:frequency = ({_T_NUM})\n)?"
-    rf"(?:amplitude = ({_T_NUM})\n)?"
-    rf"(?:damping_time = ({_T_NUM})\n)?"
-    rf"(?:lean = ({_T_NUM})\n)?"
-    rf"(?:modes = ({_T_INT})\n)?"
-    rf'(?:parent = "({_T_STR})"\n)?'
-    rf"(?:base_excitation = ({_T_NUM})\n)?"
-    r"(?:[ \t]*(?:#[^\x00-\x08\x0a-\x1f\x7f\ud800-\udfff]*)?\n)*"        # blank and comment lines
-    r"(?=\[|\Z)", re.M)
-
-
-class _TypedTables(list):
-    """A layer's typed skeleton blocks (their _TYPED_BLOCK matches), not yet validated or decoded."""
-
-
-def _decode_typed(text: str) -> dict | None:
-    """The document with every layer's typed skeleton blocks as a :class:`_TypedTables`; None when the
-    text is not of the shape this fast path proves valid (see above), so that the old way decodes it."""
-    if "'''" in text or '"""' in text:
-        return None                                # a multi-line string could hold a block's lines
-    scan = text if text.endswith("\n") else text + "\n"
-    blocks = list(_TYPED_BLOCK.finditer(scan))
-    if not blocks or len(blocks) != scan.count(_TYPED_HEADER):
-        return None
-    parts, at = [], 0
-    for m in blocks:
-        parts.append(scan[at:m.start()])
-        parts.append(_TYPED_HEADER)
-        at = m.end()
-    parts.append(scan[at:])
-    import rtoml
-
-    try:
-        doc = rtoml.loads("".join(parts))
-    except (rtoml.TomlParsingError, ValueError):
-        return None
-    layers = doc.get("layers")
-    if not isinstance(layers, list):
-        return None
-    it, n = iter(blocks), 0
-    for lt in layers:
-        sk = lt.get("skeletons") if isinstance(lt, dict) else None
-        if isinstance(sk, list) and sk:
-            if any(t != {} for t in sk) or n + len(sk) > len(blocks):
-                return None                        # a header this path did not cut out, or a key put in later
-            lt["skeletons"] = _TypedTables(next(it) for _ in sk)
-            n += len(sk)
-    return doc if n == len(blocks) else None
-
-
-def _typed_table(block) -> dict:
-    """The skeleton table of a typed block, as the TOML decoders give it (for the careful path)."""
-    return tomllib.loads(block[0])["layers"]["skeletons"][0]
-
-
-def _typed_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_names: dict) -> tuple:
-    """:func:`_layer_skeletons` of a layer's typed blocks: the same skeletons, or the same error.
-
-    One tight loop tests each block for exactly the conditions of :func:`_skeleton_table` (bounds are
-    False for NaN and infinity); a block that fails any goes to :func:`_skeleton_table`, which words
-    the error (or, had this test been too strict, makes the same skeleton).
-    """
-    blocks = layer.skeleton_tables
-    lim = MAX_COORD_PX
-    coords = list(map(float, ", ".join([b[2] for b in blocks]).replace("[", "").replace("]", "").split(", ")))
-    all_in = -lim <= min(coords) and max(coords) <= lim
-    it = iter(coords)
-    pairs = list(zip(it, it))
-    # a point that repeats the point before it (rare; the last of a block and the first of the next count
-    # too): only then is each block looked at for one
-    repeats = any(map(tuple.__eq__, pairs[1:], pairs))
-    half, lkey, lname = fps / 2.0, layer.key, layer.name
-    out, at = [], 0
-    for js, b in enumerate(blocks):
-        name, pts_text, f, a, d, le, mo, parent, bex = b.groups()
-        n = pts_text.count("[")
-        pts = tuple(pairs[at:at + n])
-        at += n
-        skey = f"{lkey}.skeletons[{js}]"
-        sk = None
-        if f is not None and n >= 2 and (name is None or name.strip()) and \
-                (all_in or all(-lim <= c <= lim for p in pts for c in p)) and \
-                not (repeats and any(map(tuple.__eq__, pts, pts[1:]))):
-            freq = float(f)
-            amp = 10.0 if a is None else float(a)
-            tau = 1.0 if d is None else float(d)
-            lean = 0.0 if le is None else float(le)
-            modes = 3 if mo is None else int(mo)
-            bex = 1.0 if bex is None else float(bex)
-            if MIN_FREQ_HZ <= freq < half and 0.0 <= amp <= lim and MIN_DAMPING_S <= tau <= MAX_DAMPING_S and \
-                    -lim <= lean <= lim and 1 <= modes <= MAX_MODES and 0.0 <= bex <= MAX_BASE_EXCITATION and \
-                    not 1.0 / (2.0 * math.pi * freq * tau) > MAX_DAMPING_RATIO:
-                sk = Skeleton(name=f"{lname}-{js}" if name is None else name, points=pts, freq_hz=freq,
-                              amplitude_px=amp, damping_time_s=tau, lean_px=lean, modes=modes,
-                              parent="" if parent is None else parent, base_excitation=bex, layer_index=il,
-                              key=skey)
-        if sk is None:
-            sk = _skeleton_table(ctx, _typed_table(b), skey, f"{lname}-{js}", il, fps)
-        out.append(_unique(ctx, sk, skey, skel_names))
-    return tuple(out)
 
 
 def _scene_table(ctx: _Ctx, doc: dict, layered) -> tuple:
@@ -505,8 +377,6 @@ def _skeleton_table(ctx: _Ctx, st, skey: str, default_name: str, il: int, fps: f
 def _layer_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_names: dict) -> tuple:
     """The validated skeletons of one layer from its resolved skeleton tables."""
     sk_doc = layer.skeleton_tables
-    if type(sk_doc) is _TypedTables:
-        return _typed_skeletons(ctx, il, layer, fps, skel_names)
     if not isinstance(sk_doc, list):
         ctx.fail(f"{layer.key}.skeletons", f"got {_fmt(sk_doc)}; expected an array of [[layers.skeletons]] tables")
     out = []
