@@ -1,25 +1,26 @@
-"""Scene loading speed: ``load_scene`` on the 1,000- and 20,000-skeleton demos, against the old parser.
+"""Scene loading speed: ``load_scene`` of a demo scene with its skeletons in TOML tables or in skeleton files.
 
-User scenario: the cold start of a render (issue 11): the scene file read, decoded and validated,
-image headers read. The baseline is ``dyntex_cl/scene/parse.py`` at git revision ``--baseline``
-(default: main before the parser work), loaded from git as a module beside the current one (it
-imports the current package's model, sources and readers, which that work did not change) and timed
-in the same process, alternating with the current code run for run, so that both see the same
-machine (other processes on a shared machine move both). ``rtoml.loads`` of the whole text is timed
-in the same rounds, for scale. Every run's Scene is compared with the baseline's: equal (``==``) and
-the same ``repr`` (which tells -0.0 from 0.0 and an int from a float).
+User scenario: the cold start of a render: the scene file read, decoded and validated, image headers
+read, before any prepared rig exists. The same demo (``write_demo``, same seed, so the same images and
+skeletons) is written twice: its skeletons spelled out as ``[[layers.skeletons]]`` tables (decoded by
+rtoml) and in one ``.npz`` skeleton file per layer. Both are loaded in the same process, alternating
+run for run, so that both see the same machine (other processes on a shared machine move both);
+``rtoml.loads`` of the TOML text alone is timed in the same rounds, for scale. With ``--baseline REV``
+the ``dyntex_cl/scene/parse.py`` of that git revision (loaded from git beside the current one, with
+the current package's other modules) loads the TOML scene too. Every run's skeletons are compared
+with the TOML scene's (every field but the key path, which names the file in a skeleton file's case).
 
-    python bench/bench_parse.py [--scenes /tmp/d1k/scene.toml,/tmp/d20k/scene.toml] [--repeats 9]
-                                [--baseline REV]
+    python bench/bench_parse.py [--skeletons 1000,20000] [--size 1280x720] [--repeats 9] [--baseline REV]
 
-A missing demo scene is made first (``dyntex demo DIR --skeletons N [--size WxH]``, N and the size
-from the folder name ``d1k`` / ``d20k``). Each line: scene, implementation, median wall seconds over
-the repeats (and min..max), and the ratio ``baseline / current`` of the medians.
+The demo folders are made once under ``--dir`` (default ``/tmp/bench_parse``). Each line: skeletons,
+implementation, median wall seconds over the repeats (and min..max), and the ratio of the TOML scene's
+median to that line's.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import statistics
 import subprocess
@@ -28,12 +29,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_BASELINE = "e4864b957ca8973f1f0b0024c4a663bde8769568"   # main before the parser work
-DEMOS = {"d1k": ["--skeletons", "1000"], "d20k": ["--skeletons", "20000", "--size", "1920x1080"]}
 
 
 def load_baseline(rev: str):
-    """The baseline's ``load_scene``: its parse.py from git, as module ``dyntex_cl.scene._parse_baseline``."""
+    """The ``load_scene`` of ``rev``'s parse.py, loaded from git as module ``dyntex_cl.scene._parse_baseline``."""
     text = subprocess.run(["git", "show", f"{rev}:dyntex_cl/scene/parse.py"], cwd=ROOT, check=True,
                           capture_output=True, text=True).stdout
     spec = importlib.util.spec_from_loader("dyntex_cl.scene._parse_baseline", loader=None)
@@ -44,53 +43,64 @@ def load_baseline(rev: str):
     return mod.load_scene
 
 
-def ensure_demo(scene_path: Path) -> None:
-    if scene_path.exists():
-        return
-    args = DEMOS.get(scene_path.parent.name)
-    if args is None:
-        raise SystemExit(f"{scene_path} is missing (and is not a demo folder this script knows)")
-    subprocess.run([sys.executable, "-m", "dyntex_cl", "demo", str(scene_path.parent), *args], check=True,
-                   stdout=subprocess.DEVNULL)
+def ensure_demo(folder: Path, n: int, size, files: bool) -> Path:
+    scene = folder / "scene.toml"
+    if not scene.exists():
+        from dyntex_cl.app.demo import write_demo
+
+        write_demo(folder, skeletons=n, size=size, skeleton_files=files)
+    return scene
+
+
+def skeletons_of(scene) -> list:
+    return [dataclasses.replace(s, key="") for s in scene.skeletons]
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenes", default="/tmp/d1k/scene.toml,/tmp/d20k/scene.toml")
+    ap.add_argument("--skeletons", default="1000,20000")
+    ap.add_argument("--size", default="1280x720")
     ap.add_argument("--repeats", type=int, default=9)
-    ap.add_argument("--baseline", default=DEFAULT_BASELINE, help="git revision")
+    ap.add_argument("--baseline", default=None, help="git revision whose parse.py also loads the TOML scene")
+    ap.add_argument("--dir", default="/tmp/bench_parse")
     args = ap.parse_args()
+    size = tuple(int(v) for v in args.size.split("x"))
 
     import rtoml
 
     from dyntex_cl.scene.parse import load_scene
 
-    old = load_baseline(args.baseline)
-    print(f"baseline {args.baseline[:7]}; {args.repeats} rounds, alternating")
-    print(f"{'scene':<16} {'code':<12} {'wall s (median)':>15} {'min..max':>15} {'ratio':>6}  same scene")
-    for path in args.scenes.split(","):
-        path = Path(path)
-        ensure_demo(path)
-        text = path.read_text(encoding="utf-8")
-        impls = {"baseline": lambda: old(path), "current": lambda: load_scene(path),
-                 "rtoml.loads": lambda: rtoml.loads(text)}
-        ref = old(path)
-        load_scene(path)                                   # warm-up: imports, caches
+    old = load_baseline(args.baseline) if args.baseline else None
+    print(f"{args.repeats} rounds, alternating" + (f"; baseline {args.baseline[:7]}" if old else ""))
+    print(f"{'skeletons':>9} {'code':<28} {'wall s (median)':>15} {'min..max':>15} {'TOML / this':>11}  same")
+    for n in (int(v) for v in args.skeletons.split(",")):
+        toml_path = ensure_demo(Path(args.dir) / f"d{n}-toml", n, size, False)
+        npz_path = ensure_demo(Path(args.dir) / f"d{n}-npz", n, size, True)
+        text = toml_path.read_text(encoding="utf-8")
+        impls = {"TOML tables (rtoml)": lambda: load_scene(toml_path),
+                 "skeleton files (.npz)": lambda: load_scene(npz_path),
+                 "rtoml.loads of the TOML alone": lambda: rtoml.loads(text)}
+        if old is not None:
+            impls[f"TOML tables, {args.baseline[:7]}"] = lambda: old(toml_path)
+        ref = skeletons_of(load_scene(toml_path))
+        ref_repr = repr(ref)
+        load_scene(npz_path)                               # warm-up: imports, caches
         wall = {k: [] for k in impls}
-        same = True
+        same = {k: True for k in impls}
         for _ in range(args.repeats):
             for name, fn in impls.items():
                 t = time.perf_counter()
                 out = fn()
                 wall[name].append(time.perf_counter() - t)
-                if name != "rtoml.loads":
-                    same &= out == ref and repr(out) == repr(ref)
-        cur = statistics.median(wall["current"])
-        label = f"{path.parent.name} ({len(ref.skeletons)} sk)"
+                if not name.startswith("rtoml"):
+                    got = skeletons_of(out)
+                    same[name] &= got == ref and repr(got) == ref_repr
+        base = statistics.median(wall["TOML tables (rtoml)"])
         for name in impls:
             med = statistics.median(wall[name])
-            print(f"{label:<16} {name:<12} {med:>15.3f} {min(wall[name]):>7.3f}..{max(wall[name]):<7.3f} "
-                  f"{med / cur:>6.2f}  {'' if name == 'rtoml.loads' else 'yes' if same else 'NO'}", flush=True)
+            flag = "" if name.startswith("rtoml") else "yes" if same[name] else "NO"
+            print(f"{n:>9} {name:<28} {med:>15.3f} {min(wall[name]):>7.3f}..{max(wall[name]):<7.3f} "
+                  f"{base / med:>11.2f}  {flag}", flush=True)
     return 0
 
 

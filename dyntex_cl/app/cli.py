@@ -210,8 +210,9 @@ def cmd_check(args) -> int:
     print(f"layers    {len(scene.layers)}")
     for i, layer in enumerate(scene.layers):
         sub = f"#{layer.subimage}" if layer.subimage is not None else ""
+        src = f" from {layer.skeleton_file.name}" if layer.skeleton_file is not None else ""
         print(f"  [{i}] {layer.name}: {layer.image.name}{sub} {layer.width}x{layer.height} at "
-              f"({layer.offset[0]:g}, {layer.offset[1]:g}), {len(layer.skeletons)} skeletons")
+              f"({layer.offset[0]:g}, {layer.offset[1]:g}), {len(layer.skeletons)} skeletons{src}")
     from ..io.layered import read_layer_texels
     from ..raster.atlas import texel_report
 

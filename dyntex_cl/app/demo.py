@@ -54,6 +54,9 @@ from ..color import encode_srgb8_levels, srgb_to_linear
 from ..io.writer import write_image
 
 DEMO_DEFAULT_SKELETONS = 120
+# A scene of more skeletons keeps them in one skeleton file per layer (<layer>.skeletons.npz): a
+# 20,000-skeleton scene is 4 MB of TOML tables that take a cold start longer to decode than its arrays.
+SKELETON_FILE_ABOVE = 2000
 DEMO_DEFAULT_SIZE = (1280, 720)
 MIN_SKELETONS, MAX_SKELETONS = 10, 20000
 MIN_SIDE_PX, MAX_SIDE_PX = 64, 8192
@@ -929,7 +932,8 @@ def max_skeletons(width: int, height: int) -> int:
     return int(min(MAX_SKELETONS, 14 + blades))
 
 
-def write_demo(directory, skeletons: int = DEMO_DEFAULT_SKELETONS, size=DEMO_DEFAULT_SIZE, seed: int = 1) -> Path:
+def write_demo(directory, skeletons: int = DEMO_DEFAULT_SKELETONS, size=DEMO_DEFAULT_SIZE, seed: int = 1, *,
+               skeleton_files: bool | None = None) -> Path:
     """Paint the procedural demo scene into ``directory`` and return its ``scene.toml`` path.
 
     Parameters
@@ -943,6 +947,10 @@ def write_demo(directory, skeletons: int = DEMO_DEFAULT_SKELETONS, size=DEMO_DEF
         Output frame (width, height) in pixels, 64 to 8192 each.
     seed : int
         Seeds the painting and the scene's wind; the same arguments give byte-identical files.
+    skeleton_files : bool or None
+        Each layer's skeletons in a skeleton file ``<layer>.skeletons.npz`` (True) or spelled out in
+        the TOML (False); None: in files when there are more than :data:`SKELETON_FILE_ABOVE`. The
+        scene is the same either way.
 
     Returns
     -------
@@ -967,10 +975,11 @@ def write_demo(directory, skeletons: int = DEMO_DEFAULT_SKELETONS, size=DEMO_DEF
     directory.mkdir(parents=True, exist_ok=True)
     write_image(directory / "background.png", background, unassociated=True)
     lines = _scene_header(skeletons, W, H, seed)
+    files = skeletons > SKELETON_FILE_ABOVE if skeleton_files is None else bool(skeleton_files)
     for group, layers in groups:
         for li, sprites in enumerate(layers):
             name = "tree" if group == "tree" else f"{group}-{li:02d}"
-            lines += _write_layer(directory, name, sprites)
+            lines += _write_layer(directory, name, sprites, skeleton_file=files)
     path = directory / "scene.toml"
     from ..io.writer import write_bytes_atomic
 
@@ -1024,8 +1033,12 @@ def _scene_header(skeletons: int, W: int, H: int, seed: int) -> list:
     ]
 
 
-def _write_layer(directory: Path, name: str, sprites) -> list:
-    """Paint one layer's sprites into its image (written now); return its scene-file lines."""
+def _write_layer(directory: Path, name: str, sprites, *, skeleton_file: bool = False) -> list:
+    """Paint one layer's sprites into its image (written now); return its scene-file lines.
+
+    With ``skeleton_file`` the skeletons go to ``<name>.skeletons.npz`` (written now), holding the
+    values the TOML text would spell (each parsed from that text), so that both give the same scene.
+    """
     x0 = min(s.x0 + s.dx for s in sprites) - _LAYER_MARGIN_PX
     y0 = min(s.y0 for s in sprites) - _LAYER_MARGIN_PX
     x1 = max(s.x0 + s.dx + s.mask.shape[1] for s in sprites) + _LAYER_MARGIN_PX
@@ -1037,14 +1050,36 @@ def _write_layer(directory: Path, name: str, sprites) -> list:
         win[s.mask] = s.pixels[s.mask]            # sprites of a layer never overlap
     write_image(directory / f"{name}.png", img, unassociated=True)
     lines = ["", "[[layers]]", f'name = "{name}"', f'image = "{name}.png"', f"offset = [{x0}, {y0}]"]
+    tables = []
     for s in sorted(sprites, key=lambda s: s.depth):
         for sk in s.skeletons:
             pts = sk.points - [x0 - s.dx, y0]
-            lines += ["", "[[layers.skeletons]]", f'name = "{sk.name}"',
-                      "points = [" + ", ".join(f"[{_fmt(p[0], 2)}, {_fmt(p[1], 2)}]" for p in pts) + "]",
-                      f"frequency = {_fmt(sk.freq_hz)}", f"amplitude = {_fmt(sk.amplitude_px, 2)}",
-                      f"damping_time = {_fmt(sk.damping_time_s, 2)}", f"lean = {_fmt(sk.lean_px, 2)}",
-                      f"modes = {sk.modes}"]
+            t = {"name": sk.name, "points": [[_fmt(p[0], 2), _fmt(p[1], 2)] for p in pts],
+                 "frequency": _fmt(sk.freq_hz), "amplitude": _fmt(sk.amplitude_px, 2),
+                 "damping_time": _fmt(sk.damping_time_s, 2), "lean": _fmt(sk.lean_px, 2), "modes": str(sk.modes)}
             if sk.parent:
-                lines.append(f'parent = "{sk.parent}"')
+                t["parent"] = sk.parent
+            tables.append(t)
+    if skeleton_file:
+        from ..scene.skeleton_file import write_skeleton_file
+
+        ref = f"{name}.skeletons.npz"
+        write_skeleton_file(directory / ref, [_values(t) for t in tables])
+        return lines + [f'skeletons = "{ref}"']
+    for t in tables:
+        lines += ["", "[[layers.skeletons]]", f'name = "{t["name"]}"',
+                  "points = [" + ", ".join(f"[{x}, {y}]" for x, y in t["points"]) + "]"]
+        lines += [f"{k} = {t[k]}" for k in ("frequency", "amplitude", "damping_time", "lean", "modes")]
+        if "parent" in t:
+            lines.append(f'parent = "{t["parent"]}"')
     return lines
+
+
+def _values(table: dict) -> dict:
+    """A skeleton's table of TOML texts as the values they spell (what a TOML reader makes of them)."""
+    out = {k: float(v) for k, v in table.items() if k not in ("name", "points", "modes", "parent")}
+    out.update(name=table["name"], points=[[float(x), float(y)] for x, y in table["points"]],
+               modes=int(table["modes"]))
+    if "parent" in table:
+        out["parent"] = table["parent"]
+    return out

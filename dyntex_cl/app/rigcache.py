@@ -6,7 +6,7 @@ is not parsed again: the prepared rig is loaded (memory-mapped) from the store. 
 parsed as usual and, once every check has passed, :func:`prepared_rig` builds the rig and stores it.
 
 The key is content only: the sha256 of the scene file, of each input file (layer images, layered
-files, background, SVG rigs) with its path, of the format and dyntex-cl versions and of the OpenCL
+files, skeleton files, background, SVG rigs) with its path, of the format and dyntex-cl versions and of the OpenCL
 device (platform, device, driver). A scene whose inputs moved or changed gets a new key; the index
 (scene file -> inputs and key) is only a shortcut to that key, checked against the inputs' bytes.
 """

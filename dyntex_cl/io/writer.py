@@ -405,10 +405,12 @@ def check_compression(option: str, value: str, accepted: tuple, levelled: tuple 
 
 def scene_inputs(scene) -> list:
     """Every file ``scene`` reads: the scene file, layer images (layered PSD/ORA/TIFF/EXR files
-    once, whatever their '#N' part), the background image and the SVG rigs."""
+    once, whatever their '#N' part), skeleton files, the background image and the SVG rigs."""
     files = [Path(scene.path)]
     for layer in scene.layers:
         files.append(Path(layer.image))
+        if getattr(layer, "skeleton_file", None) is not None:
+            files.append(Path(layer.skeleton_file))
     bg = scene.background
     if isinstance(bg, Path):
         files.append(Path(str(bg).split("#", 1)[0]) if not bg.exists() else bg)

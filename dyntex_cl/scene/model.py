@@ -66,6 +66,7 @@ class Layer:
     height: int
     key: str
     canvas_offset: tuple = (0.0, 0.0)   # issue 6: position on its layered file's canvas (SVG rigs are drawn there)
+    skeleton_file: Path | None = None   # the .npz its skeletons are read from, if any (an input of the scene)
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import tomllib
 
+import numpy as np
+
 from ..errors import InputError, did_you_mean
 from ..io.images import check_input_file, short_path
 from ..io.layered import canvas_offset, layer_tables, probe_layer
@@ -35,6 +37,7 @@ from .model import (MAX_BACKGROUND, MAX_BASE_EXCITATION, MAX_COORD_PX, MAX_DAMPI
                     MAX_DIRECTION_DEG, MAX_FPS, MAX_LOOP_FRAMES, MAX_MODES, MAX_SIZE_PX, MAX_SPEED_PX_S,
                     MAX_STRENGTH, MAX_TURBULENCE, MIN_DAMPING_S, MIN_FREQ_HZ, MIN_SPEED_PX_S, Layer, Scene,
                     Skeleton, Wind, depth_order)
+from .skeleton_file import SkeletonColumns, bad_rows
 from .skeletonize import RIG_DEFAULTS
 from .sources import LayerDraft, SceneDraft, check_rig_table, layer_docs, resolve_rig_sources, rig_defaults
 
@@ -377,12 +380,50 @@ def _skeleton_table(ctx: _Ctx, st, skey: str, default_name: str, il: int, fps: f
 def _layer_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_names: dict) -> tuple:
     """The validated skeletons of one layer from its resolved skeleton tables."""
     sk_doc = layer.skeleton_tables
+    if isinstance(sk_doc, SkeletonColumns):
+        return _file_skeletons(ctx, il, layer, fps, skel_names)
     if not isinstance(sk_doc, list):
         ctx.fail(f"{layer.key}.skeletons", f"got {_fmt(sk_doc)}; expected an array of [[layers.skeletons]] tables")
     out = []
     for js, st in enumerate(sk_doc):
         skey = f"{layer.key}.skeletons[{js}]"
         sk = _skeleton_table(ctx, st, skey, f"{layer.name}-{js}", il, fps)
+        out.append(_unique(ctx, sk, skey, skel_names))
+    return tuple(out)
+
+
+def _file_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_names: dict) -> tuple:
+    """The validated skeletons of a layer's skeleton file: the rules and messages of the tables.
+
+    Row ``j`` has the key ``layers[i].skeletons: FILE: row j ('name')``, so a message reads
+    ``... row 17 ('grass-5').frequency: got 40.0; expected a number < 15 ...``. The rules run over
+    whole columns (:func:`~dyntex_cl.scene.skeleton_file.bad_rows`); a row they flag goes through
+    :func:`_skeleton_table`, which words the error.
+    """
+    cols = layer.skeleton_tables
+    a, n = cols.arrays, cols.count
+    names = a["name"].tolist() if "name" in a else [f"{layer.name}-{j}" for j in range(n)]
+    bad = bad_rows(cols, fps).tolist()
+    off = a["offsets"].tolist()
+    pts = a["points"].astype(np.float64).tolist()
+
+    def column(name, default):
+        return a[name].astype(np.float64).tolist() if name in a else [default] * n
+
+    freq, amp, tau = column("frequency", None), column("amplitude", 10.0), column("damping_time", 1.0)
+    lean, bex = column("lean", 0.0), column("base_excitation", 1.0)
+    modes = a["modes"].tolist() if "modes" in a else [3] * n
+    parent = a["parent"].tolist() if "parent" in a else [""] * n
+    prefix = f"{layer.key}.skeletons: {cols.ref}: row"
+    out = []
+    for j in range(n):
+        skey = f"{prefix} {j} ({_fmt(names[j])})"
+        if bad[j]:
+            sk = _skeleton_table(ctx, cols.row_table(j), skey, f"{layer.name}-{j}", il, fps)
+        else:
+            sk = Skeleton(name=names[j], points=tuple(map(tuple, pts[off[j]:off[j + 1]])), freq_hz=freq[j],
+                          amplitude_px=amp[j], damping_time_s=tau[j], lean_px=lean[j], modes=int(modes[j]),
+                          parent=parent[j], base_excitation=bex[j], layer_index=il, key=skey)
         out.append(_unique(ctx, sk, skey, skel_names))
     return tuple(out)
 
@@ -464,8 +505,10 @@ def build_scene(draft: SceneDraft) -> Scene:
     for il, lt in enumerate(draft.layers):
         skels = _layer_skeletons(ctx, il, lt, draft.fps, skel_names)
         skeletons.extend(skels)
+        sfile = lt.skeleton_tables.path if isinstance(lt.skeleton_tables, SkeletonColumns) else None
         layers.append(Layer(name=lt.name, image=lt.image, subimage=lt.subimage, offset=lt.offset, skeletons=skels,
-                            width=lt.width, height=lt.height, key=lt.key, canvas_offset=lt.canvas_offset))
+                            width=lt.width, height=lt.height, key=lt.key, canvas_offset=lt.canvas_offset,
+                            skeleton_file=sfile))
     _check_parents(ctx, skeletons)
     return Scene(path=draft.path, width=draft.width, height=draft.height, fps=draft.fps, period_s=draft.period_s,
                  background=draft.background, seed=draft.seed, wind=draft.wind, layers=tuple(layers),

@@ -23,6 +23,7 @@ import numpy as np
 from ..errors import InputError, did_you_mean
 from ..io.layered import read_layer
 from .model import MAX_MODES, Wind
+from .skeleton_file import is_skeleton_file, read_skeleton_file
 from .skeletonize import RIG_DEFAULTS, RIG_RANGES, ROOT_SIDES, find_skeletons, kinematics
 from .svgrig import read_svg_rig, skeletons_for_layer
 
@@ -35,7 +36,8 @@ class LayerDraft:
     """A layer as parsed: everything but its skeletons, which are still a source.
 
     ``table`` is the layer's table (its ``skeletons`` key and rig keys); ``skeleton_tables`` is None
-    until :func:`resolve_rig_sources` fills it with the layer's skeleton tables (unvalidated).
+    until :func:`resolve_rig_sources` fills it with the layer's skeleton tables (unvalidated), or the
+    columns of its skeleton file (a :class:`~dyntex_cl.scene.skeleton_file.SkeletonColumns`).
     """
 
     name: str
@@ -47,7 +49,7 @@ class LayerDraft:
     height: int
     key: str
     table: dict
-    skeleton_tables: list | None = None
+    skeleton_tables: object = None
 
 
 @dataclass(frozen=True)
@@ -135,13 +137,30 @@ def rig_defaults(fail, table: dict, key: str, base: dict | None = None) -> dict:
 
 
 def skeleton_source(fail, v, where: str):
-    """Check a ``skeletons`` value: an array of tables, ``"auto"``, or an ``.svg`` path."""
+    """Check a layer's ``skeletons`` value: an array of tables, ``"auto"``, an ``.svg`` rig or an ``.npz``
+    skeleton file (by the extension)."""
     if isinstance(v, str):
-        if v != "auto" and not v.lower().endswith(".svg"):
-            fail(where, f"got {v!r}; expected \"auto\", the path of an .svg rig, or [[layers.skeletons]] tables")
+        if v != "auto" and not v.lower().endswith(".svg") and not is_skeleton_file(v):
+            fail(where, f"got {v!r}; expected \"auto\", the path of an .svg rig or of an .npz skeleton file, "
+                 "or [[layers.skeletons]] tables")
     elif not isinstance(v, list):
-        fail(where, f"got {v!r}; expected an array of [[layers.skeletons]] tables, \"auto\" or \"rig.svg\"")
+        fail(where, f"got {v!r}; expected an array of [[layers.skeletons]] tables, \"auto\", \"rig.svg\" or "
+             "\"skeletons.npz\"")
     return v
+
+
+def skeleton_file_columns(fail, where: str, scene_path: Path, ref: str):
+    """The :class:`~dyntex_cl.scene.skeleton_file.SkeletonColumns` of the skeleton file ``ref`` (relative to
+    the scene), its layout checked; every problem is an input error at ``where``."""
+    path = Path(scene_path).parent / ref
+    try:
+        path = path.resolve()
+    except (OSError, RuntimeError, ValueError):     # a symlink loop (RuntimeError in Python 3.11), a NUL
+        pass                                        # read_skeleton_file words it
+    try:
+        return read_skeleton_file(path, ref)
+    except InputError as exc:
+        fail(where, str(exc))
 
 
 def auto_skeleton_tables(fail, where: str, alpha: np.ndarray, image_ref: str, layer_name: str,
@@ -197,6 +216,9 @@ def check_rig_table(fail, table: dict) -> None:
              "for none")
     if isinstance(table.get("skeletons"), str):
         skeleton_source(fail, table["skeletons"], "rig.skeletons")
+        if is_skeleton_file(table["skeletons"]):
+            fail("rig.skeletons", f"got {table['skeletons']!r}; a skeleton file holds the skeletons of one layer: "
+                 "name it on that layer's table (or in [rig.layers.NAME])")
     per_layer = table.get("layers", {})
     if not isinstance(per_layer, dict) or not all(isinstance(v, dict) for v in per_layer.values()):
         fail("rig.layers", f"got {per_layer!r}; expected tables [rig.layers.NAME] of per-layer keys")
@@ -237,19 +259,24 @@ def svg_users_of(layers_doc, rig_doc: dict, scene_path: Path) -> dict:
 
 def layer_skeletons(fail, lkey: str, table: dict, rig_doc: dict, rig: dict, scene_path: Path, image_path: Path,
                     subimage, layer_name: str, canvas_offset, svg_users: dict, fps: float, svg_cache: dict):
-    """A layer's skeleton tables: its own array, or found (``"auto"``) or read from an SVG rig.
+    """A layer's skeleton tables: its own array, found (``"auto"``) or read from an SVG rig; or the columns
+    of its skeleton file (``"blades.npz"``).
 
-    The layer's ``skeletons`` key wins over ``[rig]``'s. Tables are returned
+    The layer's ``skeletons`` key wins over ``[rig]``'s. Tables and columns are returned
     unvalidated: the scene validates them as if the artist had typed them.
     """
     own = "skeletons" in table
     src = table["skeletons"] if own else rig_doc.get("skeletons", [])
     where = f"{lkey}.skeletons" if own else "rig.skeletons"
-    if not isinstance(src, str):
+    if not isinstance(src, str) or is_skeleton_file(src):
         for k in RIG_DEFAULTS:
             if k in table:
+                instead = ("as an array of the skeleton file" if isinstance(src, str)
+                           else "on each [[layers.skeletons]] table")
                 fail(f"{lkey}.{k}", "sets how skeletons are made, which applies only with skeletons = \"auto\" "
-                     "or an .svg rig; give it on each [[layers.skeletons]] table instead")
+                     f"or an .svg rig; give it {instead} instead")
+        if isinstance(src, str):
+            return skeleton_file_columns(fail, where, scene_path, src)
         return src
     skeleton_source(fail, src, where)
     defaults = rig_defaults(fail, table, lkey, base=rig)
