@@ -13,8 +13,9 @@ with the TOML scene's (every field but the key path, which names the file in a s
     python bench/bench_parse.py [--skeletons 1000,20000] [--size 1280x720] [--repeats 9] [--baseline REV]
 
 The demo folders are made once under ``--dir`` (default ``/tmp/bench_parse``). Each line: skeletons,
-implementation, median wall seconds over the repeats (and min..max), and the ratio of the TOML scene's
-median to that line's.
+implementation, median wall seconds over the repeats (and min..max), the ratio of the TOML scene's
+median to that line's, and the same for the CPU seconds of the process (``time.process_time``), which
+other processes on the machine move less.
 """
 
 from __future__ import annotations
@@ -72,7 +73,8 @@ def main() -> int:
 
     old = load_baseline(args.baseline) if args.baseline else None
     print(f"{args.repeats} rounds, alternating" + (f"; baseline {args.baseline[:7]}" if old else ""))
-    print(f"{'skeletons':>9} {'code':<28} {'wall s (median)':>15} {'min..max':>15} {'TOML / this':>11}  same")
+    print(f"{'skeletons':>9} {'code':<30} {'wall s (median)':>15} {'min..max':>15} {'TOML / this':>11} "
+          f"{'CPU s (median)':>14} {'TOML / this':>11}  same")
     for n in (int(v) for v in args.skeletons.split(",")):
         toml_path = ensure_demo(Path(args.dir) / f"d{n}-toml", n, size, False)
         npz_path = ensure_demo(Path(args.dir) / f"d{n}-npz", n, size, True)
@@ -86,21 +88,24 @@ def main() -> int:
         ref_repr = repr(ref)
         load_scene(npz_path)                               # warm-up: imports, caches
         wall = {k: [] for k in impls}
+        cpu = {k: [] for k in impls}
         same = {k: True for k in impls}
         for _ in range(args.repeats):
             for name, fn in impls.items():
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 out = fn()
                 wall[name].append(time.perf_counter() - t)
+                cpu[name].append(time.process_time() - c)
                 if not name.startswith("rtoml"):
                     got = skeletons_of(out)
                     same[name] &= got == ref and repr(got) == ref_repr
         base = statistics.median(wall["TOML tables (rtoml)"])
+        cbase = statistics.median(cpu["TOML tables (rtoml)"])
         for name in impls:
-            med = statistics.median(wall[name])
+            med, cmed = statistics.median(wall[name]), statistics.median(cpu[name])
             flag = "" if name.startswith("rtoml") else "yes" if same[name] else "NO"
-            print(f"{n:>9} {name:<28} {med:>15.3f} {min(wall[name]):>7.3f}..{max(wall[name]):<7.3f} "
-                  f"{base / med:>11.2f}  {flag}", flush=True)
+            print(f"{n:>9} {name:<30} {med:>15.3f} {min(wall[name]):>7.3f}..{max(wall[name]):<7.3f} "
+                  f"{base / med:>11.2f} {cmed:>14.3f} {cbase / cmed:>11.2f}  {flag}", flush=True)
     return 0
 
 

@@ -411,3 +411,18 @@ def test_the_store_key_follows_the_skeleton_file(tmp_path):
     assert key("c") != first_key                           # the scene file is the same: the key is the file's
     (tmp_path / "front.npz").write_bytes(first)
     assert key("d") == first_key
+
+
+def test_a_layered_files_layer_takes_a_skeleton_file_by_name(tmp_path):
+    from test_artwork import sprite, write_ora
+
+    write_ora(tmp_path / "art.ora", (32, 24), [("layer", "Grass", sprite(10, 12, (60, 160, 60), 8), 3, 12, 1.0, True),
+                                               ("layer", "Sky", sprite(24, 32, (120, 160, 220), 7), 0, 0, 1.0, True)])
+    write_skeleton_file(tmp_path / "grass.npz", [{"name": "blade", "points": [[5.0, 9.0], [5.0, 1.0]],
+                                                  "frequency": 1.5}])
+    (tmp_path / "s.toml").write_text('layers = "art.ora"\n[scene]\nfps = 24\nperiod = 1.0\n'
+                                     '[rig.layers.Grass]\nskeletons = "grass.npz"\n')
+    sc = load_scene(tmp_path / "s.toml")
+    grass = [layer for layer in sc.layers if layer.name == "Grass"][0]
+    assert grass.skeleton_file == (tmp_path / "grass.npz").resolve()
+    assert [(s.name, s.points, s.freq_hz) for s in sc.skeletons] == [("blade", ((5.0, 9.0), (5.0, 1.0)), 1.5)]

@@ -1,7 +1,9 @@
 """The procedural demo scene: a meadow with bamboo and a tree, painted with NumPy.
 
 :func:`write_demo` paints layer images and writes a ``scene.toml`` in the
-CONTRACT.md format, so that every stage can be tried without a painting.
+CONTRACT.md format, so that every stage can be tried without a painting. Past
+:data:`SKELETON_FILE_ABOVE` skeletons each layer's skeletons go to a skeleton
+file (``<layer>.skeletons.npz``) that the layer's table names.
 
 What is painted (back to front)
 -------------------------------

@@ -405,7 +405,8 @@ def _file_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_name
     names = a["name"].tolist() if "name" in a else [f"{layer.name}-{j}" for j in range(n)]
     bad = bad_rows(cols, fps).tolist()
     off = a["offsets"].tolist()
-    pts = a["points"].astype(np.float64).tolist()
+    flat = a["points"].astype(np.float64).ravel().tolist()
+    pairs = list(zip(flat[0::2], flat[1::2]))              # (x, y) tuples, as _skeleton_table makes them
 
     def column(name, default):
         return a[name].astype(np.float64).tolist() if name in a else [default] * n
@@ -421,7 +422,7 @@ def _file_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_name
         if bad[j]:
             sk = _skeleton_table(ctx, cols.row_table(j), skey, f"{layer.name}-{j}", il, fps)
         else:
-            sk = Skeleton(name=names[j], points=tuple(map(tuple, pts[off[j]:off[j + 1]])), freq_hz=freq[j],
+            sk = Skeleton(name=names[j], points=tuple(pairs[off[j]:off[j + 1]]), freq_hz=freq[j],
                           amplitude_px=amp[j], damping_time_s=tau[j], lean_px=lean[j], modes=int(modes[j]),
                           parent=parent[j], base_excitation=bex[j], layer_index=il, key=skey)
         out.append(_unique(ctx, sk, skey, skel_names))
