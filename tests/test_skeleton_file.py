@@ -426,3 +426,18 @@ def test_a_layered_files_layer_takes_a_skeleton_file_by_name(tmp_path):
     grass = [layer for layer in sc.layers if layer.name == "Grass"][0]
     assert grass.skeleton_file == (tmp_path / "grass.npz").resolve()
     assert [(s.name, s.points, s.freq_hz) for s in sc.skeletons] == [("blade", ((5.0, 9.0), (5.0, 1.0)), 1.5)]
+
+
+def test_the_run_reports_scene_hash_covers_the_skeleton_file(tmp_path):
+    from dyntex_cl.app.commands import scene_hash
+
+    side = _side_scene(tmp_path)
+    before = scene_hash(load_scene(side))
+    write_skeleton_file(tmp_path / "front.npz", [dict(FRONT[0], amplitude=2.5), FRONT[1]])
+    assert scene_hash(load_scene(side)) != before
+
+
+def test_a_file_of_no_skeletons_is_a_layer_without_any(tmp_path):
+    arrays = {"offsets": np.zeros(1, np.int64), "points": np.zeros((0, 2)), "frequency": np.zeros(0)}
+    sc = load_scene(_side_scene(tmp_path, arrays))
+    assert sc.layers[1].skeletons == () and [s.name for s in sc.skeletons] == ["stem-a"]

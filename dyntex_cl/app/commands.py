@@ -40,10 +40,12 @@ def estimate_device_memory(scene: Scene, batch_frames: int = 8) -> int:
 
 
 def scene_hash(scene: Scene) -> str:
-    """SHA-256 of the scene file and every image it names (for run reports)."""
+    """SHA-256 of the scene file, every image and every skeleton file it names (for run reports)."""
     h = hashlib.sha256(scene.path.read_bytes())
     for layer in scene.layers:
         h.update(Path(layer.image).read_bytes())
+        if getattr(layer, "skeleton_file", None) is not None:
+            h.update(Path(layer.skeleton_file).read_bytes())
     return h.hexdigest()
 
 
