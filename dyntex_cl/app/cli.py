@@ -135,7 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     ci = ca_sub.add_parser("info", help="where the store is, its entries and size")
     ci.add_argument("--cache", metavar="DIR", help="the store (default: DYNTEX_CACHE, else the user cache folder)")
 
-    d = sub.add_parser("demo", help="write a procedural demo scene (layer images + scene.toml) to DIR")
+    d = sub.add_parser("demo", help="write a procedural demo scene (layer images + scene.toml; past 2,000 "
+                       "skeletons, one .npz skeleton file per layer) to DIR")
     d.add_argument("dir")
     d.add_argument("--skeletons", type=int, default=None, help="number of skeletons, 10 to 20000 [120]")
     d.add_argument("--size", type=_size, default=(1280, 720), help="WIDTHxHEIGHT [1280x720]")

@@ -5,11 +5,13 @@ Every key is validated. A message names the file, the key path
 unknown keys are errors with a did-you-mean. Image paths are resolved
 relative to the scene file and their headers read before any work starts.
 
-Parsing is three steps: :func:`parse_document` validates the file's tables
-into a :class:`~dyntex_cl.scene.sources.SceneDraft` (no paint or SVG is read);
+Parsing is three steps: :func:`parse_document` decodes the TOML (rtoml; tomllib
+words what rtoml refuses) and validates the file's tables into a
+:class:`~dyntex_cl.scene.sources.SceneDraft` (no paint or SVG is read);
 :func:`~dyntex_cl.scene.sources.resolve_rig_sources` turns skeleton sources
-(``"auto"``, an SVG rig) into skeleton tables; :func:`build_scene` validates
-every skeleton table, typed or found, into the :class:`Scene`.
+(``"auto"``, an SVG rig) into skeleton tables, and reads skeleton files
+(``"blades.npz"``) into columns; :func:`build_scene` validates every skeleton,
+typed, found or in a file, by the same rules into the :class:`Scene`.
 
 Examples
 --------

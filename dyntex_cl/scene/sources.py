@@ -1,9 +1,10 @@
 """Rig sources: where a layer's skeletons come from, and the step that fetches them (issue 6).
 
 A layer's skeletons are typed into the scene file, found in its paint (``skeletons = "auto"``, see
-:mod:`dyntex_cl.scene.skeletonize`) or read from a drawn SVG rig (``skeletons = "rig.svg"``, see
-:mod:`dyntex_cl.scene.svgrig`); ``[rig]`` gives defaults for the last two and ``[rig.layers.NAME]``
-per-layer overrides (README, "Layered files and found skeletons").
+:mod:`dyntex_cl.scene.skeletonize`), read from a drawn SVG rig (``skeletons = "rig.svg"``, see
+:mod:`dyntex_cl.scene.svgrig`) or from the columns of a skeleton file (``skeletons = "blades.npz"``,
+see :mod:`dyntex_cl.scene.skeleton_file`); ``[rig]`` gives defaults for "auto" and SVG rigs and
+``[rig.layers.NAME]`` per-layer overrides (README, "Layered files and found skeletons").
 
 :func:`dyntex_cl.scene.parse.parse_document` validates the file's tables into a :class:`SceneDraft`
 without reading any paint or SVG; :func:`resolve_rig_sources` then turns every layer's source into
