@@ -441,3 +441,11 @@ def test_a_file_of_no_skeletons_is_a_layer_without_any(tmp_path):
     arrays = {"offsets": np.zeros(1, np.int64), "points": np.zeros((0, 2)), "frequency": np.zeros(0)}
     sc = load_scene(_side_scene(tmp_path, arrays))
     assert sc.layers[1].skeletons == () and [s.name for s in sc.skeletons] == ["stem-a"]
+
+
+def test_simulate_never_writes_its_motion_cache_over_the_skeleton_file(tmp_path):
+    side = _side_scene(tmp_path)
+    before = (tmp_path / "front.npz").read_bytes()
+    p = run_cli("simulate", side, "-o", tmp_path / "front.npz")
+    assert p.returncode == 2 and "is an input of the scene" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert (tmp_path / "front.npz").read_bytes() == before
