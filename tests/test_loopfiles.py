@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from dyntex_cl.io.video import FORMATS, composite_on_black, seam_steps
-from tests.conftest import run_cli
+from conftest import run_cli
 
 
 @pytest.fixture(scope="module")
