@@ -32,12 +32,12 @@ def _size(text: str):
         raise InputError(f"--size: got '{text}'; expected WIDTHxHEIGHT, e.g. 1280x720") from None
 
 
-def memory_opt(sp):    # issue 9: budgets checked before any work (dyntex_cl/budget.py)
+def memory_opt(sp):    # budgets checked before any work (dyntex_cl/budget.py)
     sp.add_argument("--max-memory", metavar="SIZE", help="memory budget, e.g. 8G or 512M, for the host and "
                     "the device (default: half the physical memory; the device's memory)")
 
 
-def cache_opt(sp):     # issue 11: prepared rigs kept, keyed by content (app/rigcache.py)
+def cache_opt(sp):     # prepared rigs kept, keyed by content (app/rigcache.py)
     sp.add_argument("--cache", metavar="DIR", help="prepared-rig store (default: DYNTEX_CACHE, else the "
                     "user cache folder); shared farm storage is fine")
     sp.add_argument("--no-cache", action="store_true", help="neither read nor write the prepared-rig store")
@@ -74,7 +74,7 @@ def _render_parser(sub) -> None:
     r.add_argument("--png-level", type=int, default=None, metavar="N",
                    help="PNG: write with OpenImageIO's zlib at level N, 0-9, for files 2-20%% smaller at "
                    "10-40x the default's CPU time per frame. Default: fpng, one fixed fast level for 8-bit "
-                   "frames (under 10 ms per 1280x720 frame), the same bytes every run; see the README's "
+                   "frames (under 10 ms per 1280x720 frame), the same bytes every run; see docs/BENCHMARKS.md, "
                    "'Output formats: size and speed'")
     r.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1-100 [95]")
     r.add_argument("--tiff-compression", default="lzw",
@@ -243,7 +243,7 @@ def cmd_check(args) -> int:
     from ..dynamics.plan import check_plan
     from ..io.layered import texture_boxes
 
-    check_plan(scene)                    # the periodic solution exists for every mode (issue 9)
+    check_plan(scene)                    # the periodic solution exists for every mode
     est = estimate(scene, texels=texture_boxes(scene))
     host_budget, _ = budgets(args.max_memory)
     print(f"device memory (estimate) {est.device / 2**20:.0f} MiB")
@@ -276,7 +276,7 @@ def cmd_demo(args) -> int:
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not args.force:
-        # issue 9: a demo over an artist's scene would replace its images without asking
+        # a demo over an artist's scene would replace its images without asking
         raise InputError(f"{out}: the folder is not empty; use --force to write the demo into it "
                          "(files of the same names are replaced)")
     t0 = time.perf_counter()
@@ -290,7 +290,7 @@ def cmd_render(args) -> int:
 
     scene_path = args.scene if args.scene is not None else _demo_scene_path(args.quiet)
     if args.overlay:
-        # issue 6: the same render, with the rig drawn over each frame on the host
+        # the same render, with the rig drawn over each frame on the host
         from ..io.frames import VIDEO_FORMATS
         from .overlay import OverlayRenderer
 

@@ -133,7 +133,7 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         scene, prepared, cache = open_scene(scene_path, args)
     max_memory = getattr(args, "max_memory", None)
     rig = prepared.rig if prepared is not None else None       # a stored rig: the estimate need not build one
-    estimate = check_scene(scene, rig, max_memory=max_memory) if renderer is None else None   # issue 9: before work
+    estimate = check_scene(scene, rig, max_memory=max_memory) if renderer is None else None   # before any work
     if str(args.output).lower().endswith(VIDEO_FORMATS):
         parse_frames(args.frames, scene.loop_frames)
         from .loopfile import render_video
@@ -196,7 +196,7 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
     if estimate is not None:
         check(estimate, max_memory, rt.memory_bytes())
     if renderer is None:
-        # a new entry is stored on a thread while the first frames render (issue 11: cold start)
+        # a new entry is stored on a thread while the first frames render (a shorter cold start)
         renderer = _renderer_for(rt, prepared_rig(job.scene, prepared, cache, background=True), cache)
         if cache.pending is None:
             print_note(cache, args.quiet)
@@ -290,7 +290,7 @@ def _report(job: RenderJob, result: RenderResult, total_s: float) -> dict:
         "seconds_render_and_write": result.elapsed_s, "seconds_encoding_threads": result.encode_s,
         "frames_per_second": done / max(result.elapsed_s, 1e-9), "stages": result.timings,
         "output": job.pattern, "batch_frames": result.batch, "encoder_workers": result.workers,
-        # sha256 of each file's bytes as written (issue 11: a farm checks a re-rendered frame by hash)
+        # sha256 of each file's bytes as written (a farm checks a re-rendered frame by hash)
         "frames": [{"frame": f, "path": str(p), "sha256": result.hashes.get(str(p))} for f, p in job.todo
                    if str(p) in result.hashes],
     }
@@ -342,7 +342,7 @@ def simulate_command(args) -> int:
     scene, prepared, cache = open_scene(args.scene, args)
     frames = parse_frames(args.frames, scene.loop_frames)
     est = check_scene(scene, prepared.rig if prepared is not None else None,
-                      max_memory=getattr(args, "max_memory", None))   # issue 9: before any work
+                      max_memory=getattr(args, "max_memory", None))   # before any work
     out = Path(args.output)
     if out.suffix.lower() != ".npz":
         raise InputError(f"-o: '{out}' should end in .npz (the motion cache is a NumPy .npz file)")

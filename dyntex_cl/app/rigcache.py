@@ -1,4 +1,4 @@
-"""Prepared rigs for the commands: where the store lives, how a scene maps to its entry (issue 11).
+"""Prepared rigs for the commands: where the store lives, how a scene maps to its entry.
 
 ``render``, ``simulate``, ``export`` and ``prepare`` open a scene through :func:`open_scene`. With a valid
 entry for the scene's exact bytes, every file it reads, the dyntex-cl version and the device, the scene

@@ -1,4 +1,4 @@
-"""The prepared-rig store: frame-independent work kept on disk, keyed by content (issue 11).
+"""The prepared-rig store: frame-independent work kept on disk, keyed by content.
 
 A prepared rig is a tree of frozen dataclasses holding NumPy arrays and plain fields
 (:class:`dyntex_cl.pipeline.PreparedRig`). :func:`flatten` turns such a tree into JSON plus a dict of

@@ -1,6 +1,6 @@
 """Frame files: safe writes, a pool of encoders, interruption.
 
-A frame file appears only when it is complete and verified (issue 9): each
+A frame file appears only when it is complete and verified: each
 frame is encoded into memory (fpng for default PNG, its chunks and CRCs checked
 in memory; else OpenImageIO into a scratch file on /dev/shm, its header read
 back), then its bytes written under a hidden temporary name in the destination
@@ -386,7 +386,7 @@ class FrameWriter:
 
 
 # --------------------------------------------------------------------------
-# Inputs are sacred (issue 9): no output may land on a file the render reads.
+# Inputs are sacred: no output may land on a file the render reads.
 
 EXR_COMPRESSIONS = ("none", "rle", "zips", "zip", "piz", "pxr24", "b44", "b44a", "dwaa", "dwab")
 EXR_LEVELLED = ("zip", "zips", "dwaa", "dwab")    # these take "NAME:LEVEL"

@@ -1,7 +1,7 @@
 """The scene model (CONTRACT.md, "Scene file"): frozen dataclasses and the numeric ranges they obey.
 
 :mod:`dyntex_cl.scene.parse` makes these from a scene file; every later stage reads them. The ranges
-are those the physics and float32 can honour (issue 9; README, "Scene file", "Ranges").
+are those the physics and float32 can honour (docs/LIMITS.md, "Ranges and budgets").
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 
 MAX_MODES = 4          # cantilever modes tabulated in METHOD.md section 2
 MAX_SIZE_PX = 16384    # output frames larger than this are refused
-# Issue 9: numeric ranges that the physics and float32 can honour (README, "Scene file", "Ranges").
+# Numeric ranges that the physics and float32 can honour (docs/LIMITS.md, "Ranges and budgets").
 # Coordinates: float32 keeps 1/16 px at 1e6 px, finer than the rasterizer's fixed point needs.
 MAX_COORD_PX = 1.0e6
 MAX_FPS = 1000.0
@@ -65,7 +65,7 @@ class Layer:
     width: int               # image size, read from its header
     height: int
     key: str
-    canvas_offset: tuple = (0.0, 0.0)   # issue 6: position on its layered file's canvas (SVG rigs are drawn there)
+    canvas_offset: tuple = (0.0, 0.0)   # position on its layered file's canvas (SVG rigs are drawn there)
     skeleton_file: Path | None = None   # the .npz its skeletons are read from, if any (an input of the scene)
 
 

@@ -216,7 +216,7 @@ _LAYER_KEYS = {"name": 0, "image": 0, "offset": 0, "skeletons": 0}
 _SKEL_KEYS = {"name": 0, "points": 0, "frequency": 0, "amplitude": 0, "damping_time": 0, "lean": 0,
               "modes": 0, "parent": 0, "base_excitation": 0}
 _TOP_KEYS = {"scene": 0, "wind": 0, "layers": 0, "rig": 0}
-# Issue 6: a layer table also takes the keys that say how its skeletons are made ("auto" or an SVG rig).
+# A layer table also takes the keys that say how its skeletons are made ("auto" or an SVG rig).
 _LAYER_KEYS.update({k: 0 for k in RIG_DEFAULTS})
 
 
@@ -479,7 +479,7 @@ def parse_document(text: str, path: Path, *, check_images: bool = True) -> Scene
     ctx = _Ctx(path)
     doc = _decode(ctx, text)
     _check_keys(ctx, doc, "", _TOP_KEYS)
-    # Issue 6: `layers = "art.ora"` takes every visible layer of a layered file; [rig] says how
+    # `layers = "art.ora"` takes every visible layer of a layered file; [rig] says how
     # skeletons are made for layers without their own (README, "Layered files and found skeletons").
     rig_doc = _table(ctx, doc, "rig")
     check_rig_table(ctx.fail, rig_doc)

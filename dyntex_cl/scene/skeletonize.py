@@ -83,7 +83,7 @@ RIG_DEFAULTS = {
     "alpha_threshold": 0.5,     # auto skeletons: texels this opaque (relative to the layer's peak) make the shape
 }
 # The ranges of the numeric rig keys; the skeletons they make are then checked by the
-# scene's own ranges (README, "Scene file"). length_exponent within 4 keeps L ** -exponent finite.
+# scene's own ranges (docs/LIMITS.md). length_exponent within 4 keeps L ** -exponent finite.
 RIG_RANGES = {
     "frequency": (1e-3, 1e3, " Hz"), "amplitude": (0.0, 1e6, " px"), "damping_time": (1e-3, 1e4, " s"),
     "lean": (-1e6, 1e6, " px"), "base_excitation": (0.0, 100.0, ""), "reference_length": (1e-3, 1e6, " px"),

@@ -1,4 +1,4 @@
-"""Rig sources: where a layer's skeletons come from, and the step that fetches them (issue 6).
+"""Rig sources: where a layer's skeletons come from, and the step that fetches them.
 
 A layer's skeletons are typed into the scene file, found in its paint (``skeletons = "auto"``, see
 :mod:`dyntex_cl.scene.skeletonize`), read from a drawn SVG rig (``skeletons = "rig.svg"``, see
