@@ -481,7 +481,9 @@ def test_launch_structs_match_their_numpy_dtypes(rt):
         for field in dtype.names:
             lines.append(f"    out[{len(expected)}] = OFFSET({name}, {field});")
             expected.append(dtype.fields[field][1])
-    folder = Path(__file__).resolve().parent.parent / "dyntex_cl" / "dynamics"
+    from dyntex_cl.device.runtime import KERNEL_DIR
+
+    folder = KERNEL_DIR / "dynamics"
     options = [f"-I{folder}"] + [f"-D{k}={v}" for k, v in shared_defines().items()]
     prg = cl.Program(rt.ctx, LAYOUT_SOURCE % "\n".join(lines)).build(options=options)
     out = cl.Buffer(rt.ctx, cl.mem_flags.WRITE_ONLY, 4 * len(expected))
@@ -492,7 +494,9 @@ def test_launch_structs_match_their_numpy_dtypes(rt):
 
 
 def test_the_header_refuses_to_build_without_the_shared_constants(rt):
-    folder = Path(__file__).resolve().parent.parent / "dyntex_cl" / "dynamics"
+    from dyntex_cl.device.runtime import KERNEL_DIR
+
+    folder = KERNEL_DIR / "dynamics"
     defines = shared_defines()
     del defines["NMOM"]
     src = '#include "dynamics.h"\n__kernel void k(__global int *o) { o[0] = NCOEF; }\n'

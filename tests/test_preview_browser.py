@@ -81,8 +81,8 @@ def test_page_plays_the_demo_and_counts_its_rate(page):
     f0 = d.execute_script("return window.preview.frame")
     img = canvas_pixels(d)
     assert img.shape[:2] == (144, 256) and img[..., :3].std() > 5
-    time.sleep(0.5)
-    assert d.execute_script("return window.preview.frame") != f0
+    # the next frames may still be rendering on a loaded machine: wait for playback to move on
+    wait_for(d, f"return window.preview.frame !== {int(f0)}", timeout=30, what="playback moving on")
     d.find_element("id", "play").click()             # pause: the frame stays
     time.sleep(0.3)
     f1 = d.execute_script("return window.preview.frame")

@@ -16,6 +16,14 @@ from conftest import run_cli
 pytest.importorskip("pyopencl")
 
 
+def device_env() -> dict:
+    """The device variables of this process (the suite pins its device): a job that sets them
+    otherwise than the server goes back to its client, so jobs sent by hand carry them too."""
+    from dyntex_cl.app.client import DEVICE_ENV
+
+    return {k: os.environ[k] for k in DEVICE_ENV if k in os.environ}
+
+
 def frames_of(folder: Path) -> dict:
     return {p.name: p.read_bytes() for p in sorted(folder.glob("f.*"))}
 
@@ -171,7 +179,7 @@ def test_lines_after_a_job_are_read_only_as_a_cancel(tiny_scene, tmp_path, serve
     works), the server lives on and renders the next job."""
     out = tmp_path / "long"
     req = {"argv": ["render", str(tiny_scene), "-o", str(out / "f.####.png"), "--frames", "0-2000", "--no-cache"],
-           "cwd": str(tmp_path), "env": {}}
+           "cwd": str(tmp_path), "env": device_env()}
     with connect(server) as s:
         s.sendall(json.dumps(req).encode() + b"\n")
         s.sendall(b'[1]\n5\n"cancel"\n{"cancel": "x"}\nnot json\n{"cancel": null}\n')
@@ -184,7 +192,7 @@ def test_lines_after_a_job_are_read_only_as_a_cancel(tiny_scene, tmp_path, serve
 def test_an_explicit_cancel_stops_the_job(tiny_scene, tmp_path, server):
     out = tmp_path / "long"
     req = {"argv": ["render", str(tiny_scene), "-o", str(out / "f.####.png"), "--frames", "0-2000", "--no-cache"],
-           "cwd": str(tmp_path), "env": {}}
+           "cwd": str(tmp_path), "env": device_env()}
     with connect(server) as s:
         s.sendall(json.dumps(req).encode() + b"\n")
         s.sendall(b'{"cancel": 15}\n')
