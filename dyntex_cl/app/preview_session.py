@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import math
 import re
 from pathlib import Path
 
@@ -39,72 +38,16 @@ def _key_of(message: str, path: Path) -> str:
     return m.group(1) if m else ""
 
 
-_BLOCK_KEYS = ("name", "points", "frequency", "amplitude", "damping_time", "lean", "modes", "parent",
-               "base_excitation")
-
-
-def _blocks_text(doc: dict) -> str | None:
-    """``doc`` with each ``[[layers.skeletons]]`` table one ``key = value`` line per key, in the parser's
-    key order (the form its fast path reads); None when the document has another shape."""
-    import rtoml
-
-    layers = doc.get("layers")
-    if not isinstance(layers, list) or not all(isinstance(lt, dict) for lt in layers):
-        return None
-    parts = [rtoml.dumps({k: v for k, v in doc.items() if k != "layers"})]
-    for lt in layers:
-        sk = lt.get("skeletons")
-        table = {k: v for k, v in lt.items() if k != "skeletons" or not isinstance(sk, list)}
-        if any(isinstance(v, dict) for v in table.values()):
-            return None
-        parts.append("[[layers]]\n" + rtoml.dumps(table))
-        for st in sk if isinstance(sk, list) else ():
-            if not isinstance(st, dict):
-                return None
-            keys = [k for k in _BLOCK_KEYS if k in st] + [k for k in st if k not in _BLOCK_KEYS]
-            parts.append("[[layers.skeletons]]\n" + "".join(_line(k, st[k]) for k in keys))
-    return "\n".join(parts)
-
-
-_PLAIN = re.compile(r'[^"\\\x00-\x1f\x7f]*\Z')
-
-
-def _value_text(v) -> str | None:
-    """A finite number, a plain string or a list of them as TOML; None for anything else."""
-    t = type(v)
-    if t is float:
-        return repr(v) if math.isfinite(v) else None
-    if t is int:
-        return str(v)
-    if t is str:
-        return f'"{v}"' if _PLAIN.match(v) else None
-    if t is list:
-        items = [_value_text(x) for x in v]
-        return None if None in items else "[" + ", ".join(items) + "]"
-    return None
-
-
-def _line(key: str, v) -> str:
-    text = _value_text(v)
-    if text is None:
-        import rtoml
-
-        return rtoml.dumps({key: v})
-    return f"{key} = {text}\n"
-
-
 def _toml_text(doc: dict) -> str:
-    """``doc`` as TOML text that reads back to the same values: one line per skeleton key when it can
-    (the parser reads such blocks fastest), else rtoml's or tomli-w's whole document."""
+    """``doc`` as TOML text that reads back to the same values (rtoml's writer, else tomli-w's)."""
     import rtoml
 
-    for make in (_blocks_text, rtoml.dumps):
-        try:
-            text = make(doc)
-            if text is not None and rtoml.loads(text) == doc:
-                return text
-        except Exception:               # noqa: BLE001 -- any refusal of a fast writer: the careful one
-            pass
+    try:
+        text = rtoml.dumps(doc)
+        if rtoml.loads(text) == doc:
+            return text
+    except Exception:               # noqa: BLE001 -- any refusal of the fast writer: the careful one
+        pass
     import tomli_w
 
     return tomli_w.dumps(doc)
