@@ -6,6 +6,8 @@ grows with, so that a refusal says what to change:
 
 - **wind synthesis** (host): the Fourier method tabulates the wind at every integration node of the
   loop, ``N = loop frames x substeps``, in float64 with FFT scratch, and holds ``F / 2`` harmonics;
+  a table of more than ``wind.BLOCKED_WIND_NODES`` nodes is synthesised by segments, a window of
+  nodes at a time (``dynamics.wind_window_nodes``), and holds a few segments;
 - **dynamics plan** (device): the wind table, the coefficients and checkpoints of every oscillator
   (:func:`dynamics.plan_memory_bytes`), and its work, oscillators x integration steps;
 - **textures** (host and device): texels of each layer's box of non-transparent texels once read
@@ -106,7 +108,8 @@ def estimate(scene, rig=None, *, texels=None, batch_frames: int = 8) -> Estimate
     batch_frames : int
         Frames rendered per device launch.
     """
-    from .dynamics.plan import choose_substeps, plan_memory_bytes
+    from .dynamics.plan import choose_substeps, plan_memory_bytes, wind_window_nodes
+    from .dynamics.wind import WINDOW_HOST_BYTES_PER_NODE, SegmentedSeries, decay_hop, is_blocked, segment_layout
     from .raster.atlas import TEXTURE_FLOAT_BUDGET_BYTES
     from .scene.rig import build_rig
 
@@ -118,16 +121,27 @@ def estimate(scene, rig=None, *, texels=None, batch_frames: int = 8) -> Estimate
     est = Estimate(loop_frames=F, substeps=M, harmonics=K)
     loop = (f"scene.period x scene.fps = {scene.period_s:g} s x {scene.fps:g} = {F:,} loop frames, "
             f"x {M} substeps = {N:,} wind nodes")
-    est.items.append(Item("wind synthesis", f"{loop}; {K:,} harmonics",
-                          host=WIND_HOST_BYTES_PER_NODE * N + WIND_HOST_BYTES_PER_HARMONIC * K))
+    if is_blocked(N):
+        window = wind_window_nodes(scene, rig, M)
+        n_seg, fft_len = segment_layout(N, M, decay_hop(rig, scene.fps, M))
+        K = fft_len // (2 * M)
+        est.harmonics = K
+        est.items.append(Item("wind synthesis", f"{loop}, in {n_seg:,} segments of {fft_len:,}-point FFTs; "
+                              f"windows of {window:,} nodes", host=WINDOW_HOST_BYTES_PER_NODE * window
+                              + 2 * SegmentedSeries.CACHE * 8 * fft_len + WIND_HOST_BYTES_PER_HARMONIC * K))
+        wind_host, table = 16 * window, f"{window:,}-node wind window"
+    else:
+        est.items.append(Item("wind synthesis", f"{loop}; {K:,} harmonics",
+                              host=WIND_HOST_BYTES_PER_NODE * N + WIND_HOST_BYTES_PER_HARMONIC * K))
+        wind_host, table = 16 * N, f"{N:,}-node wind table"
     plan = plan_memory_bytes(scene, frames_per_request=batch_frames, rig=rig)
     osc = sum(rig.max_modes * len(lv) for lv in rig.levels)
     # pass 1 and pass 2 over the loop, and for a child level the base, sum and chained replays
     passes = sum(rig.max_modes * len(lv) * (2 if d == 0 else 8) for d, lv in enumerate(rig.levels))
     est.oscillator_steps = int(passes * N)
     est.items.append(Item("dynamics plan", f"{len(rig.names):,} skeletons, {osc:,} oscillators, "
-                          f"checkpoints of {F:,} loop frames and the {N:,}-node wind table",
-                          host=16 * N, device=plan))
+                          f"checkpoints of {F:,} loop frames and the {table}",
+                          host=wind_host, device=plan))
     if texels is None:
         texels = [layer.width * layer.height for layer in scene.layers]
     total = int(sum(texels))

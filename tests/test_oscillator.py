@@ -123,7 +123,7 @@ class Bank:
         base_dev = self.ro(np.zeros(1, np.float32) if base is None else np.asarray(base, np.float32))
         b = self.bufs
         params = pack(INTEGRATE_PARAMS, s_pad=self.s_pad, table_len=self.table_len, turb=self.turb,
-                      turb_v=self.turb_v, flags=flags, s_total=self.S, n_slots=self.n_slots)
+                      turb_v=self.turb_v, flags=flags, s_total=self.S, n_slots=self.n_slots, tab_off=0)
         bufs = [b["coef"], b["par"], b["shift"], self.ro(np.asarray(drive, np.float32)), b["tab"],
                 self.ro(jobs), self.ro(np.asarray(state_in, np.float32)), state_out, ckpt_dev, base_dev, moments,
                 self.ro(rec_off), self.ro(rec_list), modal, b["skel"], acc, b["slot"]]     # alive until enqueued
@@ -481,7 +481,7 @@ def test_launch_structs_match_their_numpy_dtypes(rt):
         for field in dtype.names:
             lines.append(f"    out[{len(expected)}] = OFFSET({name}, {field});")
             expected.append(dtype.fields[field][1])
-    folder = Path(__file__).resolve().parent.parent / "dyntex_cl" / "dynamics"
+    folder = Path(__file__).resolve().parent.parent / "kernels" / "dynamics"
     options = [f"-I{folder}"] + [f"-D{k}={v}" for k, v in shared_defines().items()]
     prg = cl.Program(rt.ctx, LAYOUT_SOURCE % "\n".join(lines)).build(options=options)
     out = cl.Buffer(rt.ctx, cl.mem_flags.WRITE_ONLY, 4 * len(expected))
@@ -492,7 +492,7 @@ def test_launch_structs_match_their_numpy_dtypes(rt):
 
 
 def test_the_header_refuses_to_build_without_the_shared_constants(rt):
-    folder = Path(__file__).resolve().parent.parent / "dyntex_cl" / "dynamics"
+    folder = Path(__file__).resolve().parent.parent / "kernels" / "dynamics"
     defines = shared_defines()
     del defines["NMOM"]
     src = '#include "dynamics.h"\n__kernel void k(__global int *o) { o[0] = NCOEF; }\n'

@@ -60,7 +60,7 @@ class Motion:
         self.loop_frames, self.substeps = plan.loop_frames, plan.substeps
         self.checkpoint_frames, self.r_max = plan.checkpoint_frames, plan.r_max
         self.windfield = WindField.from_coefficients(plan.wind)
-        self.bank = Bank(runtime, plan.levels, self.windfield.device_table(), turbulence=self.windfield.turbulence,
+        self.bank = Bank(runtime, plan.levels, self.windfield, turbulence=self.windfield.turbulence,
                          cross_turbulence=self.windfield.cross_turbulence, r_max=plan.r_max, substeps=plan.substeps,
                          checkpoint_frames=plan.checkpoint_frames, loop_frames=plan.loop_frames,
                          vec_width=plan.vec_width, s_total=plan.s_total, stream_bytes=stream_bytes)
@@ -104,9 +104,8 @@ class Motion:
         blocks, starts = np.unique(u // K, return_index=True)
         ends = np.append(starts[1:], u.size)
         per_block = bank.chain_block_bytes(len(bank.levels) - 1) if bank.need_chain else 0
-        nb = max(1, bank.stream_bytes // max(per_block, 1))
-        for g0 in range(0, blocks.size, nb):
-            sel = range(g0, min(g0 + nb, blocks.size))
+        for g0, g1 in bank.request_groups(blocks, per_block):
+            sel = range(g0, g1)
             group = [int(blocks[i]) for i in sel]
             rows = [np.stack([u[starts[i]:ends[i]] - blocks[i] * K, np.arange(starts[i], ends[i])], -1) for i in sel]
             n_int = [int(r[-1, 0]) for r in rows]                     # step to the last frame asked for

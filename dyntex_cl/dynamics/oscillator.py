@@ -21,6 +21,7 @@ import numpy as np
 
 from ..device.arrays import data, empty, to_device
 from . import mechanics
+from .wind import WINDOW_HOST_BYTES_PER_NODE
 
 # Rows of the coefficient buffer coef[NCOEF][R_MAX][s_pad]: the step matrix P, the force inputs g0 and g1
 # (component, node), the readouts m (q) and ma (q''), beta, and e_r (the posed tip's displacement per q_r).
@@ -37,7 +38,7 @@ F_WRITE_CKPT, F_WRITE_MOMENTS, F_RECORD_MODAL, F_WRITE_STATE = 1, 2, 4, 8
 _I4, _F4 = np.int32, np.float32
 # The launch-constant structs of dynamics.h, field for field (tests check sizeof and every offset).
 INTEGRATE_PARAMS = np.dtype([("s_pad", _I4), ("table_len", _I4), ("turb", _F4), ("turb_v", _F4), ("flags", _I4),
-                             ("s_total", _I4), ("n_slots", _I4)])
+                             ("s_total", _I4), ("n_slots", _I4), ("tab_off", _I4)])
 BASE_PARAMS = np.dtype([("s_pad", _I4), ("n_child", _I4), ("n_slots", _I4), ("s_pad_prev", _I4),
                         ("write_frame", _I4)])
 PERIODIC_PARAMS = np.dtype([("n", _I4), ("n_shifts", _I4)])
@@ -232,15 +233,16 @@ class Bank:
     ----------
     runtime : dyntex_cl.device.runtime.Runtime
     levels : sequence of Level
-    wind_table : ndarray (N, 4) float32
-        ``wind.WindField.device_table()``.
+    wind : dyntex_cl.dynamics.wind.WindField
+        Its whole ``device_table()`` is uploaded once; a blocked field is uploaded per launch, the
+        window of nodes the launch's jobs read (``WindField.device_window``).
     turbulence, cross_turbulence : float
     r_max, substeps, checkpoint_frames, loop_frames, vec_width, s_total : int
     stream_bytes : int
         Device memory for the streamed per-block buffers of one launch group.
     """
 
-    def __init__(self, runtime, levels, wind_table, *, turbulence: float, cross_turbulence: float, r_max: int,
+    def __init__(self, runtime, levels, wind, *, turbulence: float, cross_turbulence: float, r_max: int,
                  substeps: int, checkpoint_frames: int, loop_frames: int, vec_width: int, s_total: int,
                  stream_bytes: int):
         self.rt = runtime
@@ -250,9 +252,13 @@ class Bank:
         self.stream_bytes = int(stream_bytes)
         self.n_blocks = -(-self.loop_frames // self.checkpoint_frames)
         self.knodes = self.checkpoint_frames * self.substeps + 1
-        self.table_len = int(wind_table.shape[0])
+        self.table_len = int(wind.table_len)
         self.turbulence, self.cross_turbulence = float(turbulence), float(cross_turbulence)
-        self.wind_tab_dev = to_device(runtime, wind_table, np.float32)
+        self.wind = wind if wind.blocked else None
+        self._window = None                                     # (first node, last node, offset, buffer)
+        self.wind_tab_dev = None if wind.blocked else to_device(runtime, wind.device_table(), np.float32)
+        # Streamed bytes per block of a windowed wind (the device rows and their host synthesis).
+        self.wind_block_bytes = self.knodes * (16 + WINDOW_HOST_BYTES_PER_NODE) if wind.blocked else 0
         self._none = empty(runtime, (0,), np.float32)          # an absent buffer (data() gives a placeholder)
         # A base-excited level needs the parent chain's accelerations at every node.
         self.need_chain = any(lv.has_base for lv in self.levels)
@@ -301,15 +307,30 @@ class Bank:
         if rec_off is None:
             rec_off = np.zeros(len(jobs) + 1, np.int32)
             rec_list = np.zeros((1, 2), np.int32)
+        tab_off, wind_tab = self._wind_for(jobs)
         params = pack(INTEGRATE_PARAMS, s_pad=lv.s_pad, table_len=self.table_len, turb=self.turbulence,
-                      turb_v=self.cross_turbulence, flags=flags, s_total=self.s_total, n_slots=max(lv.n_slots, 1))
+                      turb_v=self.cross_turbulence, flags=flags, s_total=self.s_total, n_slots=max(lv.n_slots, 1),
+                      tab_off=tab_off)
         b = self._buf
         self._integrate_kernel(has_base, record_accel)(
             self.rt.queue, (lv.s_pad // self.vec, len(jobs)), self.rt.local_size(2), params,
-            data(dev["coef"]), data(dev["par"]), data(dev["shift"]), data(drive), data(self.wind_tab_dev),
+            data(dev["coef"]), data(dev["par"]), data(dev["shift"]), data(drive), data(wind_tab),
             data(to_device(self.rt, jobs)), b(state_in), b(state_out), b(ckpt), b(base), b(moments),
             data(to_device(self.rt, rec_off, np.int32)), data(to_device(self.rt, rec_list, np.int32)), b(modal),
             data(dev["skel_index"]), b(acc), data(dev["acc_slot"]))
+
+    def _wind_for(self, jobs):
+        """``(offset, buffer)`` of the wind rows the ``jobs`` read: the whole table, or a window of a
+        blocked field (kept while the next launch reads the same nodes)."""
+        if self.wind is None:
+            return 0, self.wind_tab_dev
+        M = self.substeps
+        first, last = int(jobs[:, 0].min()) * M, int((jobs[:, 0] + jobs[:, 1]).max()) * M
+        if self._window is None or self._window[:2] != (first, last):
+            self._window = None                                 # the old rows go before the new ones come
+            offset, tab = self.wind.device_window(first, last)
+            self._window = (first, last, offset, to_device(self.rt, tab, np.float32))
+        return self._window[2], self._window[3]
 
     def periodic_state(self, depth: int, y_end, method: str, n_shifts: int):
         """``x0`` of level ``depth`` from its end state ``y_end`` (periodic.cl: ``closed`` or ``truncated``)."""
@@ -328,10 +349,20 @@ class Bank:
         return min(K, self.loop_frames - b * K)
 
     def block_groups(self, first_block: int, per_block_bytes: int):
-        """Consecutive runs of blocks whose streamed buffers fit ``stream_bytes``."""
-        nb = max(1, self.stream_bytes // max(per_block_bytes, 1))
+        """Consecutive runs of blocks whose streamed buffers (and wind window) fit ``stream_bytes``."""
+        nb = max(1, self.stream_bytes // max(per_block_bytes + self.wind_block_bytes, 1))
         for b0 in range(first_block, self.n_blocks, nb):
             yield list(range(b0, min(b0 + nb, self.n_blocks)))
+
+    def request_groups(self, blocks, per_block_bytes: int):
+        """Index ranges ``(i0, i1)`` of sorted distinct ``blocks`` served by one :meth:`stream` each:
+        at most what fits ``stream_bytes``, and for a windowed wind at most that many blocks apart."""
+        nb = max(1, self.stream_bytes // max(per_block_bytes + self.wind_block_bytes, 1))
+        i0 = 0
+        for i in range(1, len(blocks) + 1):
+            if i == len(blocks) or i - i0 >= nb or (self.wind is not None and blocks[i] - blocks[i0] >= nb):
+                yield i0, i
+                i0 = i
 
     def chain_block_bytes(self, upto: int) -> int:
         """Streamed bytes per block to replay levels below ``upto`` and feed level ``upto``."""

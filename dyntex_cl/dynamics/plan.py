@@ -44,7 +44,7 @@ from ..device.arrays import empty, to_device
 from . import calibration, mechanics
 from .oscillator import (COEF_ROWS, F_WRITE_CKPT, F_WRITE_MOMENTS, F_WRITE_STATE, NCOEF, NMOM, NPAR, PAR_ROWS, Bank,
                          Level, drive_rows, geo_rows, periodic_inverse)
-from .wind import WindCoefficients, WindField, skeleton_normals
+from .wind import WINDOW_HOST_BYTES_PER_NODE, WindCoefficients, WindField, is_blocked, skeleton_normals
 
 DEFAULT_CHECKPOINT_FRAMES = 64
 MIN_SUBSTEPS = 4
@@ -94,11 +94,30 @@ def choose_substeps(rig, fps: float, r_max: int) -> int:
     return int(min(MAX_SUBSTEPS, max(MIN_SUBSTEPS, math.ceil(SAMPLES_PER_PERIOD * f_hi / fps))))
 
 
+def wind_window_nodes(scene, rig, substeps: int, checkpoint_frames: int = DEFAULT_CHECKPOINT_FRAMES,
+                      stream_bytes: int = STREAM_BYTES) -> int:
+    """Nodes of the wind rows on the device at once: the whole table ``F x substeps``, or for a
+    blocked field (``wind.is_blocked``) the largest window a launch reads: a group of blocks
+    (``Bank.block_groups``) and the spread of the skeletons' delays."""
+    n = int(scene.loop_frames) * int(substeps)
+    if not is_blocked(n):
+        return n
+    knodes = checkpoint_frames * substeps + 1
+    group = max(1, stream_bytes // (knodes * (16 + WINDOW_HOST_BYTES_PER_NODE))) * knodes
+    spread = 0
+    if rig.count:
+        theta = np.deg2rad(scene.wind.direction_deg)
+        along = rig.rest_points[rig.offsets[:-1]] @ np.array([np.cos(theta), np.sin(theta)])
+        spread = int(np.ceil(float(along.max() - along.min()) / scene.wind.speed_px_s * scene.fps * substeps)) + 2
+    return int(min(n, group + spread + 1))
+
+
 def plan_memory_bytes(scene, *, frames_per_request: int = 64, checkpoint_frames: int = DEFAULT_CHECKPOINT_FRAMES,
                       vec_width: int = 16, rig=None) -> int:
     """Estimate of the device memory a plan of ``scene`` and its server hold (bytes).
 
-    Counts the per-oscillator coefficients, the wind table, the checkpoints
+    Counts the per-oscillator coefficients, the wind rows on the device (the whole table, or a
+    blocked field's largest window: :func:`wind_window_nodes`), the checkpoints
     (twice over for children while they are planned), the streamed block
     buffers and one request of ``frames_per_request`` frames (modal
     coordinates, points and segment rotations).
@@ -123,7 +142,7 @@ def plan_memory_bytes(scene, *, frames_per_request: int = 64, checkpoint_frames:
     F = scene.loop_frames
     M = choose_substeps(rig, scene.fps, R)
     n_blocks = -(-F // checkpoint_frames)
-    total = F * M * 16                                    # wind table
+    total = wind_window_nodes(scene, rig, M, checkpoint_frames) * 16      # wind table or window
     for d, lv in enumerate(rig.levels):
         s_pad = -(-len(lv) // vec_width) * vec_width
         osc = R * s_pad
@@ -415,7 +434,7 @@ def plan_motion(runtime, scene, rig, *, substeps=None, checkpoint_frames: int = 
     levels = pack_levels(rig, wf, modes, vec, lambda s, mode: _mode_text(scene, rig, s, mode, omega))
     timings["setup"] = time.perf_counter() - t_start
     t0 = time.perf_counter()
-    bank = Bank(runtime, levels, wf.device_table(), turbulence=wf.turbulence, cross_turbulence=wf.cross_turbulence,
+    bank = Bank(runtime, levels, wf, turbulence=wf.turbulence, cross_turbulence=wf.cross_turbulence,
                 r_max=R, substeps=M, checkpoint_frames=checkpoint_frames, loop_frames=scene.loop_frames,
                 vec_width=vec, s_total=rig.count, stream_bytes=stream_bytes)
     timings["build"] = time.perf_counter() - t0

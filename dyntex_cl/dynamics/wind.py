@@ -27,10 +27,21 @@ each at its own constant delay ``(root_s . d) / U_c``.
 
 Random numbers: ``numpy.random.Generator(PCG64(scene.seed))``, phases of ``g``
 first, then of ``h``; the same scene and seed give the same wind everywhere.
+
+**Segmented synthesis** of long loops (:class:`SegmentedSeries`, METHOD.md section 3): a table of
+more than :func:`blocked_threshold` nodes is never held whole. The period of ``N`` nodes is split
+into ``n`` segments of ``H = N / n`` nodes; segment ``c`` is its own random-phase series with the
+same spectrum on the harmonics of its FFT length ``L >= 2 H + 4``, its phases drawn from
+``Generator(PCG64([seed, stream, c]))``, and ``g`` is the power-complementary cross-fade of
+neighbouring segments (``cos^2 + sin^2 = 1`` weights, the Vorbis window, smooth at both ends).
+Segment indices and node times are taken mod ``n`` and ``N``, so ``g`` is exactly ``N``-periodic,
+and any range of nodes is two small FFTs per segment it covers, whatever the loop's length.
 """
 
 from __future__ import annotations
 
+import functools
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +50,34 @@ import numpy as np
 # measurements of atmospheric turbulence put sigma_w / sigma_u near 0.5 close
 # to the ground; we use that ratio.
 VERTICAL_RATIO = 0.5
+# Tables of more nodes than this are synthesised by segments (an (N, 4) float32 table of 2^24
+# nodes is 256 MiB on the device, and the whole-loop inverse FFT needs ~56 bytes per node on the
+# host). DYNTEX_WIND_BLOCKED_NODES overrides it (0 forces the segmented synthesis).
+BLOCKED_WIND_NODES = 1 << 24
+# Nodes per segment of the segmented synthesis (at 30 fps x 4 substeps, 273 s); DYNTEX_WIND_SEGMENT_NODES
+# overrides it.
+SEGMENT_NODES = 1 << 15
+# A segment lasts at least this many of the scene's longest damping times: its line spectrum then
+# has many lines within every resonance, and the response decays within a segment as it would in
+# a continuous spectrum.
+SEGMENT_DECAY_TIMES = 32.0
+# Host bytes per node of a device window while it is made (float64 values, weights and indices).
+WINDOW_HOST_BYTES_PER_NODE = 160
+
+
+def blocked_threshold() -> int:
+    """Tables with more nodes than this use the segmented synthesis."""
+    return int(os.environ.get("DYNTEX_WIND_BLOCKED_NODES", BLOCKED_WIND_NODES))
+
+
+def segment_nodes() -> int:
+    """Nodes per segment of the segmented synthesis (at least 8)."""
+    return max(8, int(os.environ.get("DYNTEX_WIND_SEGMENT_NODES", SEGMENT_NODES)))
+
+
+def is_blocked(table_len: int) -> bool:
+    """Whether a table of ``table_len`` nodes is synthesised by segments."""
+    return int(table_len) > blocked_threshold() and int(table_len) >= 16
 
 
 @dataclass(frozen=True)
@@ -91,6 +130,143 @@ def synthesize(scene) -> tuple:
     return FourierSeries(freq, amp, phase_g), FourierSeries(freq, amp.copy(), phase_h)
 
 
+def segment_layout(table_len: int, substeps: int, min_hop: int = 0) -> tuple:
+    """``(segments, fft_len)`` of the segmented synthesis of a table of ``table_len`` nodes.
+
+    Hops of :func:`segment_nodes` nodes, or ``min_hop`` if longer (:func:`decay_hop`); at least two
+    segments. The FFT length is a power of two of at least ``2 ceil(H) + 4`` nodes (a segment spans
+    ``2 H`` nodes) and ``4 substeps`` (so that it holds a harmonic below ``fps / 2``).
+    """
+    n = max(2, -(-int(table_len) // max(segment_nodes(), int(min_hop))))
+    hop = -(-int(table_len) // n)
+    return n, 1 << int(np.ceil(np.log2(max(2 * hop + 4, 4 * int(substeps)))))
+
+
+def decay_hop(rig, fps: float, substeps: int) -> int:
+    """Nodes of :data:`SEGMENT_DECAY_TIMES` of the rig's longest damping time."""
+    tau = float(np.max(rig.damping_time_s)) if rig.count else 0.0
+    return int(np.ceil(SEGMENT_DECAY_TIMES * tau * fps * substeps)) if np.isfinite(tau) else 0
+
+
+def segment_spectrum(fft_len: int, substeps: int, step_s: float, corner_hz: float):
+    """``(freq_hz, amp)`` of a segment: harmonics ``k / (L h)`` below ``fps / 2``, ``sum amp^2 / 2 = 1``."""
+    k = np.arange(1, int(np.ceil(fft_len / (2.0 * substeps))))
+    freq = k / (fft_len * step_s)
+    power = von_karman(freq, corner_hz)
+    return freq, (np.sqrt(2.0 * power / power.sum()) if k.size else np.zeros(0))
+
+
+@functools.lru_cache(maxsize=4)
+def _hop_weights(segments: int, table_len: int, c: int, lo: int, hi: int) -> tuple:
+    """``(cos a, sin a)`` of the nodes ``lo .. hi - 1`` of hop ``c`` (shared by ``g`` and ``h``)."""
+    t = np.arange(lo, hi, dtype=np.int64)
+    a = 0.5 * np.pi * np.sin(0.5 * np.pi * (t * segments - c * table_len) / table_len) ** 2
+    return np.cos(a), np.sin(a)
+
+
+class SegmentedSeries:
+    """A unit-variance, exactly ``N``-periodic series of cross-faded random-phase segments.
+
+    Parameters
+    ----------
+    seed : int
+        The scene's seed.
+    stream : int
+        0 for the along-wind ``g``, 1 for the cross-wind ``h``.
+    table_len, segments, fft_len : int
+        Nodes of the period ``N``, segments ``n`` and each segment's FFT length ``L``.
+    amp : ndarray (K,)
+        Amplitude of harmonic ``k = 1 .. K`` of ``L`` (:func:`segment_spectrum`).
+
+    Node ``t`` lies at ``u = t n / N - c`` in ``[0, 1)`` of the hop between segments ``c`` and
+    ``c + 1`` (mod ``n``) and takes ``cos(a) s_c + sin(a) s_{c+1}``, ``a = (pi / 2) sin^2(pi u / 2)``;
+    segment ``c`` is read at ``L / 2 + d``, ``d`` the node's signed distance (mod ``N``) from
+    ``floor(c N / n)``.
+    """
+
+    CACHE = 8
+
+    def __init__(self, seed: int, stream: int, table_len: int, segments: int, fft_len: int, amp,
+                 mean: float = 0.0, scale: float = 1.0):
+        self.seed, self.stream = int(seed), int(stream)
+        self.n_nodes, self.segments, self.fft_len = int(table_len), int(segments), int(fft_len)
+        self.amp = np.asarray(amp, np.float64)
+        self.mean, self.scale = float(mean), float(scale)      # the output is (raw - mean) * scale
+        self._cache: dict = {}
+
+    def hop_nodes(self, c: int) -> tuple:
+        """``(first, stop)``: the nodes between segments ``c`` and ``c + 1``, ``c`` in ``[0, n)``."""
+        n, N = self.segments, self.n_nodes
+        return -(-c * N // n), -(-(c + 1) * N // n)
+
+    def span(self, start: int, stop: int) -> np.ndarray:
+        """The series at the consecutive nodes ``start .. stop - 1`` (any integers), float64."""
+        out = np.empty(max(0, int(stop) - int(start)))
+        i, N = 0, self.n_nodes
+        while i < out.size:
+            t = (int(start) + i) % N
+            c = t * self.segments // N
+            hop_lo, hop_hi = self.hop_nodes(c)
+            m = min(out.size - i, hop_hi - t)
+            wc, ws = _hop_weights(self.segments, N, c, hop_lo, hop_hi)
+            a0 = t - hop_lo
+            out[i:i + m] = (wc[a0:a0 + m] * self._slice(c, t, m) + ws[a0:a0 + m] * self._slice(c + 1, t, m)
+                            - self.mean) * self.scale
+            i += m
+        return out
+
+    def _slice(self, c: int, t: int, m: int) -> np.ndarray:
+        n, N = self.segments, self.n_nodes
+        c = int(c) % n
+        d = (t - (c * N) // n + N // 2) % N - N // 2
+        i0 = d + self.fft_len // 2
+        return self.segment(c)[i0:i0 + m]
+
+    def segment(self, c: int) -> np.ndarray:
+        """Segment ``c`` (mod ``n``): ``L`` float64 values of its own random-phase series."""
+        c = int(c) % self.segments
+        seg = self._cache.get(c)
+        if seg is None:
+            rng = np.random.Generator(np.random.PCG64([self.seed, self.stream, c]))
+            phase = rng.uniform(0.0, 2.0 * np.pi, self.amp.size)
+            spec = np.zeros(self.fft_len // 2 + 1, np.complex128)
+            spec[1:self.amp.size + 1] = 0.5 * self.fft_len * self.amp * np.exp(1j * phase)
+            seg = np.fft.irfft(spec, self.fft_len)
+            if len(self._cache) >= self.CACHE:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[c] = seg
+        return seg
+
+    def _read(self, c: int, t: np.ndarray) -> np.ndarray:
+        n, N = self.segments, self.n_nodes
+        c = int(c) % n
+        d = np.mod(t - (c * N) // n + N // 2, N) - N // 2
+        return self.segment(c)[d + self.fft_len // 2]
+
+    def __call__(self, nodes) -> np.ndarray:
+        """The series at integer ``nodes`` (any shape, taken mod ``N``), float64."""
+        t = np.mod(np.asarray(nodes, np.int64), self.n_nodes)
+        pos = t * self.segments
+        c = pos // self.n_nodes
+        a = 0.5 * np.pi * np.sin(0.5 * np.pi * (pos - c * self.n_nodes) / self.n_nodes) ** 2
+        out = np.empty(t.shape)
+        if t.size == 0:
+            return out
+        flat_c, flat_t, flat_a = c.ravel(), t.ravel(), a.ravel()
+        res = out.reshape(-1)
+        order = np.argsort(flat_c, kind="stable")
+        cs, starts = np.unique(flat_c[order], return_index=True)
+        for i, cc in enumerate(cs):
+            sel = order[starts[i]:(starts[i + 1] if i + 1 < cs.size else order.size)]
+            tt, aa = flat_t[sel], flat_a[sel]
+            res[sel] = np.cos(aa) * self._read(cc, tt) + np.sin(aa) * self._read(cc + 1, tt)
+        return (out - self.mean) * self.scale
+
+    def variance(self) -> float:
+        """Time variance of each segment's series (and the mean variance of the cross-fade): 1."""
+        return float((self.amp ** 2).sum() / 2.0)
+
+
 def skeleton_normals(rig) -> np.ndarray:
     """Unit normal of each skeleton: its root-to-tip chord rotated by +90 degrees, (S, 2).
 
@@ -115,6 +291,9 @@ class WindCoefficients:
     ``freq_hz``, ``*_amp``, ``*_phase``: (K,) harmonics; ``direction``, ``across_direction``: (2,);
     ``normal``: (S, 2); ``along``, ``across``, ``delay_s``, ``shift_weight``, ``mean_drag``: (S,)
     float64; ``shift_index``: (S,) int64 (see :class:`WindField` for their meaning and units).
+    ``segments > 0``: the segmented synthesis of ``segments`` segments of FFT length ``fft_len`` from
+    ``seed``; the series' arrays then hold one segment's harmonics and no phases, and ``*_mean``,
+    ``*_scale`` the affine map that gives each series zero mean and unit variance over the nodes.
     """
 
     fps: float
@@ -138,6 +317,13 @@ class WindCoefficients:
     shift_index: np.ndarray
     shift_weight: np.ndarray
     mean_drag: np.ndarray
+    seed: int = 0
+    segments: int = 0
+    fft_len: int = 0
+    g_mean: float = 0.0
+    g_scale: float = 1.0
+    h_mean: float = 0.0
+    h_scale: float = 1.0
 
 
 class WindField:
@@ -153,10 +339,14 @@ class WindField:
 
     Attributes
     ----------
-    g, h : FourierSeries
+    blocked : bool
+        The table has more than :func:`blocked_threshold` nodes: ``g`` and ``h`` are
+        :class:`SegmentedSeries`, evaluated per window of nodes (:meth:`device_window`), and there
+        are no whole tables.
+    g, h : FourierSeries or SegmentedSeries
         Along-wind and cross-wind turbulence (unit variance).
-    g_table, h_table : ndarray (N,)
-        ``g`` and ``h`` at the nodes, float64.
+    g_table, h_table : ndarray (N,) or None
+        ``g`` and ``h`` at the nodes, float64 (None when blocked).
     delay_s : ndarray (S,)
         ``(root . d) / U_c`` of each skeleton.
     shift_index, shift_weight : ndarray (S,)
@@ -179,9 +369,18 @@ class WindField:
         self.corner_hz = w.speed_px_s / (2.0 * np.pi * w.gust_size_px)
         self.direction = np.array([np.cos(theta), np.sin(theta)])
         self.across_direction = np.array([-np.sin(theta), np.cos(theta)])
-        self.g, self.h = synthesize(scene)
-        self.g_table = self._table(self.g)
-        self.h_table = self._table(self.h)
+        self.seed = int(scene.seed)
+        if self.blocked:
+            self.segments, self.fft_len = segment_layout(self.table_len, self.substeps,
+                                                         decay_hop(rig, self.fps, self.substeps))
+            freq, amp = segment_spectrum(self.fft_len, self.substeps, self.step_s, self.corner_hz)
+            self._set_segmented(freq, amp)
+            self._normalise()
+        else:
+            self.segments = self.fft_len = 0
+            self.g, self.h = synthesize(scene)
+            self.g_table = self._table(self.g)
+            self.h_table = self._table(self.h)
 
         roots = rig.rest_points[rig.offsets[:-1]] if rig.count else np.zeros((0, 2))
         self.normal = skeleton_normals(rig)
@@ -192,15 +391,52 @@ class WindField:
         idx = np.floor(pos)
         self.shift_weight = pos - idx
         self.shift_index = np.mod(idx.astype(np.int64), self.table_len)
-        u = 1.0 + self.turbulence * self.g_table
-        v = self.cross_turbulence * self.h_table
-        speed = np.hypot(u, v)
         # The mean over a period of n . |V| V is n . mean(|V| V): a delay only
         # shifts the period. That is exact for whole-step delays; a fractional
         # one smooths g slightly and leaves a tiny constant force, which is
         # still T-periodic and whose static response the lean calibration
         # absorbs (calibration.lean_offsets measures the mean deflection it sets).
-        self.mean_drag = self.along * (speed * u).mean() + self.across * (speed * v).mean()
+        mu, mv = self._mean_drag_parts()
+        self.mean_drag = self.along * mu + self.across * mv
+
+    def _set_segmented(self, freq, amp, norm=(0.0, 1.0, 0.0, 1.0)) -> None:
+        self.g_table = self.h_table = None
+        self._freq = np.asarray(freq, np.float64)
+        self.g = SegmentedSeries(self.seed, 0, self.table_len, self.segments, self.fft_len, amp, *norm[:2])
+        self.h = SegmentedSeries(self.seed, 1, self.table_len, self.segments, self.fft_len, np.array(amp, copy=True),
+                                 *norm[2:])
+
+    def _hops(self):
+        """The nodes of the period by hops of the segments: ``(g, h)`` per hop (blocked fields)."""
+        for c in range(self.segments):
+            lo, hi = self.g.hop_nodes(c)
+            yield self.g.span(lo, hi), self.h.span(lo, hi)
+
+    def _normalise(self) -> None:
+        """Zero mean and unit variance over the nodes, exactly (float64 sums over the period)."""
+        sums = np.zeros(4)
+        for g, h in self._hops():
+            sums += (g.sum(), (g * g).sum(), h.sum(), (h * h).sum())
+        mg, mh = sums[0] / self.table_len, sums[2] / self.table_len
+        for series, mean, sq in ((self.g, mg, sums[1]), (self.h, mh, sums[3])):
+            series.mean = mean
+            series.scale = 1.0 / np.sqrt(max(sq / self.table_len - mean * mean, 1e-300))
+
+    def _mean_drag_parts(self) -> tuple:
+        """Means over the nodes of ``|V| u`` and ``|V| v`` (by segment hops when blocked, in float64)."""
+        if not self.blocked:
+            u = 1.0 + self.turbulence * self.g_table
+            v = self.cross_turbulence * self.h_table
+            speed = np.hypot(u, v)
+            return (speed * u).mean(), (speed * v).mean()
+        su = sv = 0.0
+        for g, h in self._hops():
+            u = 1.0 + self.turbulence * g
+            v = self.cross_turbulence * h
+            speed = np.hypot(u, v)
+            su += float((speed * u).sum())
+            sv += float((speed * v).sum())
+        return su / self.table_len, sv / self.table_len
 
     def _set_grid(self, fps: float, loop_frames: int, substeps: int) -> None:
         self.fps = float(fps)
@@ -209,27 +445,37 @@ class WindField:
         self.table_len = self.loop_frames * self.substeps
         self.period_s = self.loop_frames / self.fps
         self.step_s = 1.0 / (self.fps * self.substeps)
+        self.blocked = is_blocked(self.table_len)
 
     def coefficients(self) -> "WindCoefficients":
         """What defines this field, as plain arrays and numbers (a stored motion plan holds it)."""
         return WindCoefficients(
             fps=self.fps, loop_frames=self.loop_frames, substeps=self.substeps, speed_px_s=float(self.speed_px_s),
             turbulence=float(self.turbulence), cross_turbulence=float(self.cross_turbulence),
-            corner_hz=float(self.corner_hz), freq_hz=self.g.freq_hz, g_amp=self.g.amp, g_phase=self.g.phase,
-            h_amp=self.h.amp, h_phase=self.h.phase, direction=self.direction, across_direction=self.across_direction,
+            corner_hz=float(self.corner_hz), freq_hz=self._freq if self.blocked else self.g.freq_hz, g_amp=self.g.amp,
+            g_phase=np.zeros(0) if self.blocked else self.g.phase, h_amp=self.h.amp,
+            h_phase=np.zeros(0) if self.blocked else self.h.phase, direction=self.direction, across_direction=self.across_direction,
             normal=self.normal, along=self.along, across=self.across, delay_s=self.delay_s,
-            shift_index=self.shift_index, shift_weight=self.shift_weight, mean_drag=self.mean_drag)
+            shift_index=self.shift_index, shift_weight=self.shift_weight, mean_drag=self.mean_drag,
+            seed=self.seed, segments=self.segments, fft_len=self.fft_len,
+            **({"g_mean": self.g.mean, "g_scale": self.g.scale, "h_mean": self.h.mean, "h_scale": self.h.scale}
+               if self.blocked else {}))
 
     @classmethod
     def from_coefficients(cls, c: "WindCoefficients") -> "WindField":
-        """The field of :meth:`coefficients`: the same tables, bit for bit (the same inverse FFT)."""
+        """The field of :meth:`coefficients`: the same tables, bit for bit (the same inverse FFTs)."""
         wf = cls.__new__(cls)
         wf._set_grid(c.fps, c.loop_frames, c.substeps)
+        wf.seed, wf.segments, wf.fft_len = int(c.seed), int(c.segments), int(c.fft_len)
+        wf.blocked = wf.segments > 0
         for name in ("speed_px_s", "turbulence", "cross_turbulence", "corner_hz"):
             setattr(wf, name, getattr(c, name))
         for name in ("direction", "across_direction", "normal", "along", "across", "delay_s", "shift_index",
                      "shift_weight", "mean_drag"):
             setattr(wf, name, np.asarray(getattr(c, name)))
+        if wf.blocked:
+            wf._set_segmented(c.freq_hz, c.g_amp, (c.g_mean, c.g_scale, c.h_mean, c.h_scale))
+            return wf
         wf.g = FourierSeries(np.asarray(c.freq_hz), np.asarray(c.g_amp), np.asarray(c.g_phase))
         wf.h = FourierSeries(np.asarray(c.freq_hz), np.asarray(c.h_amp), np.asarray(c.h_phase))
         wf.g_table = wf._table(wf.g)
@@ -246,12 +492,46 @@ class WindField:
 
     def device_table(self) -> np.ndarray:
         """The (N, 4) float32 table the oscillator kernel reads: ``(g[j-1], g[j], h[j-1], h[j])``."""
+        if self.blocked:
+            g, h = self.g.span(-1, self.table_len), self.h.span(-1, self.table_len)
+            return np.stack([g[:-1], g[1:], h[:-1], h[1:]], -1).astype(np.float32)
         tab = np.empty((self.table_len, 4), np.float32)
         tab[:, 0] = np.roll(self.g_table, 1)
         tab[:, 1] = self.g_table
         tab[:, 2] = np.roll(self.h_table, 1)
         tab[:, 3] = self.h_table
         return tab
+
+    def device_window(self, first_node: int, last_node: int):
+        """``(offset, table)``: the (W, 4) float32 rows every skeleton reads over absolute nodes
+        ``first_node .. last_node`` (both included), row ``i`` holding node ``offset + i`` (mod N)
+        as :meth:`device_table` does; the whole table (offset 0) when that is not longer."""
+        sig = np.mod(self.shift_index + self.table_len // 2, self.table_len) - self.table_len // 2
+        hi, lo = (int(sig.max()), int(sig.min())) if sig.size else (0, 0)
+        width = int(last_node) - int(first_node) + hi - lo + 1
+        if width >= self.table_len:
+            return 0, self.device_table()
+        offset = (int(first_node) - hi) % self.table_len
+        g, h = self.g.span(offset - 1, offset + width), self.h.span(offset - 1, offset + width)
+        tab = np.empty((width, 4), np.float32)
+        tab[:, 0], tab[:, 1], tab[:, 2], tab[:, 3] = g[:-1], g[1:], h[:-1], h[1:]
+        return offset, tab
+
+    def series_at(self, which: str, nodes) -> np.ndarray:
+        """``g`` (``which == "g"``) or ``h`` at integer ``nodes`` (taken mod N), float64."""
+        if not self.blocked:
+            table = self.g_table if which == "g" else self.h_table
+            return table[np.mod(np.asarray(nodes, np.int64), self.table_len)]
+        return (self.g if which == "g" else self.h)(nodes)
+
+    def sample_series(self, which: str, nodes, skeletons=None) -> np.ndarray:
+        """:meth:`sample` of ``g`` or ``h`` (``which``), from the tables or the segments."""
+        if not self.blocked:
+            return self.sample(self.g_table if which == "g" else self.h_table, nodes, skeletons)
+        sk = np.arange(self.shift_index.size) if skeletons is None else np.asarray(skeletons)
+        j = np.asarray(nodes, np.int64)[:, None] - self.shift_index[sk][None, :]
+        w = self.shift_weight[sk][None, :]
+        return w * self.series_at(which, j - 1) + (1.0 - w) * self.series_at(which, j)
 
     def sample(self, table: np.ndarray, nodes, skeletons=None) -> np.ndarray:
         """``table`` as skeletons see it at absolute ``nodes``: (len(nodes), S) float64.
@@ -270,12 +550,12 @@ class WindField:
         A float64 reference of what the oscillator kernel computes.
         """
         sk = np.arange(self.shift_index.size) if skeletons is None else np.asarray(skeletons)
-        u = 1.0 + self.turbulence * self.sample(self.g_table, nodes, sk)
-        v = self.cross_turbulence * self.sample(self.h_table, nodes, sk)
+        u = 1.0 + self.turbulence * self.sample_series("g", nodes, sk)
+        v = self.cross_turbulence * self.sample_series("h", nodes, sk)
         return np.hypot(u, v) * (u * self.along[sk] + v * self.across[sk]) - self.mean_drag[sk]
 
     def root_speed(self, frames) -> np.ndarray:
         """Along-wind speed ``U (1 + I g)`` at each root for absolute ``frames``: (F, S) float32."""
         loop = np.mod(np.asarray(frames, np.int64), self.loop_frames)
-        g = self.sample(self.g_table, loop * self.substeps)
+        g = self.sample_series("g", loop * self.substeps)
         return (self.speed_px_s * (1.0 + self.turbulence * g)).astype(np.float32)

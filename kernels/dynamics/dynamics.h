@@ -37,6 +37,7 @@ typedef struct {
     int flags;          /* F_* outputs of this launch */
     int s_total;        /* skeletons of the scene: the modal output's row length */
     int n_slots;        /* parent slots of this level in the acc buffer (at least 1) */
+    int tab_off;        /* node of wind_tab's row 0 (mod table_len): 0 for a whole table, else a window's */
 } dt_integrate_params;
 
 /* base_excitation (oscillator.cl) */

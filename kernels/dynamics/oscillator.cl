@@ -29,8 +29,10 @@
  *   par       [NPAR][s_pad]           P_WEIGHT, P_ALONG (n.d), P_ACROSS (n.d_perp), P_MEAN
  *   shift     [s_pad] int             delay in whole steps, 0 <= shift < table_len
  *   drive     [3 + R_MAX][s_pad]      gw, gb, out_gain, qbar[r] (px)
- *   wind_tab  [table_len] float4      (g[j-1], g[j], h[j-1], h[j]), node j at t = j h;
- *                                     table_len = F * SUBSTEPS, jobs lie within frames [0, F]
+ *   wind_tab  [W] float4              (g[j-1], g[j], h[j-1], h[j]), node j = p.tab_off + row
+ *                                     (mod table_len) at t = j h; table_len = F * SUBSTEPS, jobs
+ *                                     lie within frames [0, F]; W = table_len with tab_off = 0, or
+ *                                     a window holding every node the launch's jobs read
  *   jobs      [n_jobs][4] int         first frame (a multiple of CKPT_FRAMES), frames to
  *                                     step, source checkpoint (-1: state_in), first buffer block
  *   state_in, state_out [2][R_MAX][s_pad]   y (px)
@@ -216,6 +218,8 @@ __kernel void integrate(const dt_integrate_params p, __global const float *coef,
             j = (intV)(frame * SUBSTEPS) - shift_v;                 /* in (-table_len, table_len] */
             j = j < 0 ? j + table_len : j;
             j = j >= table_len ? j - table_len : j;
+            j -= p.tab_off;                                         /* the row of the window */
+            j = j < 0 ? j + table_len : j;
             fk = gw * wind_drag(j, wind_tab, weight, along, across, mean, turb, turb_v);
 #if HAS_BASE
             fk += gb * LDV(base + ((size_t)blk * KNODES) * s_pad + s0);
