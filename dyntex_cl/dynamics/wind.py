@@ -45,6 +45,7 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
 
 # Intensity of the cross-wind component relative to the along-wind one. Field
 # measurements of atmospheric turbulence put sigma_w / sigma_u near 0.5 close
@@ -158,9 +159,10 @@ def segment_spectrum(fft_len: int, substeps: int, step_s: float, corner_hz: floa
 
 @functools.lru_cache(maxsize=4)
 def _hop_weights(segments: int, table_len: int, c: int, lo: int, hi: int) -> tuple:
-    """``(cos a, sin a)`` of the nodes ``lo .. hi - 1`` of hop ``c`` (shared by ``g`` and ``h``)."""
+    """``(cos a, sin a)`` of the nodes ``lo .. hi - 1`` of hop ``c`` (shared by ``g`` and ``h``; float32)."""
     t = np.arange(lo, hi, dtype=np.int64)
-    a = 0.5 * np.pi * np.sin(0.5 * np.pi * (t * segments - c * table_len) / table_len) ** 2
+    u = ((t * segments - c * table_len) / table_len).astype(np.float32)
+    a = np.float32(0.5 * np.pi) * np.sin(np.float32(0.5 * np.pi) * u) ** 2
     return np.cos(a), np.sin(a)
 
 
@@ -192,6 +194,7 @@ class SegmentedSeries:
         self.n_nodes, self.segments, self.fft_len = int(table_len), int(segments), int(fft_len)
         self.amp = np.asarray(amp, np.float64)
         self.mean, self.scale = float(mean), float(scale)      # the output is (raw - mean) * scale
+        self._amp32 = (0.5 * self.fft_len * self.amp).astype(np.float32)
         self._cache: dict = {}
 
     def hop_nodes(self, c: int) -> tuple:
@@ -223,15 +226,18 @@ class SegmentedSeries:
         return self.segment(c)[i0:i0 + m]
 
     def segment(self, c: int) -> np.ndarray:
-        """Segment ``c`` (mod ``n``): ``L`` float64 values of its own random-phase series."""
+        """Segment ``c`` (mod ``n``): ``L`` values of its own random-phase series (a float32 FFT, as
+        the device reads float32; the cross-fade and the sums over the period are float64)."""
         c = int(c) % self.segments
         seg = self._cache.get(c)
         if seg is None:
             rng = np.random.Generator(np.random.PCG64([self.seed, self.stream, c]))
             phase = rng.uniform(0.0, 2.0 * np.pi, self.amp.size)
-            spec = np.zeros(self.fft_len // 2 + 1, np.complex128)
-            spec[1:self.amp.size + 1] = 0.5 * self.fft_len * self.amp * np.exp(1j * phase)
-            seg = np.fft.irfft(spec, self.fft_len)
+            spec = np.zeros(self.fft_len // 2 + 1, np.complex64)
+            phase32, amp32 = phase.astype(np.float32), self._amp32
+            spec.real[1:self.amp.size + 1] = amp32 * np.cos(phase32)
+            spec.imag[1:self.amp.size + 1] = amp32 * np.sin(phase32)
+            seg = scipy.fft.irfft(spec, self.fft_len).astype(np.float64)
             if len(self._cache) >= self.CACHE:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[c] = seg
@@ -246,21 +252,21 @@ class SegmentedSeries:
     def __call__(self, nodes) -> np.ndarray:
         """The series at integer ``nodes`` (any shape, taken mod ``N``), float64."""
         t = np.mod(np.asarray(nodes, np.int64), self.n_nodes)
-        pos = t * self.segments
-        c = pos // self.n_nodes
-        a = 0.5 * np.pi * np.sin(0.5 * np.pi * (pos - c * self.n_nodes) / self.n_nodes) ** 2
+        c = t * self.segments // self.n_nodes
         out = np.empty(t.shape)
         if t.size == 0:
             return out
-        flat_c, flat_t, flat_a = c.ravel(), t.ravel(), a.ravel()
+        flat_c, flat_t = c.ravel(), t.ravel()
         res = out.reshape(-1)
         order = np.argsort(flat_c, kind="stable")
         cs, starts = np.unique(flat_c[order], return_index=True)
         for i, cc in enumerate(cs):
             sel = order[starts[i]:(starts[i + 1] if i + 1 < cs.size else order.size)]
-            tt, aa = flat_t[sel], flat_a[sel]
-            res[sel] = np.cos(aa) * self._read(cc, tt) + np.sin(aa) * self._read(cc + 1, tt)
-        return (out - self.mean) * self.scale
+            lo, hi = self.hop_nodes(int(cc))
+            wc, ws = _hop_weights(self.segments, self.n_nodes, int(cc), lo, hi)     # the same weights as span
+            tt = flat_t[sel]
+            res[sel] = (wc[tt - lo] * self._read(cc, tt) + ws[tt - lo] * self._read(cc + 1, tt) - self.mean) * self.scale
+        return out
 
     def variance(self) -> float:
         """Time variance of each segment's series (and the mean variance of the cross-fade): 1."""
@@ -419,8 +425,8 @@ class WindField:
             sums += (g.sum(), (g * g).sum(), h.sum(), (h * h).sum())
         mg, mh = sums[0] / self.table_len, sums[2] / self.table_len
         for series, mean, sq in ((self.g, mg, sums[1]), (self.h, mh, sums[3])):
-            series.mean = mean
-            series.scale = 1.0 / np.sqrt(max(sq / self.table_len - mean * mean, 1e-300))
+            series.mean = float(mean)
+            series.scale = float(1.0 / np.sqrt(max(sq / self.table_len - mean * mean, 1e-300)))
 
     def _mean_drag_parts(self) -> tuple:
         """Means over the nodes of ``|V| u`` and ``|V| v`` (by segment hops when blocked, in float64)."""
