@@ -108,7 +108,7 @@ def estimate(scene, rig=None, *, texels=None, batch_frames: int = 8) -> Estimate
     batch_frames : int
         Frames rendered per device launch.
     """
-    from .dynamics.plan import choose_substeps, plan_memory_bytes, wind_window_nodes
+    from .dynamics.plan import DEFAULT_CHECKPOINT_FRAMES, choose_substeps, plan_memory_bytes, wind_window_nodes
     from .dynamics.wind import WINDOW_HOST_BYTES_PER_NODE, SegmentedSeries, decay_hop, is_blocked, segment_layout
     from .raster.atlas import TEXTURE_FLOAT_BUDGET_BYTES
     from .scene.rig import build_rig
@@ -140,7 +140,8 @@ def estimate(scene, rig=None, *, texels=None, batch_frames: int = 8) -> Estimate
     passes = sum(rig.max_modes * len(lv) * (2 if d == 0 else 8) for d, lv in enumerate(rig.levels))
     est.oscillator_steps = int(passes * N)
     est.items.append(Item("dynamics plan", f"{len(rig.names):,} skeletons, {osc:,} oscillators, "
-                          f"checkpoints of {F:,} loop frames and the {table}",
+                          f"checkpoints every {DEFAULT_CHECKPOINT_FRAMES} of scene.period x scene.fps = {scene.period_s:g} s x "
+                          f"{scene.fps:g} = {F:,} loop frames and the {table}",
                           host=wind_host, device=plan))
     if texels is None:
         texels = [layer.width * layer.height for layer in scene.layers]

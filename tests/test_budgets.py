@@ -55,10 +55,11 @@ def test_budget_refusal_names_key_figure_and_option(tmp_path):
     sc = load_scene(long_loop(tmp_path))
     est = budget.estimate(sc)
     with pytest.raises(InputError) as info:
-        budget.check(est, max_memory="1G")
+        budget.check(est, max_memory="256M")
     msg = str(info.value)
     assert "scene.period x scene.fps = 1e+06 s x 30 = 30,000,000 loop frames" in msg
-    assert "wind synthesis needs ~" in msg and "GiB" in msg and "--max-memory" in msg
+    # the wind is synthesised by segments: the checkpoints are what grows with the loop
+    assert "dynamics plan needs ~" in msg and "GiB of device memory" in msg and "--max-memory" in msg
     budget.check(est, max_memory="1T")                      # raised: passes
 
 
@@ -67,18 +68,18 @@ def test_check_prints_estimates_and_refuses_a_huge_loop(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "wind synthesis: host" in p.stdout and "dynamics plan: host" in p.stdout and "texels after cropping" in p.stdout
     scene = long_loop(tmp_path / "big")
-    p = run_cli("check", scene, "--max-memory", "2G")
+    p = run_cli("check", scene, "--max-memory", "256M")
     assert p.returncode == 2 and "Traceback" not in p.stderr and "valid" not in p.stdout.splitlines()[-1:]
-    assert "30,000,000 loop frames" in p.stderr and "the budget is 2.00 GiB (--max-memory)" in p.stderr
+    assert "30,000,000 loop frames" in p.stderr and "the budget is 0.25 GiB (--max-memory)" in p.stderr
 
 
 def test_render_and_simulate_refuse_before_any_work(tmp_path):
     scene = long_loop(tmp_path)
     out = tmp_path / "out"
-    p = run_cli("render", scene, "-o", out / "f.####.png", "--frames", "0", "--max-memory", "1G", timeout=60)
+    p = run_cli("render", scene, "-o", out / "f.####.png", "--frames", "0", "--max-memory", "256M", timeout=60)
     assert p.returncode == 2 and "30,000,000 loop frames" in p.stderr, p.stderr
     assert not out.exists()
-    p = run_cli("simulate", scene, "-o", out / "m.npz", "--max-memory", "1G", timeout=60)
+    p = run_cli("simulate", scene, "-o", out / "m.npz", "--max-memory", "256M", timeout=60)
     assert p.returncode == 2 and "30,000,000 loop frames" in p.stderr
     assert not out.exists()
     p = run_cli("check", scene, "--max-memory", "lots")
