@@ -5,8 +5,9 @@ frames without replaying the frames before them: a frame is integrated from the 
 before it, always that one, with the same operations whatever else is asked for, so that a frame's
 value never depends on which other frames are requested (any chunking gives the same bits).
 
-Memory is ``O(S R F / K)`` for the checkpoints and ``O(chunk)`` for everything else: requests
-stream through blocks of frames. The pose is the next stage's (``pose.Poser.points_dev(motion,
+Memory is ``O(S R F / K)`` for the checkpoints, ``O(F x substeps)`` for a whole wind table (loops
+up to ``wind.BLOCKED_WIND_NODES`` nodes; a longer loop's wind is made per window of the nodes a
+request reads) and ``O(chunk)`` for everything else: requests stream through blocks of frames. The pose is the next stage's (``pose.Poser.points_dev(motion,
 frames)``); this module does not know it.
 
 Examples
