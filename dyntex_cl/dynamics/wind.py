@@ -57,7 +57,7 @@ VERTICAL_RATIO = 0.5
 BLOCKED_WIND_NODES = 1 << 24
 # Nodes per segment of the segmented synthesis (at 30 fps x 4 substeps, 273 s); DYNTEX_WIND_SEGMENT_NODES
 # overrides it.
-SEGMENT_NODES = 1 << 15
+SEGMENT_NODES = (1 << 15) - 4          # 2 H + 4 <= 2^16: segments of 65,536-point FFTs
 # A segment lasts at least this many of the scene's longest damping times: its line spectrum then
 # has many lines within every resonance, and the response decays within a segment as it would in
 # a continuous spectrum.
@@ -158,10 +158,9 @@ def segment_spectrum(fft_len: int, substeps: int, step_s: float, corner_hz: floa
 
 
 @functools.lru_cache(maxsize=4)
-def _hop_weights(segments: int, table_len: int, c: int, lo: int, hi: int) -> tuple:
-    """``(cos a, sin a)`` of the nodes ``lo .. hi - 1`` of hop ``c`` (shared by ``g`` and ``h``; float32)."""
-    t = np.arange(lo, hi, dtype=np.int64)
-    u = ((t * segments - c * table_len) / table_len).astype(np.float32)
+def _hop_weights(length: int) -> tuple:
+    """``(cos a, sin a)`` of the nodes of a hop of ``length`` nodes (two lengths occur; float32)."""
+    u = (np.arange(length) / length).astype(np.float32)
     a = np.float32(0.5 * np.pi) * np.sin(np.float32(0.5 * np.pi) * u) ** 2
     return np.cos(a), np.sin(a)
 
@@ -180,10 +179,10 @@ class SegmentedSeries:
     amp : ndarray (K,)
         Amplitude of harmonic ``k = 1 .. K`` of ``L`` (:func:`segment_spectrum`).
 
-    Node ``t`` lies at ``u = t n / N - c`` in ``[0, 1)`` of the hop between segments ``c`` and
-    ``c + 1`` (mod ``n``) and takes ``cos(a) s_c + sin(a) s_{c+1}``, ``a = (pi / 2) sin^2(pi u / 2)``;
-    segment ``c`` is read at ``L / 2 + d``, ``d`` the node's signed distance (mod ``N``) from
-    ``floor(c N / n)``.
+    Hop ``c`` holds the nodes ``ceil(c N / n) .. ceil((c + 1) N / n) - 1``; its node ``t`` lies at
+    ``u = (t - ceil(c N / n)) / length`` in ``[0, 1)`` and takes ``cos(a) s_c + sin(a) s_{c+1}``
+    (segments mod ``n``), ``a = (pi / 2) sin^2(pi u / 2)``; segment ``c`` is read at ``L / 2 + d``,
+    ``d`` the node's signed distance (mod ``N``) from ``ceil(c N / n)``.
     """
 
     CACHE = 8
@@ -211,7 +210,7 @@ class SegmentedSeries:
             c = t * self.segments // N
             hop_lo, hop_hi = self.hop_nodes(c)
             m = min(out.size - i, hop_hi - t)
-            wc, ws = _hop_weights(self.segments, N, c, hop_lo, hop_hi)
+            wc, ws = _hop_weights(hop_hi - hop_lo)
             a0 = t - hop_lo
             out[i:i + m] = (wc[a0:a0 + m] * self._slice(c, t, m) + ws[a0:a0 + m] * self._slice(c + 1, t, m)
                             - self.mean) * self.scale
@@ -221,7 +220,7 @@ class SegmentedSeries:
     def _slice(self, c: int, t: int, m: int) -> np.ndarray:
         n, N = self.segments, self.n_nodes
         c = int(c) % n
-        d = (t - (c * N) // n + N // 2) % N - N // 2
+        d = (t + (-c * N) // n + N // 2) % N - N // 2
         i0 = d + self.fft_len // 2
         return self.segment(c)[i0:i0 + m]
 
@@ -246,7 +245,7 @@ class SegmentedSeries:
     def _read(self, c: int, t: np.ndarray) -> np.ndarray:
         n, N = self.segments, self.n_nodes
         c = int(c) % n
-        d = np.mod(t - (c * N) // n + N // 2, N) - N // 2
+        d = np.mod(t + (-c * N) // n + N // 2, N) - N // 2
         return self.segment(c)[d + self.fft_len // 2]
 
     def __call__(self, nodes) -> np.ndarray:
@@ -263,7 +262,7 @@ class SegmentedSeries:
         for i, cc in enumerate(cs):
             sel = order[starts[i]:(starts[i + 1] if i + 1 < cs.size else order.size)]
             lo, hi = self.hop_nodes(int(cc))
-            wc, ws = _hop_weights(self.segments, self.n_nodes, int(cc), lo, hi)     # the same weights as span
+            wc, ws = _hop_weights(hi - lo)                                # the same weights as span
             tt = flat_t[sel]
             res[sel] = (wc[tt - lo] * self._read(cc, tt) + ws[tt - lo] * self._read(cc + 1, tt) - self.mean) * self.scale
         return out
