@@ -178,7 +178,7 @@ def test_memory_estimate_of_a_million_second_loop_is_under_2_gb(tmp_path):
 FRAME0 = """
 import resource, subprocess, sys
 res = subprocess.run([sys.executable, "-m", "dyntex_cl", "render", {scene!r}, "-o", {out!r}, "--frames", "0",
-                      "--quiet"], capture_output=True, text=True)
+                      "--quiet", "--no-cache"], capture_output=True, text=True)
 sys.stderr.write(res.stderr)
 print(res.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024)
 """
@@ -186,7 +186,8 @@ print(res.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1
 
 @pytest.mark.slow
 def test_frame_0_of_a_million_second_loop_renders_in_under_2_gb(tmp_path):
-    """12 fps x 10^6 s = 1.2e7 frames, 4.8e7 wind nodes: about a minute on two cores."""
+    """12 fps x 10^6 s = 1.2e7 frames, 4.8e7 wind nodes, planned (no prepared-rig cache) and rendered:
+    about 40 s on two cores."""
     scene = long_loop(tmp_path, fps=12)
     out = tmp_path / "out" / "f.####.png"
     script = FRAME0.format(scene=str(scene), out=str(out))
