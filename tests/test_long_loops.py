@@ -94,7 +94,7 @@ def test_device_window_rows_are_the_table_rows(forced, tmp_path, first, last):
     N, table = wf.table_len, wf.device_table()
     off, rows = wf.device_window(first, last)
     assert rows.shape[0] < N
-    for shift in wf.shift_index:
+    for shift in list(wf.shift_index) + [0]:                     # 0: the padding lanes of a level
         j = np.mod(np.arange(first, last + 1) - shift, N)
         assert np.array_equal(rows[np.mod(j - off, N)], table[j])
 
@@ -130,6 +130,7 @@ def test_the_loop_closes_and_the_seam_is_an_ordinary_step(resonant):
     cache, motion = resonant
     F = motion.loop_frames
     for x0, y_end in motion.period_closure():
+        assert np.isfinite(x0).all() and np.isfinite(y_end).all()            # padding lanes included
         scale = np.abs(x0).max()
         err = np.abs(y_end - x0).max()
         assert err < F * motion.substeps * 16 * 2.0 ** -24 * scale, f"x(T) - x0 = {err:.3g}"
@@ -197,3 +198,17 @@ def test_frame_0_of_a_million_second_loop_renders_in_under_2_gb(tmp_path):
     assert rc == "0", res.stderr
     assert (tmp_path / "out" / "f.0000.png").is_file()
     assert int(peak) < 2 * GIB, f"peak resident memory {int(peak) / GIB:.2f} GiB"
+
+
+def test_a_stored_plan_serves_the_same_frames(rt, resonant):
+    """The segmented wind is stored as its seed, layout and normalisation (MotionPlan.to_arrays) and
+    rebuilt bit for bit: the frames served from the stored plan are the planner's."""
+    from dyntex_cl.dynamics.plan import MotionPlan
+
+    _, motion = resonant
+    arrays, fields = motion.plan.to_arrays()
+    assert fields["wind"]["segments"] == motion.windfield.segments and arrays["wind.g_phase"].size == 0
+    served = Motion(rt, motion.rig, MotionPlan.from_arrays(arrays, fields))
+    frames = np.array([0, 1, 4000, motion.loop_frames - 1])
+    assert np.array_equal(served.modal(frames), motion.modal(frames))
+    assert np.array_equal(served.wind(frames), motion.wind(frames))

@@ -108,7 +108,8 @@ def wind_window_nodes(scene, rig, substeps: int, checkpoint_frames: int = DEFAUL
     if rig.count:
         theta = np.deg2rad(scene.wind.direction_deg)
         along = rig.rest_points[rig.offsets[:-1]] @ np.array([np.cos(theta), np.sin(theta)])
-        spread = int(np.ceil(float(along.max() - along.min()) / scene.wind.speed_px_s * scene.fps * substeps)) + 2
+        span = max(float(along.max()), 0.0) - min(float(along.min()), 0.0)      # delay 0 too (padding lanes)
+        spread = int(np.ceil(span / scene.wind.speed_px_s * scene.fps * substeps)) + 2
     return int(min(n, group + spread + 1))
 
 

@@ -508,11 +508,13 @@ class WindField:
         return tab
 
     def device_window(self, first_node: int, last_node: int):
-        """``(offset, table)``: the (W, 4) float32 rows every skeleton reads over absolute nodes
-        ``first_node .. last_node`` (both included), row ``i`` holding node ``offset + i`` (mod N)
-        as :meth:`device_table` does; the whole table (offset 0) when that is not longer."""
+        """``(offset, table)``: the (W, 4) float32 rows every skeleton (and every padding lane, shift 0)
+        reads over absolute nodes ``first_node .. last_node`` (both included), row ``i`` holding node
+        ``offset + i`` (mod N) as :meth:`device_table` does; the whole table (offset 0) when that is
+        not longer."""
+        # signed delays in steps; 0 too: the padding lanes of a level read with shift 0
         sig = np.mod(self.shift_index + self.table_len // 2, self.table_len) - self.table_len // 2
-        hi, lo = (int(sig.max()), int(sig.min())) if sig.size else (0, 0)
+        hi, lo = max(int(sig.max(initial=0)), 0), min(int(sig.min(initial=0)), 0)
         width = int(last_node) - int(first_node) + hi - lo + 1
         if width >= self.table_len:
             return 0, self.device_table()
