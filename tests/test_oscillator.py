@@ -123,7 +123,7 @@ class Bank:
         base_dev = self.ro(np.zeros(1, np.float32) if base is None else np.asarray(base, np.float32))
         b = self.bufs
         params = pack(INTEGRATE_PARAMS, s_pad=self.s_pad, table_len=self.table_len, turb=self.turb,
-                      turb_v=self.turb_v, flags=flags, s_total=self.S, n_slots=self.n_slots)
+                      turb_v=self.turb_v, flags=flags, s_total=self.S, n_slots=self.n_slots, tab_off=0)
         bufs = [b["coef"], b["par"], b["shift"], self.ro(np.asarray(drive, np.float32)), b["tab"],
                 self.ro(jobs), self.ro(np.asarray(state_in, np.float32)), state_out, ckpt_dev, base_dev, moments,
                 self.ro(rec_off), self.ro(rec_list), modal, b["skel"], acc, b["slot"]]     # alive until enqueued
