@@ -1,4 +1,4 @@
-"""Memory and work budgets, estimated from the scene before any work starts (issue 9).
+"""Memory and work budgets, estimated from the scene before any work starts.
 
 One estimator, :func:`estimate`, serves ``dyntex check`` (which prints it), ``render`` and
 ``simulate`` (which refuse, exit 2, what exceeds a budget). Each figure names the scene keys it

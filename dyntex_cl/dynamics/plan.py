@@ -191,7 +191,7 @@ def check_plan(scene, rig=None) -> None:
     if not finite.all():
         i = int(np.flatnonzero(~finite)[0])
         raise InputError(f"{_mode_text(scene, rig, i // R, i % R, omega)}: its step coefficients overflow float32; "
-                         "expected a frequency and damping_time within the ranges of the README")
+                         "expected a frequency and damping_time within the ranges of docs/LIMITS.md")
     P32 = coef[:4].T.reshape(-1, 2, 2)
     periodic_inverse(P32, scene.loop_frames * M, kept.ravel(), lambda i: _mode_text(scene, rig, i // R, i % R, omega))
 
