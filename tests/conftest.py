@@ -170,3 +170,19 @@ def run_cli(*args, cwd=None, timeout=300, env=None, check=False):
     if check and proc.returncode != 0:
         raise AssertionError(f"dyntex {' '.join(map(str, args))} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+def frames_of(folder: Path) -> dict:
+    """Every frame file ``f.*`` of ``folder``, by name: its bytes."""
+    return {p.name: p.read_bytes() for p in sorted(folder.glob("f.*"))}
+
+
+@pytest.fixture
+def server(tmp_path):
+    """A detached ``dyntex serve`` on a socket in ``tmp_path``; stopped after the test."""
+    sock = tmp_path / "s" / "dyntex.sock"
+    sock.parent.mkdir()
+    proc = run_cli("serve", "--socket", sock, "--detach", "--idle-timeout", "300")
+    assert proc.returncode == 0 and "dyntex server on" in proc.stdout, proc.stderr
+    yield sock
+    run_cli("serve", "--socket", sock, "--stop")

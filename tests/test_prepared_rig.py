@@ -14,14 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_cli, write_tiny_scene
+from conftest import frames_of, run_cli, write_tiny_scene
 from dyntex_cl.io.prepared import CorruptEntry, RigStore, flatten, unflatten
 from dyntex_cl.pipeline import PreparedRig, prepare
 from dyntex_cl.scene.parse import load_scene
-
-
-def frames_of(folder: Path) -> dict:
-    return {p.name: p.read_bytes() for p in sorted(folder.glob("f.*"))}
 
 
 def render(scene, out, store, *extra):

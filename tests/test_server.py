@@ -12,23 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli
+from conftest import frames_of, run_cli
 
 pytest.importorskip("pyopencl")
-
-
-def frames_of(folder: Path) -> dict:
-    return {p.name: p.read_bytes() for p in sorted(folder.glob("f.*"))}
-
-
-@pytest.fixture
-def server(tmp_path):
-    sock = tmp_path / "s" / "dyntex.sock"
-    sock.parent.mkdir()
-    proc = run_cli("serve", "--socket", sock, "--detach", "--idle-timeout", "300")
-    assert proc.returncode == 0 and "dyntex server on" in proc.stdout, proc.stderr
-    yield sock
-    run_cli("serve", "--socket", sock, "--stop")
 
 
 def test_a_served_render_writes_the_files_a_local_render_writes(tiny_scene, tmp_path, server):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli
+from conftest import frames_of, run_cli
 
 pytest.importorskip("pyopencl")
 
@@ -22,20 +22,6 @@ def device_env() -> dict:
     from dyntex_cl.app.client import DEVICE_ENV
 
     return {k: os.environ[k] for k in DEVICE_ENV if k in os.environ}
-
-
-def frames_of(folder: Path) -> dict:
-    return {p.name: p.read_bytes() for p in sorted(folder.glob("f.*"))}
-
-
-@pytest.fixture
-def server(tmp_path):
-    sock = tmp_path / "s" / "dyntex.sock"
-    sock.parent.mkdir()
-    proc = run_cli("serve", "--socket", sock, "--detach", "--idle-timeout", "300")
-    assert proc.returncode == 0 and "dyntex server on" in proc.stdout, proc.stderr
-    yield sock
-    run_cli("serve", "--socket", sock, "--stop")
 
 
 def connect(path: Path) -> socket.socket:

@@ -14,15 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli, write_tiny_scene
+from conftest import frames_of, run_cli, write_tiny_scene
 
 pytest.importorskip("pyopencl")
 
 DAY = 86400
-
-
-def frames_of(folder: Path) -> dict:
-    return {p.name: p.read_bytes() for p in sorted(folder.glob("f.*"))}
 
 
 def render(scene, out: Path, store: Path | None, timeout=120):
