@@ -38,7 +38,8 @@ P.patch(body).then((r) => {
   const t1 = performance.now(), rev = r.data.revision;
   const poll = () => {
     if (P.shownRev >= rev) done({ patch_ms: t1 - t0, shown_ms: performance.now() - t0, ok: r.ok,
-                                  validate_ms: 1000 * r.data.timings.validate_s, update_ms: 1000 * r.data.timings.update_s });
+                                  validate_ms: 1000 * r.data.timings.validate_s, update_ms: 1000 * r.data.timings.update_s,
+                                  wait_ms: 1000 * r.data.timings.device_wait_s });
     else setTimeout(poll, 2);
   };
   poll();
@@ -129,7 +130,8 @@ def main(argv=None) -> int:
     for kind, rs in rows.items():
         shown = [r["shown_ms"] for r in rs]
         patch = [r["patch_ms"] for r in rs]
-        for label, field in (("validated", "validate_ms"), ("engine updated", "update_ms")):
+        for label, field in (("validated", "validate_ms"), ("engine updated", "update_ms"),
+                             ("of which waiting for a render under way", "wait_ms")):
             v = [r[field] for r in rs]
             print(f"| {kind}: {label} | {statistics.median(v):.0f} ms | {', '.join(f'{x:.0f}' for x in v)} |")
         print(f"| {kind}: PATCH answered | {statistics.median(patch):.0f} ms | {', '.join(f'{v:.0f}' for v in patch)} |")

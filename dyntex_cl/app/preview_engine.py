@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 
 import numpy as np
 
@@ -63,13 +64,29 @@ def _joined(drawing, meshes) -> tuple:
 _KEPT = ("tex_dev", "tex8_dev", "lut8_dev", "tex16_dev", "lut16_dev", "tex_info_dev", "bg_dev", "only8")
 
 
+_KERNELS = ("item_w", "item_h", "items_per_tile", "_defs", "encoder", "k_setup", "_item_defs", "k_bare")
+
+
 class _SameTextures(Rasterizer):
     """A rasterizer for new meshes over the same atlas textures and background as ``kept``: it uploads
-    the new geometry and takes ``kept``'s texture and background buffers, which stay on the device."""
+    the new geometry and takes ``kept``'s texture and background buffers, which stay on the device,
+    and its kernels (the same defines: the textures' kinds and the background's decide them)."""
 
     def __init__(self, kept: Rasterizer, *args, **kwargs):
         self._kept = kept
         super().__init__(*args, **kwargs)
+        if self._tile_defs == kept._tile_defs:
+            self._k_tile = kept._k_tile          # the tile kernels built so far
+
+    def _build_kernels(self, item_px, bg_is_image: bool):
+        kept = self._kept
+        px = item_px if item_px is not None else (self.tile_size if self.rt.is_cpu else 1)
+        if px == kept.item_w and bg_is_image == bool(kept._item_defs["DT_BG_IMAGE"]) and \
+                (self.atlas.precision, len(self.atlas.texels16) > 0) == (kept.atlas.precision, len(kept.atlas.texels16) > 0):
+            for name in _KERNELS:
+                setattr(self, name, getattr(kept, name))
+        else:
+            super()._build_kernels(item_px, bg_is_image)
 
     def _upload(self, bg_image):
         full, kept = self.atlas, self._kept
@@ -120,13 +137,16 @@ class Engine:
 
     def update(self, scene, revision: int, rig=None) -> dict:
         """Make ``scene`` (edit ``revision``; ``rig``: its rig, when built already) the rendered one,
-        recomputing only what differs; returns what was rebuilt."""
+        recomputing only what differs; returns what was rebuilt, and ``wait_s``: the seconds it waited
+        for a render under way to finish."""
+        t0 = time.perf_counter()
         with self.lock:
+            waited = round(time.perf_counter() - t0, 4)
             old = self.renderer.prepared
             if _frame_level(scene) != _frame_level(old.scene) or len(scene.layers) != len(old.scene.layers):
                 self._full(scene)
                 self.revision = revision
-                return {"rebuilt": "all"}
+                return {"rebuilt": "all", "wait_s": waited}
             rt = self.runtime
             rig = build_rig(scene) if rig is None else rig
             meshes, atlas = list(old.meshes), old.atlas
@@ -168,7 +188,7 @@ class Engine:
                 setattr(r, name, value)
             r.prepared, r.scene, r.rig, r.meshes, r.plan = prepared, scene, rig, list(meshes), plan
             self.drawing, self.revision = drawing, revision
-            return {"rebuilt": "plan" + (f", meshes of layers {changed}" if changed else "")}
+            return {"rebuilt": "plan" + (f", meshes of layers {changed}" if changed else ""), "wait_s": waited}
 
     # ------------------------------------------------------------------ frames
 

@@ -2,16 +2,16 @@
 
 The page asks for frame N of the loop at its display scale; a frame in the cache is answered at once,
 any other is rendered first, with the frames after it in the same device launch (batches grow from 1
-to 8 frames, and to no more than about BATCH_S seconds of rendering, so the first frame after an edit
-comes soon and an edit waits little for the device). A second thread makes the JPEGs of one batch while the next one renders. Between requests the
-thread renders on from
+to BATCH frames, and to no more than about BATCH_S seconds of rendering: batching buys little on these
+devices, and a short batch is what an edit waits for before the device is its own). A second thread
+makes the JPEGs of one batch while the next one renders. Between requests the thread renders on from
 the last frame asked for, so the loop is in the cache ahead of the playhead. An edit bumps the
-revision, which empties the cache and starts again from the frame being shown.
+revision, which empties the cache and starts again from the frame the page will want first (the one
+after the frame it shows, allowing for the frames it plays while the edit is made).
 """
 
 from __future__ import annotations
 
-import collections
 import io
 import threading
 import time
@@ -19,8 +19,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-FIRST_BATCH, BATCH = 1, 8
-BATCH_S = 0.25      # a batch takes about this long at most, so that an edit waits little for the device
+FIRST_BATCH, BATCH = 1, 4
+BATCH_S = 0.1       # a batch takes about this long at most, so that an edit waits little for the device
 WAIT_S = 20.0
 JPEG_QUALITY = 85
 
@@ -54,9 +54,9 @@ class FrameCache:
         self.scale = 1.0
         self.jpegs: dict = {}                   # frame -> bytes (this revision and scale)
         self.poses: dict = {}                   # frame -> float32 bytes (this revision)
-        self.waiting = collections.OrderedDict()   # frames asked for, oldest first
+        self.waiting: dict = {}                 # frames asked for (and not yet rendered)
         self.cursor = 0
-        self.playhead = 0                       # the frame the page shows (it says so in its requests)
+        self.playhead = 0                       # the frame the page wants first (it says so in its requests)
         self.batch = FIRST_BATCH
         self.stopping = False
         self.held = False
@@ -67,10 +67,13 @@ class FrameCache:
         self.thread = threading.Thread(target=self._run, name="dyntex-preview-frames", daemon=True)
         self.thread.start()
 
-    def new_revision(self, revision: int, loop_frames: int) -> None:
+    def new_revision(self, revision: int, loop_frames: int, start: int | None = None) -> None:
+        """Frames of ``revision`` from now on, rendered from loop frame ``start`` (default: the one the
+        page last said it wants first)."""
         with self.cv:
             self.revision, self.loop_frames = revision, loop_frames
-            self.cursor = (self.playhead + 1) % loop_frames     # the new motion from the frame after the shown one
+            self.playhead = (self.playhead if start is None else start) % loop_frames
+            self.cursor = self.playhead
             self.jpegs.clear()
             self.poses.clear()
             self.encoding.clear()
@@ -79,7 +82,8 @@ class FrameCache:
             self.cv.notify_all()
 
     def hold(self, on: bool) -> None:
-        """While an edit is validated and built, start no batch: its frames would be stale."""
+        """While an edit is validated and built, start no batch and encode no more JPEGs: their frames
+        would be stale."""
         with self.cv:
             self.held = on
             self.cv.notify_all()
@@ -93,24 +97,29 @@ class FrameCache:
             self.thread.join(timeout=120)
         self._pool.shutdown(wait=True)
 
-    def jpeg(self, frame: int, scale: float, shown: int | None = None) -> tuple:
+    def jpeg(self, frame: int, scale: float, first: int | None = None) -> tuple:
         """(JPEG bytes, revision) of loop frame ``frame`` at ``scale``; waits for it to be rendered.
-        ``shown``: the frame the page shows now, where an edit's new frames start."""
+        ``first``: the frame the page wants first now (the next one it plays, or the one it holds when
+        paused): frames asked for are rendered nearest after it first."""
         frame %= self.loop_frames
         with self.cv:
-            if shown is not None:
-                self.playhead = shown % self.loop_frames
+            if first is not None:
+                self.playhead = first % self.loop_frames
             if scale != self.scale:
                 self.scale = scale
                 self.jpegs.clear()
                 self.encoding.clear()
-            deadline = WAIT_S
+            deadline = time.monotonic() + WAIT_S
             while frame not in self.jpegs:
                 if self.stopping:
                     raise TimeoutError("the preview is stopping")
-                self.waiting[frame] = True
-                self.cv.notify_all()
-                if not self.cv.wait(timeout=deadline):
+                if frame not in self.waiting:
+                    # the renderer is woken when there is a new frame to render, and only then: a waiter
+                    # that woke every other waiter each time it woke would keep them all spinning
+                    self.waiting[frame] = True
+                    self.cv.notify_all()
+                left = deadline - time.monotonic()
+                if left <= 0 or not self.cv.wait(timeout=left):
                     raise TimeoutError(f"frame {frame} was not rendered in {WAIT_S:g} s")
                 frame %= self.loop_frames
             self.cursor = frame
@@ -133,7 +142,9 @@ class FrameCache:
             if f >= F or f in self.jpegs:
                 del self.waiting[f]
         busy = self.encoding
-        start = next((f for f in self.waiting if f not in busy), None)
+        asked = [f for f in self.waiting if f not in busy]
+        # the page plays forward from the playhead: of the frames asked for, the nearest after it first
+        start = min(asked, key=lambda f: (f - self.playhead) % F) if asked else None
         if start is None:
             if len(self.jpegs) + len(busy) >= F:
                 return []
@@ -177,9 +188,14 @@ class FrameCache:
             self._encoder = self._pool.submit(self._encode, frames, images, points, rev, scale)
 
     def _encode(self, frames, images, points, rev: int, scale: float) -> None:
-        """JPEGs of a rendered batch, into the cache if the revision and scale still hold."""
+        """JPEGs of a rendered batch, into the cache if the revision and scale still hold; stopped when an
+        edit comes (the CPU is the edit's then)."""
+        jpegs = []
         try:
-            jpegs = [jpeg_bytes(img, scale) for img in images]
+            for img in images:
+                if self.held or rev != self.revision or scale != self.scale:
+                    break
+                jpegs.append(jpeg_bytes(img, scale))
         finally:
             with self.cv:
                 self.encoding.difference_update(frames)

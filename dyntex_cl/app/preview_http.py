@@ -46,9 +46,13 @@ class Preview:
     def state(self) -> dict:
         return self.session.state()
 
-    def patch(self, body) -> dict:
+    def patch(self, body, first: int | None = None, playing: bool = False, arrived: float | None = None) -> dict:
+        """Apply a PATCH. ``first``: the frame the page wants first (``playing``: and plays on from),
+        ``arrived``: when the request came (``time.perf_counter()``), so that the new revision's frames
+        start where the page will want them."""
         with self.edit_lock:
             t0 = time.perf_counter()
+            arrived = t0 if arrived is None else arrived
             self.frames.hold(True)
             try:
                 doc, scene, rig = self.session.patch(body)
@@ -59,10 +63,18 @@ class Preview:
                 self.frames.hold(False)
                 raise
             self.session.commit(doc, scene)
-            self.frames.new_revision(self.session.revision, scene.loop_frames)
+            start = None
+            if first is not None:
+                # the page plays on while the edit is made: it wants first the frame after the one it
+                # shows when the answer comes, a few milliseconds after this
+                start = first + (int((time.perf_counter() - arrived + 0.01) * scene.fps) if playing else 0)
+            self.frames.new_revision(self.session.revision, scene.loop_frames, start)
             state = self.session.state()
+            if start is not None:
+                state["first_frame"] = start % scene.loop_frames   # where the page goes on from
             state["rebuilt"] = rebuilt["rebuilt"]
-            state["timings"] = {"validate_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4)}
+            state["timings"] = {"validate_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4),
+                                "device_wait_s": rebuilt["wait_s"]}
             return state
 
 
@@ -213,8 +225,10 @@ class Handler(BaseHTTPRequestHandler):
         self._json(200, self.app.state())
 
     def _patch_scene(self, query):
+        arrived = time.perf_counter()
         body = self._read_json()
-        self._json(200, self.app.patch(body))
+        playing = (query.get("playing") or [""])[0] in ("1", "true")
+        self._json(200, self.app.patch(body, _frame_number(query.get("next")), playing, arrived))
 
     def _save(self, query):
         if self._body_pending():
@@ -240,8 +254,7 @@ class Handler(BaseHTTPRequestHandler):
         if not 0.05 <= scale <= 1.0:
             raise PatchError(f"scale: got {(query.get('scale') or [''])[0]!r}; expected a number from 0.05 to 1",
                              "scale")
-        shown = (query.get("shown") or [""])[0]
-        data, rev = self.app.frames.jpeg(n, round(scale, 4), int(shown) if shown.isdigit() and len(shown) < 16 else None)
+        data, rev = self.app.frames.jpeg(n, round(scale, 4), _frame_number(query.get("next")))
         self._send(200, data, "image/jpeg", {"X-Dyntex-Revision": rev})
 
     def _pose(self, n: int):
@@ -256,6 +269,12 @@ class Handler(BaseHTTPRequestHandler):
         if index is None:
             raise PatchError(f"{name!r} is not a skeleton of this scene", "name", 404)
         self._json(200, self.app.engine.motion(index))
+
+
+def _frame_number(values) -> int | None:
+    """The frame number a query parameter (``next``) gives, or None when absent or not a frame number."""
+    text = (values or [""])[0]
+    return int(text) if text.isascii() and text.isdigit() and len(text) < 16 else None
 
 
 def make_server(app: Preview, host: str, port: int) -> ThreadingHTTPServer:

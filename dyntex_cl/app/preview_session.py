@@ -3,7 +3,11 @@
 The edited scene is a plain TOML document (the dicts a TOML reader gives). A PATCH applies to a copy;
 the copy is written as TOML text and validated by :func:`dyntex_cl.scene.parse.parse_scene` and
 :func:`dyntex_cl.dynamics.plan.check_plan`, the rules and error texts of ``dyntex check``; only a valid
-copy replaces the document. Save rewrites the scene file with tomlkit, a style-preserving TOML library:
+copy replaces the document. The edit an artist makes most, new values for some skeletons or for the
+wind, takes a shorter way to the same result: only the edited tables are written as TOML, read back
+and validated by the parser's own functions for those tables, and the parsed scene takes them in
+place of the old ones (the other tables are unchanged, and were valid); the scene-wide rules (parents,
+the periodic solution, the budgets) run whole as before. Save rewrites the scene file with tomlkit, a style-preserving TOML library:
 only the values that differ from the file are replaced, so comments, key order and untouched lines stay.
 """
 
@@ -51,6 +55,19 @@ def _toml_text(doc: dict) -> str:
     import tomli_w
 
     return tomli_w.dumps(doc)
+
+
+def _toml_text_of(path: Path, doc: dict) -> str:
+    """:func:`_toml_text`, or :class:`PatchError` for a value TOML cannot hold."""
+    try:
+        return _toml_text(doc)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise PatchError(f"{path}: {exc}; expected TOML values (numbers, strings, arrays)", "") from None
+
+
+def _read_back(path: Path, table: dict) -> dict:
+    """``table`` as the parser meets it in the scene file: written as TOML and read again."""
+    return tomllib.loads(_toml_text_of(path, {"t": table}))["t"]
 
 
 def _copy_for(doc: dict, patch: dict) -> dict:
@@ -109,21 +126,72 @@ class SceneSession:
 
     # ------------------------------------------------------------------ validation
 
-    def validate(self, doc: dict):
+    def validate(self, doc: dict, patch: dict | None = None):
         """(:class:`Scene`, its rig) of ``doc``, or :class:`PatchError` with ``dyntex check``'s message (the
-        parser's, then the periodic solution's and the memory budgets', as ``dyntex check`` runs them)."""
+        parser's, then the periodic solution's and the memory budgets', as ``dyntex check`` runs them).
+        ``patch``: the edit that made ``doc`` from the current document, when only its tables need
+        parsing again (:meth:`_edited_scene`)."""
         from ..scene.parse import parse_scene
 
         try:
-            text = _toml_text(doc)
-        except (TypeError, ValueError, OverflowError) as exc:
-            raise PatchError(f"{self.path}: {exc}; expected TOML values (numbers, strings, arrays)", "") from None
-        try:
-            scene = parse_scene(text, self.path)
+            scene = self._edited_scene(doc, patch) if patch is not None else None
+            if scene is None:
+                scene = parse_scene(_toml_text_of(self.path, doc), self.path)
             rig = self._check(scene)
         except InputError as exc:
             raise PatchError(str(exc), _key_of(str(exc), self.path)) from None
         return scene, rig
+
+    def _edited_scene(self, doc: dict, patch: dict):
+        """The :class:`Scene` of ``doc`` made from the current one when ``patch`` gives new values to
+        skeleton tables and ``[wind]`` only: those tables written as TOML, read back, and validated by the
+        parser's functions for them, in the order ``dyntex check`` meets them; None for any other edit
+        (the whole document is parsed then). :class:`InputError` as the parser raises it."""
+        from dataclasses import replace
+
+        from ..scene import parse as P
+
+        if set(patch) - {"skeletons", "wind"} or not isinstance(patch.get("skeletons", {}), dict):
+            return None
+        old = self.scene
+        layers_doc = doc.get("layers")
+        edits = []
+        for name in patch.get("skeletons", {}):
+            found = self._table_of(doc, name)
+            if found is None:
+                return None
+            edits.append(found)
+        ctx = P._Ctx(self.path)
+        wind = old.wind
+        if "wind" in patch:
+            wind = P._wind_table(ctx, {"wind": _read_back(self.path, doc["wind"])})
+        layers = [list(layer.skeletons) for layer in old.layers]
+        for il, js in sorted(edits):
+            layer = old.layers[il]
+            table = _read_back(self.path, layers_doc[il]["skeletons"][js])
+            layers[il][js] = P._skeleton_table(ctx, table, f"{layer.key}.skeletons[{js}]", f"{layer.name}-{js}",
+                                               il, old.fps)
+        skeletons = tuple(s for sk in layers for s in sk)
+        if any("parent" in (change or {}) for change in patch.get("skeletons", {}).values()):
+            P._check_parents(ctx, skeletons)
+        return replace(old, wind=wind, skeletons=skeletons,
+                       layers=tuple(replace(layer, skeletons=tuple(sk)) for layer, sk in zip(old.layers, layers)))
+
+    def _table_of(self, doc: dict, name: str):
+        """(layer index, index in its array) of skeleton ``name`` when it is a ``[[layers.skeletons]]``
+        table of ``doc`` at the same place as in the parsed scene; else None."""
+        layers_doc = doc.get("layers")
+        for il, layer in enumerate(self.scene.layers):
+            for js, sk in enumerate(layer.skeletons):
+                if sk.name != name:
+                    continue
+                lt = layers_doc[il] if isinstance(layers_doc, list) and il < len(layers_doc) else None
+                tables = lt.get("skeletons") if isinstance(lt, dict) else None
+                if not isinstance(tables, list) or js >= len(tables) or not isinstance(tables[js], dict) or \
+                        tables[js].get("name", f"{layer.name}-{js}") != name:
+                    return None
+                return il, js
+        return None
 
     # ------------------------------------------------------------------ edits
 
@@ -265,7 +333,7 @@ class SceneSession:
         self._apply_tables(doc, patch)
         self._apply_skeletons(doc, patch)
         self._apply_structure(doc, patch)
-        return (doc,) + self.validate(doc)
+        return (doc,) + self.validate(doc, patch)
 
     def commit(self, doc: dict, scene) -> None:
         self.doc, self.scene = doc, scene

@@ -12,7 +12,8 @@
     state: null, rev: -1, shownRev: -1, frame: 0, playing: true, overlay: true, selected: null,
     shownTimes: [], scale: 1, entries: new Map(), pose: null, poseFrame: -1,
   };
-  let inflight = 0, nextDue = 0, drawing = null, drag = null, poseBusy = false;
+  let inflight = 0, nextDue = 0, drawing = null, drag = null, poseBusy = false, patching = 0, motionDue = false;
+  let listed = "";
 
   async function api(path, method = "GET", body) {
     const opts = { method, headers: { "X-Dyntex-Token": token } };
@@ -27,6 +28,7 @@
   function skeletons() { return P.state.layers.flatMap((l, li) => l.skeletons.map((s) => ({ ...s, layer: li }))); }
   function setState(st) {
     const first = !P.state;
+    if (!first && st.revision < P.rev) return;          // an answer overtaken by a newer one
     P.state = st; P.rev = st.revision;
     P.skel = skeletons();
     P.offsets = [0]; for (const s of P.skel) P.offsets.push(P.offsets[P.offsets.length - 1] + s.points.length);
@@ -36,17 +38,31 @@
     $("path").textContent = st.path + (st.read_only ? " (built-in demo, read-only)" : "");
     if (P.frame >= st.frames) P.frame = 0;
     const list = $("skeletons"), keep = P.selected;
-    list.replaceChildren(new Option("(select a skeleton)", ""), ...P.skel.map((s) => new Option(`${s.name} (${st.layers[s.layer].name})`, s.name)));
+    const names = P.skel.map((s) => `${s.name} (${st.layers[s.layer].name})`);
+    if (names.join("\n") !== listed) {          // rebuilt only when skeletons come or go
+      listed = names.join("\n");
+      list.replaceChildren(new Option("(select a skeleton)", ""), ...P.skel.map((s, i) => new Option(names[i], s.name)));
+    }
     if (!P.skel.some((s) => s.name === keep)) P.selected = null;
     list.value = P.selected || "";
     const dl = $("draw-layer");
     if (!dl.options.length) dl.replaceChildren(...st.layers.map((l, i) => new Option(l.name, String(i))));
-    fillFields(); loadMotion();
+    fillFields();
+    motionDue = true;               // the plots once the new motion plays: its first frames come first
   }
   async function refresh() { const r = await api("/api/scene"); if (r.ok) setState(r.data); }
+  function firstWanted() { return P.playing ? (P.frame + 1) % P.state.frames : P.frame; }
   async function patch(body) {
-    const r = await api("/api/scene", "PATCH", body);
-    if (r.ok) { clearErrors(); setState(r.data); message(`revision ${r.data.revision}: ${r.data.rebuilt || ""}`); }
+    patching++;
+    let r;
+    try { r = await api(`/api/scene?next=${firstWanted()}&playing=${P.playing ? 1 : 0}`, "PATCH", body); }
+    finally { patching--; }
+    if (r.ok) {
+      clearErrors(); setState(r.data); message(`revision ${r.data.revision}: ${r.data.rebuilt || ""}`);
+      // the new motion from the frame the server renders first (a frame or two from where it plays)
+      const f = r.data.first_frame;
+      if (Number.isInteger(f) && P.rev === r.data.revision) P.frame = P.playing ? (f - 1 + P.state.frames) % P.state.frames : f;
+    }
     else { message(r.data.error || `HTTP ${r.status}`, true); }
     return r;
   }
@@ -123,7 +139,7 @@
     if ((e && e.loading) || inflight >= MAX_INFLIGHT) return;
     const entry = e || { rev: -1 }; entry.loading = true; P.entries.set(n, entry);
     inflight++;
-    fetch(`/api/frame/${n}.jpg?scale=${P.scale}&rev=${P.rev}&shown=${P.frame}&token=${encodeURIComponent(token)}`)
+    fetch(`/api/frame/${n}.jpg?scale=${P.scale}&rev=${P.rev}&next=${firstWanted()}&token=${encodeURIComponent(token)}`)
       .then(async (r) => {
         if (!r.ok) throw new Error(String(r.status));
         const rev = parseInt(r.headers.get("X-Dyntex-Revision") || "-1", 10);
@@ -137,7 +153,8 @@
   }
   function schedule() {
     const F = P.state.frames;
-    for (let k = 0; k < Math.min(AHEAD, F); k++) want((P.frame + k) % F);
+    const first = P.playing ? 1 : 0;     // playing, the next frame is shown, never the one shown again
+    for (let k = first; k < Math.min(AHEAD + first, F); k++) want((P.frame + k) % F);
     for (const [n, e] of P.entries) {
       const d = (n - P.frame + F) % F;
       if (e.bmp && d > KEEP_DECODED) { e.bmp.close(); e.bmp = null; }
@@ -151,6 +168,7 @@
     $("scrub").value = String(n); $("frameno").textContent = String(n);
     document.body.dataset.shownRevision = String(e.rev);
     if (P.overlay) loadPose(n); else clearOverlay();
+    if (motionDue && e.rev === P.rev) { motionDue = false; loadMotion(); }
   }
   function tick(ts) {
     requestAnimationFrame(tick);
@@ -168,9 +186,9 @@
   }
   setInterval(() => { $("fps").textContent = `${P.shownTimes.length} fps`; }, 250);
   setInterval(async () => {
-    if (!P.state) return;
+    if (!P.state || patching) return;
     const r = await api("/api/stats");
-    if (r.ok && r.data.revision !== P.rev) refresh();
+    if (r.ok && r.data.revision !== P.rev && !patching) refresh();
   }, 300);
 
   // ------------------------------------------------------------------ overlay
