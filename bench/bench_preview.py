@@ -7,7 +7,9 @@ it, opens the page in headless Chromium (Selenium) and measures, by the page's o
   and once every frame of the loop is in the server's cache;
 - the latency from an edit to its motion on screen: ``performance.now()`` in the page from sending
   the PATCH to drawing the first frame of the new revision, for a skeleton's frequency, the wind,
-  and moved points (what a drag sends on mouse-up), medians of ``--repeats``;
+  and moved points (what a drag sends on mouse-up), medians of ``--repeats``; the edited skeleton
+  is selected (its plots load after each edit, as they do for the artist), and the edits come 0.7 s
+  apart, while the server is still rendering the loop of the edit before;
 - the server's re-render rate after an edit (frames of the new revision per second).
 
 Optionally saves a screenshot of the page (``--screenshot docs/preview.png``).
@@ -62,6 +64,7 @@ def loop_cached(p, frames: int) -> bool:
 
 def measure_edits(driver, p, name, points, repeats: int) -> dict:
     driver.set_script_timeout(60)
+    select(driver, name)                 # as the artist does: the plots of the edited skeleton load too
     rows = {"frequency": [], "wind": [], "points (drag)": []}
     for i in range(repeats):
         wait_for(driver, "return window.preview.shownRev === window.preview.rev", what="settled")
@@ -141,6 +144,12 @@ def main(argv=None) -> int:
     return 0
 
 
+def select(driver, name) -> None:
+    """Select skeleton ``name`` in the page's list."""
+    driver.execute_script("const s = document.getElementById('skeletons'); s.value = arguments[0];"
+                          "s.dispatchEvent(new Event('change'));", name)
+
+
 def driver_scale(st) -> str:
     return f"{min(1.0, 960 / st['scene']['width']):g}"
 
@@ -150,8 +159,7 @@ def screenshot(driver, p, path) -> None:
     st = p.json("GET", "/api/scene")[1]
     longest = max((s for lay in st["layers"] for s in lay["skeletons"]),
                   key=lambda s: sum(abs(a[1] - b[1]) + abs(a[0] - b[0]) for a, b in zip(s["points"], s["points"][1:])))
-    driver.execute_script("const s = document.getElementById('skeletons'); s.value = arguments[0];"
-                          "s.dispatchEvent(new Event('change'));", longest["name"])
+    select(driver, longest["name"])
     t0 = time.monotonic()
     while not loop_cached(p, st["frames"]) and time.monotonic() - t0 < 300:
         time.sleep(0.5)

@@ -100,7 +100,8 @@ class FrameCache:
     def jpeg(self, frame: int, scale: float, first: int | None = None) -> tuple:
         """(JPEG bytes, revision) of loop frame ``frame`` at ``scale``; waits for it to be rendered.
         ``first``: the frame the page wants first now (the next one it plays, or the one it holds when
-        paused): frames asked for are rendered nearest after it first."""
+        paused): frames asked for are rendered nearest after it first. :class:`StaleRevision` when an
+        edit comes while it waits."""
         frame %= self.loop_frames
         with self.cv:
             if first is not None:
@@ -110,9 +111,15 @@ class FrameCache:
                 self.jpegs.clear()
                 self.encoding.clear()
             deadline = time.monotonic() + WAIT_S
+            asked_in = self.revision
             while frame not in self.jpegs:
                 if self.stopping:
                     raise TimeoutError("the preview is stopping")
+                if self.revision != asked_in:
+                    # asked for before an edit: the page plays on from elsewhere now, and asks again
+                    # for what it still wants (a frame rendered only for this request would delay those)
+                    self.waiting.pop(frame, None)
+                    raise StaleRevision(asked_in)
                 if frame not in self.waiting:
                     # the renderer is woken when there is a new frame to render, and only then: a waiter
                     # that woke every other waiter each time it woke would keep them all spinning
@@ -136,27 +143,27 @@ class FrameCache:
         return data, rev
 
     def _next_frames(self) -> list:
-        """The frames to render next (called holding the lock): those asked for first, else ahead."""
+        """The frames to render next (called holding the lock): of the frames asked for and the first
+        one missing from the cursor on, the nearest after the playhead (the page plays forward from it;
+        after an edit the cursor is the frame it wants first), with those after it while they are
+        missing, up to the batch size."""
         F = self.loop_frames
         for f in list(self.waiting):
             if f >= F or f in self.jpegs:
                 del self.waiting[f]
-        busy = self.encoding
-        asked = [f for f in self.waiting if f not in busy]
-        # the page plays forward from the playhead: of the frames asked for, the nearest after it first
-        start = min(asked, key=lambda f: (f - self.playhead) % F) if asked else None
-        if start is None:
-            if len(self.jpegs) + len(busy) >= F:
-                return []
-            start = self.cursor
-        out, f = [], start
-        for _ in range(F):
-            if f not in self.jpegs and f not in busy:
-                out.append(f)
-                if len(out) >= self.batch:
-                    break
-            elif out:
-                break
+        busy, done = self.encoding, self.jpegs
+        candidates = [f for f in self.waiting if f not in busy]
+        if len(done) + len(busy) < F:
+            f = self.cursor % F
+            while f in done or f in busy:         # ends: some frame is missing
+                f = (f + 1) % F
+            candidates.append(f)
+        if not candidates:
+            return []
+        f = min(candidates, key=lambda f: (f - self.playhead) % F)
+        out = []
+        while f not in done and f not in busy and len(out) < min(self.batch, F):
+            out.append(f)
             f = (f + 1) % F
         return out
 

@@ -19,6 +19,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from urllib.parse import parse_qs, urlsplit
 
+from .preview_frames import StaleRevision
 from .preview_session import PatchError
 
 MAX_BODY = 1 << 20
@@ -254,7 +255,12 @@ class Handler(BaseHTTPRequestHandler):
         if not 0.05 <= scale <= 1.0:
             raise PatchError(f"scale: got {(query.get('scale') or [''])[0]!r}; expected a number from 0.05 to 1",
                              "scale")
-        data, rev = self.app.frames.jpeg(n, round(scale, 4), _frame_number(query.get("next")))
+        try:
+            data, rev = self.app.frames.jpeg(n, round(scale, 4), _frame_number(query.get("next")))
+        except StaleRevision as exc:
+            raise PatchError(f"frame {n}: the scene was edited (revision {exc.args[0]} -> "
+                             f"{self.app.session.revision}) while the frame waited to be rendered; ask again",
+                             "frame", 409) from None
         self._send(200, data, "image/jpeg", {"X-Dyntex-Revision": rev})
 
     def _pose(self, n: int):

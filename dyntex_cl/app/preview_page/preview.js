@@ -136,7 +136,8 @@
       }
       return;
     }
-    if ((e && e.loading) || inflight >= MAX_INFLIGHT) return;
+    // while an edit is made, frames asked for would be of the revision it replaces
+    if ((e && e.loading) || inflight >= MAX_INFLIGHT || patching) return;
     const entry = e || { rev: -1 }; entry.loading = true; P.entries.set(n, entry);
     inflight++;
     fetch(`/api/frame/${n}.jpg?scale=${P.scale}&rev=${P.rev}&next=${firstWanted()}&token=${encodeURIComponent(token)}`)
