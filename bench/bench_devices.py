@@ -10,7 +10,11 @@ median ms per frame, its ratio to PoCL's median and the median of the ratios of 
 (the steadier figure on a loaded machine), and the largest difference of frames 0 and F/2 against
 PoCL's in 8-bit codes.
 
+``--busy-cores N`` keeps N other processes spinning on the CPU while it times: a render that shares
+the CPU, as ``dyntex preview``'s does with the browser playing the loop.
+
     python bench/bench_devices.py [--cases 1000:1280x720,20000:1920x1080] [--frames 16] [--repeats 5]
+                                  [--busy-cores N]
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import platform
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -91,6 +96,7 @@ def main():
     ap.add_argument("--cases", default="1000:1280x720,20000:1920x1080", help="SKELETONS:WxH,...")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--busy-cores", type=int, default=0, help="processes kept spinning while it times [0]")
     args = ap.parse_args()
     from dyntex_cl.app.demo import write_demo
 
@@ -100,8 +106,9 @@ def main():
     print(f"CPU: {cpu_model()}")
     for spec, rt in runtimes:
         print(f"  {spec}: {rt.description} -- {rt.implementation}, tunables {rt.tunables}")
+    busy = f", {args.busy_cores} other process(es) spinning on the CPU meanwhile" if args.busy_cores else ""
     print(f"\nms per frame, median of {args.repeats} alternating runs of {args.frames} frames (8-bit, readback "
-          "included); max |d| in 8-bit codes of frames 0 and F/2 against PoCL's\n")
+          f"included{busy}); max |d| in 8-bit codes of frames 0 and F/2 against PoCL's\n")
     print("| case | implementation | ms per frame | / PoCL (medians) | / PoCL (median of run pairs) | runs (ms) "
           "| max abs diff | pixels differing |")
     print("| --- | --- | ---: | ---: | ---: | --- | ---: | ---: |")
@@ -110,7 +117,13 @@ def main():
             n, size = case.split(":")
             w, h = map(int, size.lower().split("x"))
             scene = write_demo(Path(tmp) / case.replace(":", "_"), skeletons=int(n), size=(w, h), seed=1)
-            rows = run_case(runtimes, scene, args.frames, args.repeats)
+            spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.busy_cores)]
+            try:
+                rows = run_case(runtimes, scene, args.frames, args.repeats)
+            finally:
+                for sp in spinners:
+                    sp.kill()
+                    sp.wait()
             for r in rows:
                 print(f"| {n} at {w}x{h} | {r['impl']} | {r['ms']:.1f} | {r['ms'] / rows[0]['ms']:.2f} | "
                       f"{r['pair']:.2f} | {r['runs']} | {r['maxd']} | {r['differing']} |", flush=True)

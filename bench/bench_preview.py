@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -30,8 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from preview_server import PreviewProcess  # noqa: E402
-from test_preview_browser import new_browser, wait_for  # noqa: E402
+from preview_server import PreviewProcess, new_browser, wait_for  # noqa: E402 (not the tests' conftest: it pins PoCL)
 
 EDIT = """
 const [body] = arguments, done = arguments[arguments.length - 1], P = window.preview;
@@ -88,6 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=5.0, help="seconds of #fps readings per phase [5]")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--screenshot", help="save a screenshot of the page here (PNG)")
+    ap.add_argument("--device", help="the preview's OpenCL device ('P:D' or part of its name) [dyntex's default]")
     args = ap.parse_args(argv)
     load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
@@ -95,7 +96,8 @@ def main(argv=None) -> int:
         subprocess.run([sys.executable, "-m", "dyntex_cl", "demo", str(folder), "--skeletons", str(args.skeletons),
                         "--size", args.size], check=True, capture_output=True)
         t0 = time.monotonic()
-        with PreviewProcess(folder / "scene.toml", timeout=600) as p:
+        extra = ["--device", args.device] if args.device else []
+        with PreviewProcess(folder / "scene.toml", *extra, timeout=600) as p:
             start_s = time.monotonic() - t0
             st = p.json("GET", "/api/scene")[1]
             F = st["frames"]
@@ -120,7 +122,7 @@ def main(argv=None) -> int:
                     screenshot(driver, p, args.screenshot)
             finally:
                 driver.quit()
-    print(f"dyntex preview, {args.skeletons} skeletons at {args.size}, {F} frames a loop, headless Chromium "
+    print(f"dyntex preview on {device_name(args.device)}, {args.skeletons} skeletons at {args.size}, {F} frames a loop, headless Chromium "
           f"(page scale {driver_scale(st)}); server start {start_s:.1f} s, first frame on the page {first_s:.1f} s; "
           f"load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end ({os.cpu_count()} CPUs)")
     print()
@@ -142,6 +144,19 @@ def main(argv=None) -> int:
               f"{', '.join(f'{v:.0f}' for v in shown)} |")
     print(f"| server re-render after an edit | {rerender:.1f} frames/s | |")
     return 0
+
+
+def device_name(spec) -> str:
+    """The OpenCL implementation and device the preview uses, from ``dyntex devices`` (its * line, or
+    the line ``spec`` picks)."""
+    out = subprocess.run([sys.executable, "-m", "dyntex_cl", "devices"], capture_output=True, text=True).stdout
+    platforms = {p: (name, version) for p, name, version in re.findall(r"^platform (\d+): (.*?) \((.*)\)$", out, re.M)}
+    for star, plat, dev, name in re.findall(r"^\s*(\*)?\s*(\d+):(\d+)\s+(.*?)\s+\[", out, re.M):
+        pname, version = platforms.get(plat, ("?", ""))
+        picked = spec == f"{plat}:{dev}" or (spec or "").lower() in f"{pname} {version} {name}".lower()
+        if (spec is None and star) or (spec is not None and picked):
+            return f"{pname} ({version.split(',')[0]}), {name}"
+    return spec or "the default device"
 
 
 def select(driver, name) -> None:

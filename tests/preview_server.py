@@ -1,19 +1,24 @@
-"""A ``dyntex preview`` process for the tests: started on a scene, its first line read from the pipe,
-plain HTTP requests by urllib, stopped by a signal."""
+"""A ``dyntex preview`` process for the tests and the bench: started on a scene, its first line read
+from the pipe, plain HTTP requests by urllib, stopped by a signal; and headless Chromium driven by
+Selenium. Nothing here chooses the OpenCL device (the tests' conftest pins it; the bench does not)."""
 
 from __future__ import annotations
 
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
 import threading
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
 
+CHROMEDRIVER = shutil.which("chromedriver")
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 URL_LINE = re.compile(r"preview: (http://127\.0\.0\.1:(\d+))/\?token=([A-Za-z0-9_-]+)$")
 
 
@@ -85,3 +90,26 @@ class PreviewProcess:
 
     def __exit__(self, *exc):
         self.stop()
+
+
+def new_browser(width=1400, height=1000):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                f"--window-size={width},{height}", "--disable-background-timer-throttling",
+                "--disable-renderer-backgrounding"):
+        opts.add_argument(arg)
+    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+
+
+def wait_for(driver, script, timeout=60, what=""):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        value = driver.execute_script(script)
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what or script}")

@@ -5,7 +5,6 @@ scene that dyntex check accepts and whose dyntex render equals the served frame.
 from __future__ import annotations
 
 import io
-import shutil
 import time
 
 import numpy as np
@@ -14,35 +13,10 @@ import tomllib
 from PIL import Image
 
 from conftest import run_cli
-from preview_server import PreviewProcess
+from preview_server import CHROMEDRIVER, CHROMIUM, PreviewProcess, new_browser, wait_for
 
-CHROMEDRIVER = shutil.which("chromedriver")
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(not (CHROMEDRIVER and CHROMIUM),
                                 reason="needs Debian's chromium and chromium-driver (.ci/run installs them)")
-
-
-def new_browser(width=1400, height=1000):
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
-                f"--window-size={width},{height}", "--disable-background-timer-throttling",
-                "--disable-renderer-backgrounding"):
-        opts.add_argument(arg)
-    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-
-
-def wait_for(driver, script, timeout=60, what=""):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        value = driver.execute_script(script)
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what or script}")
 
 
 @pytest.fixture(scope="module")

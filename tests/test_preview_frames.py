@@ -119,7 +119,7 @@ def test_a_request_waiting_across_an_edit_is_told_to_ask_again(cache):
 
     def ask():
         try:
-            answer.append(fc.jpeg(30, 1.0))
+            answer.append(fc.jpeg(30, 1.0, of_revision=True))
         except preview_frames.StaleRevision as exc:
             answer.append(exc)
 
@@ -137,3 +137,21 @@ def test_a_request_waiting_across_an_edit_is_told_to_ask_again(cache):
         engine.gate.set()
     data, rev = fc.jpeg(30, 1.0)                          # asked again: the new revision's frame
     assert rev == 1
+
+
+def test_a_request_for_any_revision_waits_across_an_edit(cache):
+    engine = Engine()
+    fc = cache(engine, 40)
+    fc.jpeg(0, 1.0)
+    engine.gate.clear()
+    answer = []
+    t = threading.Thread(target=lambda: answer.append(fc.jpeg(30, 1.0)))
+    t.start()
+    try:
+        threading.Event().wait(0.2)
+        engine.revision = 1
+        fc.new_revision(1, 40, start=5)
+    finally:
+        engine.gate.set()
+    t.join(30)
+    assert len(answer) == 1 and answer[0][1] == 1         # the edited scene's frame 30

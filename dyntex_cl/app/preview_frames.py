@@ -97,11 +97,12 @@ class FrameCache:
             self.thread.join(timeout=120)
         self._pool.shutdown(wait=True)
 
-    def jpeg(self, frame: int, scale: float, first: int | None = None) -> tuple:
+    def jpeg(self, frame: int, scale: float, first: int | None = None, of_revision: bool = False) -> tuple:
         """(JPEG bytes, revision) of loop frame ``frame`` at ``scale``; waits for it to be rendered.
         ``first``: the frame the page wants first now (the next one it plays, or the one it holds when
-        paused): frames asked for are rendered nearest after it first. :class:`StaleRevision` when an
-        edit comes while it waits."""
+        paused): frames asked for are rendered nearest after it first. ``of_revision``: the frame is
+        wanted of the revision current now (the page's requests): :class:`StaleRevision` when an edit
+        comes while it waits; else it waits on for the edited scene's frame."""
         frame %= self.loop_frames
         with self.cv:
             if first is not None:
@@ -115,7 +116,7 @@ class FrameCache:
             while frame not in self.jpegs:
                 if self.stopping:
                     raise TimeoutError("the preview is stopping")
-                if self.revision != asked_in:
+                if of_revision and self.revision != asked_in:
                     # asked for before an edit: the page plays on from elsewhere now, and asks again
                     # for what it still wants (a frame rendered only for this request would delay those)
                     self.waiting.pop(frame, None)

@@ -256,7 +256,7 @@ class Handler(BaseHTTPRequestHandler):
             raise PatchError(f"scale: got {(query.get('scale') or [''])[0]!r}; expected a number from 0.05 to 1",
                              "scale")
         try:
-            data, rev = self.app.frames.jpeg(n, round(scale, 4), _frame_number(query.get("next")))
+            data, rev = self.app.frames.jpeg(n, round(scale, 4), _frame_number(query.get("next")), "rev" in query)
         except StaleRevision as exc:
             raise PatchError(f"frame {n}: the scene was edited (revision {exc.args[0]} -> "
                              f"{self.app.session.revision}) while the frame waited to be rendered; ask again",

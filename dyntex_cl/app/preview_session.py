@@ -85,6 +85,59 @@ def _copy_for(doc: dict, patch: dict) -> dict:
     return new
 
 
+def edited_scene(old, path: Path, doc: dict, patch: dict):
+    """The :class:`Scene` of ``doc`` made from ``old`` (the scene of the document ``patch`` edited, at
+    ``path``) when ``patch`` gives new values to skeleton tables and ``[wind]`` only: those tables
+    written as TOML, read back, and validated by the parser's functions for them, in the order
+    ``dyntex check`` meets them; None for any other edit (the whole document is parsed then).
+    :class:`InputError` as the parser raises it."""
+    from dataclasses import replace
+
+    from ..scene import parse as P
+
+    if set(patch) - {"skeletons", "wind"} or not isinstance(patch.get("skeletons", {}), dict):
+        return None
+    layers_doc = doc.get("layers")
+    edits = []
+    for name in patch.get("skeletons", {}):
+        found = _table_of(old, doc, name)
+        if found is None:
+            return None
+        edits.append(found)
+    ctx = P._Ctx(path)
+    wind = old.wind
+    if "wind" in patch:
+        wind = P._wind_table(ctx, {"wind": _read_back(path, doc["wind"])})
+    layers = [list(layer.skeletons) for layer in old.layers]
+    for il, js in sorted(edits):
+        layer = old.layers[il]
+        table = _read_back(path, layers_doc[il]["skeletons"][js])
+        layers[il][js] = P._skeleton_table(ctx, table, f"{layer.key}.skeletons[{js}]", f"{layer.name}-{js}",
+                                           il, old.fps)
+    skeletons = tuple(s for sk in layers for s in sk)
+    if any("parent" in (change or {}) for change in patch.get("skeletons", {}).values()):
+        P._check_parents(ctx, skeletons)
+    return replace(old, wind=wind, skeletons=skeletons,
+                   layers=tuple(replace(layer, skeletons=tuple(sk)) for layer, sk in zip(old.layers, layers)))
+
+
+def _table_of(scene, doc: dict, name: str):
+    """(layer index, index in its array) of skeleton ``name`` when it is a ``[[layers.skeletons]]``
+    table of ``doc`` at the same place as in ``scene``, its parsed scene; else None."""
+    layers_doc = doc.get("layers")
+    for il, layer in enumerate(scene.layers):
+        for js, sk in enumerate(layer.skeletons):
+            if sk.name != name:
+                continue
+            lt = layers_doc[il] if isinstance(layers_doc, list) and il < len(layers_doc) else None
+            tables = lt.get("skeletons") if isinstance(lt, dict) else None
+            if not isinstance(tables, list) or js >= len(tables) or not isinstance(tables[js], dict) or \
+                    tables[js].get("name", f"{layer.name}-{js}") != name:
+                return None
+            return il, js
+    return None
+
+
 class SceneSession:
     """The edited document of one scene file, its revision, and what Save compares the file with.
 
@@ -130,68 +183,17 @@ class SceneSession:
         """(:class:`Scene`, its rig) of ``doc``, or :class:`PatchError` with ``dyntex check``'s message (the
         parser's, then the periodic solution's and the memory budgets', as ``dyntex check`` runs them).
         ``patch``: the edit that made ``doc`` from the current document, when only its tables need
-        parsing again (:meth:`_edited_scene`)."""
+        parsing again (:func:`edited_scene`)."""
         from ..scene.parse import parse_scene
 
         try:
-            scene = self._edited_scene(doc, patch) if patch is not None else None
+            scene = edited_scene(self.scene, self.path, doc, patch) if patch is not None else None
             if scene is None:
                 scene = parse_scene(_toml_text_of(self.path, doc), self.path)
             rig = self._check(scene)
         except InputError as exc:
             raise PatchError(str(exc), _key_of(str(exc), self.path)) from None
         return scene, rig
-
-    def _edited_scene(self, doc: dict, patch: dict):
-        """The :class:`Scene` of ``doc`` made from the current one when ``patch`` gives new values to
-        skeleton tables and ``[wind]`` only: those tables written as TOML, read back, and validated by the
-        parser's functions for them, in the order ``dyntex check`` meets them; None for any other edit
-        (the whole document is parsed then). :class:`InputError` as the parser raises it."""
-        from dataclasses import replace
-
-        from ..scene import parse as P
-
-        if set(patch) - {"skeletons", "wind"} or not isinstance(patch.get("skeletons", {}), dict):
-            return None
-        old = self.scene
-        layers_doc = doc.get("layers")
-        edits = []
-        for name in patch.get("skeletons", {}):
-            found = self._table_of(doc, name)
-            if found is None:
-                return None
-            edits.append(found)
-        ctx = P._Ctx(self.path)
-        wind = old.wind
-        if "wind" in patch:
-            wind = P._wind_table(ctx, {"wind": _read_back(self.path, doc["wind"])})
-        layers = [list(layer.skeletons) for layer in old.layers]
-        for il, js in sorted(edits):
-            layer = old.layers[il]
-            table = _read_back(self.path, layers_doc[il]["skeletons"][js])
-            layers[il][js] = P._skeleton_table(ctx, table, f"{layer.key}.skeletons[{js}]", f"{layer.name}-{js}",
-                                               il, old.fps)
-        skeletons = tuple(s for sk in layers for s in sk)
-        if any("parent" in (change or {}) for change in patch.get("skeletons", {}).values()):
-            P._check_parents(ctx, skeletons)
-        return replace(old, wind=wind, skeletons=skeletons,
-                       layers=tuple(replace(layer, skeletons=tuple(sk)) for layer, sk in zip(old.layers, layers)))
-
-    def _table_of(self, doc: dict, name: str):
-        """(layer index, index in its array) of skeleton ``name`` when it is a ``[[layers.skeletons]]``
-        table of ``doc`` at the same place as in the parsed scene; else None."""
-        layers_doc = doc.get("layers")
-        for il, layer in enumerate(self.scene.layers):
-            for js, sk in enumerate(layer.skeletons):
-                if sk.name != name:
-                    continue
-                lt = layers_doc[il] if isinstance(layers_doc, list) and il < len(layers_doc) else None
-                tables = lt.get("skeletons") if isinstance(lt, dict) else None
-                if not isinstance(tables, list) or js >= len(tables) or not isinstance(tables[js], dict) or \
-                        tables[js].get("name", f"{layer.name}-{js}") != name:
-                    return None
-                return il, js
-        return None
 
     # ------------------------------------------------------------------ edits
 
