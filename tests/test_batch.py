@@ -192,3 +192,24 @@ def test_openjd_template_runs_in_chunks(tiny_scene, tmp_path):
     # the Prepare step stored the prepared rig once; every render task loaded it
     assert len(list((store / "rigs").iterdir())) == 1
     assert "stored:" in p.stdout and p.stdout.count("loaded from") == 2, p.stdout
+
+
+def test_a_dask_worker_builds_again_when_a_file_the_scene_reads_changes(tmp_path):
+    """The worker keeps its renderer while the scene's inputs stay as they were; a layer image repainted
+    beside an untouched scene file gives a new renderer and the new picture, not the cached rig's."""
+    from conftest import paint_bar
+    from dyntex_cl.app import farm
+    from dyntex_cl.io.writer import write_image
+
+    scene = write_tiny_scene(tmp_path / "s")
+    first = farm._renderer_for(str(scene), None)
+    assert farm._renderer_for(str(scene), None) is first
+    before = first.render(np.array([0]), "srgb8")[0]
+    st = os.stat(scene)
+    write_image(scene.parent / "back.png", paint_bar(96, 64, 17, 24, 6, 62, (250, 20, 20)), unassociated=True)
+    os.utime(scene.parent / "back.png", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    second = farm._renderer_for(str(scene), None)
+    assert second is not first
+    after = second.render(np.array([0]), "srgb8")[0]
+    assert not np.array_equal(before, after)
+    assert np.array_equal(after, farm._renderer_for(str(scene.parent), None).render(np.array([0]), "srgb8")[0])

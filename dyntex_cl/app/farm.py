@@ -22,8 +22,22 @@ _worker_lock = threading.Lock()
 _worker_cache: dict = {}
 
 
+def _stamps(files) -> tuple:
+    """What tells a file's version without reading it: (path, inode, size, mtime, ctime) of each;
+    None for one that cannot be read."""
+    out = []
+    for f in files:
+        try:
+            st = os.stat(f)
+            out.append((str(f), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns))
+        except (OSError, ValueError):
+            out.append((str(f), None))
+    return tuple(out)
+
+
 def _renderer_for(scene_path: str, device: str | None, cache_dir: str | None = None):
-    """The worker process's Renderer for a scene (built once per scene file version).
+    """The worker process's Renderer for a scene, built once per version of the scene's inputs: the
+    scene file and every file it reads (layer images, skeleton files, the background, SVG rigs).
 
     With ``cache_dir`` the prepared rig comes from that store (the coordinator made it), so a worker
     does not parse the scene or build meshes again.
@@ -31,18 +45,24 @@ def _renderer_for(scene_path: str, device: str | None, cache_dir: str | None = N
     from types import SimpleNamespace
 
     from ..device.runtime import Runtime
+    from ..io.writer import scene_inputs
     from ..pipeline import Renderer
+    from ..scene.parse import scene_file_of
     from .rigcache import open_scene, prepared_rig
 
-    key = (scene_path, os.stat(scene_path).st_mtime_ns, device, cache_dir)
+    key = (scene_path, device, cache_dir)
     with _worker_lock:
-        r = _worker_cache.get(key)
-        if r is None:
-            opts = SimpleNamespace(cache=cache_dir, no_cache=cache_dir is None, device=device)
-            scene, prepared, cache = open_scene(scene_path, opts)
-            r = Renderer(Runtime.get(device), prepared_rig(scene, prepared, cache))
-            _worker_cache.clear()
-            _worker_cache[key] = r
+        held = _worker_cache.get(key)
+        if held is not None and _stamps(f for f, *_ in held[1]) == held[1]:
+            return held[0]
+        _worker_cache.clear()
+        before = _stamps([scene_file_of(scene_path)])[0][1:]
+        opts = SimpleNamespace(cache=cache_dir, no_cache=cache_dir is None, device=device)
+        scene, prepared, cache = open_scene(scene_path, opts)
+        r = Renderer(Runtime.get(device), prepared_rig(scene, prepared, cache))
+        stamps = _stamps(scene_inputs(r.scene))          # the scene file first
+        if stamps[0][1:] == before:                      # else it changed while it was read: not kept
+            _worker_cache[key] = (r, stamps)
         return r
 
 
