@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import time
 from pathlib import Path
 
 import pytest
@@ -211,5 +212,28 @@ def test_many_idle_connections_do_not_stop_the_server(tiny_scene, tmp_path, serv
     finally:
         for s in idle:
             s.close()
+    served_render(tiny_scene, tmp_path / "b", server)
+    assert frames_of(tmp_path / "a") == frames_of(tmp_path / "b")
+
+
+def test_a_flood_of_silent_clients_sends_the_next_job_back_to_its_client(tiny_scene, tmp_path, server):
+    """Past MAX_READING connections still sending their request line, a new one is told at once to
+    render itself ("fallback"), which it does; once they are gone the server takes jobs again."""
+    from dyntex_cl.app.server import MAX_READING
+
+    silent = [connect(server) for _ in range(MAX_READING)]
+    try:
+        time.sleep(0.5)                                # every one of them accepted and reading
+        with connect(server) as s:
+            s.settimeout(10)
+            got = replies(s)
+        assert got and "fallback" in got[0] and str(MAX_READING) in got[0]["fallback"], got
+        proc = run_cli("render", tiny_scene, "-o", tmp_path / "a" / "f.####.png", "--frames", "0-3", "--no-cache",
+                       "--server", server, timeout=120)
+        assert proc.returncode == 0 and "rendering in this process" in proc.stderr, proc.stderr
+    finally:
+        for s in silent:
+            s.close()
+    time.sleep(0.5)                                    # their readers see them gone
     served_render(tiny_scene, tmp_path / "b", server)
     assert frames_of(tmp_path / "a") == frames_of(tmp_path / "b")

@@ -39,6 +39,7 @@ from .client import DEVICE_ENV, FORWARDED_ENV
 SOCKET_PATH_MAX = 107           # bytes of sun_path, less its NUL
 FIRST_LINE_S = 10.0             # a client has this long to send its request line
 LINE_MAX = 1 << 20              # bytes: a longer request line is refused
+MAX_READING = 64               # connections still sending their request line; past it, "fallback" at once
 
 
 class _Relay:
@@ -253,10 +254,18 @@ def _watch(job: _Job, rest: bytes) -> None:
         buf += chunk
 
 
-def _reader(conn: socket.socket, jobs: queue.Queue) -> None:
+def _reader(conn: socket.socket, jobs: queue.Queue, reading: threading.Semaphore) -> None:
     """A connection's thread: read and check its request within FIRST_LINE_S, refuse a bad one (exit 2),
-    queue a good one for the main thread, then watch for its cancel."""
+    queue a good one for the main thread, then watch for its cancel. ``reading`` is released once the
+    request line is read (or not, in time)."""
     job = _Job(conn)
+    read = []
+
+    def done_reading():
+        if not read:
+            read.append(True)
+            reading.release()
+
     try:
         conn.settimeout(FIRST_LINE_S)
         try:
@@ -265,6 +274,8 @@ def _reader(conn: socket.socket, jobs: queue.Queue) -> None:
             return job.refuse(f"no request line within {FIRST_LINE_S:g} s")
         except ValueError as exc:
             return job.refuse(str(exc))
+        finally:
+            done_reading()
         try:
             req = json.loads(line)
         except (ValueError, RecursionError):
@@ -282,6 +293,8 @@ def _reader(conn: socket.socket, jobs: queue.Queue) -> None:
     except Exception as exc:                      # never the server's end
         with contextlib.suppress(Exception):
             job.refuse(f"the server could not read the request ({type(exc).__name__})")
+    finally:
+        done_reading()
 
 
 def _run_job(job: _Job, run) -> int:
@@ -317,8 +330,20 @@ def _run_job(job: _Job, run) -> int:
         request_stop(None)
 
 
+def _busy(conn: socket.socket) -> None:
+    """Tell a client the server will not read its request now: it renders the job itself."""
+    with contextlib.suppress(OSError):
+        conn.settimeout(1.0)
+        conn.sendall(json.dumps({"fallback": f"{MAX_READING} other connections are still sending their "
+                                             "request"}).encode() + b"\n")
+    with contextlib.suppress(OSError):
+        conn.close()
+
+
 def _accept(sock: socket.socket, jobs: queue.Queue, closing: threading.Event) -> None:
-    """The listening thread: a reader thread per connection, so no client waits behind another's request."""
+    """The listening thread: a reader thread per connection, so no client waits behind another's request;
+    at most MAX_READING of them still reading a request line (silent clients cannot take every thread)."""
+    reading = threading.Semaphore(MAX_READING)
     while not closing.is_set():
         try:
             conn, _ = sock.accept()
@@ -329,7 +354,15 @@ def _accept(sock: socket.socket, jobs: queue.Queue, closing: threading.Event) ->
                 return
             time.sleep(0.1)                       # out of descriptors: try again shortly
             continue
-        threading.Thread(target=_reader, args=(conn, jobs), name="dyntex-serve-conn", daemon=True).start()
+        if not reading.acquire(blocking=False):
+            _busy(conn)
+            continue
+        try:
+            threading.Thread(target=_reader, args=(conn, jobs, reading), name="dyntex-serve-conn",
+                             daemon=True).start()
+        except RuntimeError:                      # no thread to be had: the client renders itself
+            reading.release()
+            _busy(conn)
 
 
 def serve(path: str, *, idle_timeout: float, run, ready=None) -> int:
