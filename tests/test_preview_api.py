@@ -126,6 +126,23 @@ def test_malformed_requests_leave_the_server_up(served):
     assert served.json("GET", "/api/scene")[0] == 200
 
 
+def test_a_flood_of_connections_is_answered_busy_and_the_server_goes_on(served):
+    import time
+
+    from dyntex_cl.app.preview_http import MAX_CONNECTIONS
+
+    held = [socket.create_connection(("127.0.0.1", served.port), timeout=5) for _ in range(MAX_CONNECTIONS)]
+    try:
+        time.sleep(0.5)                                  # every one of them has its thread
+        status, body = served.json("GET", "/api/scene")
+        assert status == 503 and "busy" in body["error"]
+    finally:
+        for s in held:
+            s.close()
+    time.sleep(0.5)                                      # their threads see them gone
+    assert served.json("GET", "/api/scene")[0] == 200
+
+
 def test_jpeg_frames_at_a_scale(served):
     status, headers, data = served.request("GET", "/api/frame/2.jpg?scale=0.5")
     assert status == 200 and headers["Content-Type"] == "image/jpeg"

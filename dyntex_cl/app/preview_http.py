@@ -25,6 +25,8 @@ from .preview_session import PatchError
 MAX_BODY = 1 << 20
 DRAIN_BODY = 16 << 20     # a refused body up to this size is read (and dropped) before the answer
 MAX_FRAME = 10**15
+IDLE_S = 30.0             # seconds a connection may send nothing (between requests, or within one)
+MAX_CONNECTIONS = 64      # connections served at once; past it a new one is answered 503 and closed
 STATIC = {"/static/preview.js": ("preview.js", "text/javascript; charset=utf-8"),
           "/static/preview.css": ("preview.css", "text/css; charset=utf-8")}
 PAGE = ("index.html", "text/html; charset=utf-8")
@@ -83,6 +85,7 @@ class Handler(BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"
     server_version = "dyntex-preview"
     app: Preview = None           # set on the subclass made per server
+    timeout = IDLE_S              # a connection that sends nothing for this long is closed
 
     def log_message(self, format, *args):      # quiet: the terminal shows the first line only
         pass
@@ -277,6 +280,39 @@ class Handler(BaseHTTPRequestHandler):
         self._json(200, self.app.engine.motion(index))
 
 
+class _Capped(ThreadingHTTPServer):
+    """A thread per connection, at most MAX_CONNECTIONS at once: a flood of connections (silent ones
+    are closed after IDLE_S) cannot take every thread; the one past the cap is answered 503."""
+
+    def __init__(self, *args, **kwargs):
+        self._slots = threading.Semaphore(MAX_CONNECTIONS)
+        super().__init__(*args, **kwargs)
+
+    def process_request(self, request, client_address):
+        if not self._slots.acquire(blocking=False):
+            body = json.dumps({"error": f"busy: {MAX_CONNECTIONS} connections are open; try again",
+                               "key": ""}).encode()
+            try:
+                request.settimeout(1.0)
+                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                                b"Connection: close\r\nContent-Length: " + str(len(body)).encode() + b"\r\n\r\n" + body)
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._slots.release()
+            raise
+
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+
 def _frame_number(values) -> int | None:
     """The frame number a query parameter (``next``) gives, or None when absent or not a frame number."""
     text = (values or [""])[0]
@@ -288,7 +324,7 @@ def make_server(app: Preview, host: str, port: int) -> ThreadingHTTPServer:
 
     handler = type("PreviewHandler", (Handler,), {"app": app})
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    server_class = type("PreviewServer", (ThreadingHTTPServer,), {"address_family": family})
+    server_class = type("PreviewServer", (_Capped,), {"address_family": family})
     server = server_class((host, port), handler)
     server.daemon_threads = True
     return server
