@@ -246,25 +246,3 @@ def test_every_cpu_implementation_renders_the_demo_within_one_code_of_pocl(tmp_p
         worst = max(int(np.abs(a - b).max()) for a, b in zip(got, ref))
         assert worst <= 1, f"{implementation(e[2])}: max |d| {worst} codes against PoCL"
 
-
-def test_the_preview_prefers_pocl_on_the_cpu(monkeypatch):
-    """Without a GPU, `dyntex preview` takes PoCL before Intel's runtime (it shares the CPU with the
-    browser better); the order is a preference among usable devices, and PYOPENCL_CTX still decides."""
-    import pyopencl as cl
-
-    from dyntex_cl.app.preview import PREVIEW_CPU_PREFERENCE
-    from dyntex_cl.device.choice import CPU_PREFERENCE, preferred_spec
-
-    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
-    usable = _usable()
-    if any(e[3].type & cl.device_type.GPU for e in usable):
-        pytest.skip("a GPU comes first for the preview too")
-    spec = preferred_spec(PREVIEW_CPU_PREFERENCE)
-    first = next(e for e in ranked(usable, PREVIEW_CPU_PREFERENCE))
-    assert spec == _spec(first)
-    names = {e[2].name.strip() for e in usable}
-    if {POCL, INTEL} <= names:
-        assert first[2].name.strip() == POCL
-        assert preferred_spec(CPU_PREFERENCE) == _spec(next(e for e in usable if e[2].name.strip() == INTEL))
-    monkeypatch.setenv("PYOPENCL_CTX", _spec(usable[-1]))
-    assert preferred_spec(PREVIEW_CPU_PREFERENCE) is None

@@ -16,11 +16,9 @@ import threading
 
 from ..errors import InputError
 
-# Without a GPU the preview renders on the CPU the browser runs on. PoCL's threads take work as they
-# free up; Intel's CPU runtime splits each kernel evenly over every core, so a core the browser holds
-# stalls the whole kernel: with Chromium playing the loop, an edit's new motion came on screen
-# 0.27-0.36 s later on PoCL, 0.41-0.64 s on Intel's runtime (docs/PREVIEW.md, "Measured").
-PREVIEW_CPU_PREFERENCE = ("Portable Computing Language", "Intel(R) OpenCL")
+# The preview takes the device `dyntex render` takes (unless --device): its frames are then the
+# rendered frames bit for bit. (PoCL showed an edit's motion a little sooner than Intel's CPU runtime
+# beside the browser, docs/PREVIEW.md, but the two differ by a code in a few pixels.)
 
 DEMO_READ_ONLY = ("the built-in demo is read-only; write a scene of your own with 'dyntex demo DIR' "
                   "(or 'dyntex demo DIR --skeletons 1000'), then 'dyntex preview DIR/scene.toml' to edit and save it")
@@ -34,8 +32,8 @@ def add_parser(sub) -> None:
     pv.add_argument("--port", type=int, default=0, help="port to listen on [a free one]")
     pv.add_argument("--host", default="127.0.0.1", help="address to listen on [127.0.0.1, this machine only]")
     pv.add_argument("--no-open", action="store_true", help="do not open a browser")
-    pv.add_argument("--device", help="OpenCL device: 'PLATFORM:DEVICE' indices or part of its name [a GPU, "
-                    "else PoCL: it shares the CPU with the browser better than Intel's runtime]")
+    pv.add_argument("--device", help="OpenCL device: 'PLATFORM:DEVICE' indices or part of its name [the one "
+                    "'dyntex render' takes, so that the frames are its frames]")
 
 
 def _url_host(host: str) -> str:
@@ -65,10 +63,6 @@ def start(scene_path, *, host: str = "127.0.0.1", port: int = 0, device=None, re
     except (OSError, OverflowError) as exc:
         raise InputError(f"--host {host} --port {port}: cannot listen there: "
                          f"{getattr(exc, 'strerror', None) or exc}") from None
-    if device is None:
-        from ..device.choice import preferred_spec
-
-        device = preferred_spec(PREVIEW_CPU_PREFERENCE)
     try:
         app.engine = Engine(Runtime.get(device), session.scene)
         app.frames = FrameCache(app.engine, session.scene.loop_frames)

@@ -231,9 +231,8 @@ def _note_skipped(entry, verdict: Usability) -> None:
               file=sys.stderr)
 
 
-def ranked(entries, cpu_preference=CPU_PREFERENCE) -> list:
-    """``entries`` in the order of preference: GPUs, then CPUs by ``cpu_preference`` (platform names),
-    then others."""
+def ranked(entries) -> list:
+    """``entries`` in the order of preference: GPUs, then CPUs by :data:`CPU_PREFERENCE`, then others."""
     import pyopencl as cl
 
     def rank(e):
@@ -241,25 +240,10 @@ def ranked(entries, cpu_preference=CPU_PREFERENCE) -> list:
         if dtype & cl.device_type.GPU:
             return (0, 0)
         if dtype & cl.device_type.CPU:
-            return (1, cpu_preference.index(name) if name in cpu_preference else len(cpu_preference))
+            return (1, CPU_PREFERENCE.index(name) if name in CPU_PREFERENCE else len(CPU_PREFERENCE))
         return (2, 0)
 
     return sorted(entries, key=lambda e: (rank(e), e[0], e[1]))
-
-
-def preferred_spec(cpu_preference) -> str | None:
-    """The ``"P:D"`` of the first usable device in the order :func:`ranked` gives with ``cpu_preference``;
-    None when ``PYOPENCL_CTX`` chooses, or no device is usable (the default choice then says why)."""
-    if os.environ.get("PYOPENCL_CTX"):
-        return None
-    try:
-        entries = list_devices()
-    except DeviceError:
-        return None
-    for e in ranked(entries, cpu_preference):
-        if probe(e[2], e[3]).usable:
-            return f"{e[0]}:{e[1]}"
-    return None
 
 
 def _matching(entries, spec: str, source: str) -> list:

@@ -176,7 +176,10 @@
     if (!P.state) return;
     const F = P.state.frames, period = 1000 / P.state.scene.fps;
     schedule();
-    if (P.playing) {
+    if (P.playing && patching) {
+      // while an edit is made the old motion holds still: the CPU is the edit's (the page and the
+      // renderer share it), and the new motion replaces the old a moment later anyway
+    } else if (P.playing) {
       const next = (P.frame + 1) % F, e = ready(next);
       if (e && ts >= nextDue - 4) { show(next, e, ts); nextDue = Math.max(nextDue + period, ts - period); }
     } else {
