@@ -55,7 +55,8 @@
   async function patch(body) {
     patching++;
     let r;
-    try { r = await api(`/api/scene?next=${firstWanted()}&playing=${P.playing ? 1 : 0}`, "PATCH", body); }
+    // the page holds its frame while the edit is made (tick): the new motion starts right after it
+    try { r = await api(`/api/scene?next=${firstWanted()}`, "PATCH", body); }
     finally { patching--; }
     if (r.ok) {
       clearErrors(); setState(r.data); message(`revision ${r.data.revision}: ${r.data.rebuilt || ""}`);
