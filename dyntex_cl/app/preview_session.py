@@ -97,45 +97,44 @@ def edited_scene(old, path: Path, doc: dict, patch: dict):
 
     if set(patch) - {"skeletons", "wind"} or not isinstance(patch.get("skeletons", {}), dict):
         return None
-    layers_doc = doc.get("layers")
+    tables = skeleton_tables(doc)
     edits = []
     for name in patch.get("skeletons", {}):
-        found = _table_of(old, doc, name)
-        if found is None:
+        il, js, table = tables.get(name, (len(old.layers), 0, None))
+        # a table of the document at the place of the parsed scene's skeleton of that name
+        if il >= len(old.layers) or js >= len(old.layers[il].skeletons) or old.layers[il].skeletons[js].name != name:
             return None
-        edits.append(found)
+        edits.append((il, js, table))
     ctx = P._Ctx(path)
     wind = old.wind
     if "wind" in patch:
         wind = P._wind_table(ctx, {"wind": _read_back(path, doc["wind"])})
     layers = [list(layer.skeletons) for layer in old.layers]
-    for il, js in sorted(edits):
+    for il, js, table in sorted(edits, key=lambda e: e[:2]):
         layer = old.layers[il]
-        table = _read_back(path, layers_doc[il]["skeletons"][js])
-        layers[il][js] = P._skeleton_table(ctx, table, f"{layer.key}.skeletons[{js}]", f"{layer.name}-{js}",
-                                           il, old.fps)
+        layers[il][js] = P._skeleton_table(ctx, _read_back(path, table), f"{layer.key}.skeletons[{js}]",
+                                           f"{layer.name}-{js}", il, old.fps)
     skeletons = tuple(s for sk in layers for s in sk)
-    if any("parent" in (change or {}) for change in patch.get("skeletons", {}).values()):
+    if any("parent" in change for change in patch.get("skeletons", {}).values()):
         P._check_parents(ctx, skeletons)
     return replace(old, wind=wind, skeletons=skeletons,
                    layers=tuple(replace(layer, skeletons=tuple(sk)) for layer, sk in zip(old.layers, layers)))
 
 
-def _table_of(scene, doc: dict, name: str):
-    """(layer index, index in its array) of skeleton ``name`` when it is a ``[[layers.skeletons]]``
-    table of ``doc`` at the same place as in ``scene``, its parsed scene; else None."""
-    layers_doc = doc.get("layers")
-    for il, layer in enumerate(scene.layers):
-        for js, sk in enumerate(layer.skeletons):
-            if sk.name != name:
-                continue
-            lt = layers_doc[il] if isinstance(layers_doc, list) and il < len(layers_doc) else None
-            tables = lt.get("skeletons") if isinstance(lt, dict) else None
-            if not isinstance(tables, list) or js >= len(tables) or not isinstance(tables[js], dict) or \
-                    tables[js].get("name", f"{layer.name}-{js}") != name:
-                return None
-            return il, js
-    return None
+def skeleton_tables(doc: dict) -> dict:
+    """Skeleton name -> (layer index, index in the layer's array, the table) of ``doc``'s TOML skeletons."""
+    out = {}
+    layers = doc.get("layers")
+    if not isinstance(layers, list):
+        return out
+    for il, lt in enumerate(layers):
+        sk = lt.get("skeletons") if isinstance(lt, dict) else None
+        if isinstance(sk, list):
+            lname = lt.get("name", f"layer{il}")
+            for js, st in enumerate(sk):
+                if isinstance(st, dict):
+                    out[st.get("name", f"{lname}-{js}")] = (il, js, st)
+    return out
 
 
 class SceneSession:
@@ -197,21 +196,6 @@ class SceneSession:
 
     # ------------------------------------------------------------------ edits
 
-    def _skeleton_tables(self, doc: dict) -> dict:
-        """Skeleton name -> (layer index, index in the layer's array, the table) of ``doc``'s TOML skeletons."""
-        out = {}
-        layers = doc.get("layers")
-        if not isinstance(layers, list):
-            return out
-        for il, lt in enumerate(layers):
-            sk = lt.get("skeletons") if isinstance(lt, dict) else None
-            if isinstance(sk, list):
-                lname = lt.get("name", f"layer{il}")
-                for js, st in enumerate(sk):
-                    if isinstance(st, dict):
-                        out[st.get("name", f"{lname}-{js}")] = (il, js, st)
-        return out
-
     def _not_editable(self, name: str, key: str):
         for layer in self.scene.layers:
             if any(s.name == name for s in layer.skeletons):
@@ -255,7 +239,7 @@ class SceneSession:
             return
         if not isinstance(edits, dict):
             raise PatchError("skeletons: expected an object {NAME: {key: value}}", "skeletons")
-        tables = self._skeleton_tables(doc)
+        tables = skeleton_tables(doc)
         for name, change in edits.items():
             key = f"skeletons.{name}"
             if name not in tables:
@@ -278,7 +262,7 @@ class SceneSession:
         if len(add) > MAX_ADD:
             raise PatchError(f"add: {len(add)} skeletons; expected at most {MAX_ADD} in one request", "add")
         self._name_all(doc)
-        tables = self._skeleton_tables(doc)
+        tables = skeleton_tables(doc)
         for name in remove:
             if not isinstance(name, str):
                 raise PatchError(f"remove: got {name!r}; expected skeleton names", "remove")
@@ -314,7 +298,7 @@ class SceneSession:
                              "and preview OUT.toml", f"{key}.layer")
         table = {k: v for k, v in item.items() if k != "layer"}
         if "name" not in table:
-            taken = set(self._skeleton_tables(doc)) | {s.name for s in self.scene.skeletons}
+            taken = set(skeleton_tables(doc)) | {s.name for s in self.scene.skeletons}
             n = 1
             while f"{names[il]}-new-{n}" in taken:
                 n += 1
