@@ -7,7 +7,7 @@ devices, and a short batch is what an edit waits for before the device is its ow
 makes the JPEGs of one batch while the next one renders. Between requests the thread renders on from
 the last frame asked for, so the loop is in the cache ahead of the playhead. An edit bumps the
 revision, which empties the cache and starts again from the frame the page will want first (the one
-after the frame it shows, allowing for the frames it plays while the edit is made).
+after the frame it holds while the edit is made).
 """
 
 from __future__ import annotations

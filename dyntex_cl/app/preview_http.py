@@ -49,13 +49,11 @@ class Preview:
     def state(self) -> dict:
         return self.session.state()
 
-    def patch(self, body, first: int | None = None, playing: bool = False, arrived: float | None = None) -> dict:
-        """Apply a PATCH. ``first``: the frame the page wants first (``playing``: and plays on from),
-        ``arrived``: when the request came (``time.perf_counter()``), so that the new revision's frames
-        start where the page will want them."""
+    def patch(self, body, first: int | None = None) -> dict:
+        """Apply a PATCH. ``first``: the frame the page wants first (it holds the one before while the
+        edit is made), where the new revision's frames start."""
         with self.edit_lock:
             t0 = time.perf_counter()
-            arrived = t0 if arrived is None else arrived
             self.frames.hold(True)
             try:
                 doc, scene, rig = self.session.patch(body)
@@ -66,15 +64,8 @@ class Preview:
                 self.frames.hold(False)
                 raise
             self.session.commit(doc, scene)
-            start = None
-            if first is not None:
-                # the page plays on while the edit is made: it wants first the frame after the one it
-                # shows when the answer comes, a few milliseconds after this
-                start = first + (int((time.perf_counter() - arrived + 0.01) * scene.fps) if playing else 0)
-            self.frames.new_revision(self.session.revision, scene.loop_frames, start)
+            self.frames.new_revision(self.session.revision, scene.loop_frames, first)
             state = self.session.state()
-            if start is not None:
-                state["first_frame"] = start % scene.loop_frames   # where the page goes on from
             state["rebuilt"] = rebuilt["rebuilt"]
             state["timings"] = {"validate_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4),
                                 "device_wait_s": rebuilt["wait_s"]}
@@ -229,10 +220,8 @@ class Handler(BaseHTTPRequestHandler):
         self._json(200, self.app.state())
 
     def _patch_scene(self, query):
-        arrived = time.perf_counter()
         body = self._read_json()
-        playing = (query.get("playing") or [""])[0] in ("1", "true")
-        self._json(200, self.app.patch(body, _frame_number(query.get("next")), playing, arrived))
+        self._json(200, self.app.patch(body, _frame_number(query.get("next"))))
 
     def _save(self, query):
         if self._body_pending():

@@ -58,12 +58,7 @@
     // the page holds its frame while the edit is made (tick): the new motion starts right after it
     try { r = await api(`/api/scene?next=${firstWanted()}`, "PATCH", body); }
     finally { patching--; }
-    if (r.ok) {
-      clearErrors(); setState(r.data); message(`revision ${r.data.revision}: ${r.data.rebuilt || ""}`);
-      // the new motion from the frame the server renders first (a frame or two from where it plays)
-      const f = r.data.first_frame;
-      if (Number.isInteger(f) && P.rev === r.data.revision) P.frame = P.playing ? (f - 1 + P.state.frames) % P.state.frames : f;
-    }
+    if (r.ok) { clearErrors(); setState(r.data); message(`revision ${r.data.revision}: ${r.data.rebuilt || ""}`); }
     else { message(r.data.error || `HTTP ${r.status}`, true); }
     return r;
   }
