@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import statistics
 import subprocess
 import sys
@@ -147,16 +146,11 @@ def main(argv=None) -> int:
 
 
 def device_name(spec) -> str:
-    """The OpenCL implementation and device the preview uses, from ``dyntex devices`` (its * line, or
-    the line ``spec`` picks)."""
-    out = subprocess.run([sys.executable, "-m", "dyntex_cl", "devices"], capture_output=True, text=True).stdout
-    platforms = {p: (name, version) for p, name, version in re.findall(r"^platform (\d+): (.*?) \((.*)\)$", out, re.M)}
-    for star, plat, dev, name in re.findall(r"^\s*(\*)?\s*(\d+):(\d+)\s+(.*?)\s+\[", out, re.M):
-        pname, version = platforms.get(plat, ("?", ""))
-        picked = spec == f"{plat}:{dev}" or (spec or "").lower() in f"{pname} {version} {name}".lower()
-        if (spec is None and star) or (spec is not None and picked):
-            return f"{pname} ({version.split(',')[0]}), {name}"
-    return spec or "the default device"
+    """The OpenCL implementation and device the preview takes for ``spec`` (dyntex's own choice)."""
+    from dyntex_cl.device.choice import _select_device, implementation
+
+    _, _, platform, device = _select_device(spec)
+    return f"{implementation(platform)}, {device.name.strip()}"
 
 
 def select(driver, name) -> None:
