@@ -110,25 +110,32 @@ def test_asked_for_frames_nearest_after_the_playhead_go_first(cache):
         engine.gate.set()
 
 
-def test_a_request_waiting_across_an_edit_is_told_to_ask_again(cache):
+def ask_across_an_edit(cache, **ask):
+    """Frame 30 asked for (with ``ask``) while the device is busy, then an edit to revision 1 starting at
+    frame 5: (cache, engine, the asking thread, what it got). The device is left busy."""
     engine = Engine()
     fc = cache(engine, 40)
     fc.jpeg(0, 1.0)
     engine.gate.clear()
     answer = []
 
-    def ask():
+    def run():
         try:
-            answer.append(fc.jpeg(30, 1.0, of_revision=True))
+            answer.append(fc.jpeg(30, 1.0, **ask))
         except preview_frames.StaleRevision as exc:
             answer.append(exc)
 
-    t = threading.Thread(target=ask)
+    t = threading.Thread(target=run)
     t.start()
+    threading.Event().wait(0.2)
+    engine.revision = 1
+    fc.new_revision(1, 40, start=5)
+    return fc, engine, t, answer
+
+
+def test_a_request_waiting_across_an_edit_is_told_to_ask_again(cache):
+    fc, engine, t, answer = ask_across_an_edit(cache, of_revision=True)
     try:
-        threading.Event().wait(0.2)
-        engine.revision = 1
-        fc.new_revision(1, 40, start=5)
         t.join(10)
         assert len(answer) == 1 and isinstance(answer[0], preview_frames.StaleRevision), answer
         with fc.cv:
@@ -140,18 +147,7 @@ def test_a_request_waiting_across_an_edit_is_told_to_ask_again(cache):
 
 
 def test_a_request_for_any_revision_waits_across_an_edit(cache):
-    engine = Engine()
-    fc = cache(engine, 40)
-    fc.jpeg(0, 1.0)
-    engine.gate.clear()
-    answer = []
-    t = threading.Thread(target=lambda: answer.append(fc.jpeg(30, 1.0)))
-    t.start()
-    try:
-        threading.Event().wait(0.2)
-        engine.revision = 1
-        fc.new_revision(1, 40, start=5)
-    finally:
-        engine.gate.set()
+    fc, engine, t, answer = ask_across_an_edit(cache)
+    engine.gate.set()
     t.join(30)
     assert len(answer) == 1 and answer[0][1] == 1         # the edited scene's frame 30

@@ -161,14 +161,20 @@ def test_a_job_in_a_missing_folder_then_a_job_the_same_server_renders(tiny_scene
     served_render(tiny_scene, tmp_path / "a", server)
 
 
+def long_job(scene, tmp_path) -> tuple:
+    """(its output folder, its request line): a render of 2,001 frames, long enough to be stopped."""
+    out = tmp_path / "long"
+    req = {"argv": ["render", str(scene), "-o", str(out / "f.####.png"), "--frames", "0-2000", "--no-cache"],
+           "cwd": str(tmp_path), "env": device_env()}
+    return out, json.dumps(req).encode() + b"\n"
+
+
 def test_lines_after_a_job_are_read_only_as_a_cancel(tiny_scene, tmp_path, server):
     """A job followed by junk lines, then its client leaves: the job stops (cancel on disconnect still
     works), the server lives on and renders the next job."""
-    out = tmp_path / "long"
-    req = {"argv": ["render", str(tiny_scene), "-o", str(out / "f.####.png"), "--frames", "0-2000", "--no-cache"],
-           "cwd": str(tmp_path), "env": device_env()}
+    out, req = long_job(tiny_scene, tmp_path)
     with connect(server) as s:
-        s.sendall(json.dumps(req).encode() + b"\n")
+        s.sendall(req)
         s.sendall(b'[1]\n5\n"cancel"\n{"cancel": "x"}\nnot json\n{"cancel": null}\n')
         first = s.makefile("rb").readline()
         assert json.loads(first) == {"accepted": True}
@@ -177,11 +183,9 @@ def test_lines_after_a_job_are_read_only_as_a_cancel(tiny_scene, tmp_path, serve
 
 
 def test_an_explicit_cancel_stops_the_job(tiny_scene, tmp_path, server):
-    out = tmp_path / "long"
-    req = {"argv": ["render", str(tiny_scene), "-o", str(out / "f.####.png"), "--frames", "0-2000", "--no-cache"],
-           "cwd": str(tmp_path), "env": device_env()}
+    out, req = long_job(tiny_scene, tmp_path)
     with connect(server) as s:
-        s.sendall(json.dumps(req).encode() + b"\n")
+        s.sendall(req)
         s.sendall(b'{"cancel": 15}\n')
         got = replies(s)
     assert got[-1] == {"exit": 128 + 15}, got[-3:]
