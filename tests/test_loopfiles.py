@@ -156,3 +156,26 @@ def test_bad_loop_options_exit_2(tiny_scene, tmp_path, argv, words):
     p = run_cli("render", tiny_scene, *[a.format(t=tmp_path) for a in argv])
     assert p.returncode == 2 and words in p.stderr and "Traceback" not in p.stderr
     assert not [f for f in tmp_path.iterdir() if f.name != "scene"]
+
+
+def test_a_loop_file_renders_from_the_stored_rig(tiny_scene, tmp_path):
+    """A loop file opens its renderer as frames do: a stored rig is loaded, not built again (the store's
+    hit, which only a loaded entry reports), ``--no-cache`` builds it, and the three files hold the same
+    frames."""
+    store = tmp_path / "store"
+
+    def loop(name, *extra):
+        out = tmp_path / name
+        proc = run_cli("render", tiny_scene, "-o", out, *extra)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout, decode(out, alpha=True)
+
+    cold, a = loop("a.mkv", "--cache", store)
+    assert "stored in" in cold and "loaded from" not in cold
+    assert len(list((store / "rigs").iterdir())) == 1
+    warm, b = loop("b.mkv", "--cache", store)
+    assert "loaded from" in warm and str(store) in warm
+    plain, c = loop("c.mkv", "--cache", store, "--no-cache")
+    assert "not stored (--no-cache)" in plain and "loaded from" not in plain
+    assert len(list((store / "rigs").iterdir())) == 1
+    assert len(a) == 12 and np.array_equal(a, b) and np.array_equal(a, c)

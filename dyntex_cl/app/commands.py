@@ -21,7 +21,7 @@ import numpy as np
 from .._version import __version__
 from ..pipeline import Renderer
 from .progress import Progress
-from .rigcache import describe, finish_store, open_scene, prepared_rig, print_note
+from .rigcache import describe, finish_store, open_renderer, open_scene, prepared_rig, print_note
 from ..errors import DyntexError, InputError
 from ..raster.encode import encoding_for
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
@@ -138,7 +138,8 @@ def render_command(scene_path, args, renderer: "Renderer | None" = None, *, wrap
         parse_frames(args.frames, scene.loop_frames)
         from .loopfile import render_video
 
-        return render_video(scene, args)
+        return render_video(scene, args, prepared=prepared, cache=cache, renderer=renderer,
+                            estimate=estimate, max_memory=max_memory, kept=RENDERER_CACHE, keep=KEEP_RENDERERS)
     for opt in ("loops", "duration"):
         if getattr(args, opt, None) is not None:
             raise InputError(f"--{opt}: applies to loop files (-o loop.mp4, .webm, .mov, .mkv), not to "
@@ -170,38 +171,18 @@ RENDERER_CACHE: dict | None = None
 KEEP_RENDERERS = 2               # prepared rigs whose device stages a server keeps
 
 
-def _renderer_for(rt, prepared, cache) -> Renderer:
-    """A Renderer of ``prepared``; in a server, the one an earlier job of the same rig built, if any."""
-    key = (cache.key, rt.description) if cache is not None and cache.key else None
-    if RENDERER_CACHE is None or key is None:
-        return Renderer(rt, prepared)
-    renderer = RENDERER_CACHE.pop(key, None)
-    if renderer is None:
-        renderer = Renderer(rt, prepared)
-    else:
-        renderer.timings = {k: 0.0 for k in renderer.timings}
-    RENDERER_CACHE[key] = renderer                 # most recently used last
-    while len(RENDERER_CACHE) > KEEP_RENDERERS:
-        RENDERER_CACHE.pop(next(iter(RENDERER_CACHE)))
-    return renderer
-
-
 def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_memory, prepared,
                  cache) -> RenderResult:
     """Render on this machine's device, encoding on a pool of threads while the device renders on."""
-    from ..budget import check
-    from ..device.runtime import Runtime
-
-    rt = renderer.runtime if renderer is not None else Runtime.get(args.device)
-    if estimate is not None:
-        check(estimate, max_memory, rt.memory_bytes())
     if renderer is None:
         # a new entry is stored on a thread while the first frames render (a shorter cold start)
-        renderer = _renderer_for(rt, prepared_rig(job.scene, prepared, cache, background=True), cache)
+        renderer = open_renderer(job.scene, prepared, cache, estimate=estimate, max_memory=max_memory,
+                                 background=True, kept=RENDERER_CACHE, keep=KEEP_RENDERERS)
         if cache.pending is None:
             print_note(cache, args.quiet)
             if not args.quiet:
                 progress.message(describe(cache))
+    rt = renderer.runtime
     if wrap is not None:
         renderer = wrap(renderer)
     created = _make_folders([p for _, p in job.todo])

@@ -44,11 +44,9 @@ def _renderer_for(scene_path: str, device: str | None, cache_dir: str | None = N
     """
     from types import SimpleNamespace
 
-    from ..device.runtime import Runtime
     from ..io.writer import scene_inputs
-    from ..pipeline import Renderer
     from ..scene.parse import scene_file_of
-    from .rigcache import open_scene, prepared_rig
+    from .rigcache import open_renderer, open_scene
 
     key = (scene_path, device, cache_dir)
     with _worker_lock:
@@ -59,7 +57,7 @@ def _renderer_for(scene_path: str, device: str | None, cache_dir: str | None = N
         before = _stamps([scene_file_of(scene_path)])[0][1:]
         opts = SimpleNamespace(cache=cache_dir, no_cache=cache_dir is None, device=device)
         scene, prepared, cache = open_scene(scene_path, opts)
-        r = Renderer(Runtime.get(device), prepared_rig(scene, prepared, cache))
+        r = open_renderer(scene, prepared, cache)
         stamps = _stamps(scene_inputs(r.scene))          # the scene file first
         if stamps[0][1:] == before:                      # else it changed while it was read: not kept
             _worker_cache[key] = (r, stamps)

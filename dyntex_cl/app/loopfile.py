@@ -13,14 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..device.runtime import Runtime
 from ..errors import DyntexError, InputError
 from ..io.video import (FORMATS, REPEATABLE, Ffmpeg, composite_on_black, repeat_args, verify_repeats,
                         verify_video)
 from ..io.writer import (Interrupt, check_output_path, refuse_folder, refuse_inputs, remove_stale_temps,
                          temp_name)
-from ..pipeline import Renderer
 from .progress import Progress
+from .rigcache import describe, finish_store, open_renderer, print_note
 
 MAX_LOOP_FILE_FRAMES = 2**31 - 1            # frames of one file: what containers' counters hold
 _UNITS = {"": 1.0, "s": 1.0, "m": 60.0, "min": 60.0, "h": 3600.0}
@@ -107,8 +106,14 @@ def _repeat(exe, one: Path, tmp: Path, out: Path, loops: int, frames: int, stop)
         verify_repeats(exe, tmp, out, frames, stop)
 
 
-def render_video(scene, args) -> int:
-    """Render frames 0..F-1 of ``scene`` into the loop file ``args.output`` (repeated ``--loops`` times)."""
+def render_video(scene, args, *, prepared=None, cache=None, renderer=None, estimate=None, max_memory=None,
+                 kept: dict | None = None, keep: int = 2) -> int:
+    """Render frames 0..F-1 of ``scene`` into the loop file ``args.output`` (repeated ``--loops`` times).
+
+    ``prepared`` and ``cache`` are what :func:`~dyntex_cl.app.rigcache.open_scene` gave: the renderer is
+    opened as a frame render's is (:func:`~dyntex_cl.app.rigcache.open_renderer`: the stored rig, or one
+    built and stored), unless ``renderer`` is given (stages already built for the scene).
+    """
     import imageio_ffmpeg
 
     out = Path(args.output)
@@ -119,13 +124,15 @@ def render_video(scene, args) -> int:
     F, fmt = scene.loop_frames, FORMATS[out.suffix.lower()]
     refuse_folder("-o", out)
     refuse_inputs(scene, [("-o", out)])
-    renderer = Renderer(Runtime.get(args.device), scene)
+    progress = Progress(F, quiet=args.quiet)
+    if renderer is None:
+        renderer = open_renderer(scene, prepared, cache, estimate=estimate, max_memory=max_memory,
+                                 background=True, kept=kept, keep=keep)
     check_output_path(str(out.with_suffix(".png")), create=True)   # every input checked: make the folder
     one_name = out.with_name(f"{out.stem}.one-loop{out.suffix}")
     remove_stale_temps(out)
     remove_stale_temps(one_name)
     tmp, one = temp_name(out), (temp_name(one_name) if loops > 1 else temp_name(out))
-    progress = Progress(F, quiet=args.quiet)
     exe = imageio_ffmpeg.get_ffmpeg_exe()
     enc = Ffmpeg(exe, one, (scene.width, scene.height), scene.fps, fmt)
     t0 = time.perf_counter()
@@ -148,6 +155,10 @@ def render_video(scene, args) -> int:
             if path.exists():
                 path.unlink()
     elapsed = time.perf_counter() - t0
+    if cache is not None and interrupted is None:
+        finish_store(cache)            # stopped by a signal: not waited for (a daemon thread)
+        print_note(cache, args.quiet)
+        progress.message(describe(cache))
     if interrupted is not None:
         progress.message(f"stopped by signal {interrupted}; {out} was not written")
         return 128 + int(interrupted)

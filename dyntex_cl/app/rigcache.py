@@ -1,6 +1,8 @@
 """Prepared rigs for the commands: where the store lives, how a scene maps to its entry.
 
-``render``, ``simulate``, ``export`` and ``prepare`` open a scene through :func:`open_scene`. With a valid
+``render`` (frames and loop files), ``simulate``, ``export``, ``prepare`` and Dask workers open a scene
+through :func:`open_scene`, and those that render get their :class:`~dyntex_cl.pipeline.Renderer` from
+:func:`open_renderer` (the store, ``--cache``, ``--no-cache``, the device and its memory budget). With a valid
 entry for the scene's exact bytes, every file it reads, the dyntex-cl version and the device, the scene
 is not parsed again: the prepared rig is loaded (memory-mapped) from the store. Otherwise the scene is
 parsed as usual and, once every check has passed, :func:`prepared_rig` builds the rig and stores it.
@@ -234,6 +236,38 @@ def prepared_rig(scene, prepared: PreparedRig | None, ctx: CacheContext, *, back
     else:
         _store(prepared, inputs, ctx)
     return prepared
+
+
+def open_renderer(scene, prepared: PreparedRig | None, ctx: CacheContext, *, runtime=None, estimate=None,
+                  max_memory=None, background: bool = False, kept: dict | None = None, keep: int = 2):
+    """The one way a command gets the :class:`~dyntex_cl.pipeline.Renderer` of a scene that
+    :func:`open_scene` opened: on ``runtime`` (else the device of ``ctx``), ``estimate`` (budget.estimate)
+    checked against ``max_memory`` and the device's memory first, the rig from the store when it holds it,
+    else built now and stored (:func:`prepared_rig`; ``background``: on a thread, see there).
+
+    ``kept`` (a server's dict, most recently used last) holds the device stages of up to ``keep`` prepared
+    rigs by store key, so a later job of the same rig reuses them.
+    """
+    from ..budget import check
+    from ..device.runtime import Runtime
+    from ..pipeline import Renderer
+
+    rt = runtime if runtime is not None else Runtime.get(ctx.device_spec)
+    if estimate is not None:
+        check(estimate, max_memory, rt.memory_bytes())
+    prepared = prepared_rig(scene, prepared, ctx, background=background)
+    key = (ctx.key, rt.description) if ctx.key else None
+    if kept is None or key is None:
+        return Renderer(rt, prepared)
+    renderer = kept.pop(key, None)
+    if renderer is None:
+        renderer = Renderer(rt, prepared)
+    else:
+        renderer.timings = {k: 0.0 for k in renderer.timings}
+    kept[key] = renderer                           # most recently used last
+    while len(kept) > keep:
+        kept.pop(next(iter(kept)))
+    return renderer
 
 
 def _store(prepared: PreparedRig, inputs: list, ctx: CacheContext) -> None:
