@@ -23,6 +23,22 @@ class InputError(DyntexError):
     exit_status = 2
 
 
+class SceneError(InputError):
+    """A scene file's table or value off its rules (exit status 2), as the parser's validators raise it.
+
+    ``path`` is the scene file, ``key`` the key path of the value (``layers[1].skeletons[0].frequency``;
+    empty for the file as a whole), ``detail`` what is wrong and expected. The message reads
+    ``"PATH: KEY: DETAIL"`` (``"PATH: DETAIL"`` without a key), so nothing needs to parse it for the key.
+    """
+
+    def __init__(self, path, key: str, detail: str):
+        super().__init__(f"{path}: {key}: {detail}" if key else f"{path}: {detail}")
+        self.path, self.key, self.detail = path, key, detail
+
+    def __reduce__(self):                 # pickled whole (a farm's worker, a server's answer)
+        return (type(self), (self.path, self.key, self.detail))
+
+
 class DeviceError(DyntexError):
     """No usable OpenCL platform or device, or a kernel that failed to build."""
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dyntex_cl.errors import InputError
+from dyntex_cl.errors import InputError, SceneError
 from dyntex_cl.io.writer import write_image
 from dyntex_cl.scene.parse import depth_order, load_scene, parse_scene
 
@@ -343,6 +343,9 @@ def test_bad_scene_names_file_key_and_expectation(folder, case):
     assert str(path.resolve()) in msg, f"message does not name the file:\n{msg}"
     if key:
         assert f": {key}: " in msg, f"message does not name the key path {key!r}:\n{msg}"
+        # the key path is a field of the error too: nothing needs to parse the message for it
+        assert isinstance(info.value, SceneError) and info.value.key == key and info.value.path == path.resolve()
+        assert msg == f"{info.value.path}: {key}: {info.value.detail}"
     for fragment in fragments:
         assert fragment in msg, f"missing {fragment!r} in:\n{msg}"
 
@@ -416,3 +419,16 @@ def test_cli_check_good_scene_prints_a_summary(folder):
 def test_cli_check_missing_scene_exits_2(tmp_path):
     p = run_cli("check", tmp_path / "nothing.toml")
     assert p.returncode == 2 and "scene file not found" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_scene_error_keeps_its_key_across_a_pickle(folder):
+    """A farm's worker or a server sends the error whole: the key and the message survive a pickle."""
+    import pickle
+
+    path = folder / "wind-pickle.toml"
+    path.write_text(_sub(GOOD, "speed = 200.0", "speed = -5"))
+    with pytest.raises(SceneError) as info:
+        load_scene(path)
+    back = pickle.loads(pickle.dumps(info.value))
+    assert type(back) is SceneError and back.key == "wind.speed" and str(back) == str(info.value)
+    assert back.exit_status == 2

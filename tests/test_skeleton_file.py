@@ -225,7 +225,7 @@ def test_names_unique_across_tables_and_files(tmp_path):
 
 
 def test_column_rules_agree_with_the_tables_row_by_row():
-    """bad_rows flags exactly the rows _skeleton_table refuses; the others it makes the same skeleton from."""
+    """bad_rows flags exactly the rows skeleton_table refuses; the others it makes the same skeleton from."""
     rng = random.Random(7)
     fps = 24.0
     edges = {"frequency": (MIN_FREQ_HZ, fps / 2.0), "amplitude": (0.0, MAX_COORD_PX),
@@ -249,11 +249,11 @@ def test_column_rules_agree_with_the_tables_row_by_row():
         rows.append(row)
     cols = SkeletonColumns(path=Path("/nonexistent/x.npz"), ref="x.npz", arrays=skeleton_arrays(rows))
     bad = bad_rows(cols, fps)
-    ctx = P._Ctx(Path("/nonexistent/scene.toml"))
+    ctx = P.SceneContext(Path("/nonexistent/scene.toml"))
     flagged = 0
     for j in range(len(rows)):
         try:
-            P._skeleton_table(ctx, cols.row_table(j), f"k{j}", f"l-{j}", 0, fps)
+            P.skeleton_table(ctx, cols.row_table(j), f"k{j}", f"l-{j}", 0, fps)
             refused = False
         except InputError:
             refused = True

@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import re
 from pathlib import Path
 
 import tomllib
 
-from ..errors import InputError
+from ..errors import InputError, SceneError
 
 SKELETON_KEYS = ("frequency", "amplitude", "damping_time", "lean", "modes", "base_excitation", "parent", "points")
 SCENE_KEYS = ("fps", "period", "seed")
@@ -33,13 +32,6 @@ class PatchError(Exception):
     def __init__(self, error: str, key: str, status: int = 400):
         super().__init__(error)
         self.error, self.key, self.status = error, key, status
-
-
-def _key_of(message: str, path: Path) -> str:
-    """The key path of a parser message ``"FILE: KEY: what"`` (empty when it names none)."""
-    rest = message[len(str(path)) + 2:] if message.startswith(f"{path}: ") else message
-    m = re.match(r"([A-Za-z_][\w.\[\]-]*): ", rest)
-    return m.group(1) if m else ""
 
 
 def _toml_text(doc: dict) -> str:
@@ -105,18 +97,18 @@ def edited_scene(old, path: Path, doc: dict, patch: dict):
         if il >= len(old.layers) or js >= len(old.layers[il].skeletons) or old.layers[il].skeletons[js].name != name:
             return None
         edits.append((il, js, table))
-    ctx = P._Ctx(path)
+    ctx = P.SceneContext(path)
     wind = old.wind
     if "wind" in patch:
-        wind = P._wind_table(ctx, {"wind": _read_back(path, doc["wind"])})
+        wind = P.wind_table(ctx, {"wind": _read_back(path, doc["wind"])})
     layers = [list(layer.skeletons) for layer in old.layers]
     for il, js, table in sorted(edits, key=lambda e: e[:2]):
         layer = old.layers[il]
-        layers[il][js] = P._skeleton_table(ctx, _read_back(path, table), f"{layer.key}.skeletons[{js}]",
-                                           f"{layer.name}-{js}", il, old.fps)
+        layers[il][js] = P.skeleton_table(ctx, _read_back(path, table), f"{layer.key}.skeletons[{js}]",
+                                          f"{layer.name}-{js}", il, old.fps)
     skeletons = tuple(s for sk in layers for s in sk)
     if any("parent" in change for change in patch.get("skeletons", {}).values()):
-        P._check_parents(ctx, skeletons)
+        P.check_parents(ctx, skeletons)
     return replace(old, wind=wind, skeletons=skeletons,
                    layers=tuple(replace(layer, skeletons=tuple(sk)) for layer, sk in zip(old.layers, layers)))
 
@@ -191,7 +183,7 @@ class SceneSession:
                 scene = parse_scene(_toml_text_of(self.path, doc), self.path)
             rig = self._check(scene)
         except InputError as exc:
-            raise PatchError(str(exc), _key_of(str(exc), self.path)) from None
+            raise PatchError(str(exc), exc.key if isinstance(exc, SceneError) else "") from None
         return scene, rig
 
     # ------------------------------------------------------------------ edits

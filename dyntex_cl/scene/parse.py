@@ -32,7 +32,7 @@ import tomllib
 
 import numpy as np
 
-from ..errors import InputError, did_you_mean
+from ..errors import InputError, SceneError, did_you_mean
 from ..io.images import check_input_file, short_path
 from ..io.layered import canvas_offset, layer_tables, probe_layer
 from .model import (MAX_BACKGROUND, MAX_BASE_EXCITATION, MAX_COORD_PX, MAX_DAMPING_RATIO, MAX_DAMPING_S,  # noqa: F401
@@ -46,12 +46,14 @@ from .sources import LayerDraft, SceneDraft, check_rig_table, layer_docs, resolv
 # --------------------------------------------------------------------------
 # validation helpers
 
-class _Ctx:
+class SceneContext:
+    """The scene file whose tables are validated: ``fail(key, message)`` raises its :class:`SceneError`."""
+
     def __init__(self, path: Path):
         self.path = path
 
     def fail(self, key: str, msg: str):
-        raise InputError(f"{self.path}: {key}: {msg}" if key else f"{self.path}: {msg}")
+        raise SceneError(self.path, key, msg)
 
 
 def _is_number(v) -> bool:
@@ -71,7 +73,7 @@ def _fmt(v) -> str:
     return r if len(r) <= 60 else r[:57] + "..."
 
 
-def _check_keys(ctx: _Ctx, table: dict, key: str, allowed: dict):
+def _check_keys(ctx: SceneContext, table: dict, key: str, allowed: dict):
     for k in table:
         if k not in allowed:
             where = f"{key}.{k}" if key else k
@@ -173,7 +175,7 @@ def _table(ctx, doc, name, key=None):
     return v
 
 
-def resolve_ref(ctx: _Ctx, where: str, base: Path, ref: str) -> Path:
+def resolve_ref(ctx: SceneContext, where: str, base: Path, ref: str) -> Path:
     """``base / ref`` made absolute; a path that cannot be resolved (a NUL, a symlink loop, too long) is
     an input error naming ``where``."""
     if "\0" in ref or len(os.fsencode(ref)) > 4095:
@@ -199,7 +201,7 @@ def split_image_ref(ref: str):
     return ref, None
 
 
-def probe_image(ctx: _Ctx, where: str, path: Path, subimage: str | None):
+def probe_image(ctx: SceneContext, where: str, path: Path, subimage: str | None):
     """Open the image header (no pixels); return (width, height, channels)."""
     try:
         return probe_layer(path, subimage)
@@ -225,7 +227,7 @@ _LAYER_KEYS.update({k: 0 for k in RIG_DEFAULTS})
 _DATETIME = re.compile(r":\d\d:")     # a time of day (hh:mm:ss): a literal first, so a quick scan
 
 
-def _decode(ctx: _Ctx, text: str) -> dict:
+def _decode(ctx: SceneContext, text: str) -> dict:
     """The TOML document; a syntax error names the file.
 
     rtoml (Rust) parses first: a big scene's tables in a fraction of tomllib's time, the same
@@ -252,7 +254,7 @@ def _decode(ctx: _Ctx, text: str) -> dict:
         ctx.fail("", f"TOML value error: {exc}")
 
 
-def _scene_table(ctx: _Ctx, doc: dict, layered) -> tuple:
+def _scene_table(ctx: SceneContext, doc: dict, layered) -> tuple:
     """``[scene]``: (width, height, fps, period_s, seed); a layered file's canvas is the default size."""
     sc = _table(ctx, doc, "scene")
     if "scene" not in doc:
@@ -280,7 +282,7 @@ def _scene_table(ctx: _Ctx, doc: dict, layered) -> tuple:
     return int(width), int(height), fps, period, int(seed)
 
 
-def _background(ctx: _Ctx, sc: dict, path: Path, check_images: bool):
+def _background(ctx: SceneContext, sc: dict, path: Path, check_images: bool):
     """``scene.background``: (r, g, b, a) linear premultiplied, or the Path of an image."""
     if "background" not in sc:
         return (0.0, 0.0, 0.0, 0.0)
@@ -303,8 +305,8 @@ def _background(ctx: _Ctx, sc: dict, path: Path, check_images: bool):
     return (rgba[0] * rgba[3], rgba[1] * rgba[3], rgba[2] * rgba[3], rgba[3])
 
 
-def _wind_table(ctx: _Ctx, doc: dict) -> Wind:
-    """``[wind]``, every key optional."""
+def wind_table(ctx: SceneContext, doc: dict) -> Wind:
+    """``[wind]`` of ``doc``, every key optional; :class:`SceneError` (its ``key``: ``wind.speed``...)."""
     wt = _table(ctx, doc, "wind")
     _check_keys(ctx, wt, "wind", _WIND_KEYS)
     return Wind(
@@ -319,7 +321,7 @@ def _wind_table(ctx: _Ctx, doc: dict) -> Wind:
     )
 
 
-def _layer_table(ctx: _Ctx, il: int, lt, path: Path, check_images: bool, layer_names: dict) -> LayerDraft:
+def _layer_table(ctx: SceneContext, il: int, lt, path: Path, check_images: bool, layer_names: dict) -> LayerDraft:
     """``layers[il]`` but its skeletons: name, image (header read), offset on the frame and on its canvas."""
     lkey = f"layers[{il}]"
     if not isinstance(lt, dict):
@@ -340,8 +342,9 @@ def _layer_table(ctx: _Ctx, il: int, lt, path: Path, check_images: bool, layer_n
                       height=int(h), key=lkey, table=lt)
 
 
-def _skeleton_table(ctx: _Ctx, st, skey: str, default_name: str, il: int, fps: float) -> Skeleton:
-    """One ``[[layers.skeletons]]`` table, typed or found (names are checked for uniqueness by the caller)."""
+def skeleton_table(ctx: SceneContext, st, skey: str, default_name: str, il: int, fps: float) -> Skeleton:
+    """One ``[[layers.skeletons]]`` table at key path ``skey``, typed or found (names are checked for
+    uniqueness by the caller); :class:`SceneError` with the key of the first bad value."""
     if not isinstance(st, dict):
         ctx.fail(skey, f"got {_fmt(st)}; expected a table")
     _check_keys(ctx, st, skey, _SKEL_KEYS)
@@ -379,7 +382,7 @@ def _skeleton_table(ctx: _Ctx, st, skey: str, default_name: str, il: int, fps: f
                     lean_px=lean, modes=int(modes), parent=parent, base_excitation=bex, layer_index=il, key=skey)
 
 
-def _layer_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_names: dict) -> tuple:
+def _layer_skeletons(ctx: SceneContext, il: int, layer: LayerDraft, fps: float, skel_names: dict) -> tuple:
     """The validated skeletons of one layer from its resolved skeleton tables."""
     sk_doc = layer.skeleton_tables
     if isinstance(sk_doc, SkeletonColumns):
@@ -389,18 +392,18 @@ def _layer_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_nam
     out = []
     for js, st in enumerate(sk_doc):
         skey = f"{layer.key}.skeletons[{js}]"
-        sk = _skeleton_table(ctx, st, skey, f"{layer.name}-{js}", il, fps)
+        sk = skeleton_table(ctx, st, skey, f"{layer.name}-{js}", il, fps)
         out.append(_unique(ctx, sk, skey, skel_names))
     return tuple(out)
 
 
-def _file_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_names: dict) -> tuple:
+def _file_skeletons(ctx: SceneContext, il: int, layer: LayerDraft, fps: float, skel_names: dict) -> tuple:
     """The validated skeletons of a layer's skeleton file: the rules and messages of the tables.
 
     Row ``j`` has the key ``layers[i].skeletons: FILE: row j ('name')``, so a message reads
     ``... row 17 ('grass-5').frequency: got 40.0; expected a number < 15 ...``. The rules run over
     whole columns (:func:`~dyntex_cl.scene.skeleton_file.bad_rows`); a row they flag goes through
-    :func:`_skeleton_table`, which words the error.
+    :func:`skeleton_table`, which words the error.
     """
     cols = layer.skeleton_tables
     a, n = cols.arrays, cols.count
@@ -408,7 +411,7 @@ def _file_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_name
     bad = bad_rows(cols, fps).tolist()
     off = a["offsets"].tolist()
     flat = a["points"].astype(np.float64).ravel().tolist()
-    pairs = list(zip(flat[0::2], flat[1::2]))              # (x, y) tuples, as _skeleton_table makes them
+    pairs = list(zip(flat[0::2], flat[1::2]))              # (x, y) tuples, as skeleton_table makes them
 
     def column(name, default):
         return a[name].astype(np.float64).tolist() if name in a else [default] * n
@@ -422,7 +425,7 @@ def _file_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_name
     for j in range(n):
         skey = f"{prefix} {j} ({_fmt(names[j])})"
         if bad[j]:
-            sk = _skeleton_table(ctx, cols.row_table(j), skey, f"{layer.name}-{j}", il, fps)
+            sk = skeleton_table(ctx, cols.row_table(j), skey, f"{layer.name}-{j}", il, fps)
         else:
             sk = Skeleton(name=names[j], points=tuple(pairs[off[j]:off[j + 1]]), freq_hz=freq[j],
                           amplitude_px=amp[j], damping_time_s=tau[j], lean_px=lean[j], modes=int(modes[j]),
@@ -431,7 +434,7 @@ def _file_skeletons(ctx: _Ctx, il: int, layer: LayerDraft, fps: float, skel_name
     return tuple(out)
 
 
-def _unique(ctx: _Ctx, sk: Skeleton, skey: str, skel_names: dict) -> Skeleton:
+def _unique(ctx: SceneContext, sk: Skeleton, skey: str, skel_names: dict) -> Skeleton:
     """``sk``, its name recorded in ``skel_names``; an error when another skeleton has it already."""
     if sk.name in skel_names:
         ctx.fail(f"{skey}.name", f"'{sk.name}' is already the name of {skel_names[sk.name]}; "
@@ -440,8 +443,8 @@ def _unique(ctx: _Ctx, sk: Skeleton, skey: str, skel_names: dict) -> Skeleton:
     return sk
 
 
-def _check_parents(ctx: _Ctx, skeletons) -> None:
-    """Parents exist, are not the skeleton itself, and form no cycle."""
+def check_parents(ctx: SceneContext, skeletons) -> None:
+    """Parents exist, are not the skeleton itself, and form no cycle (:class:`SceneError`, key ``...parent``)."""
     by_name = {s.name: s for s in skeletons}
     for s in skeletons:
         if s.parent:
@@ -476,7 +479,7 @@ def parse_document(text: str, path: Path, *, check_images: bool = True) -> Scene
         For :func:`~dyntex_cl.scene.sources.resolve_rig_sources`, then :func:`build_scene`.
     """
     path = Path(path)
-    ctx = _Ctx(path)
+    ctx = SceneContext(path)
     doc = _decode(ctx, text)
     _check_keys(ctx, doc, "", _TOP_KEYS)
     # `layers = "art.ora"` takes every visible layer of a layered file; [rig] says how
@@ -487,7 +490,7 @@ def parse_document(text: str, path: Path, *, check_images: bool = True) -> Scene
     layered = layer_tables(ctx.fail, doc["layers"], path) if isinstance(doc.get("layers"), str) else None
     width, height, fps, period, seed = _scene_table(ctx, doc, layered)
     background = _background(ctx, doc["scene"], path, check_images)
-    wind = _wind_table(ctx, doc)
+    wind = wind_table(ctx, doc)
     if "layers" not in doc:
         ctx.fail("layers", "missing; expected at least one [[layers]] table")
     layers_doc = layer_docs(ctx.fail, layered, doc["layers"], rig_doc)
@@ -502,7 +505,7 @@ def parse_document(text: str, path: Path, *, check_images: bool = True) -> Scene
 
 def build_scene(draft: SceneDraft) -> Scene:
     """The :class:`Scene` of a draft whose rig sources are resolved: every skeleton table validated."""
-    ctx = _Ctx(draft.path)
+    ctx = SceneContext(draft.path)
     skel_names: dict = {}
     layers, skeletons = [], []
     for il, lt in enumerate(draft.layers):
@@ -512,7 +515,7 @@ def build_scene(draft: SceneDraft) -> Scene:
         layers.append(Layer(name=lt.name, image=lt.image, subimage=lt.subimage, offset=lt.offset, skeletons=skels,
                             width=lt.width, height=lt.height, key=lt.key, canvas_offset=lt.canvas_offset,
                             skeleton_file=sfile))
-    _check_parents(ctx, skeletons)
+    check_parents(ctx, skeletons)
     return Scene(path=draft.path, width=draft.width, height=draft.height, fps=draft.fps, period_s=draft.period_s,
                  background=draft.background, seed=draft.seed, wind=draft.wind, layers=tuple(layers),
                  skeletons=tuple(skeletons))

@@ -166,7 +166,7 @@ def _check_layout(ref: str, a: dict) -> None:
 
 
 def bad_rows(cols: SkeletonColumns, fps: float) -> np.ndarray:
-    """Per row, whether it breaks a rule of the skeleton tables (parse.py ``_skeleton_table``).
+    """Per row, whether it breaks a rule of the skeleton tables (parse.py ``skeleton_table``).
 
     The same tests over whole columns: bounds are False for NaN and infinity, and the damping ratio
     is computed by the same float64 operations in the same order.
