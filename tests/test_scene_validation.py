@@ -432,3 +432,76 @@ def test_a_scene_error_keeps_its_key_across_a_pickle(folder):
     back = pickle.loads(pickle.dumps(info.value))
     assert type(back) is SceneError and back.key == "wind.speed" and str(back) == str(info.value)
     assert back.exit_status == 2
+
+
+def _limits_table() -> dict:
+    """docs/LIMITS.md's table of ranges: key -> (from, to, unit) cells."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "LIMITS.md").read_text()
+    rows = re.findall(r"^\| `([a-z_.]+)` \| ([^|]*)\|([^|]*)\|([^|]*)\|$", text, re.M)
+    return {key: (lo.strip(), hi.strip(), unit.strip()) for key, lo, hi, unit in rows}
+
+
+def _bound(cell: str):
+    """A LIMITS.md bound: (value or None, excluded): '0.001', '> 0', '-', '< fps / 2' (the scene's bound)."""
+    if cell == "-":
+        return None, False
+    if cell == "< fps / 2":
+        return None, True
+    excluded = cell[:2] in ("> ", "< ")
+    return float(cell[2:] if excluded else cell), excluded
+
+
+def test_docs_limits_table_is_the_ranges_table():
+    """One source for the ranges: the table in docs/LIMITS.md says what scene.model.RANGES holds."""
+    from dyntex_cl.scene.model import RANGES
+
+    doc = _limits_table()
+    assert set(doc) == set(RANGES)
+    for key, r in RANGES.items():
+        lo, hi, unit = doc[key]
+        assert _bound(lo) == (r.lo, r.lo_open), key
+        assert _bound(hi) == (r.hi, r.hi_open), key
+        assert unit == r.unit, key
+
+
+def test_the_rig_keys_read_the_same_ranges():
+    from dyntex_cl.scene.model import RANGES
+    from dyntex_cl.scene.skeletonize import RIG_RANGES
+
+    for name, (lo, hi, unit) in RIG_RANGES.items():
+        r = RANGES[f"rig.{name}"]
+        assert (lo, hi, unit.strip()) == (r.lo, r.hi, r.unit)
+
+
+@pytest.fixture(scope="module")
+def prepared_tiny(tmp_path_factory):
+    from conftest import write_tiny_scene
+    from dyntex_cl.device.runtime import Runtime
+    from dyntex_cl.pipeline import prepare
+
+    path = write_tiny_scene(tmp_path_factory.mktemp("store-wind")).resolve()
+    return path, prepare(load_scene(path), Runtime.get(None))
+
+
+@pytest.mark.parametrize("field, key, value", [("speed_px_s", "speed", 0.0), ("gust_size_px", "gust_size", 0.0),
+                                               ("turbulence", "turbulence", 10.5)])
+def test_the_store_refuses_a_wind_the_parser_refuses(prepared_tiny, folder, field, key, value):
+    """The store's check of a prepared rig and the parser read one table: a wind speed of 0 (which the
+    store once took, the parser never) is off the rules for both."""
+    import dataclasses
+
+    from dyntex_cl.app.rigcache import check_loaded
+    from dyntex_cl.io.prepared import CorruptEntry
+
+    path, good = prepared_tiny
+    check_loaded(good, path)
+    wind = dataclasses.replace(good.scene.wind, **{field: value})
+    bad = dataclasses.replace(good, scene=dataclasses.replace(good.scene, wind=wind))
+    with pytest.raises(CorruptEntry, match="wind off the scene's rules"):
+        check_loaded(bad, path)
+    old = {"speed": "speed = 200.0", "gust_size": "gust_size = 100.0", "turbulence": "turbulence = 0.4"}[key]
+    scene = folder / f"store-wind-{key}.toml"
+    scene.write_text(_sub(GOOD, old, f"{key} = {value}"))
+    with pytest.raises(SceneError) as info:
+        load_scene(scene)
+    assert info.value.key == f"wind.{key}"

@@ -16,7 +16,6 @@ device (platform, device, driver). A scene whose inputs moved or changed gets a 
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 import sys
 from dataclasses import dataclass
@@ -156,16 +155,10 @@ def _warm(ctx: CacheContext) -> PreparedRig | None:
     return prepared
 
 
-def _in(values, lo, hi) -> bool:
-    """Every value finite and within [lo, hi] (NaN fails every comparison)."""
-    a = np.asarray(values, np.float64)
-    return bool(np.all((a >= lo) & (a <= hi)))
-
-
 def check_loaded(prepared, scene_file: Path) -> None:
     """The rules ``dyntex check`` applies, on the values a stored prepared rig carries (CorruptEntry
     naming the first that fails): the classes and types of its tree, the scene's size, rate and loop,
-    the wind, and every skeleton's figures and points."""
+    the wind, and every skeleton's figures and points, in the parser's ranges (``scene.model.RANGES``)."""
     from ..scene import model as m
 
     if type(prepared) is not PreparedRig:
@@ -174,15 +167,15 @@ def check_loaded(prepared, scene_file: Path) -> None:
     sc, rig, plan = prepared.scene, prepared.rig, prepared.plan
     if Path(sc.path) != scene_file:
         raise CorruptEntry(f"made for the scene {str(sc.path)[:80]}")
-    w = sc.wind
+    w, R = sc.wind, m.RANGES
     checks = [
-        ("scene.width/height", 1 <= sc.width <= m.MAX_SIZE_PX and 1 <= sc.height <= m.MAX_SIZE_PX),
-        ("scene.fps", _in(sc.fps, 1e-300, m.MAX_FPS)),
-        ("scene.period", _in(sc.period_s, 1e-300, math.inf) and 1 <= sc.loop_frames <= m.MAX_LOOP_FRAMES),
+        ("scene.width/height", R["scene.width"].holds(sc.width) and R["scene.height"].holds(sc.height)),
+        ("scene.fps", R["scene.fps"].holds(sc.fps)),
+        ("scene.period", R["scene.period"].holds(sc.period_s) and 1 <= sc.loop_frames <= m.MAX_LOOP_FRAMES),
         ("the plan's loop", plan.loop_frames == sc.loop_frames and plan.fps == sc.fps),
-        ("wind", _in(w.speed_px_s, 0.0, m.MAX_SPEED_PX_S) and _in(w.gust_size_px, 0.0, m.MAX_SPEED_PX_S)
-         and _in(w.direction_deg, -m.MAX_DIRECTION_DEG, m.MAX_DIRECTION_DEG)
-         and _in(w.turbulence, 0.0, m.MAX_TURBULENCE) and _in(w.strength, 0.0, m.MAX_STRENGTH)),
+        ("wind", R["wind.speed"].holds(w.speed_px_s) and R["wind.gust_size"].holds(w.gust_size_px)
+         and R["wind.direction"].holds(w.direction_deg) and R["wind.turbulence"].holds(w.turbulence)
+         and R["wind.strength"].holds(w.strength)),
         ("skeleton counts", len(rig.names) == len(sc.skeletons) and rig.offsets.shape == (len(rig.names) + 1,)),
     ]
     for what, ok in checks:
@@ -195,11 +188,10 @@ def check_loaded(prepared, scene_file: Path) -> None:
     per_skeleton = ("freq_hz", "amplitude_px", "damping_time_s", "lean_px", "modes", "base_excitation")
     if any(getattr(rig, n).shape != (S,) for n in per_skeleton):
         raise CorruptEntry("the rig's per-skeleton arrays do not match its skeletons")
-    lim = m.MAX_COORD_PX
-    if not (_in(rig.rest_points, -lim, lim) and _in(rig.freq_hz, m.MIN_FREQ_HZ, sc.fps / 2)
-            and _in(rig.amplitude_px, 0.0, lim) and _in(rig.damping_time_s, m.MIN_DAMPING_S, m.MAX_DAMPING_S)
-            and _in(rig.lean_px, -lim, lim) and _in(rig.modes, 1, m.MAX_MODES)
-            and _in(rig.base_excitation, 0.0, m.MAX_BASE_EXCITATION)):
+    if not (R["skeletons.points"].holds(rig.rest_points) and R["skeletons.frequency"].holds(rig.freq_hz, sc.fps / 2)
+            and R["skeletons.amplitude"].holds(rig.amplitude_px)
+            and R["skeletons.damping_time"].holds(rig.damping_time_s) and R["skeletons.lean"].holds(rig.lean_px)
+            and R["skeletons.modes"].holds(rig.modes) and R["skeletons.base_excitation"].holds(rig.base_excitation)):
         raise CorruptEntry("a skeleton's figures off the scene's rules")
     bg = prepared.background
     if bg is not None and (bg.shape != (sc.height, sc.width, 4) or bg.dtype != np.float32):

@@ -32,6 +32,71 @@ MAX_BACKGROUND = 65504.0       # the largest half float: EXR frames are half by 
 
 
 @dataclass(frozen=True)
+class Range:
+    """The values a key takes: from ``lo`` to ``hi`` (None: no bound there), both included unless
+    ``lo_open``/``hi_open``; ``unit`` as messages name it."""
+
+    lo: float | None
+    hi: float | None
+    unit: str = ""
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def holds(self, values, hi=None) -> bool:
+        """Every value finite and within the range (``hi`` for a bound of the scene, e.g. fps / 2);
+        NaN fails every comparison."""
+        import numpy as np
+
+        a = np.asarray(values, np.float64)
+        top = self.hi if hi is None else hi
+        ok = np.isfinite(a)
+        if self.lo is not None:
+            ok &= (a > self.lo) if self.lo_open else (a >= self.lo)
+        if top is not None:
+            ok &= (a < top) if self.hi_open else (a <= top)
+        return bool(np.all(ok))
+
+
+#: The one table of the scene's value ranges (docs/LIMITS.md, "Ranges", checked against it by
+#: tests/test_scene_validation.py): the parser, the [rig] keys, a skeleton file's rows and the store's
+#: validation of a prepared rig read it. ``skeletons.frequency`` is also below half the scene's fps.
+RANGES = {
+    "scene.width": Range(1, MAX_SIZE_PX, "px"),
+    "scene.height": Range(1, MAX_SIZE_PX, "px"),
+    "scene.fps": Range(0.0, MAX_FPS, "frames per second", lo_open=True),
+    "scene.period": Range(0.0, None, "s", lo_open=True),
+    "scene.background": Range(0.0, MAX_BACKGROUND),
+    "wind.speed": Range(MIN_SPEED_PX_S, MAX_SPEED_PX_S, "px/s"),
+    "wind.direction": Range(-MAX_DIRECTION_DEG, MAX_DIRECTION_DEG, "degrees"),
+    "wind.turbulence": Range(0.0, MAX_TURBULENCE),
+    "wind.gust_size": Range(MIN_SPEED_PX_S, MAX_SPEED_PX_S, "px"),
+    "wind.strength": Range(0.0, MAX_STRENGTH),
+    "skeletons.points": Range(-MAX_COORD_PX, MAX_COORD_PX, "px"),
+    "skeletons.frequency": Range(MIN_FREQ_HZ, None, "Hz", hi_open=True),
+    "skeletons.amplitude": Range(0.0, MAX_COORD_PX, "px"),
+    "skeletons.damping_time": Range(MIN_DAMPING_S, MAX_DAMPING_S, "s"),
+    "skeletons.lean": Range(-MAX_COORD_PX, MAX_COORD_PX, "px"),
+    "skeletons.modes": Range(1, MAX_MODES),
+    "skeletons.base_excitation": Range(0.0, MAX_BASE_EXCITATION),
+    "rig.frequency": Range(1e-3, 1e3, "Hz"),
+    "rig.amplitude": Range(0.0, MAX_COORD_PX, "px"),
+    "rig.damping_time": Range(MIN_DAMPING_S, MAX_DAMPING_S, "s"),
+    "rig.lean": Range(-MAX_COORD_PX, MAX_COORD_PX, "px"),
+    "rig.base_excitation": Range(0.0, MAX_BASE_EXCITATION),
+    "rig.reference_length": Range(1e-3, MAX_COORD_PX, "px"),
+    "rig.length_exponent": Range(0.0, 4.0),
+    "rig.min_length": Range(0.0, MAX_COORD_PX, "px"),
+    "rig.simplify": Range(1e-3, MAX_COORD_PX, "px"),
+}
+
+
+def limits(name: str) -> dict:
+    """``lo``, ``hi`` and ``unit`` of :data:`RANGES` ``[name]``, as the parser's number checks take them."""
+    r = RANGES[name]
+    return {"lo": r.lo, "hi": r.hi, "unit": r.unit}
+
+
+@dataclass(frozen=True)
 class Wind:
     speed_px_s: float = 400.0      # convection speed U_c of the gusts
     direction_deg: float = 0.0     # 0 = towards +x, 90 = towards +y (image rows grow downwards)

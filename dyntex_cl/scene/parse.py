@@ -37,8 +37,8 @@ from ..io.images import check_input_file, short_path
 from ..io.layered import canvas_offset, layer_tables, probe_layer
 from .model import (MAX_BACKGROUND, MAX_BASE_EXCITATION, MAX_COORD_PX, MAX_DAMPING_RATIO, MAX_DAMPING_S,  # noqa: F401
                     MAX_DIRECTION_DEG, MAX_FPS, MAX_LOOP_FRAMES, MAX_MODES, MAX_SIZE_PX, MAX_SPEED_PX_S,
-                    MAX_STRENGTH, MAX_TURBULENCE, MIN_DAMPING_S, MIN_FREQ_HZ, MIN_SPEED_PX_S, Layer, Scene,
-                    Skeleton, Wind, depth_order)
+                    MAX_STRENGTH, MAX_TURBULENCE, MIN_DAMPING_S, MIN_FREQ_HZ, MIN_SPEED_PX_S, RANGES, Layer, Scene,
+                    Skeleton, Wind, depth_order, limits)
 from .skeleton_file import SkeletonColumns, bad_rows
 from .skeletonize import RIG_DEFAULTS
 from .sources import LayerDraft, SceneDraft, check_rig_table, layer_docs, resolve_rig_sources, rig_defaults
@@ -263,10 +263,10 @@ def _scene_table(ctx: SceneContext, doc: dict, layered) -> tuple:
     width = _number(ctx, sc, "scene", "width", layered.canvas[0] if layered else None, integer=True, positive=True)
     height = _number(ctx, sc, "scene", "height", layered.canvas[1] if layered else None, integer=True, positive=True)
     for name, v in (("width", width), ("height", height)):
-        if v > MAX_SIZE_PX:
-            ctx.fail(f"scene.{name}", f"got {v}; expected at most {MAX_SIZE_PX} pixels")
-    fps = float(_number(ctx, sc, "scene", "fps", positive=True, hi=MAX_FPS, unit="frames per second"))
-    period = float(_number(ctx, sc, "scene", "period", positive=True))
+        if v > RANGES[f"scene.{name}"].hi:
+            ctx.fail(f"scene.{name}", f"got {v}; expected at most {RANGES[f'scene.{name}'].hi} pixels")
+    fps = float(_number(ctx, sc, "scene", "fps", positive=True, **limits("scene.fps")))
+    period = float(_number(ctx, sc, "scene", "period", positive=True, **limits("scene.period")))
     if not math.isfinite(period * fps):
         ctx.fail("scene.period", f"got {period:g} s at {fps:g} fps, which is more frames than can be counted; "
                  "expected a finite period * fps")
@@ -310,14 +310,11 @@ def wind_table(ctx: SceneContext, doc: dict) -> Wind:
     wt = _table(ctx, doc, "wind")
     _check_keys(ctx, wt, "wind", _WIND_KEYS)
     return Wind(
-        speed_px_s=float(_number(ctx, wt, "wind", "speed", 400.0, positive=True, lo=MIN_SPEED_PX_S,
-                                 hi=MAX_SPEED_PX_S, unit="px/s")),
-        direction_deg=float(_number(ctx, wt, "wind", "direction", 0.0, lo=-MAX_DIRECTION_DEG, hi=MAX_DIRECTION_DEG,
-                                    unit="degrees")),
-        turbulence=float(_number(ctx, wt, "wind", "turbulence", 0.35, nonneg=True, lo=0.0, hi=MAX_TURBULENCE)),
-        gust_size_px=float(_number(ctx, wt, "wind", "gust_size", 300.0, positive=True, lo=MIN_SPEED_PX_S,
-                                   hi=MAX_SPEED_PX_S, unit="px")),
-        strength=float(_number(ctx, wt, "wind", "strength", 1.0, nonneg=True, lo=0.0, hi=MAX_STRENGTH)),
+        speed_px_s=float(_number(ctx, wt, "wind", "speed", 400.0, positive=True, **limits("wind.speed"))),
+        direction_deg=float(_number(ctx, wt, "wind", "direction", 0.0, **limits("wind.direction"))),
+        turbulence=float(_number(ctx, wt, "wind", "turbulence", 0.35, nonneg=True, **limits("wind.turbulence"))),
+        gust_size_px=float(_number(ctx, wt, "wind", "gust_size", 300.0, positive=True, **limits("wind.gust_size"))),
+        strength=float(_number(ctx, wt, "wind", "strength", 1.0, nonneg=True, **limits("wind.strength"))),
     )
 
 
@@ -361,23 +358,22 @@ def skeleton_table(ctx: SceneContext, st, skey: str, default_name: str, il: int,
         if pts[k] == pts[k - 1]:
             ctx.fail(f"{skey}.points[{k}]", f"repeats the point before it {list(pts[k])}; "
                      "expected consecutive points to be distinct")
-    freq = float(_number(ctx, st, skey, "frequency", positive=True, lo=MIN_FREQ_HZ, unit="Hz",
+    freq = float(_number(ctx, st, skey, "frequency", positive=True, **limits("skeletons.frequency"),
                          below=(fps / 2.0, f"half the frame rate {fps:g} fps; faster motion cannot be shown")))
-    amp = float(_number(ctx, st, skey, "amplitude", 10.0, nonneg=True, lo=0.0, hi=MAX_COORD_PX, unit="px"))
-    tau = float(_number(ctx, st, skey, "damping_time", 1.0, positive=True, lo=MIN_DAMPING_S,
-                        hi=MAX_DAMPING_S, unit="s"))
+    amp = float(_number(ctx, st, skey, "amplitude", 10.0, nonneg=True, **limits("skeletons.amplitude")))
+    tau = float(_number(ctx, st, skey, "damping_time", 1.0, positive=True, **limits("skeletons.damping_time")))
     zeta = 1.0 / (2.0 * math.pi * freq * tau)
     if zeta > MAX_DAMPING_RATIO:
         ctx.fail(f"{skey}.damping_time", f"got {tau:g} s at frequency {freq:g} Hz, a damping ratio "
                  f"1 / (2 pi f tau) = {zeta:.3g}; expected at most {MAX_DAMPING_RATIO:g} (damping_time >= "
                  f"{1.0 / (2.0 * math.pi * freq * MAX_DAMPING_RATIO):.3g} s): a stem damped harder "
                  "creeps too slowly for its motion over a loop to be computed")
-    lean = float(_number(ctx, st, skey, "lean", 0.0, lo=-MAX_COORD_PX, hi=MAX_COORD_PX, unit="px"))
+    lean = float(_number(ctx, st, skey, "lean", 0.0, **limits("skeletons.lean")))
     modes = _number(ctx, st, skey, "modes", 3, integer=True)
-    if not 1 <= modes <= MAX_MODES:
-        ctx.fail(f"{skey}.modes", f"got {modes}; expected an integer from 1 to {MAX_MODES}")
+    if not RANGES["skeletons.modes"].holds(modes):
+        ctx.fail(f"{skey}.modes", f"got {modes}; expected an integer from 1 to {RANGES['skeletons.modes'].hi}")
     parent = _string(ctx, st, skey, "parent", "")
-    bex = float(_number(ctx, st, skey, "base_excitation", 1.0, nonneg=True, lo=0.0, hi=MAX_BASE_EXCITATION))
+    bex = float(_number(ctx, st, skey, "base_excitation", 1.0, nonneg=True, **limits("skeletons.base_excitation")))
     return Skeleton(name=sname, points=tuple(pts), freq_hz=freq, amplitude_px=amp, damping_time_s=tau,
                     lean_px=lean, modes=int(modes), parent=parent, base_excitation=bex, layer_index=il, key=skey)
 

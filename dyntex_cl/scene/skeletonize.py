@@ -62,6 +62,7 @@ import tomli_w
 
 from ..geometry import nearest_on_polyline, simplify_polyline
 from ..io.writer import write_bytes_atomic
+from .model import RANGES
 
 SPUR_WIDTHS = 2.0          # an end branch shorter than this many half-widths at its junction is a spur
 MAX_FREQ_FRACTION = 0.45   # derived frequencies stay below this fraction of the frame rate (Nyquist is 0.5)
@@ -84,11 +85,8 @@ RIG_DEFAULTS = {
 }
 # The ranges of the numeric rig keys; the skeletons they make are then checked by the
 # scene's own ranges (docs/LIMITS.md). length_exponent within 4 keeps L ** -exponent finite.
-RIG_RANGES = {
-    "frequency": (1e-3, 1e3, " Hz"), "amplitude": (0.0, 1e6, " px"), "damping_time": (1e-3, 1e4, " s"),
-    "lean": (-1e6, 1e6, " px"), "base_excitation": (0.0, 100.0, ""), "reference_length": (1e-3, 1e6, " px"),
-    "length_exponent": (0.0, 4.0, ""), "min_length": (0.0, 1e6, " px"), "simplify": (1e-3, 1e6, " px"),
-}
+RIG_RANGES = {name[4:]: (r.lo, r.hi, f" {r.unit}" if r.unit else "") for name, r in RANGES.items()
+              if name.startswith("rig.")}
 
 
 @dataclass(frozen=True)
