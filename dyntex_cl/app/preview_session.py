@@ -20,6 +20,7 @@ from pathlib import Path
 import tomllib
 
 from ..errors import InputError, SceneError
+from ..scene.model import default_layer_name, default_skeleton_name
 
 SKELETON_KEYS = ("frequency", "amplitude", "damping_time", "lean", "modes", "base_excitation", "parent", "points")
 SCENE_KEYS = ("fps", "period", "seed")
@@ -105,7 +106,7 @@ def edited_scene(old, path: Path, doc: dict, patch: dict):
     for il, js, table in sorted(edits, key=lambda e: e[:2]):
         layer = old.layers[il]
         layers[il][js] = P.skeleton_table(ctx, _read_back(path, table), f"{layer.key}.skeletons[{js}]",
-                                          f"{layer.name}-{js}", il, old.fps)
+                                          default_skeleton_name(layer.name, js), il, old.fps)
     skeletons = tuple(s for sk in layers for s in sk)
     if any("parent" in change for change in patch.get("skeletons", {}).values()):
         P.check_parents(ctx, skeletons)
@@ -122,10 +123,10 @@ def skeleton_tables(doc: dict) -> dict:
     for il, lt in enumerate(layers):
         sk = lt.get("skeletons") if isinstance(lt, dict) else None
         if isinstance(sk, list):
-            lname = lt.get("name", f"layer{il}")
+            lname = lt.get("name", default_layer_name(il))
             for js, st in enumerate(sk):
                 if isinstance(st, dict):
-                    out[st.get("name", f"{lname}-{js}")] = (il, js, st)
+                    out[st.get("name", default_skeleton_name(lname, js))] = (il, js, st)
     return out
 
 
@@ -203,10 +204,10 @@ class SceneSession:
         for il, lt in enumerate(doc.get("layers") or []):
             sk = lt.get("skeletons") if isinstance(lt, dict) else None
             if isinstance(sk, list):
-                lname = lt.get("name", f"layer{il}")
+                lname = lt.get("name", default_layer_name(il))
                 for js, st in enumerate(sk):
                     if isinstance(st, dict) and "name" not in st:
-                        st["name"] = f"{lname}-{js}"
+                        st["name"] = default_skeleton_name(lname, js)
 
     def _apply_tables(self, doc: dict, patch: dict) -> None:
         for table, allowed in (("scene", SCENE_KEYS + ("width", "height", "background")),
@@ -273,7 +274,7 @@ class SceneSession:
             raise PatchError(f"{key}.layer: the layers come from a layered file; the preview adds skeletons to "
                              "[[layers]] tables only", f"{key}.layer")
         want = item.get("layer", 0)
-        names = [lt.get("name", f"layer{i}") for i, lt in enumerate(layers)]
+        names = [lt.get("name", default_layer_name(i)) for i, lt in enumerate(layers)]
         il = names.index(want) if isinstance(want, str) and want in names else want
         if not isinstance(il, int) or isinstance(il, bool) or not 0 <= il < len(layers):
             raise PatchError(f"{key}.layer: got {want!r}; expected a layer name or index ({', '.join(names)})",

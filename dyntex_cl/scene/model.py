@@ -90,6 +90,17 @@ RANGES = {
 }
 
 
+def default_layer_name(index: int) -> str:
+    """The name of ``layers[index]`` when its table has no ``name``."""
+    return f"layer{index}"
+
+
+def default_skeleton_name(layer_name: str, index: int) -> str:
+    """The name of skeleton ``index`` of the layer ``layer_name`` when it has none: a table without
+    ``name``, a found ("auto") skeleton, a skeleton file's row without a name column."""
+    return f"{layer_name}-{index}"
+
+
 def limits(name: str) -> dict:
     """``lo``, ``hi`` and ``unit`` of :data:`RANGES` ``[name]``, as the parser's number checks take them."""
     r = RANGES[name]

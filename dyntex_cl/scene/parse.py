@@ -38,7 +38,7 @@ from ..io.layered import canvas_offset, layer_tables, probe_layer
 from .model import (MAX_BACKGROUND, MAX_BASE_EXCITATION, MAX_COORD_PX, MAX_DAMPING_RATIO, MAX_DAMPING_S,  # noqa: F401
                     MAX_DIRECTION_DEG, MAX_FPS, MAX_LOOP_FRAMES, MAX_MODES, MAX_SIZE_PX, MAX_SPEED_PX_S,
                     MAX_STRENGTH, MAX_TURBULENCE, MIN_DAMPING_S, MIN_FREQ_HZ, MIN_SPEED_PX_S, RANGES, Layer, Scene,
-                    Skeleton, Wind, depth_order, limits)
+                    Skeleton, Wind, default_layer_name, default_skeleton_name, depth_order, limits)
 from .skeleton_file import SkeletonColumns, bad_rows
 from .skeletonize import RIG_DEFAULTS
 from .sources import LayerDraft, SceneDraft, check_rig_table, layer_docs, resolve_rig_sources, rig_defaults
@@ -324,7 +324,7 @@ def _layer_table(ctx: SceneContext, il: int, lt, path: Path, check_images: bool,
     if not isinstance(lt, dict):
         ctx.fail(lkey, f"got {_fmt(lt)}; expected a table")
     _check_keys(ctx, lt, lkey, _LAYER_KEYS)
-    lname = _string(ctx, lt, lkey, "name", f"layer{il}", nonempty=True)
+    lname = _string(ctx, lt, lkey, "name", default_layer_name(il), nonempty=True)
     if lname in layer_names:
         ctx.fail(f"{lkey}.name", f"'{lname}' is already the name of {layer_names[lname]}; expected unique layer names")
     layer_names[lname] = lkey
@@ -388,7 +388,7 @@ def _layer_skeletons(ctx: SceneContext, il: int, layer: LayerDraft, fps: float, 
     out = []
     for js, st in enumerate(sk_doc):
         skey = f"{layer.key}.skeletons[{js}]"
-        sk = skeleton_table(ctx, st, skey, f"{layer.name}-{js}", il, fps)
+        sk = skeleton_table(ctx, st, skey, default_skeleton_name(layer.name, js), il, fps)
         out.append(_unique(ctx, sk, skey, skel_names))
     return tuple(out)
 
@@ -403,7 +403,7 @@ def _file_skeletons(ctx: SceneContext, il: int, layer: LayerDraft, fps: float, s
     """
     cols = layer.skeleton_tables
     a, n = cols.arrays, cols.count
-    names = a["name"].tolist() if "name" in a else [f"{layer.name}-{j}" for j in range(n)]
+    names = a["name"].tolist() if "name" in a else [default_skeleton_name(layer.name, j) for j in range(n)]
     bad = bad_rows(cols, fps).tolist()
     off = a["offsets"].tolist()
     flat = a["points"].astype(np.float64).ravel().tolist()
@@ -421,7 +421,8 @@ def _file_skeletons(ctx: SceneContext, il: int, layer: LayerDraft, fps: float, s
     for j in range(n):
         skey = f"{prefix} {j} ({_fmt(names[j])})"
         if bad[j]:
-            sk = skeleton_table(ctx, cols.row_table(j), skey, f"{layer.name}-{j}", il, fps)
+            sk = skeleton_table(ctx, cols.row_table(j), skey, default_skeleton_name(layer.name, j), il,
+                                fps)
         else:
             sk = Skeleton(name=names[j], points=tuple(pairs[off[j]:off[j + 1]]), freq_hz=freq[j],
                           amplitude_px=amp[j], damping_time_s=tau[j], lean_px=lean[j], modes=int(modes[j]),

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import InputError, did_you_mean
 from ..io.layered import read_layer
-from .model import MAX_MODES, Wind
+from .model import MAX_MODES, Wind, default_layer_name, default_skeleton_name
 from .skeleton_file import is_skeleton_file, read_skeleton_file
 from .skeletonize import RIG_DEFAULTS, RIG_RANGES, ROOT_SIDES, find_skeletons, kinematics
 from .svgrig import read_svg_rig, skeletons_for_layer
@@ -180,10 +180,10 @@ def auto_skeleton_tables(fail, where: str, alpha: np.ndarray, image_ref: str, la
              f"{image_ref}; lower min_length or draw the skeletons")
     tables = []
     for k, sk in enumerate(found):
-        t = {"name": f"{layer_name}-{k}", "points": [[float(x), float(y)] for x, y in sk.points],
+        t = {"name": default_skeleton_name(layer_name, k), "points": [[float(x), float(y)] for x, y in sk.points],
              **kinematics(sk.length_px, defaults, fps)}
         if sk.parent >= 0:
-            t["parent"] = f"{layer_name}-{sk.parent}"
+            t["parent"] = default_skeleton_name(layer_name, sk.parent)
         tables.append(t)
     return tables
 
@@ -254,7 +254,7 @@ def svg_users_of(layers_doc, rig_doc: dict, scene_path: Path) -> dict:
             continue
         src = lt.get("skeletons", rig_doc.get("skeletons"))
         if isinstance(src, str) and src.lower().endswith(".svg"):
-            users.setdefault((Path(scene_path).parent / src).resolve(), []).append(lt.get("name", f"layer{il}"))
+            users.setdefault((Path(scene_path).parent / src).resolve(), []).append(lt.get("name", default_layer_name(il)))
     return users
 
 
