@@ -469,3 +469,41 @@ def test_invert_frames_confined_cases_match_the_reference_on_window_edges():
         for name, a, b in zip(("seg", "along", "normal"), got, ref):
             assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), \
                 f"{name}, {iterations} steps: {int((a != b).sum())} of {len(a)} differ"
+
+
+def test_the_host_skinning_frame_is_one_frame():
+    """skin_frame, the one host copy of skin.cl's frame (the glTF export's joints, frame_at), gives the
+    bits of the mesh builder's table-driven evaluation, and a stack of polylines (frames) the bits of
+    each polyline alone."""
+    from types import SimpleNamespace
+
+    from dyntex_cl.mesh.meshes import skeleton_geometry, skin_frame
+
+    rng = np.random.default_rng(28)
+    polys = []
+    for k in range(40):
+        n = int(rng.integers(2, 9))
+        heading = np.cumsum(rng.normal(0, 0.8, n - 1)) + rng.uniform(0, 2 * np.pi)
+        steps = (10 ** rng.uniform(-1, 1.5, n - 1))[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+        root = rng.uniform(0, 300, 2)
+        polys.append(np.vstack([root, root + np.cumsum(steps, axis=0)]))
+    offsets = np.zeros(len(polys) + 1, np.int64)
+    offsets[1:] = np.cumsum([len(p) for p in polys])
+    rig = SimpleNamespace(offsets=offsets, rest_points=np.vstack(polys), parent=-np.ones(len(polys), np.int64))
+    geom = skeleton_geometry(rig)
+    skel = rng.integers(0, len(polys), 3000)
+    nseg = np.diff(offsets)[skel] - 1
+    seg = rng.integers(0, nseg)
+    g = offsets[skel] + seg
+    # in joint windows at both ends, past them, and outside the segment
+    along = geom.seg_len[g] * rng.choice([0.0, 0.01, 0.2, 0.5, 0.8, 0.99, 1.0, -0.1, 1.1], len(skel))
+    C, T = skin_frame(geom.points, geom.seg_len, geom.half_window, g, seg, nseg, along)
+    tab, tan = M._frame_table(geom.points, geom.seg_len, geom.half_window, geom.cum)
+    C2, T2 = M._frame_core(tab, tan, g, seg, nseg, along)
+    assert np.array_equal(C, C2) and np.array_equal(T, T2)
+    assert np.abs(np.hypot(T[:, 0], T[:, 1]) - 1).max() < 1e-12
+    moved = geom.points[None] + rng.normal(0, 2.0, (5,) + geom.points.shape)
+    Cs, Ts = skin_frame(moved, geom.seg_len, geom.half_window, g, seg, nseg, along)
+    for f in range(len(moved)):
+        Cf, Tf = skin_frame(moved[f], geom.seg_len, geom.half_window, g, seg, nseg, along)
+        assert np.array_equal(Cs[f], Cf) and np.array_equal(Ts[f], Tf)

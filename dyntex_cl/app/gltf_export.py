@@ -5,7 +5,7 @@ Frame: 1 unit = 1 output pixel, x right, y up; output pixel (x, y) lies at glTF
 scene has one, is a still quad at z = -0.01; an orthographic camera "frame"
 shows exactly the W x H output frame.
 
-Skin. The skinning kernel (kernels/skin.cl) moves a vertex bound to segment j
+Skin. The skinning kernel (kernels/mesh/skin.cl) moves a vertex bound to segment j
 of a skeleton at arc length ``along`` and signed normal offset ``d`` to
 ``C'(along) + d N'(along)``: ``C'`` rides rigidly on the deformed segment
 (the pose keeps segment lengths, pose.cl), and ``N'`` is the segment's normal
@@ -48,6 +48,7 @@ from ..device.arrays import to_device
 from ..io.writer import check_output_folder, refuse_folder, refuse_inputs
 from ..errors import DyntexError, InputError
 from ..io.layered import load_background
+from ..mesh.meshes import skin_frame
 
 TOLERANCE_PX = 0.3     # a window side is refined until its linear-blend error is below this (any frame)
 LIMIT_PX = 0.5         # the contract's fidelity bound; an export above it fails
@@ -94,35 +95,6 @@ def _quat_z(angle):
 def _rot(angle):
     c, s = np.cos(angle), np.sin(angle)
     return c, s
-
-
-# ---------------------------------------------------------------------------
-# the skinning frame of kernels/skin.cl, on the host (float64)
-
-
-def _frames_at(pts, g, seg, nseg, along, seg_len, half):
-    """C and T of skin.cl's dt_frame for polylines ``pts`` (..., P, 2) at bindings (g, seg, along) (N,)."""
-    a, b = pts[..., g, :], pts[..., g + 1, :]
-    length = seg_len[g]
-    C = a + (along / length)[:, None] * (b - a)
-
-    def unit(v):
-        return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
-
-    t = unit(b - a)
-    T = t.copy()
-    h0, h1 = half[g], half[np.minimum(g + 1, len(half) - 1)]
-    start = (seg > 0) & (along < h0)
-    end = ~start & (seg < nseg - 1) & (along > length - h1)
-    if start.any():
-        tp = unit(a[..., start, :] - pts[..., g[start] - 1, :])
-        beta = np.clip(0.5 + 0.5 * along[start] / h0[start], 0.0, 1.0)[:, None]
-        T[..., start, :] = unit((1 - beta) * tp + beta * t[..., start, :])
-    if end.any():
-        tn = unit(pts[..., g[end] + 2, :] - b[..., end, :])
-        beta = np.clip(0.5 * (along[end] - (length[end] - h1[end])) / h1[end], 0.0, 1.0)[:, None]
-        T[..., end, :] = unit((1 - beta) * t[..., end, :] + beta * tn)
-    return C, T
 
 
 # ---------------------------------------------------------------------------
@@ -342,9 +314,10 @@ class Plan:
         sl = geom.seg_len.astype(np.float32).astype(np.float64)
         hw = geom.half_window.astype(np.float32).astype(np.float64)
         nseg = int(geom.offsets[s + 1] - geom.offsets[s] - 1)
-        args = (np.array([g]), np.array([j]), np.array([nseg]), np.array([a_c]), sl, hw)
-        C0, T0 = _frames_at(geom.points.astype(np.float32).astype(np.float64), *args)
-        C1, T1 = _frames_at(self.dp_px, *args)
+        # the skinning frame of mesh/skin.cl on the host (float64), on the device's float32 rest figures
+        args = (sl, hw, np.array([g]), np.array([j]), np.array([nseg]), np.array([a_c]))
+        C0, T0 = skin_frame(geom.points.astype(np.float32).astype(np.float64), *args)
+        C1, T1 = skin_frame(self.dp_px, *args)
         C0, C1 = _gl(C0[0], self.H), _gl(C1[:, 0], self.H)
         T0 = np.array([T0[0, 0], -T0[0, 1]])
         T1 = np.stack([T1[:, 0, 0], -T1[:, 0, 1]], -1)

@@ -242,6 +242,57 @@ def _joint_tangent(tan, t, g, seg, nseg, along, lrest, h0, h1):
     return T
 
 
+def skin_frame(points, seg_len, half_window, g, seg, nseg, along):
+    """The host skinning frame: curve point ``C`` and unit tangent ``T`` of ``mesh/skin.cl``'s
+    ``dt_frame``, float64, the one host copy (:func:`frame_at`, the glTF export's joints).
+
+    Parameters
+    ----------
+    points : ndarray (..., P, 2)
+        Polylines, packed as ``rig.rest_points`` (rest or deformed; leading axes: e.g. frames).
+    seg_len, half_window : ndarray (P,)
+        Rest segment length and joint half-window at each point (:class:`SkeletonGeometry`).
+    g, seg, nseg : int arrays (N,)
+        Global index of the segment's start point, the segment within its skeleton, its segment count.
+    along : float array (N,)
+        Rest arc length from the segment's start.
+
+    Returns
+    -------
+    C, T : ndarray (..., N, 2)
+        The normal is ``N = (-T_y, T_x)``. The same element-wise operations as the mesh builder's
+        table-driven evaluation (:func:`invert_frames`), so the same bits.
+    """
+    pts = np.asarray(points, np.float64)
+    g, seg, nseg = (np.asarray(x, np.int64) for x in (g, seg, nseg))
+    along = np.asarray(along, np.float64)
+    a, d = pts[..., g, :], pts[..., g + 1, :] - pts[..., g, :]
+    lrest = seg_len[g]
+    C = a + (along / lrest)[:, None] * d
+    t = _unit(d)
+    h0 = half_window[g]
+    h1 = half_window[np.minimum(g + 1, len(half_window) - 1)]
+    start = np.flatnonzero((seg > 0) & (along < h0))
+    near_end = (seg < nseg - 1) & (along > lrest - h1)
+    near_end[start] = False
+    end = np.flatnonzero(near_end)
+    if not (start.size or end.size):
+        return C, t
+    T = t.copy()
+    if start.size:
+        gs = g[start]
+        tp = _unit(pts[..., gs, :] - pts[..., gs - 1, :])
+        beta = np.clip(0.5 + 0.5 * along[start] / h0[start], 0.0, 1.0)[:, None]
+        T[..., start, :] = _unit((1 - beta) * tp + beta * t[..., start, :])
+    if end.size:
+        ge = g[end]
+        tn = _unit(pts[..., ge + 2, :] - pts[..., ge + 1, :])
+        h1e = h1[end]
+        beta = np.clip(0.5 * (along[end] - (lrest[end] - h1e)) / h1e, 0.0, 1.0)[:, None]
+        T[..., end, :] = _unit((1 - beta) * t[..., end, :] + beta * tn)
+    return C, T
+
+
 def frame_at(geom: SkeletonGeometry, skel, seg, along, points=None):
     """Curve point ``C`` and unit tangent ``T`` of the skinning frame, vectorized, float64.
 
@@ -266,7 +317,7 @@ def frame_at(geom: SkeletonGeometry, skel, seg, along, points=None):
     along = np.asarray(along, np.float64)
     g = geom.offsets[skel] + seg
     nseg = geom.offsets[skel + 1] - geom.offsets[skel] - 1
-    return _frame_core(*_frame_table(pts, geom.seg_len, geom.half_window, geom.cum), g, seg, nseg, along)
+    return skin_frame(pts, geom.seg_len, geom.half_window, g, seg, nseg, along)
 
 
 def invert_frames(geom: SkeletonGeometry, skel, v, iterations: int = 52):
