@@ -976,17 +976,17 @@ def write_demo(directory, skeletons: int = DEMO_DEFAULT_SKELETONS, size=DEMO_DEF
     background, groups = _paint(lay, seed)
     directory.mkdir(parents=True, exist_ok=True)
     write_image(directory / "background.png", background, unassociated=True)
-    lines = _scene_header(skeletons, W, H, seed)
+    doc = _scene_tables(W, H, seed)
     files = skeletons > SKELETON_FILE_ABOVE if skeleton_files is None else bool(skeleton_files)
     for group, layers in groups:
         for li, sprites in enumerate(layers):
             name = "tree" if group == "tree" else f"{group}-{li:02d}"
-            lines += _write_layer(directory, name, sprites, skeleton_file=files)
-    path = directory / "scene.toml"
-    from ..io.writer import write_bytes_atomic
+            doc["layers"].append(_write_layer(directory, name, sprites, skeleton_file=files))
+    from ..scene.write import write_scene_file
 
-    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode("utf-8"))   # whole and checked, or not at all
-    return path
+    header = (f"dyntex-cl demo scene: write_demo(skeletons={skeletons}, size=({W}, {H}), seed={seed})\n"
+              "Background image behind everything; layers back to front.")
+    return write_scene_file(directory / "scene.toml", doc, header)   # whole and checked, or not at all
 
 
 def _paint(lay, seed: int) -> tuple:
@@ -1013,33 +1013,22 @@ def _paint(lay, seed: int) -> tuple:
     return background, groups
 
 
-def _scene_header(skeletons: int, W: int, H: int, seed: int) -> list:
-    return [
-        f"# dyntex-cl demo scene: write_demo(skeletons={skeletons}, size=({W}, {H}), seed={seed})",
-        "# Background image behind everything; layers back to front.",
-        "",
-        "[scene]",
-        f"width = {W}",
-        f"height = {H}",
-        f"fps = {FPS}",
-        f"period = {_fmt(PERIOD_S)}",
-        'background = "background.png"',
-        f"seed = {seed}",
-        "",
-        "[wind]",
-        f"speed = {_fmt(0.35 * W, 1)}",
-        "direction = 0.0",
-        "turbulence = 0.4",
-        f"gust_size = {_fmt(0.3 * W, 1)}",
-        "strength = 1.0",
-    ]
+def _scene_tables(W: int, H: int, seed: int) -> dict:
+    """The demo's ``[scene]`` and ``[wind]`` (figures rounded as :func:`_fmt` spells them); no layers yet."""
+    return {
+        "scene": {"width": W, "height": H, "fps": FPS, "period": float(_fmt(PERIOD_S)),
+                  "background": "background.png", "seed": seed},
+        "wind": {"speed": float(_fmt(0.35 * W, 1)), "direction": 0.0, "turbulence": 0.4,
+                 "gust_size": float(_fmt(0.3 * W, 1)), "strength": 1.0},
+        "layers": [],
+    }
 
 
-def _write_layer(directory: Path, name: str, sprites, *, skeleton_file: bool = False) -> list:
-    """Paint one layer's sprites into its image (written now); return its scene-file lines.
+def _write_layer(directory: Path, name: str, sprites, *, skeleton_file: bool = False) -> dict:
+    """Paint one layer's sprites into its image (written now); return its ``[[layers]]`` table.
 
-    With ``skeleton_file`` the skeletons go to ``<name>.skeletons.npz`` (written now), holding the
-    values the TOML text would spell (each parsed from that text), so that both give the same scene.
+    Figures are rounded as :func:`_fmt` spells them. With ``skeleton_file`` the skeletons go to
+    ``<name>.skeletons.npz`` (written now), holding the same values the TOML tables would.
     """
     x0 = min(s.x0 + s.dx for s in sprites) - _LAYER_MARGIN_PX
     y0 = min(s.y0 for s in sprites) - _LAYER_MARGIN_PX
@@ -1051,14 +1040,15 @@ def _write_layer(directory: Path, name: str, sprites, *, skeleton_file: bool = F
         win = img[j:j + s.mask.shape[0], i:i + s.mask.shape[1]]
         win[s.mask] = s.pixels[s.mask]            # sprites of a layer never overlap
     write_image(directory / f"{name}.png", img, unassociated=True)
-    lines = ["", "[[layers]]", f'name = "{name}"', f'image = "{name}.png"', f"offset = [{x0}, {y0}]"]
+    layer = {"name": name, "image": f"{name}.png", "offset": [int(x0), int(y0)]}
     tables = []
     for s in sorted(sprites, key=lambda s: s.depth):
         for sk in s.skeletons:
             pts = sk.points - [x0 - s.dx, y0]
-            t = {"name": sk.name, "points": [[_fmt(p[0], 2), _fmt(p[1], 2)] for p in pts],
-                 "frequency": _fmt(sk.freq_hz), "amplitude": _fmt(sk.amplitude_px, 2),
-                 "damping_time": _fmt(sk.damping_time_s, 2), "lean": _fmt(sk.lean_px, 2), "modes": str(sk.modes)}
+            t = {"name": sk.name, "points": [[float(_fmt(p[0], 2)), float(_fmt(p[1], 2))] for p in pts],
+                 "frequency": float(_fmt(sk.freq_hz)), "amplitude": float(_fmt(sk.amplitude_px, 2)),
+                 "damping_time": float(_fmt(sk.damping_time_s, 2)), "lean": float(_fmt(sk.lean_px, 2)),
+                 "modes": int(sk.modes)}
             if sk.parent:
                 t["parent"] = sk.parent
             tables.append(t)
@@ -1066,22 +1056,8 @@ def _write_layer(directory: Path, name: str, sprites, *, skeleton_file: bool = F
         from ..scene.skeleton_file import write_skeleton_file
 
         ref = f"{name}.skeletons.npz"
-        write_skeleton_file(directory / ref, [_values(t) for t in tables])
-        return lines + [f'skeletons = "{ref}"']
-    for t in tables:
-        lines += ["", "[[layers.skeletons]]", f'name = "{t["name"]}"',
-                  "points = [" + ", ".join(f"[{x}, {y}]" for x, y in t["points"]) + "]"]
-        lines += [f"{k} = {t[k]}" for k in ("frequency", "amplitude", "damping_time", "lean", "modes")]
-        if "parent" in t:
-            lines.append(f'parent = "{t["parent"]}"')
-    return lines
-
-
-def _values(table: dict) -> dict:
-    """A skeleton's table of TOML texts as the values they spell (what a TOML reader makes of them)."""
-    out = {k: float(v) for k, v in table.items() if k not in ("name", "points", "modes", "parent")}
-    out.update(name=table["name"], points=[[float(x), float(y)] for x, y in table["points"]],
-               modes=int(table["modes"]))
-    if "parent" in table:
-        out["parent"] = table["parent"]
-    return out
+        write_skeleton_file(directory / ref, tables)
+        layer["skeletons"] = ref
+    else:
+        layer["skeletons"] = tables
+    return layer

@@ -21,6 +21,7 @@ import tomllib
 
 from ..errors import InputError, SceneError
 from ..scene.model import default_layer_name, default_skeleton_name
+from ..scene.write import toml_text
 
 SKELETON_KEYS = ("frequency", "amplitude", "damping_time", "lean", "modes", "base_excitation", "parent", "points")
 SCENE_KEYS = ("fps", "period", "seed")
@@ -35,25 +36,11 @@ class PatchError(Exception):
         self.error, self.key, self.status = error, key, status
 
 
-def _toml_text(doc: dict) -> str:
-    """``doc`` as TOML text that reads back to the same values (rtoml's writer, else tomli-w's)."""
-    import rtoml
-
-    try:
-        text = rtoml.dumps(doc)
-        if rtoml.loads(text) == doc:
-            return text
-    except Exception:               # noqa: BLE001 -- any refusal of the fast writer: the careful one
-        pass
-    import tomli_w
-
-    return tomli_w.dumps(doc)
-
-
 def _toml_text_of(path: Path, doc: dict) -> str:
-    """:func:`_toml_text`, or :class:`PatchError` for a value TOML cannot hold."""
+    """``doc`` as TOML text (the scene writer, :func:`dyntex_cl.scene.write.toml_text`), or
+    :class:`PatchError` for a value TOML cannot hold."""
     try:
-        return _toml_text(doc)
+        return toml_text(doc)
     except (TypeError, ValueError, OverflowError) as exc:
         raise PatchError(f"{path}: {exc}; expected TOML values (numbers, strings, arrays)", "") from None
 

@@ -58,11 +58,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tomli_w
 
 from ..geometry import nearest_on_polyline, simplify_polyline
-from ..io.writer import write_bytes_atomic
 from .model import RANGES
+from .write import toml_text, write_scene_file
 
 SPUR_WIDTHS = 2.0          # an end branch shorter than this many half-widths at its junction is a spur
 MAX_FREQ_FRACTION = 0.45   # derived frequencies stay below this fraction of the frame rate (Nyquist is 0.5)
@@ -515,15 +514,17 @@ def scene_toml(scene, out_path) -> str:
     back with :func:`dyntex_cl.scene.parse.parse_scene` at ``out_path`` gives the same
     scene.
     """
-    header = f"# Written by 'dyntex skeletonize' from {scene.path.name}: edit freely.\n\n"
-    return header + tomli_w.dumps(scene_document(scene, out_path))
+    return toml_text(scene_document(scene, out_path), _header(scene))
+
+
+def _header(scene) -> str:
+    return f"Written by 'dyntex skeletonize' from {scene.path.name}: edit freely."
 
 
 def write_scene(scene, out_path) -> None:
-    """Write :func:`scene_toml` to ``out_path`` (a temporary name, then renamed)."""
-    out_path = Path(out_path)
-    # a private temporary, every write checked, fsync, rename; removed on failure
-    write_bytes_atomic(out_path, scene_toml(scene, out_path).encode("utf-8"))
+    """Write :func:`scene_toml` to ``out_path`` (a private temporary, every write checked, fsync,
+    rename; removed on failure)."""
+    write_scene_file(out_path, scene_document(scene, out_path), _header(scene))
 
 
 def svg_layers(scene) -> list:
