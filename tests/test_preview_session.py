@@ -88,18 +88,16 @@ def test_an_edit_of_values_validates_as_the_whole_document(session, patch):
     assert got == want
 
 
-def test_the_short_way_is_taken_for_values_only(session, monkeypatch):
-    """Values of skeletons and [wind]: no TOML document is parsed whole; any other edit parses it."""
-    from dyntex_cl.app import preview_session
+def test_the_short_way_is_taken_for_values_only(session):
+    """Values of skeletons and [wind]: the edited scene is the old one with the edited tables parsed
+    again (every other skeleton the very object it was: nothing was parsed whole); any other edit
+    parses the whole document (every skeleton a new object)."""
+    old = session.scene.skeletons
 
-    parsed = []
-    real = preview_session._toml_text_of
-    monkeypatch.setattr(preview_session, "_toml_text_of", lambda path, doc: parsed.append(sorted(doc)) or real(path, doc))
-    session.patch({"skeletons": {"stem-a": {"frequency": 1.3}}, "wind": {"speed": 80}})
-    assert all(keys == ["t"] for keys in parsed) and parsed
-    parsed.clear()
-    session.patch({"scene": {"seed": 5}})
-    assert "layers" in parsed[-1]
-    parsed.clear()
-    session.patch({"remove": ["twig"]})
-    assert "layers" in parsed[-1]
+    def same(patch) -> list:
+        return [a is b for a, b in zip(old, session.patch(patch)[1].skeletons)]
+
+    assert same({"skeletons": {"stem-a": {"frequency": 1.3}}, "wind": {"speed": 80}}) == \
+        [s.name != "stem-a" for s in old]
+    assert not any(same({"scene": {"seed": 5}}))
+    assert not any(same({"remove": ["twig"]}))
