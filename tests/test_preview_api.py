@@ -131,16 +131,24 @@ def test_a_flood_of_connections_is_answered_busy_and_the_server_goes_on(served):
 
     from dyntex_cl.app.preview_http import MAX_CONNECTIONS
 
+    def answer_within(status, seconds=30.0):
+        """The first answer with ``status``, asked again until a deadline (no sleep that guesses how long
+        the server's threads take); the last answer when none came."""
+        deadline = time.monotonic() + seconds
+        while True:
+            got = served.json("GET", "/api/scene")
+            if got[0] == status or time.monotonic() > deadline:
+                return got
+            time.sleep(0.02)
+
     held = [socket.create_connection(("127.0.0.1", served.port), timeout=5) for _ in range(MAX_CONNECTIONS)]
     try:
-        time.sleep(0.5)                                  # every one of them has its thread
-        status, body = served.json("GET", "/api/scene")
+        status, body = answer_within(503)                # once every one of them has its thread
         assert status == 503 and "busy" in body["error"]
     finally:
         for s in held:
             s.close()
-    time.sleep(0.5)                                      # their threads see them gone
-    assert served.json("GET", "/api/scene")[0] == 200
+    assert answer_within(200)[0] == 200                  # once their threads see them gone
 
 
 def test_jpeg_frames_at_a_scale(served):

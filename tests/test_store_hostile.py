@@ -305,28 +305,58 @@ def test_names_not_of_the_store_form_are_refused():
 
 def test_the_log_says_what_happened_to_the_rig(world, tmp_path, monkeypatch, capsys):
     """A rig stored whose automatic prune then fails: "stored in" and a note on the prune, no "not stored";
-    a rig that could not be stored: "not stored", no "stored in"."""
+    a rig that could not be stored: "not stored", no "stored in". The store's own code runs on real
+    folders; only the operating system's answers are made to fail (a removal refused, a disk full)."""
+    import errno
+
+    import numpy as np
+
     from dyntex_cl.app import cli
     from dyntex_cl.io import prepared
 
     scene, reference = world
-    monkeypatch.setattr(prepared.RigStore, "prune",
-                        lambda self, **k: (0, 0, [("/store/rigs/x", PermissionError(13, "Permission denied"))]))
+    store = prepared.RigStore(tmp_path / "store")
+    victim = "ab" * 32                           # an older entry the automatic prune must remove
+    store.save(victim, {"i": 1}, {"a": np.zeros(10)}, [("/x/scene.toml", "0" * 64)])
+    victim_dir = str(store.entry_dir(victim))
+    monkeypatch.setenv("DYNTEX_CACHE_MAX", "1")  # every other entry goes
+    real_rename, real_rmtree = os.rename, shutil.rmtree
+
+    def rename(src, dst, *a, **k):
+        if str(src) == victim_dir:
+            raise PermissionError(errno.EACCES, "Permission denied", str(src))
+        return real_rename(src, dst, *a, **k)
+
+    def rmtree(path, *a, onerror=None, **k):
+        if str(path) == victim_dir:                   # refused in place too: the removal fails
+            return onerror(os.rmdir, str(path), (PermissionError, PermissionError(errno.EACCES, "Permission denied"), None))
+        return real_rmtree(path, *a, onerror=onerror, **k)
+
+    monkeypatch.setattr(prepared.os, "rename", rename)
+    monkeypatch.setattr(prepared.shutil, "rmtree", rmtree)
     argv = ["render", str(scene), "-o", str(tmp_path / "a" / "f.####.exr"), "--frames", "0-3", "--exr-float",
             "--cache", str(tmp_path / "store")]
     assert cli.main(argv) == 0
     out, err = capsys.readouterr()
     assert "stored in" in out and "not stored" not in out + err, (out, err)
-    assert "could not remove /store/rigs/x (Permission denied)" in err
+    assert f"could not remove {victim_dir} (Permission denied)" in err
     assert frames_of(tmp_path / "a") == reference
+    assert len(store.entries()) == 2                       # the new entry is whole, the victim stayed
+    monkeypatch.undo()
 
-    def refuse(self, *a, **k):
-        raise prepared.DyntexError("cannot store the prepared rig: disk full")
+    store2 = str(tmp_path / "store2")
+    real_write = os.write
 
-    monkeypatch.setattr(prepared.RigStore, "save", refuse)
+    def write(fd, data):
+        if os.readlink(f"/proc/self/fd/{fd}").startswith(store2):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(fd, data)
+
+    monkeypatch.setattr(prepared.os, "write", write)
     argv[3] = str(tmp_path / "b" / "f.####.exr")
-    argv[-1] = str(tmp_path / "store2")
+    argv[-1] = store2
     assert cli.main(argv) == 0
     out, err = capsys.readouterr()
-    assert "not stored" in out and "stored in" not in out and "disk full" in err, (out, err)
+    assert "not stored" in out and "stored in" not in out and "No space left on device" in err, (out, err)
     assert frames_of(tmp_path / "b") == reference
+    assert prepared.RigStore(store2).entries() == []       # nothing half-written under an entry's name
