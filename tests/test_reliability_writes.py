@@ -248,12 +248,27 @@ def test_scene_inputs_lists_layered_files_and_svg_rigs(tmp_path):
     assert files == {"scene.toml", "back.png", "front.png", "bg.png"}
 
 
-def test_scene_inputs_include_the_svg_rig(tmp_path):
-    from dyntex_cl.io.writer import _svg_rigs
+def test_scene_inputs_include_the_svg_rigs(tmp_path):
+    """The SVG rigs a scene's layers read are inputs (the store's key, never an output), named by the parsed
+    scene itself: ``[rig]``'s for a layer without its own skeletons, a layer's own."""
+    from conftest import write_tiny_scene
+    from dyntex_cl.io.writer import scene_inputs
+    from dyntex_cl.scene.parse import load_scene
+    from dyntex_cl.scene.skeletonize import svg_layers
+    from dyntex_cl.scene.svgrig import write_svg_rig
 
-    scene = tmp_path / "scene.toml"
-    scene.write_text('[rig]\nskeletons = "rig.svg"\n[[layers]]\nname = "a"\nimage = "a.png"\nskeletons = "b.svg"\n')
-    assert {p.name for p in _svg_rigs(scene)} == {"rig.svg", "b.svg"}
+    tiny = load_scene(write_tiny_scene(tmp_path))
+    back, front = svg_layers(tiny)
+    write_svg_rig(tmp_path / "rig.svg", (tiny.width, tiny.height), [back])
+    write_svg_rig(tmp_path / "b.svg", (tiny.width, tiny.height), [front])
+    scene = tmp_path / "svg.toml"
+    scene.write_text('[scene]\nwidth = 96\nheight = 64\nfps = 12\nperiod = 1.0\n[rig]\nskeletons = "rig.svg"\n'
+                     '[[layers]]\nname = "back"\nimage = "back.png"\n'
+                     '[[layers]]\nname = "front"\nimage = "front.png"\noffset = [4, 0]\nskeletons = "b.svg"\n')
+    sc = load_scene(scene)
+    assert [layer.rig_file for layer in sc.layers] == [(tmp_path / "rig.svg").resolve(), (tmp_path / "b.svg").resolve()]
+    assert [Path(p).name for p in scene_inputs(sc)] == ["svg.toml", "back.png", "front.png", "rig.svg", "b.svg"]
+    assert all(layer.rig_file is None for layer in tiny.layers)
 
 
 def test_demo_refuses_a_non_empty_folder_without_force(tmp_path):

@@ -50,7 +50,7 @@ from .._version import __version__
 from ..errors import DyntexError
 from .writer import write_bytes_atomic
 
-FORMAT = 7                 # bump when the layout of an entry or of any stored class changes
+FORMAT = 8                 # bump when the layout of an entry or of any stored class changes
 ARRAYS_FILE = "arrays.bin"  # every array of an entry, one after the other, each at a 64-byte boundary
 ARRAY_ALIGN = 64
 HASH_CHUNK = 8 << 20

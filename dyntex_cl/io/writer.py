@@ -414,46 +414,13 @@ def scene_inputs(scene) -> list:
     bg = scene.background
     if isinstance(bg, Path):
         files.append(Path(str(bg).split("#", 1)[0]) if not bg.exists() else bg)
-    files.extend(_svg_rigs(Path(scene.path)))
+    files.extend(Path(layer.rig_file) for layer in scene.layers if getattr(layer, "rig_file", None) is not None)
     seen, out = set(), []
     for f in files:
         if str(f) not in seen:
             seen.add(str(f))
             out.append(f)
     return out
-
-
-def _svg_rigs(scene_path: Path) -> list:
-    """The SVG rig files a scene names (the scene model keeps only the skeletons read from them)."""
-    try:
-        text = scene_path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError):
-        return []
-    if ".svg" not in text.lower():          # cheap: most scenes name none, and big ones are slow to parse
-        return []
-    import tomllib
-
-    try:
-        doc = tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, RecursionError, ValueError):
-        return []
-    found = []
-
-    def take(table):
-        if isinstance(table, dict):
-            src = table.get("skeletons")
-            if isinstance(src, str) and src.lower().endswith(".svg"):
-                found.append((scene_path.parent / src).resolve())
-
-    rig = doc.get("rig", {})
-    take(rig)
-    if isinstance(rig, dict) and isinstance(rig.get("layers"), dict):
-        for t in rig["layers"].values():
-            take(t)
-    if isinstance(doc.get("layers"), list):
-        for t in doc["layers"]:
-            take(t)
-    return found
 
 
 def _identity(path):

@@ -143,6 +143,7 @@ class Layer:
     key: str
     canvas_offset: tuple = (0.0, 0.0)   # position on its layered file's canvas (SVG rigs are drawn there)
     skeleton_file: Path | None = None   # the .npz its skeletons are read from, if any (an input of the scene)
+    rig_file: Path | None = None        # the SVG rig its skeletons are read from, if any (an input of the scene)
 
 
 @dataclass(frozen=True)

@@ -511,7 +511,7 @@ def build_scene(draft: SceneDraft) -> Scene:
         sfile = lt.skeleton_tables.path if isinstance(lt.skeleton_tables, SkeletonColumns) else None
         layers.append(Layer(name=lt.name, image=lt.image, subimage=lt.subimage, offset=lt.offset, skeletons=skels,
                             width=lt.width, height=lt.height, key=lt.key, canvas_offset=lt.canvas_offset,
-                            skeleton_file=sfile))
+                            skeleton_file=sfile, rig_file=lt.rig_file))
     check_parents(ctx, skeletons)
     return Scene(path=draft.path, width=draft.width, height=draft.height, fps=draft.fps, period_s=draft.period_s,
                  background=draft.background, seed=draft.seed, wind=draft.wind, layers=tuple(layers),

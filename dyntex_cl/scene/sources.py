@@ -51,6 +51,7 @@ class LayerDraft:
     key: str
     table: dict
     skeleton_tables: object = None
+    rig_file: Path | None = None      # the SVG rig the skeletons come from (set with skeleton_tables)
 
 
 @dataclass(frozen=True)
@@ -94,8 +95,18 @@ def resolve_rig_sources(draft: SceneDraft) -> SceneDraft:
     svg_cache: dict = {}
     layers = tuple(replace(lt, skeleton_tables=layer_skeletons(
         draft.fail, lt.key, lt.table, draft.rig_doc, draft.rig, draft.path, lt.image, lt.subimage, lt.name,
-        lt.canvas_offset, svg_users, draft.fps, svg_cache)) for lt in draft.layers)
+        lt.canvas_offset, svg_users, draft.fps, svg_cache), rig_file=svg_rig_of(lt.table, draft.rig_doc, draft.path))
+        for lt in draft.layers)
     return replace(draft, layers=layers)
+
+
+def svg_rig_of(table: dict, rig_doc: dict, scene_path: Path) -> Path | None:
+    """The resolved SVG rig a layer's skeletons are read from (its ``skeletons``, else ``[rig]``'s), or None
+    (typed tables, ``"auto"``, a skeleton file); as :func:`layer_skeletons` decides it."""
+    src = table["skeletons"] if "skeletons" in table else rig_doc.get("skeletons", [])
+    if not isinstance(src, str) or is_skeleton_file(src) or src == "auto":
+        return None
+    return (Path(scene_path).parent / src).resolve()
 
 
 # ---------------------------------------------------------------------------
