@@ -329,7 +329,8 @@ def test_the_log_says_what_happened_to_the_rig(world, tmp_path, monkeypatch, cap
 
     def rmtree(path, *a, onerror=None, **k):
         if str(path) == victim_dir:                   # refused in place too: the removal fails
-            return onerror(os.rmdir, str(path), (PermissionError, PermissionError(errno.EACCES, "Permission denied"), None))
+            refused = PermissionError(errno.EACCES, "Permission denied")
+            return onerror(os.rmdir, str(path), (PermissionError, refused, None))
         return real_rmtree(path, *a, onerror=onerror, **k)
 
     monkeypatch.setattr(prepared.os, "rename", rename)

@@ -49,7 +49,8 @@ def _sync_table(target, old: dict, new: dict) -> None:
 
 
 def _names(tables, layer_name: str) -> list:
-    return [t.get("name", default_skeleton_name(layer_name, j)) if isinstance(t, dict) else None for j, t in enumerate(tables)]
+    return [t.get("name", default_skeleton_name(layer_name, j)) if isinstance(t, dict) else None
+            for j, t in enumerate(tables)]
 
 
 def _sync_skeletons(layer_target, old: list, new: list) -> None:

@@ -265,7 +265,8 @@ def svg_users_of(layers_doc, rig_doc: dict, scene_path: Path) -> dict:
             continue
         src = lt.get("skeletons", rig_doc.get("skeletons"))
         if isinstance(src, str) and src.lower().endswith(".svg"):
-            users.setdefault((Path(scene_path).parent / src).resolve(), []).append(lt.get("name", default_layer_name(il)))
+            users.setdefault((Path(scene_path).parent / src).resolve(), []).append(
+                lt.get("name", default_layer_name(il)))
     return users
 
 
