@@ -2,16 +2,30 @@
 
 Every request but the page's own static files needs the token (query ``token`` or header
 ``X-Dyntex-Token``, compared in constant time): 403 without it. Request bodies over
-``MAX_BODY`` are refused (413), malformed JSON is 400, an unknown path 404; a failure inside a
-request answers 500 and the server goes on. No request names a file: the static files are a fixed
-table read from the package at start.
+``MAX_BODY`` are refused (413), malformed JSON is 400, an unknown path 404, a method not served 405
+(with ``Allow``); every answer is JSON but the page, its static files and the frames; a failure inside a
+request answers 500 and the server goes on. The static files are a fixed table read from the package at
+start; the only file names a request carries are a PATCH's image paths, which the session confines to
+the scene's folder.
+
+Connections: one thread (:class:`_Heads`) reads the request head of every new connection, all of them at
+once without blocking, and gives each ``HEAD_S`` seconds in all for it (a client that trickles header
+bytes, or sends nothing, is closed then; past ``MAX_PENDING`` heads waiting, the oldest goes). A whole
+head is then served on a thread of its own from one of two pools: a connection whose first request
+shows the token takes one of ``MAX_CONNECTIONS`` slots and may keep its connection alive; any other
+takes one of ``MAX_ANON`` slots, for one request (a static file, or a 403) on a short deadline. So no
+number of clients without the token delays the token holder beyond a head read.
 """
 
 from __future__ import annotations
 
+import collections
 import hmac
+import io
 import json
 import re
+import selectors
+import socket
 import threading
 import time
 import traceback
@@ -25,8 +39,14 @@ from .preview_session import PatchError
 MAX_BODY = 1 << 20
 DRAIN_BODY = 16 << 20     # a refused body up to this size is read (and dropped) before the answer
 MAX_FRAME = 10**15
-IDLE_S = 30.0             # seconds a connection may send nothing (between requests, or within one)
-MAX_CONNECTIONS = 64      # connections served at once; past it a new one is answered 503 and closed
+IDLE_S = 30.0             # seconds a token holder's connection may send nothing (between requests, or within one)
+MAX_CONNECTIONS = 64      # token holders' connections served at once; past it a new one is answered 503 and closed
+MAX_ANON = 8              # connections without the token served at once (one request each); past it 503
+HEAD_S = 3.0              # seconds in all a new connection has to send its whole request head
+MAX_HEAD = 64 << 10       # bytes of a request head
+MAX_PENDING = 1024        # new connections whose head is being read; past it the oldest is closed
+ANON_S = 3.0              # send/receive deadline of a connection without the token
+METHODS = ("GET", "HEAD", "PATCH", "POST")
 STATIC = {"/static/preview.js": ("preview.js", "text/javascript; charset=utf-8"),
           "/static/preview.css": ("preview.css", "text/css; charset=utf-8")}
 PAGE = ("index.html", "text/html; charset=utf-8")
@@ -81,6 +101,37 @@ class Handler(BaseHTTPRequestHandler):
     def log_message(self, format, *args):      # quiet: the terminal shows the first line only
         pass
 
+    def setup(self):
+        super().setup()
+        self.rfile.close()                 # the socket's own reader: this one reads what the head reader took first
+        prefix, self.authed = self.server.heads_read.pop(self.request.fileno(), (b"", False))
+        self.rfile = io.BufferedReader(_Prefixed(prefix, self.connection), self.rbufsize if self.rbufsize > 0 else 65536)
+        if not self.authed:
+            self.connection.settimeout(ANON_S)
+
+    def handle(self):
+        if self.authed:
+            return super().handle()
+        self.handle_one_request()          # one request without the token, then the connection closes
+        self.close_connection = True
+
+    def __getattr__(self, name):
+        # every method the server does not serve (OPTIONS, TRACE, CONNECT, made-up ones) is a JSON 405
+        if name.startswith("do_"):
+            return lambda: self._handle(name[3:])
+        raise AttributeError(name)
+
+    def send_error(self, code, message=None, explain=None):
+        """The standard library's errors (a malformed request line, headers too long, ...) as JSON."""
+        self.close_connection = True
+        if getattr(self, "request_version", "HTTP/0.9") == "HTTP/0.9":
+            self.request_version = "HTTP/1.0"       # else no status line would be sent
+        text = message or self.responses.get(code, ("error",))[0]
+        try:
+            self._json(code, {"error": f"{code} {text}", "key": ""}, {"Connection": "close"})
+        except OSError:
+            pass
+
     # ---------------------------------------------------------------- replies
 
     def _send(self, status: int, body: bytes, ctype: str, headers: dict | None = None) -> None:
@@ -110,6 +161,10 @@ class Handler(BaseHTTPRequestHandler):
     def _dispatch(self, method: str) -> None:
         url = urlsplit(self.path)
         path, query = url.path, parse_qs(url.query)
+        if method not in METHODS:
+            self.close_connection = self.close_connection or self._body_pending()
+            return self._json(405, {"error": f"{method[:40]} {path[:200]}: not served; this server answers "
+                                    f"{_allow(path)}", "key": ""}, {"Allow": _allow(path)})
         if method == "GET" and path in STATIC:
             name, ctype = STATIC[path]
             return self._send(200, self.app.files[name], ctype)
@@ -131,10 +186,10 @@ class Handler(BaseHTTPRequestHandler):
         m = re.fullmatch(r"/api/motion/([^/]{1,1000})", path)
         if m and method == "GET":
             return self._motion(m.group(1))
-        known = {p for _, p in routes} | {"/api/frame", "/api/pose", "/api/motion"}
-        if path in known or any(path.startswith(p + "/") for p in ("/api/frame", "/api/pose", "/api/motion")):
-            return self._error(405 if path in {p for _, p in routes} else 404, f"{method} {path}: not served")
-        return self._error(404, f"{path}: not found")
+        if method not in _allow(path).split(", "):          # a path served, by other methods
+            return self._json(405, {"error": f"{method} {path[:200]}: not served; {_allow(path)} are", "key": ""},
+                              {"Allow": _allow(path)})
+        return self._error(404, f"{path[:200]}: not found")
 
     def _body_pending(self) -> bool:
         length = (self.headers.get("Content-Length") or "").strip()
@@ -256,6 +311,8 @@ class Handler(BaseHTTPRequestHandler):
         self._send(200, data, "image/jpeg", {"X-Dyntex-Revision": rev})
 
     def _pose(self, n: int):
+        if n > MAX_FRAME:
+            raise PatchError(f"frame {n}: expected a frame number from 0 to {MAX_FRAME}", "frame")
         data, rev = self.app.frames.pose(n)
         self._send(200, data, "application/octet-stream", {"X-Dyntex-Revision": rev})
 
@@ -269,37 +326,237 @@ class Handler(BaseHTTPRequestHandler):
         self._json(200, self.app.engine.motion(index))
 
 
+def _allow(path: str) -> str:
+    """The methods served at ``path`` (all of the server's for a path it does not serve)."""
+    if path == "/api/scene":
+        return "GET, HEAD, PATCH"
+    if path == "/api/save":
+        return "POST"
+    if path in STATIC or path in ("/", "/index.html", "/api/stats") or \
+            re.fullmatch(r"/api/(frame|pose|motion)/[^/]+", path):
+        return "GET, HEAD"
+    return ", ".join(METHODS)
+
+
+class _Prefixed(io.RawIOBase):
+    """A connection's bytes: those its head reader took first, then the socket's."""
+
+    def __init__(self, prefix: bytes, sock):
+        self.prefix, self.pos, self.sock = memoryview(prefix), 0, sock
+
+    def readable(self):
+        return True
+
+    def readinto(self, b):
+        if self.pos < len(self.prefix):
+            n = min(len(b), len(self.prefix) - self.pos)
+            b[:n] = self.prefix[self.pos:self.pos + n]
+            self.pos += n
+            return n
+        return self.sock.recv_into(b)
+
+
+def _has_token(head: bytes, token: str) -> bool:
+    """Whether a request head shows ``token`` (query ``token`` or header ``X-Dyntex-Token``), in constant time."""
+    lines = head.split(b"\n")
+    parts = lines[0].split()
+    given = []
+    if len(parts) >= 2:
+        given += parse_qs(urlsplit(parts[1].decode("latin-1")).query).get("token", [])[:1]
+    for line in lines[1:101]:
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"x-dyntex-token":
+            given.append(value.strip().decode("latin-1"))
+    ok = False
+    for g in given[:2]:
+        ok |= hmac.compare_digest(g.encode("utf-8", "replace"), token.encode())
+    return ok
+
+
+def _answer_and_close(sock, status: str, error: str) -> None:
+    """A short JSON answer, sent without waiting (best effort), and the connection closed."""
+    body = json.dumps({"error": error, "key": ""}).encode()
+    try:
+        sock.setblocking(False)
+        sock.send(f"HTTP/1.1 {status}\r\nContent-Type: application/json\r\nConnection: close\r\n"
+                  f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
+    except OSError:
+        pass
+    try:
+        sock.close()
+    except OSError:
+        pass
+
+
+class _Heads(threading.Thread):
+    """Reads the request heads of new connections, all at once without blocking, each within ``HEAD_S``
+    seconds in all; a whole head goes to ``done(sock, addr, head bytes)``."""
+
+    def __init__(self, done):
+        super().__init__(name="dyntex-preview-heads", daemon=True)
+        self.done = done
+        self.sel = selectors.DefaultSelector()
+        self.pending: collections.OrderedDict = collections.OrderedDict()   # sock -> [bytearray, deadline, addr]
+        self.new: collections.deque = collections.deque()
+        self.wake_r, self.wake_w = socket.socketpair()
+        self.wake_r.setblocking(False)
+        self.wake_w.setblocking(False)
+        self.sel.register(self.wake_r, selectors.EVENT_READ, None)
+        self.stopping = False
+
+    def add(self, sock, addr) -> None:
+        self.new.append((sock, addr, time.monotonic() + HEAD_S))
+        self._wake()
+
+    def _wake(self):
+        try:
+            self.wake_w.send(b"x")
+        except OSError:          # full (it is woken already) or closed
+            pass
+
+    def stop(self) -> None:
+        self.stopping = True
+        self._wake()
+        if self.is_alive() and self is not threading.current_thread():
+            self.join(5)
+
+    def _drop(self, sock, status: str | None = None, error: str = "") -> None:
+        self.pending.pop(sock, None)
+        try:
+            self.sel.unregister(sock)
+        except (KeyError, ValueError, OSError):
+            pass
+        if status:
+            _answer_and_close(sock, status, error)
+        else:
+            try:
+                sock.close()
+            except OSError:
+                pass
+
+    def _read(self, sock) -> None:
+        entry = self.pending.get(sock)
+        if entry is None:
+            return
+        try:
+            data = sock.recv(MAX_HEAD)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            return self._drop(sock)
+        if not data:
+            return self._drop(sock)
+        buf = entry[0]
+        buf += data
+        end = buf.find(b"\r\n\r\n")
+        end = end + 4 if end >= 0 else (buf.find(b"\n\n") + 2 if b"\n\n" in buf else -1)
+        if end < 0:
+            if len(buf) > MAX_HEAD:
+                self._drop(sock, "431 Request Header Fields Too Large",
+                           f"the request head is over {MAX_HEAD} bytes")
+            return
+        self.pending.pop(sock)
+        self.sel.unregister(sock)
+        try:
+            sock.setblocking(True)
+            self.done(sock, entry[2], bytes(buf))
+        except Exception:            # noqa: BLE001 -- one connection's failure is not the server's
+            _answer_and_close(sock, "500 Internal Server Error", "internal error")
+
+    def run(self) -> None:
+        try:
+            while not self.stopping:
+                now = time.monotonic()
+                wait = min([e[1] for e in self.pending.values()][:1] + [now + 0.5]) - now
+                for key, _ in self.sel.select(max(0.0, wait)):
+                    if key.data is None:
+                        try:
+                            while self.wake_r.recv(4096):
+                                pass
+                        except OSError:
+                            pass
+                    else:
+                        self._read(key.fileobj)
+                while self.new:
+                    sock, addr, deadline = self.new.popleft()
+                    try:
+                        sock.setblocking(False)
+                        self.sel.register(sock, selectors.EVENT_READ, addr)
+                    except (OSError, ValueError):
+                        self._drop(sock)
+                        continue
+                    self.pending[sock] = [bytearray(), deadline, addr]
+                    while len(self.pending) > MAX_PENDING:       # the oldest, nearest its deadline anyway
+                        self._drop(next(iter(self.pending)))
+                now = time.monotonic()
+                # deadlines come in the order of arrival: the oldest first
+                while self.pending:
+                    sock, entry = next(iter(self.pending.items()))
+                    if entry[1] > now:
+                        break
+                    self._drop(sock, "408 Request Timeout", f"the request head took over {HEAD_S:g} s")
+        finally:
+            for sock in list(self.pending):
+                self._drop(sock)
+            while self.new:
+                self.new.popleft()[0].close()
+            self.sel.close()
+            self.wake_r.close()
+            self.wake_w.close()
+
+
 class _Capped(ThreadingHTTPServer):
-    """A thread per connection, at most MAX_CONNECTIONS at once: a flood of connections (silent ones
-    are closed after IDLE_S) cannot take every thread; the one past the cap is answered 503."""
+    """Heads read by :class:`_Heads`, then a thread per connection from one of two pools: the token
+    holders' ``MAX_CONNECTIONS`` slots and the others' ``MAX_ANON``; past a pool's size, 503."""
+
+    request_queue_size = 256
 
     def __init__(self, *args, **kwargs):
         self._slots = threading.Semaphore(MAX_CONNECTIONS)
+        self._anon = threading.Semaphore(MAX_ANON)
+        self.heads_read: dict = {}                 # socket fd -> (head bytes, shows the token)
+        self.heads = _Heads(self._head_done)
         super().__init__(*args, **kwargs)
+        self.heads.start()
 
     def process_request(self, request, client_address):
-        if not self._slots.acquire(blocking=False):
-            body = json.dumps({"error": f"busy: {MAX_CONNECTIONS} connections are open; try again",
-                               "key": ""}).encode()
+        self.heads.add(request, client_address)
+
+    def _head_done(self, sock, addr, head: bytes) -> None:
+        authed = _has_token(head, self.RequestHandlerClass.app.token)
+        slots = self._slots if authed else self._anon
+        if not slots.acquire(blocking=False):
+            n = MAX_CONNECTIONS if authed else MAX_ANON
+            return _answer_and_close(sock, "503 Service Unavailable", f"busy: {n} connections "
+                                     f"{'with' if authed else 'without'} the token are open; try again")
+        self.heads_read[sock.fileno()] = (head, authed)
+
+        def serve():
             try:
-                request.settimeout(1.0)
-                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
-                                b"Connection: close\r\nContent-Length: " + str(len(body)).encode() + b"\r\n\r\n" + body)
-            except OSError:
-                pass
-            self.shutdown_request(request)
-            return
+                self.finish_request(sock, addr)
+            except Exception:           # noqa: BLE001
+                self.handle_error(sock, addr)
+            finally:
+                self.heads_read.pop(sock.fileno(), None)
+                self.shutdown_request(sock)
+                slots.release()
+
         try:
-            super().process_request(request, client_address)
+            threading.Thread(target=serve, name="dyntex-preview-request", daemon=True).start()
         except BaseException:
-            self._slots.release()
+            slots.release()
+            self.heads_read.pop(sock.fileno(), None)
             raise
 
-    def process_request_thread(self, request, client_address):
-        try:
-            super().process_request_thread(request, client_address)
-        finally:
-            self._slots.release()
+    def handle_error(self, request, client_address):
+        import sys
+
+        if not isinstance(sys.exc_info()[1], OSError):     # a client gone is not worth a traceback
+            super().handle_error(request, client_address)
+
+    def server_close(self):
+        self.heads.stop()
+        super().server_close()
 
 
 def _frame_number(values) -> int | None:
