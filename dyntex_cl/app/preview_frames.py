@@ -98,7 +98,9 @@ class FrameCache:
         self._pool.shutdown(wait=True)
 
     def jpeg(self, frame: int, scale: float, first: int | None = None, of_revision: bool = False) -> tuple:
-        """(JPEG bytes, revision) of loop frame ``frame`` at ``scale``; waits for it to be rendered.
+        """(JPEG bytes, revision) of loop frame ``frame`` at ``scale`` (always that scale: the cache holds
+        the scale asked last; a request whose scale was replaced while it waited renders its frame alone);
+        waits for it to be rendered.
         ``first``: the frame the page wants first now (the next one it plays, or the one it holds when
         paused): frames asked for are rendered nearest after it first. ``of_revision``: the frame is
         wanted of the revision current now (the page's requests): :class:`StaleRevision` when an edit
@@ -130,8 +132,14 @@ class FrameCache:
                 if left <= 0 or not self.cv.wait(timeout=left):
                     raise TimeoutError(f"frame {frame} was not rendered in {WAIT_S:g} s")
                 frame %= self.loop_frames
-            self.cursor = frame
-            return self.jpegs[frame], self.revision
+            if self.scale == scale:
+                self.cursor = frame
+                return self.jpegs[frame], self.revision
+            rev = self.revision
+        # another client asked for another scale while this one waited: the cache holds the frame at
+        # that scale now, so this one is rendered for this request alone (StaleRevision after an edit)
+        images, _ = self.engine.render_at([frame], rev)
+        return jpeg_bytes(images[0], scale), rev
 
     def pose(self, frame: int) -> tuple:
         """(float32 (P, 2) bytes of the posed skeletons, revision) of loop frame ``frame``."""

@@ -34,7 +34,7 @@ from importlib import resources
 from urllib.parse import parse_qs, urlsplit
 
 from .preview_frames import StaleRevision
-from .preview_session import PatchError
+from .preview_session import PatchError, check_body, loads_body
 
 MAX_BODY = 1 << 20
 DRAIN_BODY = 16 << 20     # a refused body up to this size is read (and dropped) before the answer
@@ -72,6 +72,11 @@ class Preview:
     def patch(self, body, first: int | None = None) -> dict:
         """Apply a PATCH. ``first``: the frame the page wants first (it holds the one before while the
         edit is made), where the new revision's frames start."""
+        if self.session.is_empty(body):          # nothing to change: no new revision, the frames kept
+            state = self.session.state()
+            state["rebuilt"] = "nothing"
+            state["timings"] = {"validate_s": 0.0, "update_s": 0.0, "device_wait_s": 0.0}
+            return state
         with self.edit_lock:
             t0 = time.perf_counter()
             self.frames.hold(True)
@@ -253,10 +258,12 @@ class Handler(BaseHTTPRequestHandler):
             raise PatchError(f"request body of {n} bytes; at most {MAX_BODY} accepted", "", 413)
         raw = self.rfile.read(n)
         self._body_read = True
-        try:
-            return json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-            raise PatchError(f"malformed JSON: {exc}", "", 400) from None
+        if len(raw) < n:
+            self.close_connection = True
+            raise PatchError(f"request body of {len(raw)} bytes; Content-Length said {n}", "", 400)
+        body = loads_body(raw)
+        check_body(body)
+        return body
 
     def _discard(self, n: int) -> None:
         self.connection.settimeout(10)
@@ -282,8 +289,8 @@ class Handler(BaseHTTPRequestHandler):
         if self._body_pending():
             self._read_json()           # a body is allowed (and ignored) when it is JSON
         with self.app.edit_lock:
-            path = self.app.session.save()
-            self._json(200, {"saved": path, "revision": self.app.session.revision})
+            saved = self.app.session.save()
+            self._json(200, {**saved, "revision": self.app.session.revision})
 
     def _stats(self, query):
         self._json(200, {"revision": self.app.session.revision, "rendered": self.app.frames.rendered,

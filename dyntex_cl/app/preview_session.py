@@ -14,9 +14,14 @@ only the values that differ from the file are replaced, so comments, key order a
 from __future__ import annotations
 
 import copy
+import errno
 import hashlib
+import math
+import os
 import re
-from pathlib import Path
+import secrets
+import stat
+from pathlib import Path, PurePosixPath
 
 import tomllib
 
@@ -24,7 +29,83 @@ from ..errors import InputError
 
 SKELETON_KEYS = ("frequency", "amplitude", "damping_time", "lean", "modes", "base_excitation", "parent", "points")
 SCENE_KEYS = ("fps", "period", "seed")
-MAX_ADD = 10000                    # skeletons one PATCH may add
+MAX_TABLES = 256                   # skeletons one PATCH may add, remove or edit (each of the three)
+MAX_DEPTH = 8                      # nesting of a PATCH body (points: body, add, [k], points, [j], x is 6)
+INT_RANGE = (-2**63, 2**63 - 1)    # TOML's integers
+NOT_OWNED = ("expected the path of an image file inside the scene's folder, relative to it (the preview "
+             "opens no file elsewhere: no absolute path, no '..', no link out of the folder)")
+
+
+class _BigInt(str):
+    """An integer of the body too long to be read (Python's int-str limit): its digits, named later by key."""
+
+
+class _Constant(str):
+    """``NaN``, ``Infinity`` or ``-Infinity`` in the body: not a JSON value, named later by key."""
+
+
+def loads_body(raw: bytes):
+    """The JSON of a request body; a number no TOML value holds is kept as a marker that
+    :func:`check_body` names by key. :class:`PatchError` for text that is not JSON."""
+    import json
+
+    def parse_int(text):
+        return int(text) if len(text) <= 20 else _BigInt(text)
+
+    try:
+        return json.loads(raw.decode("utf-8"), parse_int=parse_int, parse_constant=_Constant)
+    except RecursionError:
+        raise PatchError("malformed JSON: nested too deep", "") from None
+    except (UnicodeDecodeError, ValueError) as exc:       # JSONDecodeError is a ValueError
+        raise PatchError(f"malformed JSON: {exc}", "") from None
+
+
+def check_body(body) -> None:
+    """:class:`PatchError` 400 naming the key of the first value of ``body`` that no scene key takes:
+    null, an integer outside 64 bits, NaN or an infinity, nesting deeper than ``MAX_DEPTH``."""
+    stack = [(body, "", 0)]
+    while stack:
+        v, key, depth = stack.pop()
+        where = key or "the body"
+        if depth > MAX_DEPTH:
+            raise PatchError(f"{where}: nested deeper than {MAX_DEPTH} levels; expected the values of scene keys",
+                             key)
+        if v is None:
+            raise PatchError(f"{where}: got null; expected a value (a number, a string, an array or an object)", key)
+        if isinstance(v, _BigInt):
+            raise PatchError(f"{where}: got an integer of {len(v.lstrip('-'))} digits; expected an integer from "
+                             f"{INT_RANGE[0]} to {INT_RANGE[1]}", key)
+        if isinstance(v, _Constant):
+            raise PatchError(f"{where}: got {v}; expected a finite number", key)
+        if isinstance(v, bool) or isinstance(v, str):
+            continue
+        if isinstance(v, int) and not INT_RANGE[0] <= v <= INT_RANGE[1]:
+            raise PatchError(f"{where}: got {v}; expected an integer from {INT_RANGE[0]} to {INT_RANGE[1]}", key)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise PatchError(f"{where}: got {v}; expected a finite number", key)
+        if isinstance(v, dict):
+            stack.extend((x, f"{key}.{k}" if key else str(k), depth + 1) for k, x in reversed(v.items()))
+        elif isinstance(v, list):
+            stack.extend((x, f"{key}[{j}]", depth + 1) for j, x in reversed(list(enumerate(v))))
+
+
+def owned_file(folder: Path, ref: str) -> bool:
+    """Whether ``ref`` (``"a.png"``, ``"art.psd#2"``) names, relative to ``folder``, a regular file that
+    lies inside ``folder`` once every link is followed."""
+    if not isinstance(ref, str) or not ref or "\0" in ref or len(ref) > 4096:
+        return False
+    base = ref.rsplit("#", 1)[0] if "#" in ref else ref
+    pp = PurePosixPath(base)
+    if not base or pp.is_absolute() or ".." in pp.parts or base.startswith(("\\", "~")) or \
+            re.match(r"[A-Za-z]:", base):
+        return False
+    try:
+        root = folder.resolve(strict=True)
+        real = (root / base).resolve(strict=True)
+        real.relative_to(root)
+        return stat.S_ISREG(os.stat(real).st_mode)
+    except (OSError, ValueError, RuntimeError):
+        return False
 
 
 class PatchError(Exception):
@@ -231,7 +312,16 @@ class SceneSession:
                 if allowed is not None and k not in allowed:
                     raise PatchError(f"{table}.{k}: the preview edits {', '.join(allowed)} of [{table}]",
                                      f"{table}.{k}")
+                if table == "scene" and k == "background" and isinstance(v, str):
+                    self._check_owned(v, f"{table}.{k}", (self.saved.get("scene") or {}).get(k))
                 target[k] = v
+
+    def _check_owned(self, ref: str, key: str, as_saved) -> None:
+        """A file a PATCH names: inside the scene's folder (or the one the file on disk names there
+        already); the same message whatever is, or is not, at the path."""
+        if ref == as_saved or owned_file(self.path.parent, ref):
+            return
+        raise PatchError(f"{key}: {NOT_OWNED}", key)
 
     def _apply_skeletons(self, doc: dict, patch: dict) -> None:
         edits = patch.get("skeletons")
@@ -239,6 +329,9 @@ class SceneSession:
             return
         if not isinstance(edits, dict):
             raise PatchError("skeletons: expected an object {NAME: {key: value}}", "skeletons")
+        if len(edits) > MAX_TABLES:
+            raise PatchError(f"skeletons: {len(edits)} skeletons; expected at most {MAX_TABLES} in one request",
+                             "skeletons")
         tables = skeleton_tables(doc)
         for name, change in edits.items():
             key = f"skeletons.{name}"
@@ -259,8 +352,10 @@ class SceneSession:
             raise PatchError("add, remove: expected arrays", "add" if not isinstance(add, list) else "remove")
         if not remove and not add:
             return
-        if len(add) > MAX_ADD:
-            raise PatchError(f"add: {len(add)} skeletons; expected at most {MAX_ADD} in one request", "add")
+        for part, items in (("add", add), ("remove", remove)):
+            if len(items) > MAX_TABLES:
+                raise PatchError(f"{part}: {len(items)} skeletons; expected at most {MAX_TABLES} in one request",
+                                 part)
         self._name_all(doc)
         tables = skeleton_tables(doc)
         for name in remove:
@@ -306,9 +401,16 @@ class SceneSession:
         table.setdefault("frequency", 1.0)
         sk.append(table)
 
+    @staticmethod
+    def is_empty(patch) -> bool:
+        """Whether ``patch`` (checked by :func:`check_body`) changes nothing: ``{}``, or only empty parts."""
+        return isinstance(patch, dict) and all(k in ("scene", "wind", "skeletons", "add", "remove") and
+                                               isinstance(v, (dict, list)) and not v for k, v in patch.items())
+
     def patch(self, patch) -> tuple:
         """Apply ``patch`` to a copy of the document; (new document, its Scene, its rig) or
         :class:`PatchError`."""
+        check_body(patch)
         if not isinstance(patch, dict):
             raise PatchError("expected a JSON object {\"scene\", \"wind\", \"skeletons\", \"add\", \"remove\"}", "")
         unknown = [k for k in patch if k not in ("scene", "wind", "skeletons", "add", "remove")]
@@ -366,15 +468,19 @@ class SceneSession:
 
     # ------------------------------------------------------------------ save
 
-    def save(self) -> str:
-        """Rewrite the scene file in place (tomlkit, temp + rename); return its path. :class:`PatchError`
-        409 when the file changed on disk since it was loaded or last saved, or the scene is read-only."""
+    def save(self) -> dict:
+        """Rewrite the scene file (tomlkit; a temporary beside it with the file's mode, owner and group,
+        renamed over it); returns ``{"saved": PATH}`` and, when the file had other hard links, a
+        ``note`` saying they keep the old text. :class:`PatchError` 409 when the file changed on disk
+        since it was loaded or last saved, or the scene is read-only; 409 or 507 naming the OS error
+        when it cannot be written: the file is as it was and the edits stay, for a later Save."""
         if self.read_only:
             raise PatchError(self.read_only, "", 409)
         try:
             disk = self.path.read_bytes()
         except OSError as exc:
-            raise PatchError(f"{self.path}: cannot read the scene file: {exc}", "", 409) from None
+            raise PatchError(f"{self.path}: cannot read the scene file: {exc.strerror or exc}; nothing written, "
+                             "the edits are kept: Save again once it is back", "", 409) from None
         if hashlib.sha256(disk).hexdigest() != self.disk_sha:
             raise PatchError(f"{self.path}: the file changed on disk since the preview loaded or saved it; "
                              "nothing written (restart the preview to edit the new file)", "", 409)
@@ -384,10 +490,71 @@ class SceneSession:
         if tomllib.loads(text) != self.doc:          # the rewrite holds exactly the edited values
             raise PatchError(f"{self.path}: the edited scene cannot be written back in place; nothing written",
                              "", 409)
-        from ..io.writer import write_bytes_atomic
-
         data = text.encode("utf-8")
-        write_bytes_atomic(self.path, data)
+        links = _write_keeping(self.path, data)
         self.base_text, self.disk_sha = text, hashlib.sha256(data).hexdigest()
         self.saved = copy.deepcopy(self.doc)
-        return str(self.path)
+        out = {"saved": str(self.path)}
+        if links > 1:
+            out["note"] = (f"{self.path} had {links - 1} other hard link(s); Save wrote a new file under this "
+                           "name (written whole, then renamed over the old one), so the other links keep the "
+                           "text as it was")
+        return out
+
+
+def _write_keeping(path: Path, data: bytes) -> int:
+    """Write ``data`` to ``path`` by a temporary in its folder that takes the file's mode, owner and
+    group, fsync, then rename over it; return the old file's link count. :class:`PatchError` naming
+    the OS error (nothing changed, the temporary removed) when any step fails."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.save-tmp")
+    fd = None
+    try:
+        st = os.stat(path)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+        view = memoryview(data)
+        while view:
+            n = os.write(fd, view)
+            if n <= 0:
+                raise OSError(errno.EIO, "the system wrote no bytes")
+            view = view[n:]
+        if (st.st_uid, st.st_gid) != (os.fstat(fd).st_uid, os.fstat(fd).st_gid):
+            try:
+                os.fchown(fd, st.st_uid, st.st_gid)
+            except PermissionError:
+                raise PatchError(f"{path}: cannot keep the file's owner and group (uid {st.st_uid}, gid "
+                                 f"{st.st_gid}) on a new file as uid {os.geteuid()}; nothing written, the edits "
+                                 "are kept", "", 409) from None
+        os.fchmod(fd, stat.S_IMODE(st.st_mode))     # after chown, which clears set-id bits
+        os.fsync(fd)
+        if os.fstat(fd).st_size != len(data):
+            raise OSError(errno.EIO, "the written file has another size")
+        fd, _fd = None, fd
+        os.close(_fd)
+        os.replace(tmp, path)
+        tmp = None
+        try:
+            dfd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+        except OSError:
+            pass
+        return st.st_nlink
+    except OSError as exc:
+        code = errno.errorcode.get(exc.errno, "")
+        status = 507 if exc.errno in (errno.ENOSPC, errno.EDQUOT) else 409
+        raise PatchError(f"{path}: cannot write the scene file: {exc.strerror or exc}"
+                         f"{f' ({code})' if code else ''}; nothing written: the file is as it was and the "
+                         "edits are kept; Save again once it can be written", "", status) from None
+    finally:
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
