@@ -102,13 +102,17 @@
   function put(group, key, v) {
     const num = $(`${group}-${key}`), sl = $(`${group}-${key}-slider`);
     if (!num) return;
-    num.value = v === undefined || v === null ? "" : String(+(+v).toPrecision(6)); sl.value = num.value;
+    num.value = v === undefined || v === null || v === "" ? "" : String(+(+v).toPrecision(6));
+    if (num.value !== "") sl.value = num.value;
   }
   function fillFields() {
     const st = P.state, s = selectedSkeleton();
     for (const [k] of WIND) put("wind", k, st.wind[k]);
     for (const [k] of SCENE) put("scene", k, st.scene[k]);
+    // no skeleton selected: the fields empty and disabled (no value is shown that no skeleton has), and a hint
     for (const [k] of SKEL) { put("skeleton", k, s ? s[k] : ""); $(`skeleton-${k}`).disabled = !s; $(`skeleton-${k}-slider`).disabled = !s; }
+    $("skeleton-fields").classList.toggle("none", !s);
+    $("skeleton-hint").textContent = s ? "" : "No skeleton selected: click one on the picture or pick it from the list to edit it.";
     $("delete").disabled = !s;
   }
   function selectedSkeleton() { return P.skel ? P.skel.find((s) => s.name === P.selected) : null; }
@@ -210,8 +214,13 @@
     g.clearRect(0, 0, c.width, c.height);
     if (!P.state) return;
     const pose = P.pose && P.pose.length === 2 * P.offsets[P.offsets.length - 1] ? P.pose : null;
+    // every line is drawn twice, a dark one under a bright one: it shows on any colour of the painting
+    const twoTone = (width, colour) => {
+      g.lineJoin = "round"; g.lineCap = "round";
+      g.lineWidth = width + 2; g.strokeStyle = "rgba(0, 0, 0, 0.8)"; g.stroke();
+      g.lineWidth = width; g.strokeStyle = colour; g.stroke();
+    };
     if (P.overlay && pose) {
-      g.lineWidth = 1; g.strokeStyle = "rgba(255, 235, 59, 0.45)";
       g.beginPath();
       for (let i = 0; i < P.skel.length; i++) {
         for (let j = P.offsets[i]; j < P.offsets[i + 1]; j++) {
@@ -219,21 +228,24 @@
           if (j === P.offsets[i]) g.moveTo(x, y); else g.lineTo(x, y);
         }
       }
-      g.stroke();
+      twoTone(1.5, "#ffeb3b");
     }
     const s = selectedSkeleton();
     if (s) {
       const i = P.skel.indexOf(s);
       if (pose) {
-        g.lineWidth = 3; g.strokeStyle = "#ff4081"; g.beginPath();
+        g.beginPath();
         for (let j = P.offsets[i]; j < P.offsets[i + 1]; j++) g.lineTo(pose[2 * j] * k, pose[2 * j + 1] * k);
-        g.stroke();
+        twoTone(3, "#ff4081");
       }
       const rest = drag && drag.name === s.name ? drag.points : restPoints(s);
-      g.lineWidth = 1; g.strokeStyle = "#00e5ff"; g.setLineDash([4, 3]); g.beginPath();
-      rest.forEach(([x, y]) => g.lineTo(x * k, y * k)); g.stroke(); g.setLineDash([]);
-      g.fillStyle = "#00e5ff";
-      rest.forEach(([x, y], j) => { g.beginPath(); g.arc(x * k, y * k, j === 0 ? 5 : 4, 0, 7); g.fill(); });
+      g.beginPath(); rest.forEach(([x, y]) => g.lineTo(x * k, y * k));
+      g.lineWidth = 3; g.strokeStyle = "rgba(0, 0, 0, 0.8)"; g.stroke();
+      g.lineWidth = 1.5; g.strokeStyle = "#00e5ff"; g.setLineDash([4, 3]); g.stroke(); g.setLineDash([]);
+      rest.forEach(([x, y], j) => {
+        g.beginPath(); g.arc(x * k, y * k, j === 0 ? 5 : 4, 0, 7);
+        g.fillStyle = "#00e5ff"; g.fill(); g.lineWidth = 1.5; g.strokeStyle = "#000"; g.stroke();
+      });
     }
     if (drawing) {
       g.strokeStyle = "#76ff03"; g.fillStyle = "#76ff03"; g.lineWidth = 2; g.beginPath();
