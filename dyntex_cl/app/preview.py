@@ -44,6 +44,24 @@ def _url_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is an address of this machine only (127.0.0.0/8, ::1, localhost)."""
+    import ipaddress
+
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def host_warning(host: str) -> str:
+    return (f"dyntex: warning: --host {host}: the preview listens beyond this machine: anyone who can reach "
+            "the address and has the token (the printed URL) can see the scene's frames, edit it and Save "
+            "it, over plain HTTP (the token travels unencrypted); use it on a network you trust")
+
+
 def start(scene_path, *, host: str = "127.0.0.1", port: int = 0, device=None, read_only: str | None = None):
     """Load the scene, build the engine, bind the server; returns (server, app, url). Not yet serving."""
     from ..device.runtime import Runtime
@@ -90,6 +108,8 @@ def preview_command(args, demo_path=None) -> int:
                               name="dyntex-preview-http", daemon=True)
     thread.start()
     print(f"preview: {url}", flush=True)
+    if not is_loopback(args.host):
+        print(host_warning(args.host), file=sys.stderr, flush=True)
     rt = app.engine.runtime
     print(f"scene {app.session.path} ({len(app.session.scene.skeletons)} skeletons, "
           f"{app.session.scene.loop_frames} frames) on {rt.description} ({rt.short_implementation}); "

@@ -404,8 +404,8 @@ class SceneSession:
     @staticmethod
     def is_empty(patch) -> bool:
         """Whether ``patch`` (checked by :func:`check_body`) changes nothing: ``{}``, or only empty parts."""
-        return isinstance(patch, dict) and all(k in ("scene", "wind", "skeletons", "add", "remove") and
-                                               isinstance(v, (dict, list)) and not v for k, v in patch.items())
+        kinds = {"scene": dict, "wind": dict, "skeletons": dict, "add": list, "remove": list}
+        return isinstance(patch, dict) and all(isinstance(v, kinds.get(k, ())) and not v for k, v in patch.items())
 
     def patch(self, patch) -> tuple:
         """Apply ``patch`` to a copy of the document; (new document, its Scene, its rig) or
