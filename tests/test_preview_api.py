@@ -118,7 +118,7 @@ def test_malformed_requests_leave_the_server_up(served):
     assert served.request("GET", "/api/frame/9999999999999999.png")[0] == 400
     assert served.request("GET", "/../../etc/passwd")[0] == 404
     assert served.request("GET", "/static/../scene.toml")[0] in (403, 404)
-    assert served.request("DELETE", "/api/scene")[0] in (404, 405)
+    assert served.request("DELETE", "/api/scene")[0] == 405
     # a bare socket that sends garbage, then hangs up
     with socket.create_connection(("127.0.0.1", served.port), timeout=5) as s:
         s.sendall(b"\x00\x01garbage\r\n\r\n")
@@ -131,9 +131,15 @@ def test_a_flood_of_connections_is_answered_busy_and_the_server_goes_on(served):
 
     from dyntex_cl.app.preview_http import MAX_CONNECTIONS
 
-    held = [socket.create_connection(("127.0.0.1", served.port), timeout=5) for _ in range(MAX_CONNECTIONS)]
+    # token holders' connections kept alive after a request fill the token holders' slots
+    held = []
     try:
-        time.sleep(0.5)                                  # every one of them has its thread
+        for _ in range(MAX_CONNECTIONS):
+            s = socket.create_connection(("127.0.0.1", served.port), timeout=5)
+            s.sendall(f"GET /api/stats HTTP/1.1\r\nHost: x\r\nX-Dyntex-Token: {served.token}\r\n\r\n".encode())
+            held.append(s)
+        for s in held:
+            assert s.recv(4096).startswith(b"HTTP/1.1 200")          # each has its thread, and keeps it
         status, body = served.json("GET", "/api/scene")
         assert status == 503 and "busy" in body["error"]
     finally:

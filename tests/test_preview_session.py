@@ -8,7 +8,7 @@ import math
 import pytest
 
 from conftest import write_tiny_scene
-from dyntex_cl.app.preview_session import PatchError, SceneSession, _copy_for
+from dyntex_cl.app.preview_session import PatchError, SceneSession, _copy_for, check_body
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,9 @@ def session(tmp_path_factory):
 
 
 def whole(session, patch):
-    """The reference: ``patch`` applied, then the whole document written as TOML and parsed."""
+    """The reference: ``patch`` checked value by value (nulls, integers past 64 bits, NaN: before any
+    table), applied, then the whole document written as TOML and parsed."""
+    check_body(patch)
     doc = _copy_for(session.doc, patch)
     session._apply_tables(doc, patch)
     session._apply_skeletons(doc, patch)
