@@ -110,7 +110,8 @@ class Handler(BaseHTTPRequestHandler):
         super().setup()
         self.rfile.close()                 # the socket's own reader: this one reads what the head reader took first
         prefix, self.authed = self.server.heads_read.pop(self.request.fileno(), (b"", False))
-        self.rfile = io.BufferedReader(_Prefixed(prefix, self.connection), self.rbufsize if self.rbufsize > 0 else 65536)
+        self.rfile = io.BufferedReader(_Prefixed(prefix, self.connection),
+                                       self.rbufsize if self.rbufsize > 0 else 65536)
         if not self.authed:
             self.connection.settimeout(ANON_S)
 

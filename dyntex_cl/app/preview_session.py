@@ -80,7 +80,8 @@ def check_body(body) -> None:
         if isinstance(v, bool) or isinstance(v, str):
             continue
         if isinstance(v, int) and not INT_RANGE[0] <= v <= INT_RANGE[1]:
-            raise PatchError(f"{where}: got {v}; expected an integer from {INT_RANGE[0]} to {INT_RANGE[1]}", key)
+            got = v if v.bit_length() <= 128 else f"an integer of about {int(v.bit_length() * 0.30103) + 1} digits"
+            raise PatchError(f"{where}: got {got}; expected an integer from {INT_RANGE[0]} to {INT_RANGE[1]}", key)
         if isinstance(v, float) and not math.isfinite(v):
             raise PatchError(f"{where}: got {v}; expected a finite number", key)
         if isinstance(v, dict):
