@@ -67,6 +67,25 @@ def test_page_plays_the_demo_and_counts_its_rate(page):
     d.find_element("id", "play").click()
 
 
+def test_no_selection_shows_no_values_and_the_overlay_is_two_tone(page):
+    d = page.driver
+    wait_for(d, "return window.preview && window.preview.shownRev >= 0 && window.preview.pose", what="the rig drawn")
+    assert d.execute_script("return window.preview.selected") is None
+    fields = d.execute_script("return Array.from(document.querySelectorAll('#skeleton-fields input[type=number]'))"
+                              ".map((e) => [e.value, e.disabled]);")
+    assert len(fields) == 6 and all(v == "" and disabled for v, disabled in fields), fields
+    assert "No skeleton selected" in d.find_element("id", "skeleton-hint").text
+    # the rig: a bright line over a dark one, so it shows on any colour (yellow-green plants too)
+    data = d.execute_script(
+        "const c = document.getElementById('overlay');"
+        "return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data);")
+    px = np.array(data, np.uint8).reshape(-1, 4).astype(int)
+    drawn = px[px[:, 3] > 150]
+    dark = (drawn[:, :3].max(axis=1) < 60).sum()
+    bright = ((drawn[:, 0] > 200) & (drawn[:, 1] > 200) & (drawn[:, 2] < 120)).sum()
+    assert dark > 20 and bright > 20, (dark, bright)
+
+
 def select_first(d, p):
     name = p.json("GET", "/api/scene")[1]["layers"][0]["skeletons"][0]["name"]
     d.execute_script("const s = document.getElementById('skeletons'); s.value = arguments[0];"
