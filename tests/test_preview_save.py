@@ -177,6 +177,36 @@ def test_save_writes_every_layout_check_accepts(tmp_path, layout):
     assert {x.name for x in sc.skeletons} >= {"stem-b", "nb"}
 
 
+def test_save_of_an_inline_array_through_the_server(tmp_path):
+    """The layout that answered 500 with a traceback (issue 26): a skeleton added to an inline array, by
+    HTTP to a real process, saved, then checked; every later Save works too."""
+    from preview_server import PreviewProcess
+
+    scene = write_tiny_scene(tmp_path / "scene")
+    scene.write_text(LAYOUTS["inline_arrays"])
+    with PreviewProcess(scene) as p:
+        for patch in EDITS:
+            status, body = p.json("PATCH", "/api/scene", patch)
+            assert status == 200, body
+            status, body = p.json("POST", "/api/save")
+            assert status == 200, body
+            _same_skeletons(p, scene)
+        err = p.stderr_text()
+    assert "Traceback" not in err, err
+    assert "# the back stems" in scene.read_text()
+    assert run_cli("check", scene).returncode == 0
+
+
+def _same_skeletons(p, scene) -> None:
+    """The saved file names the skeletons the server holds, per layer, in order, with their values."""
+    st = p.json("GET", "/api/scene")[1]
+    saved = tomllib.loads(scene.read_text())["layers"]
+    want = [[(s["name"], s["frequency"]) for s in layer["skeletons"]] for layer in st["layers"]]
+    got = [[(t.get("name", f"{lt['name']}-{j}"), t["frequency"]) for j, t in enumerate(lt["skeletons"])]
+           for lt in saved]
+    assert got == want
+
+
 def test_save_keeps_mode_owner_and_group(tmp_path):
     scene, s = _session(tmp_path / "scene", LAYOUTS["tables"])
     os.chmod(scene, 0o600)

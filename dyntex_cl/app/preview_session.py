@@ -487,10 +487,14 @@ class SceneSession:
                              "nothing written (restart the preview to edit the new file)", "", 409)
         from .preview_toml import rewrite
 
-        text = rewrite(self.base_text, self.saved, self.doc)
-        if tomllib.loads(text) != self.doc:          # the rewrite holds exactly the edited values
-            raise PatchError(f"{self.path}: the edited scene cannot be written back in place; nothing written",
-                             "", 409)
+        try:
+            text = rewrite(self.base_text, self.saved, self.doc)
+            same = tomllib.loads(text) == self.doc       # the rewrite holds exactly the edited values
+        except Exception as exc:         # noqa: BLE001 -- a layout the rewrite does not know: refused, kept
+            same, text = False, f"{type(exc).__name__}: {exc}"
+        if not same:
+            raise PatchError(f"{self.path}: the edited scene cannot be written back in place; nothing written, "
+                             "the edits are kept", "", 409)
         data = text.encode("utf-8")
         links = _write_keeping(self.path, data)
         self.base_text, self.disk_sha = text, hashlib.sha256(data).hexdigest()
