@@ -44,7 +44,8 @@ MAX_CONNECTIONS = 64      # token holders' connections served at once; past it a
 MAX_ANON = 8              # connections without the token served at once (one request each); past it 503
 HEAD_S = 3.0              # seconds in all a new connection has to send its whole request head
 MAX_HEAD = 64 << 10       # bytes of a request head
-MAX_PENDING = 1024        # new connections whose head is being read; past it the oldest is closed
+MAX_PENDING = 1024        # new connections whose head is being read (fewer when the fd limit is low); past it
+                          # the oldest is closed
 ANON_S = 3.0              # send/receive deadline of a connection without the token
 METHODS = ("GET", "HEAD", "PATCH", "POST")
 STATIC = {"/static/preview.js": ("preview.js", "text/javascript; charset=utf-8"),
@@ -148,6 +149,8 @@ class Handler(BaseHTTPRequestHandler):
         self.send_header("X-Content-Type-Options", "nosniff")
         for k, v in (headers or {}).items():
             self.send_header(k, str(v))
+        if not getattr(self, "authed", True) and "Connection" not in (headers or {}):
+            self.send_header("Connection", "close")      # one request without the token per connection
         self.end_headers()
         if self.command != "HEAD":
             self.wfile.write(body)
@@ -411,6 +414,13 @@ class _Heads(threading.Thread):
         self.wake_w.setblocking(False)
         self.sel.register(self.wake_r, selectors.EVENT_READ, None)
         self.stopping = False
+        try:                # leave file descriptors for the served connections and the rest of the process
+            import resource
+
+            soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+            self.max_pending = MAX_PENDING if soft < 0 else max(16, min(MAX_PENDING, (soft - 256) // 2))
+        except (ImportError, OSError, ValueError):
+            self.max_pending = MAX_PENDING
 
     def add(self, sock, addr) -> None:
         self.new.append((sock, addr, time.monotonic() + HEAD_S))
@@ -494,7 +504,7 @@ class _Heads(threading.Thread):
                         self._drop(sock)
                         continue
                     self.pending[sock] = [bytearray(), deadline, addr]
-                    while len(self.pending) > MAX_PENDING:       # the oldest, nearest its deadline anyway
+                    while len(self.pending) > self.max_pending:      # the oldest, nearest its deadline anyway
                         self._drop(next(iter(self.pending)))
                 now = time.monotonic()
                 # deadlines come in the order of arrival: the oldest first
