@@ -359,9 +359,11 @@ class SceneSession:
                                  part)
         self._name_all(doc)
         tables = skeleton_tables(doc)
-        for name in remove:
+        for k, name in enumerate(remove):
             if not isinstance(name, str):
                 raise PatchError(f"remove: got {name!r}; expected skeleton names", "remove")
+            if name in remove[:k]:
+                raise PatchError(f"remove.{name}: named twice; expected each skeleton once", f"remove.{name}")
             if name not in tables:
                 self._not_editable(name, f"remove.{name}")
             il, _, st = tables.pop(name)
