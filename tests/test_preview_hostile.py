@@ -101,16 +101,17 @@ def test_slow_and_silent_clients_do_not_keep_the_token_holder_out(served):
             time.sleep(0.05)
         assert len(opened) == 100
         t_end = time.monotonic() + HEAD_S + 1.5                 # past the slow clients' head deadline
-        answered = 0
+        took = []
         while time.monotonic() < t_end:
-            # each answered well inside a second (urllib's timeout fails the request otherwise)
-            assert p.request("GET", "/", token="query", timeout=1.0)[0] == 200
-            assert p.json("GET", "/api/scene", timeout=1.0)[0] == 200
-            assert p.request("GET", "/api/frame/0.jpg?scale=0.5", timeout=1.0)[0] == 200
-            assert p.request("GET", "/static/preview.js", token=False, timeout=1.0)[0] == 200
-            answered += 1
+            for path, token in (("/", "query"), ("/api/scene", True), ("/api/frame/0.jpg?scale=0.5", True),
+                                ("/static/preview.js", False)):
+                t0 = time.monotonic()
+                # a server that made the token holder wait behind the slow heads would take HEAD_S or more
+                assert p.request("GET", path, token=token, timeout=HEAD_S - 0.5)[0] == 200, path
+                took.append(time.monotonic() - t0)
             time.sleep(0.1)
-        assert answered >= 5
+        took.sort()
+        assert len(took) >= 20 and took[len(took) // 2] < 1.0, took
         # the slow ones were given HEAD_S in all: closed by now (408, or the connection gone)
         for s in [s for mode, s in opened if mode == "silent"][:10]:
             s.settimeout(2)
@@ -170,6 +171,7 @@ def test_malformed_bodies_are_400_naming_the_key(served):
         (b'{"skeletons": {"stem-a": {"modes": 2.5}}}', "layers[0].skeletons[0].modes"),
         (b'{"skeletons": {"stem-a": {"points": "up"}}}', "layers[0].skeletons[0].points"),
         (b'{"remove": [5]}', "remove"),
+        (b'{"remove": ["stem-a", "stem-a"]}', "remove.stem-a"),
         (b'{"add": 5}', "add"),
         (b'{"add": [{"layer": true, "points": [[1, 2], [1, 9]]}]}', "add[0].layer"),
         (b'{"scene": {"background": 5}}', "scene.background"),

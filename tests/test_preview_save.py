@@ -314,3 +314,24 @@ def test_a_save_that_cannot_be_written_is_json_and_keeps_file_and_edits(small_fs
         err = p.stderr_text()
     assert "Traceback" not in err, err
     assert run_cli("check", scene).returncode == 0
+
+
+def test_save_into_a_read_only_folder_keeps_file_and_edits(tmp_path):
+    """Without root: a 0555 folder (root writes into one anyway: the read-only mount above covers it)."""
+    from dyntex_cl.app.preview_session import PatchError
+
+    if os.geteuid() == 0:
+        pytest.skip("root writes into a 0555 folder; the read-only file system test covers root")
+    scene, s = _session(tmp_path / "scene", LAYOUTS["tables"])
+    original = scene.read_bytes()
+    _edit(s, {"wind": {"speed": 120.0}})
+    os.chmod(scene.parent, 0o555)
+    try:
+        with pytest.raises(PatchError) as info:
+            s.save()
+    finally:
+        os.chmod(scene.parent, 0o755)
+    assert info.value.status == 409 and "EACCES" in info.value.error
+    assert scene.read_bytes() == original
+    s.save()
+    assert tomllib.loads(scene.read_text())["wind"]["speed"] == 120.0
