@@ -80,9 +80,9 @@ def test_no_selection_shows_no_values_and_the_overlay_is_two_tone(page):
         "const c = document.getElementById('overlay');"
         "return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data);")
     px = np.array(data, np.uint8).reshape(-1, 4).astype(int)
-    drawn = px[px[:, 3] > 150]
+    drawn = px[px[:, 3] > 120]
     dark = (drawn[:, :3].max(axis=1) < 60).sum()
-    bright = ((drawn[:, 0] > 200) & (drawn[:, 1] > 200) & (drawn[:, 2] < 120)).sum()
+    bright = ((drawn[:, 0] > 200) & (drawn[:, 1] > 200) & (drawn[:, 2] < 120) & (drawn[:, 3] > 200)).sum()
     assert dark > 20 and bright > 20, (dark, bright)
 
 

@@ -217,7 +217,7 @@
     // every line is drawn twice, a dark one under a bright one: it shows on any colour of the painting
     const twoTone = (width, colour) => {
       g.lineJoin = "round"; g.lineCap = "round";
-      g.lineWidth = width + 2; g.strokeStyle = "rgba(0, 0, 0, 0.8)"; g.stroke();
+      g.lineWidth = width + 1.75; g.strokeStyle = "rgba(0, 0, 0, 0.6)"; g.stroke();
       g.lineWidth = width; g.strokeStyle = colour; g.stroke();
     };
     if (P.overlay && pose) {
@@ -228,7 +228,7 @@
           if (j === P.offsets[i]) g.moveTo(x, y); else g.lineTo(x, y);
         }
       }
-      twoTone(1.5, "#ffeb3b");
+      twoTone(1.25, "#ffeb3b");
     }
     const s = selectedSkeleton();
     if (s) {
