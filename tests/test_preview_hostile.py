@@ -116,8 +116,8 @@ def test_slow_and_silent_clients_do_not_keep_the_token_holder_out(served):
         for s in [s for mode, s in opened if mode == "silent"][:10]:
             s.settimeout(2)
             try:
-                data = s.recv(4096)
-            except OSError:
+                data = s.recv(4096)            # a timeout here: the server kept the connection open
+            except ConnectionResetError:
                 data = b""
             assert data == b"" or data.startswith(b"HTTP/1.1 408"), data[:80]
     finally:
