@@ -174,19 +174,61 @@ def build_parser() -> argparse.ArgumentParser:
 
 # --------------------------------------------------------------------------
 
+DEMO_ENTRY_LIMIT = 64          # files a demo folder holds (a scene, its layer images): past this it is not one
+
+
+def _demo_unusable(folder: Path) -> str | None:
+    """Why the cached demo ``folder`` is not one dyntex wrote (None when it is absent or whole): it must be
+    a real folder (not a link) holding regular files only (no link, FIFO or device), scene.toml among
+    them. The cache is a hint (dyntex_cl/io/cachefile.py): anything else is made again."""
+    import stat
+
+    from ..io.cachefile import file_kind
+
+    try:
+        mode = os.lstat(folder).st_mode
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if not stat.S_ISDIR(mode):
+        return f"{file_kind(mode)}, not a folder"
+    try:
+        with os.scandir(folder) as it:
+            entries = [e for _, e in zip(range(DEMO_ENTRY_LIMIT + 1), it)]
+        if len(entries) > DEMO_ENTRY_LIMIT:
+            return f"more than {DEMO_ENTRY_LIMIT} files"
+        for e in entries:
+            kind = e.stat(follow_symlinks=False).st_mode
+            if not stat.S_ISREG(kind):
+                return f"{e.name} is {file_kind(kind)}, not a regular file"
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None if any(e.name == "scene.toml" for e in entries) else "no scene.toml in it"
+
+
 def _demo_scene_path(quiet: bool) -> Path:
     """The built-in demo (1280x720), generated once into the user's cache folder."""
     from . import demo
 
     import hashlib
 
+    from ..io.cachefile import note_once
+    from ..io.prepared import remove_tree
+
     root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dyntex-cl"
     # Keyed by the painter's source too, so a changed demo is never served stale from the cache.
     src = hashlib.sha256(Path(demo.__file__).read_bytes()).hexdigest()[:12]
     folder = root / f"demo-{__version__}-{src}-1280x720-n{demo.DEMO_DEFAULT_SKELETONS}-s1"
     scene = folder / "scene.toml"
-    if scene.is_file():
+    problem = _demo_unusable(folder)
+    if problem is None and os.path.lexists(folder):
         return scene
+    if problem is not None:
+        note_once(("demo", str(folder)), f"ignoring the cached demo {folder} ({problem}); writing it again")
+        if remove_tree(folder):
+            raise DyntexError(f"the cached demo {folder} is not one dyntex wrote ({problem}) and cannot be "
+                              "removed; remove it, or set XDG_CACHE_HOME to another folder")
     root.mkdir(parents=True, exist_ok=True)
     tmp = root / f".{folder.name}.partial-{os.getpid()}"
     if not quiet:
@@ -380,6 +422,21 @@ COMMANDS = {"preview": cmd_preview, "serve": cmd_serve, "render": cmd_render, "s
             "devices": cmd_devices, "skeletonize": cmd_skeletonize, "prepare": cmd_prepare, "cache": cmd_cache}
 
 
+def _run_command(args) -> int:
+    """The command of ``args``; once more when the device it chose on a cached verdict failed to build
+    (a forged or stale record: the device is probed again, so the second choice is a fresh probe's)."""
+    from ..device.runtime import Runtime, StaleVerdict
+
+    try:
+        return COMMANDS[args.command](args) or 0
+    except StaleVerdict as exc:
+        from ..io.cachefile import printable
+
+        print(f"dyntex: note: {printable(exc)}", file=sys.stderr)
+        Runtime.forget()
+    return COMMANDS[args.command](args) or 0
+
+
 IN_SERVER = False       # set by dyntex serve, whose jobs must not be handed to a server again
 
 
@@ -405,7 +462,7 @@ def main(argv=None) -> int:
             from ..io.images import date_time_attribute
 
             date_time_attribute()   # a malformed SOURCE_DATE_EPOCH: exit 2 before libraries trip on it
-        status = COMMANDS[args.command](args) or 0
+        status = _run_command(args)
         sys.stdout.flush()   # inside the try: a reader that left shows here, not at exit
         return status
     except InputError as exc:

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from .._version import __version__
 from ..errors import DeviceError, InputError
 from .icd import register_cpu_runtimes
+from ..io.cachefile import note_once, printable, read_regular, why, write_record
 from .sources import binary_store, build_options, kernel_path, kernel_sources_digest, refused
 
 FIX_HELP = ("the fix is another OpenCL implementation: on Debian/Ubuntu 'apt-get install pocl-opencl-icd' "
@@ -184,39 +185,78 @@ def _run_probe(platform, device) -> Usability:
 
 
 _VERDICTS: dict = {}
+_FROM_CACHE: set = set()                  # keys whose verdict this process read from the cache, not probed
+
+VERDICT_LIMIT = 64 << 10                  # a verdict record is ~300 bytes; anything past this is not one
+REASON_LIMIT = 2000
 
 
-def probe(platform, device) -> Usability:
-    """Whether ``device`` builds the project's programs: kept per process and in the user cache."""
+def _verdict_path(key: str):
+    store = binary_store()
+    return store / "probes" / f"{key}.json" if store is not None else None
+
+
+def _read_verdict(path, identity: str) -> Usability | None:
+    """The cached verdict at ``path`` when it is a regular file holding a record of this device, of the
+    schema :func:`probe` writes (``usable`` a JSON boolean, ``reason`` a string); None otherwise, with one
+    note when something other than nothing lies there."""
+    try:
+        data = json.loads(read_regular(path, VERDICT_LIMIT).decode("utf-8"))
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:           # a FIFO, a link, a device, a folder, too big, not JSON
+        note_once(("verdict", str(path)), f"ignoring the cached device verdict {path} ({why(exc)}); "
+                                          "probing the device again")
+        return None
+    ok = (type(data) is dict and set(data) == {"usable", "reason", "device"} and type(data["usable"]) is bool
+          and type(data["reason"]) is str and len(data["reason"]) <= REASON_LIMIT and data["device"] == identity
+          and (data["usable"] or data["reason"]))
+    if not ok:
+        note_once(("verdict", str(path)), f"ignoring the cached device verdict {path} (not a verdict dyntex "
+                                          "wrote for this device); probing the device again")
+        return None
+    return Usability(data["usable"], data["reason"])
+
+
+def probe(platform, device, *, fresh: bool = False) -> Usability:
+    """Whether ``device`` builds the project's programs: kept per process and in the user cache.
+
+    The cache is a hint (dyntex_cl/io/cachefile.py): a record that is not a regular file of the right
+    schema is absent. ``fresh`` probes again whatever was kept (:func:`contradicted`)."""
     key = _probe_key(platform, device)
-    verdict = _VERDICTS.get(key)
+    verdict = None if fresh else _VERDICTS.get(key)
     if verdict is not None:
         return verdict
-    store = binary_store()
-    path = store / "probes" / f"{key}.json" if store is not None else None
-    try:
-        data = json.loads(path.read_text()) if path is not None else None
-        verdict = Usability(bool(data["usable"]), str(data["reason"]))
-    except (OSError, ValueError, KeyError, TypeError):
+    path = _verdict_path(key)
+    identity = device_identity(platform, device)
+    verdict = _read_verdict(path, identity) if path is not None and not fresh else None
+    if verdict is not None:
+        _FROM_CACHE.add(key)
+    else:
+        _FROM_CACHE.discard(key)
         verdict = _run_probe(platform, device)
-        if path is not None:
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-                tmp.write_text(json.dumps({"usable": verdict.usable, "reason": verdict.reason,
-                                           "device": device_identity(platform, device)}))
-                os.replace(tmp, path)
-            except OSError:
-                pass                          # a read-only cache: probe again next time
+        if path is not None:                      # not written (read-only, a folder there): probe next time
+            write_record(path, json.dumps({"usable": verdict.usable, "reason": verdict.reason,
+                                           "device": identity}).encode())
     _VERDICTS[key] = verdict
     return verdict
+
+
+def contradicted(platform, device) -> bool:
+    """After a build on ``device`` failed: True when the verdict that chose it came from the cache and a
+    fresh probe now finds the device unusable (the cached record is then replaced): the caller falls
+    back to another device, as a fresh probe would have. False when the failure is not the cache's."""
+    key = _probe_key(platform, device)
+    if key not in _FROM_CACHE:
+        return False
+    return not probe(platform, device, fresh=True).usable
 
 
 def unusable_text(entry, verdict: Usability) -> str:
     """'DEVICE [IMPLEMENTATION, P:D] cannot build dyntex-cl's programs: REASON'."""
     ip, idev, platform, device = entry
     return (f"{device.name.strip()} [{implementation(platform)}, {ip}:{idev}] cannot build dyntex-cl's "
-            f"programs: {verdict.reason}")
+            f"programs: {printable(verdict.reason)}")
 
 
 _NOTED: set = set()
@@ -315,7 +355,7 @@ def describe_devices(device_spec: str | None = None):
         kind = "GPU" if device.type & cl.device_type.GPU else "CPU" if device.type & cl.device_type.CPU else "other"
         mark = "*" if chosen is not None and (ip, idev) == (chosen[0], chosen[1]) else " "
         verdict = probe(platform, device)
-        state = "usable" if verdict.usable else f"NOT usable: {verdict.reason}"
+        state = "usable" if verdict.usable else f"NOT usable: {printable(verdict.reason)}"
         lines.append(
             f" {mark} {ip}:{idev}  {device.name.strip()}  [{kind}, {device.max_compute_units} compute units, "
             f"{device.global_mem_size / 2**30:.1f} GiB, {device.version.strip()}]  {state}"

@@ -23,11 +23,21 @@ import warnings
 from pathlib import Path
 
 from ..errors import DeviceError
+from ..io.cachefile import note_once, read_regular, why, write_record
 from .choice import (CPU_PREFERENCE, FIX_HELP, PROBE_BUILDS, Tunables, Usability, _select_device,  # noqa: F401
-                     describe_devices, device_identity, implementation, list_devices, probe, ranked,
+                     contradicted, describe_devices, device_identity, implementation, list_devices, probe, ranked,
                      selected_device_identity, short_implementation, tunables_for)
 from .sources import (DEVICE_DIR, KERNEL_DIR, PACKAGE_DIR, binary_store, binary_store_usage,  # noqa: F401
                       build_options, kernel_path, kernel_sources_digest, prune_binaries, verbose)
+
+
+BINARY_LIMIT = 256 << 20          # a compiled program of the project is a few MB; past this it is not one
+
+
+class StaleVerdict(DeviceError):
+    """A device chosen on a cached "usable" verdict failed to build, and a fresh probe agrees: the cache
+    was wrong (forged or stale). The command runs again once, choosing among the devices as a fresh
+    probe does (dyntex_cl/app/cli.py); the message is what is left if that cannot be done."""
 
 
 class Runtime:
@@ -56,6 +66,12 @@ class Runtime:
         if verbose():
             print(f"dyntex: device {self.description}", file=sys.stderr)
         atexit.register(self._store_binaries)
+
+    @classmethod
+    def forget(cls) -> None:
+        """Drop the process-wide runtime (after a :class:`StaleVerdict`: the next :meth:`get` chooses again)."""
+        with cls._lock:
+            cls._default = None
 
     @classmethod
     def get(cls, device_spec: str | None = None) -> "Runtime":
@@ -109,6 +125,10 @@ class Runtime:
                     try:
                         prg = cl.Program(self.ctx, source).build(options=options)
                     except cl.RuntimeError as exc:
+                        if contradicted(self.platform, self.device):
+                            raise StaleVerdict(f"{self.description} was chosen on a cached verdict that it builds "
+                                               f"dyntex-cl's programs, but building {filename} failed; it is "
+                                               "probed again and skipped") from exc
                         raise DeviceError(f"building {filename} for {self.description} failed:\n{exc}") from exc
                     self._keep_log(filename, prg)
                 if self._unstored and self._unstored[-1][1] is None:
@@ -146,8 +166,12 @@ class Runtime:
         key = self._binary_key(source, options, include_path)
         path = store / f"{key}.bin"
         try:
-            binary = path.read_bytes()
-        except OSError:
+            binary = read_regular(path, BINARY_LIMIT)
+        except FileNotFoundError:
+            binary = None
+        except OSError as exc:                                # a FIFO, a link, a device, too big: absent
+            note_once(("binary", str(path)), f"ignoring {path} in the compiled-program store ({why(exc)}); "
+                                             "building the program again")
             binary = None
         if binary:
             try:
@@ -156,7 +180,7 @@ class Runtime:
                 pass                                          # foreign or damaged: build and replace
             else:
                 try:
-                    os.utime(path)                            # last use, for prune_binaries
+                    os.utime(path, follow_symlinks=False)     # last use, for prune_binaries
                 except OSError:
                     pass
                 return prg
@@ -183,12 +207,12 @@ class Runtime:
             if prg is None:
                 continue
             try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-                tmp.write_bytes(prg.binaries[0])
-                os.replace(tmp, path)            # atomic: a racing process reads a whole binary or none
-            except OSError:
-                pass                             # a read-only or full cache: the next process builds again
+                binary = prg.binaries[0]
+            except Exception:                    # noqa: BLE001  no binary to keep: built again next time
+                continue
+            # atomic: a racing process reads a whole binary or none; a read-only or full cache, or a
+            # folder in its place: not written, the next process builds again
+            write_record(path, binary)
         self._unstored.clear()
 
     def kernel(self, filename: str, name: str, *, arg_dtypes=None, **extra_defines):

@@ -75,7 +75,7 @@ def binary_store_usage() -> tuple:
     store = binary_store()
     if store is None or not store.is_dir():
         return store, 0, 0
-    sizes = [p.stat().st_size for p in store.glob("*.bin")]
+    sizes = [p.lstat().st_size for p in store.glob("*.bin")]
     return store, len(sizes), sum(sizes)
 
 
@@ -92,7 +92,7 @@ def prune_binaries(older_than_s: float) -> tuple:
     now = time.time()
     for path in store.iterdir():
         try:
-            st = path.stat()
+            st = path.lstat()
             stale_tmp = path.suffix == ".tmp" and now - st.st_mtime > 3600
             if (path.suffix == ".bin" and now - st.st_mtime > older_than_s) or stale_tmp:
                 path.unlink()

@@ -48,6 +48,8 @@ import numpy as np
 
 from .._version import __version__
 from ..errors import DyntexError
+from .cachefile import file_kind, read_regular  # noqa: F401  (file_kind: the store's messages, server.py)
+from .cachefile import open_regular as _open_regular
 from .writer import write_bytes_atomic
 
 FORMAT = 7                 # bump when the layout of an entry or of any stored class changes
@@ -346,50 +348,6 @@ class ForeignRecord(Exception):
 def own_name(name) -> bool:
     """True for a name of the store's own form (64 lowercase hex digits)."""
     return type(name) is str and OWN_NAME.fullmatch(name) is not None
-
-
-def file_kind(mode: int) -> str:
-    """What a file of ``st_mode`` ``mode`` is, in words ("a symbolic link", "a FIFO"...)."""
-    for test, what in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),
-                       (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISREG, "a regular file")):
-        if test(mode):
-            return what
-    return "something else"
-
-
-def _open_regular(path, *, follow: bool = False) -> int:
-    """A read-only descriptor of ``path`` when it is a regular file: no link followed (unless ``follow``),
-    and a FIFO or a device is never waited on (opened non-blocking, then refused)."""
-    flags = os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC | (0 if follow else os.O_NOFOLLOW)
-    try:
-        fd = os.open(path, flags)
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise OSError(errno.ELOOP, "a symbolic link (not followed)", str(path)) from None
-        raise
-    mode = os.fstat(fd).st_mode
-    if not stat.S_ISREG(mode):
-        os.close(fd)
-        raise OSError(errno.EINVAL, f"{file_kind(mode)}, not a regular file", str(path))
-    return fd
-
-
-def read_regular(path, limit: int | None = None, *, follow: bool = False) -> bytes:
-    """The bytes of the regular file ``path`` (see :func:`_open_regular`); at most ``limit`` of them."""
-    fd = _open_regular(path, follow=follow)
-    try:
-        size = os.fstat(fd).st_size
-        if limit is not None and size > limit:
-            raise OSError(errno.EFBIG, f"{size} bytes, more than a record of the store holds", str(path))
-        chunks = []
-        while True:
-            chunk = os.read(fd, HASH_CHUNK)
-            if not chunk:
-                return b"".join(chunks)
-            chunks.append(chunk)
-    finally:
-        os.close(fd)
 
 
 def array_digest(buf) -> str:
