@@ -21,9 +21,9 @@ open; ``--max-memory SIZE`` (``8G``, ``512M``) replaces both.
 from __future__ import annotations
 
 import os
-import re
 from dataclasses import dataclass, field
 
+from .env import parse_size  # noqa: F401  (the sizes of options and DYNTEX_CACHE_MAX)
 from .errors import InputError
 
 FRAME_BYTES_PER_PIXEL = 16 + 16 + 4   # float4 accumulation, float4/half4 resolve, uint8 output
@@ -47,15 +47,12 @@ def physical_memory_bytes() -> int:
         return 8 << 30
 
 
-def parse_size(text: str, option: str = "--max-memory") -> int:
-    """``"8G"``, ``"512M"``, ``"1.5T"``, ``"4096"`` (bytes) -> bytes; binary units (G = 2^30)."""
-    m = re.fullmatch(r"\s*(\d+(?:\.\d*)?|\.\d+)\s*([kKmMgGtT]?)(?:i?[bB])?\s*", str(text))
-    if not m:
-        raise InputError(f"{option}: got {str(text)[:40]!r}; expected a size such as 8G, 512M or 1.5T")
-    value = float(m.group(1)) * {"": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}[m.group(2).lower()]
-    if not 1 <= value <= 2**60:
-        raise InputError(f"{option}: got {text!r}; expected a size from 1 byte to 1 EiB")
-    return int(value)
+def human_bytes(n: float) -> str:
+    """``n`` bytes in a unit that shows it (decimal, as disk sizes are given): '3.2 GB', '12.0 MB', '640 bytes'."""
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("KB", 1e3)):
+        if n >= size:
+            return f"{n / size:,.1f} {unit}"
+    return f"{int(n)} bytes"
 
 
 def gib(n: float) -> str:

@@ -12,9 +12,9 @@ PACKAGE = Path(__file__).resolve().parent.parent / "dyntex_cl"
 MAX_FUNCTION_LINES = 100
 MAX_CLASS_LINES = 300
 # A stage may import the stages before it, never those after (docs/DESIGN.md). Shared utilities
-# (errors, color, geometry, _version) and io/ (files in and out) sit below every stage.
+# (errors, env, color, geometry, _version) and io/ (files in and out) sit below every stage.
 LAYERS = [
-    {"_version", "errors", "color", "geometry"},
+    {"_version", "errors", "env", "color", "geometry"},
     {"device", "io"},
     {"scene"},
     {"dynamics"},

@@ -23,8 +23,11 @@ import signal
 import socket
 import sys
 
+from .. import env
+
 #: environment variables that change what a render does: sent with the job, set on the server for it
-FORWARDED_ENV = ("DYNTEX_CACHE", "DYNTEX_CACHE_MAX", "SOURCE_DATE_EPOCH", "CI")
+FORWARDED_ENV = ("DYNTEX_CACHE", "DYNTEX_CACHE_MAX", "SOURCE_DATE_EPOCH", "CI", "DYNTEX_RASTER_TILE",
+                 "DYNTEX_WIND_BLOCKED_NODES", "DYNTEX_WIND_SEGMENT_NODES")
 #: those that pick the device or its program store: a server started with others does not take the job
 DEVICE_ENV = ("PYOPENCL_CTX", "DYNTEX_KERNEL_CACHE", "PYOPENCL_NO_CACHE", "DYNTEX_OPENCL_ICD", "OCL_ICD_VENDORS",
               "DYNTEX_TEST_REFUSE_BUILD")
@@ -39,7 +42,7 @@ def server_path(argv: list) -> str | None:
             return argv[i + 1] or None
         if a.startswith("--server="):
             return a.split("=", 1)[1] or None
-    return os.environ.get("DYNTEX_SERVER") or None
+    return env.raw("DYNTEX_SERVER")
 
 
 #: seconds a server has to connect and to take a job (its first reply) before the task renders itself
@@ -47,12 +50,8 @@ ANSWER_S = 10.0
 
 
 def answer_limit() -> float:
-    """``DYNTEX_SERVER_TIMEOUT`` seconds when set to a number > 0, else :data:`ANSWER_S`."""
-    try:
-        value = float(os.environ.get("DYNTEX_SERVER_TIMEOUT", ""))
-    except ValueError:
-        return ANSWER_S
-    return value if 0 < value < 1e6 else ANSWER_S
+    """``DYNTEX_SERVER_TIMEOUT`` seconds when set (a number > 0; else exit 2), else :data:`ANSWER_S`."""
+    return env.get("DYNTEX_SERVER_TIMEOUT", ANSWER_S)
 
 
 def env_of_job() -> dict:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..budget import human_bytes
 from ..device.runtime import Runtime
 from ..errors import DyntexError, InputError
 from ..io.video import (FORMATS, REPEATABLE, Ffmpeg, composite_on_black, repeat_args, verify_repeats,
@@ -96,8 +97,8 @@ def _repeat(exe, one: Path, tmp: Path, out: Path, loops: int, frames: int, stop)
 
     need, free = one.stat().st_size * loops, shutil.disk_usage(tmp.parent).free
     if need > free:
-        raise DyntexError(f"cannot write {out}: {loops} loops take about {need / 1e9:.1f} GB; "
-                          f"{free / 1e9:.1f} GB free")
+        raise DyntexError(f"cannot write {out}: {loops} loops take about {human_bytes(need)}; "
+                          f"{human_bytes(free)} free")
     rep = Ffmpeg(exe, tmp, args=repeat_args(one, loops))
     try:
         rep.finish(out, stop)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import env
 from .._version import __version__
 from ..errors import DyntexError, InputError
 from ..io.prepared import (FORMAT, CorruptEntry, ForeignRecord, RigStore, check_types, file_sha256, flatten,
@@ -57,7 +58,7 @@ def cache_root(args) -> Path | None:
     """``--cache DIR``, else ``DYNTEX_CACHE``, else the user cache folder; None with ``--no-cache``."""
     if getattr(args, "no_cache", False):
         return None
-    chosen = getattr(args, "cache", None) or os.environ.get("DYNTEX_CACHE")
+    chosen = getattr(args, "cache", None) or env.raw("DYNTEX_CACHE")
     if chosen:
         return Path(chosen)
     import platformdirs
@@ -66,12 +67,7 @@ def cache_root(args) -> Path | None:
 
 
 def max_bytes() -> int:
-    text = os.environ.get("DYNTEX_CACHE_MAX")
-    if not text:
-        return DEFAULT_MAX_BYTES
-    from ..budget import parse_size
-
-    return parse_size(text, "DYNTEX_CACHE_MAX")
+    return env.get("DYNTEX_CACHE_MAX", DEFAULT_MAX_BYTES)
 
 
 def _digest(*parts) -> str:
@@ -99,16 +95,23 @@ def open_scene(scene_path, args) -> tuple:
         return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)   # load_scene says why
     device_id = selected_device_identity(spec)   # plans are float32 results of that device
     ctx = CacheContext(RigStore(root), scene_file, _digest(FORMAT, __version__, device_id,
-                                                           kernel_sources_digest(), scene_file, scene_bytes), device_id, spec)
+                                                           kernel_sources_digest(), _settings(), scene_file,
+                                                           scene_bytes), device_id, spec)
     prepared = _warm(ctx)
     if prepared is not None:
         return prepared.scene, prepared, ctx
     return load_scene(scene_path), None, ctx
 
 
+def _settings() -> str:
+    """The set ``DYNTEX_*`` variables that change frames (dyntex_cl/env.py), as a part of a key."""
+    return repr(sorted(env.frame_settings().items()))
+
+
 def _key(ctx: CacheContext, inputs: list) -> str:
-    """The key of an entry: its format, the dyntex-cl version, the device, the kernels and its inputs."""
-    return _digest(FORMAT, __version__, ctx.device_id, kernel_sources_digest(),
+    """The key of an entry: its format, the dyntex-cl version, the device, the kernels, the
+    frame-changing ``DYNTEX_*`` settings and its inputs."""
+    return _digest(FORMAT, __version__, ctx.device_id, kernel_sources_digest(), _settings(),
                    *[f"{p}={h}" for p, h in sorted(inputs)])
 
 

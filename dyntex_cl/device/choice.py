@@ -306,6 +306,9 @@ def _matching(entries, spec: str, source: str) -> list:
 def _select_device(spec: str | None):
     """Pick a device: ``spec`` ("P:D", "P", or a name substring), PYOPENCL_CTX, else the best usable one.
 
+    An empty ``PYOPENCL_CTX`` counts as unset; a blank ``spec`` or a blank (spaces only) ``PYOPENCL_CTX``
+    is an InputError (exit 2), never the first device.
+
     A named device that cannot build the programs is a DeviceError (exit 1) with the compiler's reason
     and the fix; a name that several devices hold picks the first usable of them.
     """
@@ -313,8 +316,11 @@ def _select_device(spec: str | None):
     if not entries:
         raise DeviceError(_NO_PLATFORM_HELP)
     source = "--device"
-    if spec is None and os.environ.get("PYOPENCL_CTX"):
+    if spec is None and os.environ.get("PYOPENCL_CTX"):       # set and empty: unset, dyntex chooses
         spec, source = os.environ["PYOPENCL_CTX"], "PYOPENCL_CTX"
+    if spec is not None and not spec.strip():
+        raise InputError(f"{source}: got {spec!r}, which names no device; give 'PLATFORM:DEVICE' indices or part of "
+                         f"a device name ('dyntex devices' lists them){'' if source == '--device' else ', or unset it'}")
     if spec is not None:
         found = _matching(entries, spec.strip(), source)
         for e in found:

@@ -18,6 +18,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from .. import env
+
 VENDORS_DIR = "/etc/OpenCL/vendors"          # ocl-icd's folder when OCL_ICD_VENDORS is unset
 _DONE: list = []
 
@@ -73,7 +75,7 @@ def register_cpu_runtimes() -> list:
         return _DONE[0]
     added: list = []
     _DONE.append(added)
-    if os.environ.get("DYNTEX_OPENCL_ICD", "1").strip().lower() in ("0", "no", "off", "false"):
+    if not env.get("DYNTEX_OPENCL_ICD", True):
         return added
     lib = intel_cpu_library()
     if lib is None:

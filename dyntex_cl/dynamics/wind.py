@@ -41,11 +41,12 @@ and any range of nodes is two small FFTs per segment it covers, whatever the loo
 from __future__ import annotations
 
 import functools
-import os
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
+
+from .. import env
 
 # Intensity of the cross-wind component relative to the along-wind one. Field
 # measurements of atmospheric turbulence put sigma_w / sigma_u near 0.5 close
@@ -68,12 +69,12 @@ WINDOW_HOST_BYTES_PER_NODE = 160
 
 def blocked_threshold() -> int:
     """Tables with more nodes than this use the segmented synthesis."""
-    return int(os.environ.get("DYNTEX_WIND_BLOCKED_NODES", BLOCKED_WIND_NODES))
+    return env.get("DYNTEX_WIND_BLOCKED_NODES", BLOCKED_WIND_NODES)
 
 
 def segment_nodes() -> int:
     """Nodes per segment of the segmented synthesis (at least 8)."""
-    return max(8, int(os.environ.get("DYNTEX_WIND_SEGMENT_NODES", SEGMENT_NODES)))
+    return max(8, env.get("DYNTEX_WIND_SEGMENT_NODES", SEGMENT_NODES))
 
 
 def is_blocked(table_len: int) -> bool:

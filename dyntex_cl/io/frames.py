@@ -20,6 +20,7 @@ array([ 0,  2,  4, 10])
 
 from __future__ import annotations
 
+import os
 import re
 
 import numpy as np
@@ -111,10 +112,22 @@ def expand_pattern(pattern: str, frame: int) -> str:
 
 
 def check_pattern(pattern: str, frames: np.ndarray, *, option: str = "-o") -> None:
-    """Refuse a pattern that would write several frames to one file."""
+    """Refuse an empty pattern, one of an extension no writer has, and one that would write several
+    frames to one file."""
+    from .writer import SUPPORTED_FORMATS
+
     low = str(pattern).lower()
     if low.endswith(VIDEO_FORMATS):
         return
+    if not str(pattern).strip():
+        raise InputError(f"{option}: got {str(pattern)!r}, an empty path; expected a frame pattern such as out/frame.####.png "
+                         f"or a loop file ({', '.join(VIDEO_FORMATS)})")
+    ext = os.path.splitext(str(pattern))[1].lower()
+    if ext not in SUPPORTED_FORMATS:
+        what = f"has extension '{os.path.splitext(str(pattern))[1]}'" if ext else "has no extension"
+        raise InputError(f"{option}: '{pattern}' {what}, which dyntex does not write; expected an image "
+                         f"extension ({', '.join(sorted(SUPPORTED_FORMATS))}) or a loop file "
+                         f"({', '.join(VIDEO_FORMATS)})")
     if len(frames) > 1 and not has_frame_token(pattern):
         raise InputError(f"{option}: '{pattern}' has no frame number but {len(frames)} frames are to be "
                          "written; put the frame number in it as '####', '%04d' or '$F4'")

@@ -599,7 +599,9 @@ def _scratch_dir(need: int) -> str:
     import errno
     import tempfile
 
-    candidates = [os.environ.get("DYNTEX_SCRATCH"), "/dev/shm", tempfile.gettempdir()]
+    from .. import env
+
+    candidates = [env.raw("DYNTEX_SCRATCH"), "/dev/shm", tempfile.gettempdir()]
     for folder in candidates:
         if not folder or not os.path.isdir(folder) or not os.access(folder, os.W_OK | os.X_OK):
             continue
