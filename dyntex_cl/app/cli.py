@@ -443,9 +443,9 @@ IN_SERVER = False       # set by dyntex serve, whose jobs must not be handed to 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        from .. import env
+        from ..env import check_all
 
-        env.check_all()          # a malformed DYNTEX_* variable: exit 2 before anything is done
+        check_all()          # a malformed DYNTEX_* variable: exit 2 before anything is done
     except InputError as exc:
         print(f"dyntex: error: {exc}", file=sys.stderr)
         return 2

@@ -23,7 +23,7 @@ import signal
 import socket
 import sys
 
-from .. import env
+from ..env import get as env_get, raw as env_raw
 
 #: environment variables that change what a render does: sent with the job, set on the server for it
 FORWARDED_ENV = ("DYNTEX_CACHE", "DYNTEX_CACHE_MAX", "SOURCE_DATE_EPOCH", "CI", "DYNTEX_RASTER_TILE",
@@ -42,7 +42,7 @@ def server_path(argv: list) -> str | None:
             return argv[i + 1] or None
         if a.startswith("--server="):
             return a.split("=", 1)[1] or None
-    return env.raw("DYNTEX_SERVER")
+    return env_raw("DYNTEX_SERVER")
 
 
 #: seconds a server has to connect and to take a job (its first reply) before the task renders itself
@@ -51,7 +51,7 @@ ANSWER_S = 10.0
 
 def answer_limit() -> float:
     """``DYNTEX_SERVER_TIMEOUT`` seconds when set (a number > 0; else exit 2), else :data:`ANSWER_S`."""
-    return env.get("DYNTEX_SERVER_TIMEOUT", ANSWER_S)
+    return env_get("DYNTEX_SERVER_TIMEOUT", ANSWER_S)
 
 
 def env_of_job() -> dict:

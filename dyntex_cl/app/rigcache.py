@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import env
+from ..env import frame_settings, get as env_get, raw as env_raw
 from .._version import __version__
 from ..errors import DyntexError, InputError
 from ..io.prepared import (FORMAT, CorruptEntry, ForeignRecord, RigStore, check_types, file_sha256, flatten,
@@ -58,7 +58,7 @@ def cache_root(args) -> Path | None:
     """``--cache DIR``, else ``DYNTEX_CACHE``, else the user cache folder; None with ``--no-cache``."""
     if getattr(args, "no_cache", False):
         return None
-    chosen = getattr(args, "cache", None) or env.raw("DYNTEX_CACHE")
+    chosen = getattr(args, "cache", None) or env_raw("DYNTEX_CACHE")
     if chosen:
         return Path(chosen)
     import platformdirs
@@ -67,7 +67,7 @@ def cache_root(args) -> Path | None:
 
 
 def max_bytes() -> int:
-    return env.get("DYNTEX_CACHE_MAX", DEFAULT_MAX_BYTES)
+    return env_get("DYNTEX_CACHE_MAX", DEFAULT_MAX_BYTES)
 
 
 def _digest(*parts) -> str:
@@ -105,7 +105,7 @@ def open_scene(scene_path, args) -> tuple:
 
 def _settings() -> str:
     """The set ``DYNTEX_*`` variables that change frames (dyntex_cl/env.py), as a part of a key."""
-    return repr(sorted(env.frame_settings().items()))
+    return repr(sorted(frame_settings().items()))
 
 
 def _key(ctx: CacheContext, inputs: list) -> str:

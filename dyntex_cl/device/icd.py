@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .. import env
+from ..env import get as env_get
 
 VENDORS_DIR = "/etc/OpenCL/vendors"          # ocl-icd's folder when OCL_ICD_VENDORS is unset
 _DONE: list = []
@@ -75,7 +75,7 @@ def register_cpu_runtimes() -> list:
         return _DONE[0]
     added: list = []
     _DONE.append(added)
-    if not env.get("DYNTEX_OPENCL_ICD", True):
+    if not env_get("DYNTEX_OPENCL_ICD", True):
         return added
     lib = intel_cpu_library()
     if lib is None:

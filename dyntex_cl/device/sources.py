@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .. import env
+from ..env import get as env_get, raw as env_raw
 from ..errors import DeviceError
 
 PACKAGE_DIR = Path(__file__).resolve().parent.parent   # dyntex_cl/
@@ -63,7 +63,7 @@ def binary_store() -> Path | None:
     """
     if os.environ.get("PYOPENCL_NO_CACHE", "").lower() in ("1", "true", "yes", "on"):
         return None
-    chosen = env.raw("DYNTEX_KERNEL_CACHE")
+    chosen = env_raw("DYNTEX_KERNEL_CACHE")
     if chosen is not None:
         return Path(chosen) if chosen else None
     import platformdirs
@@ -113,14 +113,14 @@ REFUSE_ENV = "DYNTEX_TEST_REFUSE_BUILD"
 
 def refused(platform) -> bool:
     """Whether :data:`REFUSE_ENV` is ``*`` or part of the name or version of ``platform`` (an OpenCL one)."""
-    text = (env.raw(REFUSE_ENV) or "").strip().lower()
+    text = (env_raw(REFUSE_ENV) or "").strip().lower()
     about = f"{platform.name.strip()} {' '.join(platform.version.split())}".lower()
     return bool(text) and (text == "*" or text in about)
 
 
 def verbose() -> bool:
     """``DYNTEX_VERBOSE`` (set by ``--verbose``): show compiler output and the device chosen."""
-    return env.get("DYNTEX_VERBOSE", False)
+    return env_get("DYNTEX_VERBOSE", False)
 
 
 def build_options(path: Path, defines: dict, platform) -> list:

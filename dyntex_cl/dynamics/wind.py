@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft
 
-from .. import env
+from ..env import get as env_get
 
 # Intensity of the cross-wind component relative to the along-wind one. Field
 # measurements of atmospheric turbulence put sigma_w / sigma_u near 0.5 close
@@ -69,12 +69,12 @@ WINDOW_HOST_BYTES_PER_NODE = 160
 
 def blocked_threshold() -> int:
     """Tables with more nodes than this use the segmented synthesis."""
-    return env.get("DYNTEX_WIND_BLOCKED_NODES", BLOCKED_WIND_NODES)
+    return env_get("DYNTEX_WIND_BLOCKED_NODES", BLOCKED_WIND_NODES)
 
 
 def segment_nodes() -> int:
     """Nodes per segment of the segmented synthesis (at least 8)."""
-    return max(8, env.get("DYNTEX_WIND_SEGMENT_NODES", SEGMENT_NODES))
+    return max(8, env_get("DYNTEX_WIND_SEGMENT_NODES", SEGMENT_NODES))
 
 
 def is_blocked(table_len: int) -> bool:

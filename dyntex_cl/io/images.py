@@ -599,9 +599,9 @@ def _scratch_dir(need: int) -> str:
     import errno
     import tempfile
 
-    from .. import env
+    from ..env import raw as env_raw
 
-    candidates = [env.raw("DYNTEX_SCRATCH"), "/dev/shm", tempfile.gettempdir()]
+    candidates = [env_raw("DYNTEX_SCRATCH"), "/dev/shm", tempfile.gettempdir()]
     for folder in candidates:
         if not folder or not os.path.isdir(folder) or not os.access(folder, os.W_OK | os.X_OK):
             continue

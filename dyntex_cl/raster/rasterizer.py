@@ -365,9 +365,9 @@ class Rasterizer:
 
 def _tile_algo(requested, is_cpu: bool) -> str:
     """The tile stage's algorithm: ``requested``, else ``$DYNTEX_RASTER_TILE``, else the device's default."""
-    from .. import env
+    from ..env import get as env_get
 
-    algo = requested or env.get(TILE_ALGO_ENV) or ("fragments" if is_cpu else "spans")
+    algo = requested or env_get(TILE_ALGO_ENV) or ("fragments" if is_cpu else "spans")
     if algo not in TILE_ALGOS:
         raise ValueError(f"tile_algo {algo!r}: expected one of {sorted(TILE_ALGOS)}")
     return algo
