@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import os
 import threading
+from asyncio import CancelledError as _AsyncCancelled
+from concurrent.futures import CancelledError
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +116,7 @@ def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociat
     except (OSError, TimeoutError, ValueError, TypeError) as exc:
         raise InputError(f"--dask: cannot connect to the Dask scheduler at '{address}': {exc}") from exc
     written = []
+    quiet = _quiet_distributed()
     try:
         if on_connected is not None:
             on_connected()
@@ -130,8 +133,8 @@ def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociat
                 break
             try:
                 paths = fut.result()
-            except Exception as exc:
-                raise DyntexError(f"a Dask worker failed to render a chunk: {exc}") from exc
+            except (Exception, _AsyncCancelled) as exc:   # noqa: BLE001  asyncio's cancellation is a BaseException
+                raise DyntexError(_failure_text(address, exc, len(written), len(todo))) from exc
             for p, digest in paths:
                 progress.saved(p)
                 written.append(p)
@@ -139,5 +142,38 @@ def render_on_dask(address: str, scene, todo: list, *, encoding: str, unassociat
                     hashes[str(p)] = digest
     finally:
         if isinstance(address, str):
-            client.close()
+            try:
+                client.close(timeout=5)
+            except (Exception, _AsyncCancelled):  # noqa: BLE001  a scheduler gone: nothing left to close
+                pass
+        quiet.restore()
     return written
+
+
+def _failure_text(address, exc: BaseException, done: int, total: int) -> str:
+    """Why a chunk did not come back, and what the farm can do: the frames written are whole."""
+    rest = (f"the workers reported {done} of {total} frames done; every frame file on disk is whole (a "
+            "frame being written has only a hidden temporary); run the same command with --skip-existing "
+            "to render the rest")
+    if isinstance(exc, (CancelledError, _AsyncCancelled)) and "connection" in str(exc).lower():
+        return f"the Dask scheduler at {address} went away (its connection was lost); {rest}"
+    return f"a Dask worker failed to render a chunk: {exc}; {rest}"
+
+
+class _quiet_distributed:
+    """While a render runs, distributed's own log (reconnection attempts and their tracebacks when the
+    scheduler goes away) is kept off the terminal: the render's error says what happened."""
+
+    def __init__(self):
+        import logging
+
+        self.loggers = [logging.getLogger(n) for n in ("distributed", "distributed.client", "distributed.comm",
+                                                        "distributed.core", "distributed.batched", "tornado",
+                                                        "asyncio")]
+        self.levels = [lg.level for lg in self.loggers]
+        for lg in self.loggers:
+            lg.setLevel(logging.CRITICAL)
+
+    def restore(self) -> None:
+        for lg, level in zip(self.loggers, self.levels):
+            lg.setLevel(level)
