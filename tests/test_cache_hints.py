@@ -204,7 +204,7 @@ def test_a_hostile_demo_cache_is_written_again(kind, tmp_path, monkeypatch):
     from dyntex_cl.app import cli, demo
 
     real = demo.write_demo
-    monkeypatch.setattr(demo, "write_demo", lambda d, **kw: real(d, skeletons=4, size=(64, 48), seed=1))
+    monkeypatch.setattr(demo, "write_demo", lambda d, **kw: real(d, skeletons=10, size=(128, 72), seed=1))
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     first = cli._demo_scene_path(True)                   # the folder's name, and what a good one holds
     folder = first.parent
