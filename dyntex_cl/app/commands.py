@@ -426,10 +426,12 @@ def cache_command(args) -> int:
     removed, freed, failed = store.prune(max_bytes=limit, older_than_s=older)
     print(f"{store.root}: removed {removed} prepared rig(s), {freed / 2**20:.1f} MiB freed")
     if failed:
+        from ..io.cachefile import printable
+
         for path, exc in failed:
-            print(f"dyntex cache prune: could not remove {path}: {getattr(exc, 'strerror', None) or exc}",
-                  file=sys.stderr)
-        raise DyntexError(f"cache prune: {len(failed)} removal(s) failed, the first {failed[0][0]}")
+            print(f"dyntex cache prune: could not remove {printable(path)}: "
+                  f"{printable(getattr(exc, 'strerror', None) or exc)}", file=sys.stderr)
+        raise DyntexError(f"cache prune: {len(failed)} removal(s) failed, the first {printable(failed[0][0])}")
     # compiled programs: those unused for --older-than days, else for KERNEL_UNUSED_DAYS
     days = KERNEL_UNUSED_DAYS if args.older_than is None else args.older_than
     k_removed, k_freed = prune_binaries(days * 86400.0)

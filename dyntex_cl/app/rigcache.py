@@ -27,6 +27,7 @@ from .._version import __version__
 from ..errors import DyntexError, InputError
 from ..io.prepared import (FORMAT, CorruptEntry, ForeignRecord, RigStore, check_types, file_sha256, flatten,
                            unflatten)
+from ..io.cachefile import printable
 from ..io.writer import scene_inputs
 from ..pipeline import PreparedRig, prepare
 from ..device.runtime import kernel_sources_digest, selected_device_identity
@@ -285,4 +286,4 @@ def notes(ctx: CacheContext) -> list:
 def print_note(ctx: CacheContext, quiet: bool) -> None:
     if not quiet:
         for note in notes(ctx):
-            print(f"note: {note}", file=sys.stderr)
+            print(f"note: {printable(note)}", file=sys.stderr)      # it may quote a record of the store
