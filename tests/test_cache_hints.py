@@ -324,3 +324,50 @@ def test_sizes_print_in_a_unit_that_shows_them():
     assert human_bytes(0) == "0 bytes" and human_bytes(640) == "640 bytes"
     assert human_bytes(30_500) == "30.5 KB" and human_bytes(12_345_678) == "12.3 MB"
     assert human_bytes(3.2e9) == "3.2 GB" and human_bytes(np.int64(2) * 10**12) == "2.0 TB"
+
+
+# ---------------------------------------------------------------- the shared reader and writer
+
+
+def test_the_shared_reader_opens_regular_files_only_and_bounded(tmp_path):
+    import errno
+
+    from dyntex_cl.io.cachefile import read_regular
+
+    fifo, zero = tmp_path / "fifo", tmp_path / "zero"
+    os.mkfifo(fifo)
+    zero.symlink_to("/dev/zero")
+    (tmp_path / "real").write_bytes(b"12345")
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    for path, says in ((fifo, "a FIFO"), (zero, "symbolic link"), (tmp_path / "link", "symbolic link"),
+                       (tmp_path, "a folder")):
+        with pytest.raises(OSError, match=says):
+            read_regular(path, 100)
+    with pytest.raises(OSError, match="a character device"):
+        read_regular(zero, 100, follow=True)                 # followed on purpose: still not a regular file
+    assert read_regular(tmp_path / "real", 5) == b"12345"
+    with pytest.raises(OSError) as info:
+        read_regular(tmp_path / "real", 4)
+    assert info.value.errno == errno.EFBIG
+
+
+def test_the_shared_writer_replaces_what_lies_there_but_a_folder(tmp_path):
+    from dyntex_cl.io.cachefile import read_regular, write_record
+
+    planted = tmp_path / f".r.{os.getpid()}.tmp"
+    os.mkfifo(planted)                                       # at our temporary's name: never opened
+    assert write_record(tmp_path / "r", b"one") and read_regular(tmp_path / "r") == b"one"
+    os.mkfifo(tmp_path / "f")
+    (tmp_path / "z").symlink_to("/dev/zero")
+    assert write_record(tmp_path / "f", b"two") and write_record(tmp_path / "z", b"three")
+    assert read_regular(tmp_path / "f") == b"two" and read_regular(tmp_path / "z") == b"three"
+    (tmp_path / "d").mkdir()
+    assert write_record(tmp_path / "d", b"four") is False and (tmp_path / "d").is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d", "f", "r", "z"]   # no temporary left
+
+
+def test_printable_escapes_every_control_character():
+    from dyntex_cl.io.cachefile import printable
+
+    assert printable("plain text, üñí") == "plain text, üñí"
+    assert printable("\x1b[2J\x07\x00\x7f\u009b\u2028\n\r\t\\") == "\\x1b[2J\\x07\\x00\\x7f\\x9b\\u2028\\n\\r\\t\\\\"
