@@ -371,3 +371,20 @@ def test_printable_escapes_every_control_character():
 
     assert printable("plain text, üñí") == "plain text, üñí"
     assert printable("\x1b[2J\x07\x00\x7f\u009b\u2028\n\r\t\\") == "\\x1b[2J\\x07\\x00\\x7f\\x9b\\u2028\\n\\r\\t\\\\"
+
+
+def test_a_server_renders_a_job_with_its_frame_changing_variables(tiny_scene, tmp_path, server):
+    """The wind variables go with a job to ``dyntex serve`` (and into the key of the rig it keeps), so a
+    served render is the task's local render, not the server's."""
+    segmented = {"DYNTEX_WIND_BLOCKED_NODES": "0", "DYNTEX_WIND_SEGMENT_NODES": "8"}
+    args = ("render", tiny_scene, "--frames", "0-5")
+    for name, env in (("plain", {}), ("seg", segmented), ("plain-again", {})):
+        served = run_cli(*args, "-o", tmp_path / f"srv-{name}" / "f.####.png", "--server", server, env=env)
+        assert served.returncode == 0 and "no dyntex server" not in served.stderr, served.stderr
+        assert "openjd_progress: 100" in served.stdout
+        run_cli(*args, "-o", tmp_path / f"ref-{name}" / "f.####.png", "--no-cache", "--quiet", env=env, check=True)
+    frames = {d.name: [p.read_bytes() for p in sorted(d.glob("f.*.png"))] for d in tmp_path.iterdir()
+              if d.name.startswith(("srv-", "ref-"))}
+    assert frames["ref-seg"] != frames["ref-plain"]
+    for name in ("plain", "seg", "plain-again"):
+        assert frames[f"srv-{name}"] == frames[f"ref-{name}"], name
