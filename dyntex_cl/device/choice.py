@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 from .._version import __version__
 from ..errors import DeviceError, InputError
-from .icd import register_cpu_runtimes
 from ..io.cachefile import note_once, printable, read_regular, why, write_record
+from .icd import register_cpu_runtimes
 from .sources import binary_store, build_options, kernel_path, kernel_sources_digest, refused
 
 FIX_HELP = ("the fix is another OpenCL implementation: on Debian/Ubuntu 'apt-get install pocl-opencl-icd' "
