@@ -109,6 +109,7 @@ FORGED = [
 ]
 
 
+@pytest.mark.slow
 def test_forged_verdicts_are_ignored(fresh_devices, tmp_path, monkeypatch):
     from dyntex_cl.device.choice import device_identity
 
@@ -281,6 +282,7 @@ def test_every_variable_is_parsed_in_one_place_and_documented():
             assert not re.search(r"environ(?:\.get)?\(?\[?[\"']DYNTEX_(?!VERBOSE[\"']\] = )", text), path
 
 
+@pytest.mark.slow
 def test_a_frame_changing_variable_is_part_of_the_rig_key(tiny_scene, tmp_path):
     """A rig stored under DYNTEX_WIND_* values is not served to a render without them: its frames are
     those of --no-cache."""
@@ -373,6 +375,7 @@ def test_printable_escapes_every_control_character():
     assert printable("\x1b[2J\x07\x00\x7f\u009b\u2028\n\r\t\\") == "\\x1b[2J\\x07\\x00\\x7f\\x9b\\u2028\\n\\r\\t\\\\"
 
 
+@pytest.mark.slow
 def test_a_server_renders_a_job_with_its_frame_changing_variables(tiny_scene, tmp_path, server):
     """The wind variables go with a job to ``dyntex serve`` (and into the key of the rig it keeps), so a
     served render is the task's local render, not the server's."""
