@@ -391,3 +391,12 @@ def test_a_server_renders_a_job_with_its_frame_changing_variables(tiny_scene, tm
     assert frames["ref-seg"] != frames["ref-plain"]
     for name in ("plain", "seg", "plain-again"):
         assert frames[f"srv-{name}"] == frames[f"ref-{name}"], name
+
+
+def test_a_fifo_as_the_scene_is_refused_with_the_store_on(tmp_path):
+    """The store's key reads the scene's bytes: a FIFO there is refused as load_scene refuses it, not
+    waited on for ever."""
+    fifo = tmp_path / "scene.toml"
+    os.mkfifo(fifo)
+    p = run_cli("render", fifo, "-o", tmp_path / "o" / "f.####.png", "--cache", tmp_path / "store", timeout=ANSWER_S)
+    assert p.returncode == 2 and "FIFO" in p.stderr, p.stderr

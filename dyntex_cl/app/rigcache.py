@@ -27,7 +27,7 @@ from .._version import __version__
 from ..errors import DyntexError, InputError
 from ..io.prepared import (FORMAT, CorruptEntry, ForeignRecord, RigStore, check_types, file_sha256, flatten,
                            unflatten)
-from ..io.cachefile import printable
+from ..io.cachefile import printable, read_regular
 from ..io.writer import scene_inputs
 from ..pipeline import PreparedRig, prepare
 from ..device.runtime import kernel_sources_digest, selected_device_identity
@@ -91,7 +91,7 @@ def open_scene(scene_path, args) -> tuple:
     if root is None:
         return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)
     try:
-        scene_bytes = scene_file.read_bytes()
+        scene_bytes = read_regular(scene_file, follow=True)   # a FIFO is never waited on: load_scene says why
     except (OSError, ValueError):
         return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)   # load_scene says why
     device_id = selected_device_identity(spec)   # plans are float32 results of that device
