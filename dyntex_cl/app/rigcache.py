@@ -16,17 +16,18 @@ device (platform, device, driver). A scene whose inputs moved or changed gets a 
 from __future__ import annotations
 
 import hashlib
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..env import frame_settings, get as env_get, raw as env_raw
 from .._version import __version__
 from ..errors import DyntexError, InputError
 from ..io.prepared import (FORMAT, CorruptEntry, ForeignRecord, RigStore, check_types, file_sha256, flatten,
                            unflatten)
+from ..io.cachefile import printable, read_regular
 from ..io.writer import scene_inputs
 from ..pipeline import PreparedRig, prepare
 from ..device.runtime import kernel_sources_digest, selected_device_identity
@@ -58,7 +59,7 @@ def cache_root(args) -> Path | None:
     """``--cache DIR``, else ``DYNTEX_CACHE``, else the user cache folder; None with ``--no-cache``."""
     if getattr(args, "no_cache", False):
         return None
-    chosen = getattr(args, "cache", None) or os.environ.get("DYNTEX_CACHE")
+    chosen = getattr(args, "cache", None) or env_raw("DYNTEX_CACHE")
     if chosen:
         return Path(chosen)
     import platformdirs
@@ -67,12 +68,7 @@ def cache_root(args) -> Path | None:
 
 
 def max_bytes() -> int:
-    text = os.environ.get("DYNTEX_CACHE_MAX")
-    if not text:
-        return DEFAULT_MAX_BYTES
-    from ..budget import parse_size
-
-    return parse_size(text, "DYNTEX_CACHE_MAX")
+    return env_get("DYNTEX_CACHE_MAX", DEFAULT_MAX_BYTES)
 
 
 def _digest(*parts) -> str:
@@ -95,21 +91,28 @@ def open_scene(scene_path, args) -> tuple:
     if root is None:
         return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)
     try:
-        scene_bytes = scene_file.read_bytes()
+        scene_bytes = read_regular(scene_file, follow=True)   # a FIFO is never waited on: load_scene says why
     except (OSError, ValueError):
         return load_scene(scene_path), None, CacheContext(None, scene_file, "", "", spec)   # load_scene says why
     device_id = selected_device_identity(spec)   # plans are float32 results of that device
     ctx = CacheContext(RigStore(root), scene_file, _digest(FORMAT, __version__, device_id,
-                                                           kernel_sources_digest(), scene_file, scene_bytes), device_id, spec)
+                                                           kernel_sources_digest(), _settings(), scene_file,
+                                                           scene_bytes), device_id, spec)
     prepared = _warm(ctx)
     if prepared is not None:
         return prepared.scene, prepared, ctx
     return load_scene(scene_path), None, ctx
 
 
+def _settings() -> str:
+    """The set ``DYNTEX_*`` variables that change frames (dyntex_cl/env.py), as a part of a key."""
+    return repr(sorted(frame_settings().items()))
+
+
 def _key(ctx: CacheContext, inputs: list) -> str:
-    """The key of an entry: its format, the dyntex-cl version, the device, the kernels and its inputs."""
-    return _digest(FORMAT, __version__, ctx.device_id, kernel_sources_digest(),
+    """The key of an entry: its format, the dyntex-cl version, the device, the kernels, the
+    frame-changing ``DYNTEX_*`` settings and its inputs."""
+    return _digest(FORMAT, __version__, ctx.device_id, kernel_sources_digest(), _settings(),
                    *[f"{p}={h}" for p, h in sorted(inputs)])
 
 
@@ -308,4 +311,4 @@ def notes(ctx: CacheContext) -> list:
 def print_note(ctx: CacheContext, quiet: bool) -> None:
     if not quiet:
         for note in notes(ctx):
-            print(f"note: {note}", file=sys.stderr)
+            print(f"note: {printable(note)}", file=sys.stderr)      # it may quote a record of the store

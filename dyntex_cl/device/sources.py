@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from ..env import get as env_get, raw as env_raw
 from ..errors import DeviceError
 
 PACKAGE_DIR = Path(__file__).resolve().parent.parent   # dyntex_cl/
@@ -62,7 +63,7 @@ def binary_store() -> Path | None:
     """
     if os.environ.get("PYOPENCL_NO_CACHE", "").lower() in ("1", "true", "yes", "on"):
         return None
-    chosen = os.environ.get("DYNTEX_KERNEL_CACHE")
+    chosen = env_raw("DYNTEX_KERNEL_CACHE")
     if chosen is not None:
         return Path(chosen) if chosen else None
     import platformdirs
@@ -75,7 +76,7 @@ def binary_store_usage() -> tuple:
     store = binary_store()
     if store is None or not store.is_dir():
         return store, 0, 0
-    sizes = [p.stat().st_size for p in store.glob("*.bin")]
+    sizes = [p.lstat().st_size for p in store.glob("*.bin")]
     return store, len(sizes), sum(sizes)
 
 
@@ -92,7 +93,7 @@ def prune_binaries(older_than_s: float) -> tuple:
     now = time.time()
     for path in store.iterdir():
         try:
-            st = path.stat()
+            st = path.lstat()
             stale_tmp = path.suffix == ".tmp" and now - st.st_mtime > 3600
             if (path.suffix == ".bin" and now - st.st_mtime > older_than_s) or stale_tmp:
                 path.unlink()
@@ -112,14 +113,14 @@ REFUSE_ENV = "DYNTEX_TEST_REFUSE_BUILD"
 
 def refused(platform) -> bool:
     """Whether :data:`REFUSE_ENV` is ``*`` or part of the name or version of ``platform`` (an OpenCL one)."""
-    text = os.environ.get(REFUSE_ENV, "").strip().lower()
+    text = (env_raw(REFUSE_ENV) or "").strip().lower()
     about = f"{platform.name.strip()} {' '.join(platform.version.split())}".lower()
     return bool(text) and (text == "*" or text in about)
 
 
 def verbose() -> bool:
     """``DYNTEX_VERBOSE`` (set by ``--verbose``): show compiler output and the device chosen."""
-    return os.environ.get("DYNTEX_VERBOSE", "").strip().lower() in ("1", "true", "yes", "on")
+    return env_get("DYNTEX_VERBOSE", False)
 
 
 def build_options(path: Path, defines: dict, platform) -> list:
