@@ -19,11 +19,14 @@ import numpy as np
 
 from .dynamics.motion import Motion
 from .dynamics.plan import MotionPlan, plan_motion
+from .dynamics.subframe import modal_at, shutter_offsets
+from .io.exr_passes import pass_frame
 from .io.layered import load_background, read_layer_texels
 from .mesh.meshes import LayerMesh, build_meshes
 from .mesh.skin import Skinner
 from .pose.pose import Poser
 from .raster.atlas import TextureAtlas, build_atlas
+from .raster.passes import PassRaster, merge_crypto
 from .raster.rasterizer import Rasterizer
 from .scene.parse import Scene
 from .scene.rig import Rig, build_rig
@@ -117,6 +120,34 @@ class Renderer:
         t3 = time.perf_counter()
         self.timings = {"prepare_s": t1 - t0, "dynamics_setup_s": t2 - t1, "device_setup_s": t3 - t2,
                         "dynamics_s": 0.0, "skin_s": 0.0, "raster_s": 0.0}
+        self.passes: tuple = ()            # set_output: passes in the EXR and true motion blur
+        self.shutter, self.motion_samples = 0.0, 1
+        self._pass_raster = None
+
+    def set_output(self, passes=(), shutter: float = 0.0, samples: int = 1) -> None:
+        """Ask :meth:`render` for ``passes`` (of ``io.exr_passes.PASSES``: it then returns one
+        ``io.exr_passes.PassFrame`` per frame) and for true motion blur: the box-filtered average of
+        ``samples`` sharp renders stratified over a shutter open ``shutter`` frames (0: none) centred
+        on each frame's time (``dynamics.subframe``)."""
+        self.passes = tuple(passes)
+        self.shutter, self.motion_samples = float(shutter), int(samples) if shutter > 0 else 1
+
+    def vertices_at(self, frames, offset: float = 0.0):
+        """Deformed vertices (F, V, 2) on the device of absolute ``frames`` at ``frame + offset``
+        (``offset`` in [-1/2, 1/2]: the periodic motion between frames, ``dynamics.subframe``)."""
+        frames = np.asarray(frames, np.int64)
+        if offset == 0.0:
+            points = self.poser.points_dev(self.motion, frames)
+        else:
+            points, _ = self.poser.pose(modal_at(self.motion, frames, offset), np.arange(len(frames)))
+        return self.skinner.vertices_dev(points)
+
+    def pass_raster(self):
+        """The :class:`~.raster.passes.PassRaster` of this renderer (built on first use)."""
+        if self._pass_raster is None:
+            self._pass_raster = PassRaster(self.raster, self.meshes, [l.name for l in self.scene.layers],
+                                           list(self.rig.names))
+        return self._pass_raster
 
     def render(self, frames, encoding: str = "float") -> list:
         """Render absolute ``frames``; return one array per frame.
@@ -125,6 +156,8 @@ class Renderer:
         ``"srgb8"`` (uint8 straight sRGB RGBA, for 8-bit formats).
         """
         frames = np.asarray(frames, dtype=np.int64)
+        if self.passes or self.shutter > 0.0:         # passes and motion blur (set_output)
+            return render_special(self, frames, encoding)
         t0 = time.perf_counter()
         points = self.poser.points_dev(self.motion, frames)
         t1 = time.perf_counter()
@@ -143,3 +176,61 @@ class Renderer:
         if requested > 0:
             return requested
         return self.raster.batch_frames_for(min(self.runtime.memory_bytes() // 8, 512 * 2**20))
+
+
+def render_special(renderer: Renderer, frames, encoding: str) -> list:
+    """:meth:`Renderer.render` with passes and / or motion blur (``Renderer.set_output``).
+
+    Without blur the beauty is the sharp render's, bit for bit, and the passes come from the same
+    set-up triangles. With blur the beauty and the layers are the means of ``motion_samples`` float
+    renders at the shutter's times, encoded after averaging; Cryptomatte coverages are averaged per
+    ID (``raster.passes.merge_crypto``); motion vectors are those of the frame's centre.
+    Returns a list of arrays (no passes) or of ``io.exr_passes.PassFrame``.
+    """
+    r, n = renderer, len(frames)
+    t0 = time.perf_counter()
+    pr = r.pass_raster()
+    want = set(r.passes)
+    out = {}
+    if r.shutter <= 0.0:
+        verts = r.vertices_at(frames)
+        prev_next = (r.vertices_at(frames - 1), r.vertices_at(frames + 1)) if "motion" in want else (None, None)
+        out = pr.render(verts, n, want, encoding, v_prev=prev_next[0], v_next=prev_next[1])
+    else:
+        offsets = shutter_offsets(r.shutter, r.motion_samples)
+        sample_want = want - {"motion"}
+        beauty = layers = None
+        cryptos = []
+        for off in offsets:
+            res = pr.render(r.vertices_at(frames, float(off)), n, sample_want, "float")
+            beauty = res["beauty"].astype(np.float64) if beauty is None else beauty + res["beauty"]
+            if "layers" in res:
+                layers = res["layers"].astype(np.float64) if layers is None else layers + res["layers"]
+            if "cryptomatte" in res:
+                cryptos.append(res["cryptomatte"])
+        out["beauty"] = _encode(r, (beauty / len(offsets)).astype(np.float32), encoding)
+        if layers is not None:
+            out["layers"] = (layers / len(offsets)).astype(np.float32)
+        if cryptos:
+            out["cryptomatte"] = merge_crypto(cryptos)
+        if "motion" in want:
+            out["motion"] = pr.render(r.vertices_at(frames), n, {"motion"}, v_prev=r.vertices_at(frames - 1),
+                                      v_next=r.vertices_at(frames + 1), beauty=False)["motion"]
+    r.timings["raster_s"] += time.perf_counter() - t0
+    if not want:
+        return list(out["beauty"])
+    names = dict(layer_names=[l.name for l in r.scene.layers], skeleton_names=list(r.rig.names))
+    return [pass_frame(out["beauty"][i], layers=out["layers"][i] if "layers" in out else None,
+                       crypto=out["cryptomatte"][i] if "cryptomatte" in out else None,
+                       motion=out["motion"][i] if "motion" in out else None, **names) for i in range(n)]
+
+
+def _encode(renderer: Renderer, frames: np.ndarray, encoding: str) -> np.ndarray:
+    """Float premultiplied frames (n, H, W, 4) encoded as ``encoding`` by the rasterizer's device encoder."""
+    if encoding == "float" or frames.size == 0:
+        return frames
+    from .device.arrays import to_device
+
+    src = to_device(renderer.runtime, frames.reshape(-1, 4), np.float32)
+    dst = renderer.raster.encoder.encode(src, src.shape[0], encoding)
+    return dst.get().reshape(frames.shape)

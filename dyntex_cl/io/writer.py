@@ -232,8 +232,13 @@ def write_frame_file(final: Path, pixels: np.ndarray, *, unassociated: bool, opt
         oiio.attribute("threads", 1)
     if final.suffix.lower() in (".jpg", ".jpeg") and pixels.shape[-1] == 4:
         pixels = pixels[..., :3]  # JPEG has no alpha channel
+    from .exr_passes import PassFrame
+
     try:
-        data = encode_image(pixels, final.suffix, unassociated=unassociated, options=options)
+        if isinstance(pixels, PassFrame):            # the beauty with its passes (io/exr_passes.py)
+            data = pixels.encode(options)
+        else:
+            data = encode_image(pixels, final.suffix, unassociated=unassociated, options=options)
     except OSError as exc:
         raise WriteError(f"cannot write {final}: {_describe(exc)}") from exc
     write_bytes_atomic(final, data)

@@ -1,0 +1,204 @@
+"""The compositing passes beside the beauty: layers, Cryptomatte coverage and motion vectors (``passes.cl``).
+
+Stage order (docs/DESIGN.md): ... skin -> **raster** -> output. :class:`PassRaster` runs the
+rasterizer's own stages for a batch (``Rasterizer.setup``, ``bin``, ``tile`` for the beauty), then
+``passes.cl`` on the same set-up and binned triangles, so the passes see the beauty's triangles in
+its order. What the passes mean (and the file they go to) is ``io/exr_passes.py``'s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..device.arrays import data, empty, fill_value, to_device
+from ..io.exr_passes import crypto_id
+from .encode import check_encoding
+from .params import PARAMS_DTYPE
+
+CRYPTO_CAP = 16          # distinct IDs one pixel tracks (a full list drops the smallest coverage)
+CRYPTO_DEPTH = 8         # ranks written per Cryptomatte layer: 4 channel sets
+
+
+def triangle_skeletons(meshes, triangles) -> np.ndarray:
+    """The skeleton owning each triangle of the drawing list ``triangles`` (T, 4) (global vertex
+    indices): the one with the largest sum of the skinning weights of its three vertices (ties: the
+    lower index), -1 where no skeleton binds it. (T,) int32."""
+    skel = np.concatenate([np.asarray(m.skeleton, np.int64).reshape(-1, 2) for m in meshes]) if meshes else \
+        np.zeros((0, 2), np.int64)
+    wt = np.concatenate([np.asarray(m.weight, np.float64).reshape(-1, 2) for m in meshes]) if meshes else \
+        np.zeros((0, 2))
+    tri = np.asarray(triangles, np.int64).reshape(-1, 4)[:, :3]
+    if len(tri) == 0:
+        return np.zeros(0, np.int32)
+    ids = skel[tri].reshape(len(tri), 6)                       # (T, 6) candidate skeletons
+    w = np.where(ids >= 0, wt[tri].reshape(len(tri), 6), 0.0)
+    score = np.zeros_like(w)
+    for j in range(6):
+        score[:, j] = np.sum(np.where(ids == ids[:, j:j + 1], w, 0.0), axis=1)
+    score = np.where(ids >= 0, score, -1.0)
+    best = np.argmax(score, axis=1)                             # first of the largest: the lower slot
+    # among equal scores prefer the lower skeleton index
+    top = score[np.arange(len(tri)), best]
+    cand = np.where((score == top[:, None]) & (top[:, None] > 0), ids, np.iinfo(np.int64).max)
+    out = cand.min(axis=1)
+    return np.where(top > 0, out, -1).astype(np.int32)
+
+
+class PassRaster:
+    """Beauty and passes of batches of frames on one :class:`~.rasterizer.Rasterizer`.
+
+    Parameters
+    ----------
+    raster : Rasterizer
+    meshes : list of mesh.LayerMesh
+    layer_names, skeleton_names : sequences of str
+        The Cryptomatte names of the IDs (layer index, rig skeleton index).
+    """
+
+    def __init__(self, raster, meshes, layer_names, skeleton_names):
+        self.raster = raster
+        self.rt = raster.rt
+        self.layer_count = raster.atlas.layer_count
+        self.tri_skel = triangle_skeletons(meshes, raster.triangles)
+        self.layer_hash = np.array([crypto_id(n) for n in layer_names], np.uint32)
+        self.skel_hash = np.array([crypto_id(n) for n in skeleton_names], np.uint32)
+        self.tri_skel_dev = to_device(self.rt, self.tri_skel if len(self.tri_skel) else np.zeros(1), np.int32)
+        self.layer_hash_dev = to_device(self.rt, self.layer_hash if len(self.layer_hash) else np.zeros(1), np.uint32)
+        self.skel_hash_dev = to_device(self.rt, self.skel_hash if len(self.skel_hash) else np.zeros(1), np.uint32)
+        self.k_sort = self.rt.kernel("raster/passes.cl", "sort_bins", arg_dtypes=[PARAMS_DTYPE] + [None] * 3,
+                                     DT_PASS_LAYERS=0, DT_PASS_CRYPTO=0, DT_PASS_MOTION=0,
+                                     DT_CRYPTO_CAP=CRYPTO_CAP, DT_CRYPTO_DEPTH=CRYPTO_DEPTH, **raster._defs)
+        self._k = {}
+
+    def _kernel(self, want: frozenset):
+        knl = self._k.get(want)
+        if knl is None:
+            knl = self.rt.kernel("raster/passes.cl", "raster_passes", arg_dtypes=[PARAMS_DTYPE] + [None] * 24,
+                                 DT_PASS_LAYERS=int("layers" in want), DT_PASS_CRYPTO=int("cryptomatte" in want),
+                                 DT_PASS_MOTION=int("motion" in want), DT_CRYPTO_CAP=CRYPTO_CAP,
+                                 DT_CRYPTO_DEPTH=CRYPTO_DEPTH, **self.raster._defs)
+            self._k[want] = knl
+        return knl
+
+    def render(self, vertices, nframes: int, want, encoding: str = "float", *, v_prev=None, v_next=None,
+               beauty: bool = True) -> dict:
+        """Beauty and passes ``want`` (of "layers", "cryptomatte", "motion") of ``nframes`` frames.
+
+        ``vertices`` as :meth:`Rasterizer.render`; ``v_prev`` and ``v_next`` (the same shape: the
+        vertices one frame before and after each frame) for "motion". Returns host arrays:
+        ``beauty`` (F, H, W, 4) of ``encoding`` (when ``beauty``), ``layers`` (F, L, H, W, 4) float32,
+        ``cryptomatte`` (F, 2, H, W, 2 CRYPTO_DEPTH) float32 ((ID, coverage) pairs, IDs' bits as
+        float; set 0 layers, set 1 skeletons), ``motion`` (F, H, W, 4) float32 (forward x, y,
+        backward x, y in frame pixels, y down).
+        """
+        r = self.raster
+        want = frozenset(want)
+        nframes = int(nframes)
+        if "motion" in want and (v_prev is None or v_next is None):
+            raise ValueError("the motion pass needs the vertices of the previous and next frames")
+        H, W, L = r.height, r.width, self.layer_count
+        out = {}
+        if beauty:
+            out["beauty"] = np.empty((nframes, H, W, 4), np.dtype(_dtype(check_encoding(encoding))))
+        if "layers" in want:
+            out["layers"] = np.zeros((nframes, L, H, W, 4), np.float32)
+        if "cryptomatte" in want:
+            out["cryptomatte"] = np.zeros((nframes, 2, H, W, 2 * CRYPTO_DEPTH), np.float32)
+        if "motion" in want:
+            out["motion"] = np.zeros((nframes, H, W, 4), np.float32)
+        step = max(1, min(r.batch_frames, nframes))
+        if r._batch is None or r._batch.frames < step:
+            r._batch = r.new_batch(step)
+        batch = r._batch
+        step = batch.frames
+        bufs = None
+        for f0 in range(0, nframes, step):
+            nb = min(step, nframes - f0)
+            r.setup(batch, vertices, f0, nb)
+            r.bin(batch, nb)
+            if beauty:
+                r.tile(batch, nb, encoding)
+                r.download(batch.frame, nb, encoding, out["beauty"][f0:f0 + nb])
+            if not want or r.tri_count == 0:
+                continue
+            if bufs is None:
+                bufs = self._buffers(step, want)
+            self._passes(batch, nb, f0, want, vertices, v_prev, v_next, bufs)
+            import pyopencl as cl
+
+            for name, dev in bufs.items():
+                host = out[name][f0:f0 + nb]
+                cl.enqueue_copy(self.rt.queue, host, dev.data)      # (nb, ...) of the (step, ...) buffer
+        return out
+
+    def _buffers(self, frames: int, want) -> dict:
+        r, rt = self.raster, self.rt
+        H, W, L = r.height, r.width, self.layer_count
+        bufs = {}
+        if "layers" in want:
+            bufs["layers"] = empty(rt, (frames, L, H, W, 4), np.float32)
+        if "cryptomatte" in want:
+            bufs["cryptomatte"] = empty(rt, (frames, 2, H, W, 2 * CRYPTO_DEPTH), np.float32)
+        if "motion" in want:
+            bufs["motion"] = empty(rt, (frames, H, W, 4), np.float32)
+        return bufs
+
+    def _passes(self, batch, nb, f0, want, vertices, v_prev, v_next, bufs) -> None:
+        r = self.raster
+        params = r.params(f0)
+        params["bin_total"] = batch.bins_total
+        self.k_sort(r.queue, (_round_up(r.tile_count, 8), nb), None, params, data(batch.bins),
+                    data(r.binner.offsets_dev), data(batch.bin_count))
+        if "layers" in want:
+            fill_value(bufs["layers"], 0.0)        # the layers a pixel does not touch stay transparent
+        dummy = bufs[next(iter(bufs))]
+        self._kernel(want)(
+            r.queue, (_round_up(r.width, 16), r.height, nb), None, params,
+            data(batch.tri_edge), data(batch.tri_c), data(batch.tri_map), data(batch.tri_bbox),
+            data(batch.bins), data(r.binner.offsets_dev), data(batch.bin_count),
+            data(r.tex_dev), data(r.tex_info_dev), data(r.tex8_dev), data(r.lut8_dev),
+            data(r.tex16_dev), data(r.lut16_dev), data(r.triangles_dev), data(r.rest_dev),
+            data(vertices), data(v_prev if v_prev is not None else vertices),
+            data(v_next if v_next is not None else vertices), data(self.tri_skel_dev),
+            data(self.layer_hash_dev), data(self.skel_hash_dev),
+            data(bufs.get("layers", dummy)), data(bufs.get("cryptomatte", dummy)), data(bufs.get("motion", dummy)))
+
+
+def merge_crypto(samples) -> np.ndarray:
+    """The Cryptomatte ranks of the average of several renders (motion blur): each ID's coverage is
+    the mean of its coverage in ``samples`` (arrays (..., 2 D) of (ID bits as float, coverage)
+    pairs), the D largest kept (ties: the lower ID bits first). Summed in the samples' order."""
+    n = len(samples)
+    arr = np.concatenate([np.asarray(a, np.float32) for a in samples], axis=-1)
+    depth = samples[0].shape[-1] // 2
+    shape = arr.shape[:-1]
+    flat = arr.reshape(-1, arr.shape[-1])
+    ids = flat[:, 0::2].view(np.uint32).astype(np.int64)
+    cov = flat[:, 1::2].astype(np.float64)
+    ids = np.where(cov > 0, ids, -1)                       # empty ranks
+    order = np.argsort(ids, axis=1, kind="stable")
+    ids = np.take_along_axis(ids, order, 1)
+    cov = np.take_along_axis(cov, order, 1)
+    for j in range(1, ids.shape[1]):                       # each run's sum moves to its last entry
+        same = ids[:, j] == ids[:, j - 1]
+        cov[:, j] = np.where(same, cov[:, j] + cov[:, j - 1], cov[:, j])
+        cov[:, j - 1] = np.where(same, 0.0, cov[:, j - 1])
+    cov = np.where(ids >= 0, cov / n, 0.0)
+    rank = np.lexsort((ids, -cov), axis=1)[:, :depth] if ids.shape[1] else np.zeros((len(ids), 0), np.int64)
+    top_ids = np.take_along_axis(ids, rank, 1)
+    top_cov = np.take_along_axis(cov, rank, 1)
+    out = np.zeros((len(flat), 2 * depth), np.float32)
+    keep = top_cov > 0
+    out[:, 0::2] = np.where(keep, top_ids, 0).astype(np.uint32).view(np.float32)
+    out[:, 1::2] = np.where(keep, top_cov, 0.0)
+    return out.reshape(shape + (2 * depth,))
+
+
+def _dtype(encoding: str):
+    from .encode import DTYPES
+
+    return DTYPES[encoding]
+
+
+def _round_up(n: int, m: int) -> int:
+    return max(m, -(-int(n) // m) * m)
