@@ -84,6 +84,12 @@ def _render_parser(sub) -> None:
     r.add_argument("--chunk", type=int, default=24, help="frames per Dask task [24]")
     r.add_argument("--overlay", action="store_true", help="draw the rig over each frame: mesh edges, deformed "
                    "skeletons (coloured by depth) and roots, to check a rig at a glance")
+    r.add_argument("--passes", metavar="LIST", help="EXR only: compositing passes beside the beauty, a comma-"
+                   "separated subset of layers,cryptomatte,motion (docs/CONTRACT.md names the channels)")
+    r.add_argument("--motion-blur", metavar="SHUTTER", help="true motion blur: the shutter is open this fraction "
+                   "of a frame (0 < SHUTTER <= 1), centred on the frame's time")
+    r.add_argument("--motion-samples", metavar="N", help="sharp renders averaged per frame with --motion-blur, "
+                   "1 to 256 [16]")
     r.add_argument("--server", metavar="SOCKET", help="hand this render to the warm 'dyntex serve' at SOCKET "
                    "(default: DYNTEX_SERVER); without one answering there, render here")
     device_opt(r)
@@ -288,6 +294,9 @@ def cmd_demo(args) -> int:
 def cmd_render(args) -> int:
     from .commands import render_command
 
+    from .commands import check_output_options
+
+    check_output_options(args)                  # exit 2 before any work (the demo included)
     scene_path = args.scene if args.scene is not None else _demo_scene_path(args.quiet)
     if args.overlay:
         # the same render, with the rig drawn over each frame on the host

@@ -5,7 +5,8 @@ One EXR per frame, one part, many channels, by the OpenEXR naming conventions co
 
 - ``R G B A``: the beauty (premultiplied linear, half or float as the render asks);
 - ``layers``: ``<layer>.R/G/B/A`` per scene layer, its own premultiplied linear RGBA as it is
-  composited (same type as the beauty); the layers composited in scene order "over" the
+  composited (same type as the beauty); the layers composited in scene order (the metadata
+  ``dyntex/layers``, a JSON list back to front: EXR sorts channels by name) "over" the
   background give the beauty;
 - ``cryptomatte``: two Cryptomatte layers by the Cryptomatte specification 1.2: ``CryptoLayer``
   (an ID per scene layer) and ``CryptoSkeleton`` (an ID per skeleton: the triangles it owns), each
@@ -28,6 +29,7 @@ import numpy as np
 PASSES = ("layers", "cryptomatte", "motion")
 CRYPTO_LAYER, CRYPTO_SKELETON = "CryptoLayer", "CryptoSkeleton"
 MOTION_CHANNELS = ("forward.u", "forward.v", "backward.u", "backward.v")
+LAYER_ORDER_KEY = "dyntex/layers"       # JSON list of the layer channel prefixes, back to front
 
 
 def parse_passes(text) -> tuple:
@@ -209,6 +211,8 @@ def pass_frame(beauty, *, layers=None, crypto=None, motion=None, layer_names=(),
     frame = PassFrame(beauty=np.asarray(beauty))
     dtype = frame.beauty.dtype
     if layers is not None:
+        # EXR stores channels sorted by name: the compositing order (back to front) is metadata
+        frame.metadata[LAYER_ORDER_KEY] = json.dumps(layer_channel_names(layer_names))
         for name, img in zip(layer_channel_names(layer_names), layers):
             frame.channels.append(([f"{name}.{c}" for c in "RGBA"], np.asarray(img).astype(dtype)))
     if crypto is not None:
