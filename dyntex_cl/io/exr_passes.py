@@ -13,7 +13,7 @@ One EXR per frame, one part, many channels, by the OpenEXR naming conventions co
   ``<name>00.R/G/B/A`` .. ``<name>NN.R/G/B/A``: ranked (ID, coverage) pairs, two per channel set, 32-bit
   float, with the metadata ``cryptomatte/<key>/name``, ``hash`` (MurmurHash3_32), ``conversion``
   (uint32_to_float32) and ``manifest`` (JSON: name -> 8 hex digits of the ID's bits);
-- ``motion``: ``forward.u forward.v backward.u backward.v`` (32-bit float), Nuke's convention:
+- ``motion``: ``forward.u forward.v backward.u backward.v`` (the beauty's type), Nuke's convention:
   pixels per frame from where a pixel's content is now to where it is in the next (forward) or
   previous (backward) frame, u to the right, v upwards (Nuke's y axis: minus the row change).
 """
@@ -136,12 +136,17 @@ class PassFrame:
         return self.beauty.shape
 
     def planes(self):
-        """``(names, formats, (H, W, C) float32 pixels)`` of every channel, the beauty first."""
-        names, fmts, arrays = ["R", "G", "B", "A"], [self.beauty.dtype] * 4, [self.beauty]
+        """``(names, formats, (H, W, C) float32 pixels)`` of every channel, the beauty first.
+
+        One type for every channel: float32 where any channel needs it (the Cryptomatte IDs), else
+        the beauty's. (OpenImageIO 3.2's ImageBuf misplaces channels of a part whose channels have
+        different types: ``ImageBufAlgo.channels`` of such a file read other channels' values.)"""
+        names, arrays = ["R", "G", "B", "A"], [self.beauty]
         for chans, arr in self.channels:
             names += list(chans)
-            fmts += [arr.dtype] * len(chans)
             arrays.append(arr)
+        wide = any(np.dtype(a.dtype) == np.float32 for a in arrays)
+        fmts = [np.dtype(np.float32 if wide else self.beauty.dtype)] * len(names)
         pixels = np.concatenate([np.asarray(a, np.float32) for a in arrays], axis=-1)
         return names, fmts, pixels
 
@@ -223,5 +228,5 @@ def pass_frame(beauty, *, layers=None, crypto=None, motion=None, layer_names=(),
     if motion is not None:
         m = np.asarray(motion, np.float32)
         uv = np.stack([m[..., 0], -m[..., 1], m[..., 2], -m[..., 3]], -1)   # v upwards (Nuke)
-        frame.channels.append((list(MOTION_CHANNELS), uv + np.float32(0.0)))  # -0 -> +0
+        frame.channels.append((list(MOTION_CHANNELS), (uv + np.float32(0.0)).astype(dtype)))  # -0 -> +0
     return frame
