@@ -99,6 +99,9 @@ def test_merge_crypto_against_a_dictionary_reference():
             a[p, 0:2 * k:2] = ids[pick]
             a[p, 1:2 * k:2] = rng.uniform(0.01, 0.4, k)
         samples.append(a)
+    for a in samples[1:]:                       # half the pixels: the same IDs in every sample, as inside shapes
+        a[:pixels // 2, 0::2] = samples[0][:pixels // 2, 0::2]
+        a[:pixels // 2, 1::2] = np.where(samples[0][:pixels // 2, 1::2] > 0, a[:pixels // 2, 1::2] + 0.01, 0)
     out = merge_crypto(samples)
     for p in range(pixels):
         tot = {}

@@ -167,30 +167,78 @@ class PassRaster:
 def merge_crypto(samples) -> np.ndarray:
     """The Cryptomatte ranks of the average of several renders (motion blur): each ID's coverage is
     the mean of its coverage in ``samples`` (arrays (..., 2 D) of (ID bits as float, coverage)
-    pairs), the D largest kept (ties: the lower ID bits first). Summed in the samples' order."""
+    pairs), the D largest kept (ties: the lower ID bits first). Summed in the samples' order.
+
+    Most pixels hold the same IDs in the same ranks in every sample (all but the moving edges):
+    their means are taken rank by rank and only re-ranked; the others are merged ID by ID."""
+    first = np.asarray(samples[0], np.float32)
+    shape, width = first.shape[:-1], first.shape[-1]
+    flat = [np.asarray(a, np.float32).reshape(-1, width) for a in samples]
+    ids0 = flat[0][:, 0::2].view(np.uint32)
+    same = np.ones(len(flat[0]), bool)
+    for a in flat[1:]:
+        same &= (a[:, 0::2].view(np.uint32) == ids0).all(axis=1)
+    out = np.zeros_like(flat[0])
+    if same.any():
+        cov = flat[0][same, 1::2].astype(np.float64)
+        for a in flat[1:]:
+            cov = cov + a[same, 1::2]
+        cov = cov / len(flat)
+        ids = np.where(cov > 0, ids0[same].astype(np.int64), -1)
+        top_ids, top_cov = ids.copy(), cov.copy()
+        # re-ranked only where the mean changed the order (rarely: most keep their samples' order)
+        bad = ((cov[:, 1:] > cov[:, :-1]) | ((cov[:, 1:] == cov[:, :-1]) & (ids[:, 1:] < ids[:, :-1])
+                                             & (cov[:, 1:] > 0))).any(axis=1)
+        if bad.any():
+            rank = np.lexsort((ids[bad], -cov[bad]), axis=1)
+            top_ids[bad] = np.take_along_axis(ids[bad], rank, 1)
+            top_cov[bad] = np.take_along_axis(cov[bad], rank, 1)
+        keep = top_cov > 0
+        sub = np.zeros((int(same.sum()), width), np.float32)
+        sub[:, 0::2] = np.where(keep, top_ids, 0).astype(np.uint32).view(np.float32)
+        sub[:, 1::2] = np.where(keep, top_cov, 0.0)
+        out[same] = sub
+    if not same.all():
+        out[~same] = _merge_rows([a[~same] for a in flat])
+    return out.reshape(shape + (width,))
+
+
+def _merge_rows(samples) -> np.ndarray:
+    """:func:`merge_crypto` of (P, 2 D) arrays, ID by ID."""
     n = len(samples)
-    arr = np.concatenate([np.asarray(a, np.float32) for a in samples], axis=-1)
     depth = samples[0].shape[-1] // 2
+    # ranks empty in every pixel of a sample hold nothing: left out (ranks are filled in order)
+    used = [int((np.asarray(a)[..., 1::2] > 0).any(axis=tuple(range(np.ndim(a) - 1))).sum()) for a in samples]
+    arr = np.concatenate([np.asarray(a, np.float32)[..., :2 * max(u, 1)] for a, u in zip(samples, used)], axis=-1)
     shape = arr.shape[:-1]
     flat = arr.reshape(-1, arr.shape[-1])
-    ids = flat[:, 0::2].view(np.uint32).astype(np.int64)
-    cov = flat[:, 1::2].astype(np.float64)
-    ids = np.where(cov > 0, ids, -1)                       # empty ranks
-    order = np.argsort(ids, axis=1, kind="stable")
-    ids = np.take_along_axis(ids, order, 1)
-    cov = np.take_along_axis(cov, order, 1)
-    for j in range(1, ids.shape[1]):                       # each run's sum moves to its last entry
-        same = ids[:, j] == ids[:, j - 1]
-        cov[:, j] = np.where(same, cov[:, j] + cov[:, j - 1], cov[:, j])
-        cov[:, j - 1] = np.where(same, 0.0, cov[:, j - 1])
-    cov = np.where(ids >= 0, cov / n, 0.0)
-    rank = np.lexsort((ids, -cov), axis=1)[:, :depth] if ids.shape[1] else np.zeros((len(ids), 0), np.int64)
-    top_ids = np.take_along_axis(ids, rank, 1)
-    top_cov = np.take_along_axis(cov, rank, 1)
-    out = np.zeros((len(flat), 2 * depth), np.float32)
+    P, M = flat.shape[0], flat.shape[1] // 2
+    out = np.zeros((P, 2 * depth), np.float32)
+    if P == 0 or M == 0:
+        return out.reshape(shape + (2 * depth,))
+    cov = np.ascontiguousarray(flat[:, 1::2], np.float64)
+    ids = np.where(cov > 0, np.ascontiguousarray(flat[:, 0::2]).view(np.uint32).astype(np.int64), -1)
+    order = np.argsort(ids, axis=1, kind="stable")           # an ID's entries side by side, in sample order
+    ids = np.take_along_axis(ids, order, 1).ravel()
+    cov = np.take_along_axis(cov, order, 1).ravel()
+    start = np.ones(P * M, bool)
+    start[1:] = ids[1:] != ids[:-1]
+    start[::M] = True                                        # runs never cross rows
+    first = np.flatnonzero(start)
+    totals = np.zeros(P * M)
+    totals[first] = np.add.reduceat(cov, first) / n          # each ID's mean, at its run's first entry
+    totals[ids < 0] = 0.0
+    totals = totals.reshape(P, M)
+    run_ids = np.where(totals > 0, ids.reshape(P, M), -1)
+    if M > depth:                                            # the depth largest, then in rank order
+        part = np.argpartition(-totals, depth - 1, axis=1)[:, :depth]
+        totals, run_ids = np.take_along_axis(totals, part, 1), np.take_along_axis(run_ids, part, 1)
+    rank = np.lexsort((run_ids, -totals), axis=1)[:, :depth]
+    top_ids, top_cov = np.take_along_axis(run_ids, rank, 1), np.take_along_axis(totals, rank, 1)
     keep = top_cov > 0
-    out[:, 0::2] = np.where(keep, top_ids, 0).astype(np.uint32).view(np.float32)
-    out[:, 1::2] = np.where(keep, top_cov, 0.0)
+    k = top_ids.shape[1]
+    out[:, 0:2 * k:2] = np.where(keep, top_ids, 0).astype(np.uint32).view(np.float32)
+    out[:, 1:2 * k:2] = np.where(keep, top_cov, 0.0)
     return out.reshape(shape + (2 * depth,))
 
 
