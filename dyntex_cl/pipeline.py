@@ -195,7 +195,9 @@ def render_special(renderer: Renderer, frames, encoding: str) -> list:
     if r.shutter <= 0.0:
         verts = r.vertices_at(frames)
         prev_next = (r.vertices_at(frames - 1), r.vertices_at(frames + 1)) if "motion" in want else (None, None)
-        out = pr.render(verts, n, want, encoding, v_prev=prev_next[0], v_next=prev_next[1])
+        # layers stored as half where the file is (no Cryptomatte's float32, io.exr_passes.PassFrame.planes)
+        out = pr.render(verts, n, want, encoding, v_prev=prev_next[0], v_next=prev_next[1],
+                        layers_half=encoding == "half" and "cryptomatte" not in want)
     else:
         offsets = shutter_offsets(r.shutter, r.motion_samples)
         sample_want = want - {"motion"}

@@ -218,8 +218,10 @@ def pass_frame(beauty, *, layers=None, crypto=None, motion=None, layer_names=(),
     if layers is not None:
         # EXR stores channels sorted by name: the compositing order (back to front) is metadata
         frame.metadata[LAYER_ORDER_KEY] = json.dumps(layer_channel_names(layer_names))
+        # with Cryptomatte every channel is float32 (planes): the layers then keep their float32
+        ltype = np.float32 if crypto is not None else dtype
         for name, img in zip(layer_channel_names(layer_names), layers):
-            frame.channels.append(([f"{name}.{c}" for c in "RGBA"], np.asarray(img).astype(dtype)))
+            frame.channels.append(([f"{name}.{c}" for c in "RGBA"], np.asarray(img).astype(ltype, copy=False)))
     if crypto is not None:
         for s, (cname, names) in enumerate(((CRYPTO_LAYER, layer_names), (CRYPTO_SKELETON, skeleton_names))):
             depth = crypto.shape[-1] // 2

@@ -81,12 +81,13 @@ class PassRaster:
         return knl
 
     def render(self, vertices, nframes: int, want, encoding: str = "float", *, v_prev=None, v_next=None,
-               beauty: bool = True) -> dict:
+               beauty: bool = True, layers_half: bool = False) -> dict:
         """Beauty and passes ``want`` (of "layers", "cryptomatte", "motion") of ``nframes`` frames.
 
         ``vertices`` as :meth:`Rasterizer.render`; ``v_prev`` and ``v_next`` (the same shape: the
         vertices one frame before and after each frame) for "motion". Returns host arrays:
-        ``beauty`` (F, H, W, 4) of ``encoding`` (when ``beauty``), ``layers`` (F, L, H, W, 4) float32,
+        ``beauty`` (F, H, W, 4) of ``encoding`` (when ``beauty``), ``layers`` (F, L, H, W, 4) float32
+        (float16 with ``layers_half``: rounded to nearest on the device, half the bytes to copy),
         ``cryptomatte`` (F, 2, H, W, 2 CRYPTO_DEPTH) float32 ((ID, coverage) pairs, IDs' bits as
         float; set 0 layers, set 1 skeletons), ``motion`` (F, H, W, 4) float32 (forward x, y,
         backward x, y in frame pixels, y down).
@@ -101,7 +102,7 @@ class PassRaster:
         if beauty:
             out["beauty"] = np.empty((nframes, H, W, 4), np.dtype(_dtype(check_encoding(encoding))))
         if "layers" in want:
-            out["layers"] = np.zeros((nframes, L, H, W, 4), np.float32)
+            out["layers"] = np.zeros((nframes, L, H, W, 4), np.float16 if layers_half else np.float32)
         if "cryptomatte" in want:
             out["cryptomatte"] = np.zeros((nframes, 2, H, W, 2 * CRYPTO_DEPTH), np.float32)
         if "motion" in want:
@@ -128,8 +129,16 @@ class PassRaster:
 
             for name, dev in bufs.items():
                 host = out[name][f0:f0 + nb]
+                if name == "layers" and layers_half:
+                    dev = r.encoder.encode(dev, dev.size // 4, "half", self._half_buffer(dev.size // 4))
                 cl.enqueue_copy(self.rt.queue, host, dev.data)      # (nb, ...) of the (step, ...) buffer
         return out
+
+    def _half_buffer(self, count: int):
+        buf = getattr(self, "_half", None)
+        if buf is None or buf.shape[0] != count:
+            buf = self._half = empty(self.rt, (count, 4), np.float16)
+        return buf
 
     def _buffers(self, frames: int, want) -> dict:
         r, rt = self.raster, self.rt
