@@ -26,7 +26,7 @@ from .mesh.meshes import LayerMesh, build_meshes
 from .mesh.skin import Skinner
 from .pose.pose import Poser
 from .raster.atlas import TextureAtlas, build_atlas
-from .raster.passes import PassRaster, merge_crypto
+from .raster.passes import PassRaster
 from .raster.rasterizer import Rasterizer
 from .scene.parse import Scene
 from .scene.rig import Rig, build_rig
@@ -184,10 +184,13 @@ def render_special(renderer: Renderer, frames, encoding: str) -> list:
     Without blur the beauty is the sharp render's, bit for bit, and the passes come from the same
     set-up triangles. With blur the beauty and the layers are the means of ``motion_samples`` float
     renders at the shutter's times, encoded after averaging; Cryptomatte coverages are averaged per
-    ID (``raster.passes.merge_crypto``); motion vectors are those of the frame's centre.
-    Returns a list of arrays (no passes) or of ``io.exr_passes.PassFrame``.
+    ID on the device (``PassRaster.crypto_accumulator``; ``raster.passes.merge_crypto`` is its host
+    reference); motion vectors are those of the frame's centre. Blurred passes go a frame at a time
+    (their sums are large). Returns a list of arrays (no passes) or of ``io.exr_passes.PassFrame``.
     """
     r, n = renderer, len(frames)
+    if r.shutter > 0.0 and n > 1 and set(r.passes) & {"layers", "cryptomatte"}:
+        return [img for f in frames for img in render_special(r, np.asarray([f], np.int64), encoding)]
     t0 = time.perf_counter()
     pr = r.pass_raster()
     want = set(r.passes)
@@ -202,19 +205,17 @@ def render_special(renderer: Renderer, frames, encoding: str) -> list:
         offsets = shutter_offsets(r.shutter, r.motion_samples)
         sample_want = want - {"motion"}
         beauty = layers = None
-        cryptos = []
-        for off in offsets:
-            res = pr.render(r.vertices_at(frames, float(off)), n, sample_want, "float")
+        acc = pr.crypto_accumulator(n) if "cryptomatte" in want else None
+        for i, off in enumerate(offsets):
+            res = pr.render(r.vertices_at(frames, float(off)), n, sample_want, "float", crypto_acc=acc, first=i == 0)
             beauty = res["beauty"].astype(np.float64) if beauty is None else beauty + res["beauty"]
             if "layers" in res:
                 layers = res["layers"].astype(np.float64) if layers is None else layers + res["layers"]
-            if "cryptomatte" in res:
-                cryptos.append(res["cryptomatte"])
         out["beauty"] = _encode(r, (beauty / len(offsets)).astype(np.float32), encoding)
         if layers is not None:
             out["layers"] = (layers / len(offsets)).astype(np.float32)
-        if cryptos:
-            out["cryptomatte"] = merge_crypto(cryptos)
+        if acc is not None:
+            out["cryptomatte"] = pr.crypto_finish(acc, n, len(offsets))
         if "motion" in want:
             out["motion"] = pr.render(r.vertices_at(frames), n, {"motion"}, v_prev=r.vertices_at(frames - 1),
                                       v_next=r.vertices_at(frames + 1), beauty=False)["motion"]

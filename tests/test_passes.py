@@ -117,6 +117,45 @@ def test_merge_crypto_against_a_dictionary_reference():
         assert np.allclose([c for _, c in got], [c for _, c in want], atol=1e-7)
 
 
+def test_device_crypto_accumulation_matches_merge_crypto(rt, tmp_path):
+    """crypto_accumulate / crypto_finish (motion blur's Cryptomatte, on the device) against the host
+    merge_crypto (itself checked against a dictionary above) on random ranked samples of a frame."""
+    from dyntex_cl.pipeline import Renderer
+    from dyntex_cl.scene.parse import load_scene
+    from dyntex_cl.device.arrays import data
+
+    r = Renderer(rt, load_scene(write_tiny_scene(tmp_path / "s", width=20, height=12)))
+    pr = r.pass_raster()
+    H, W, D = 12, 20, CRYPTO_DEPTH
+    rng = np.random.default_rng(9)
+    names = np.array([exr_passes.crypto_id(f"id{i}") for i in range(12)], np.uint32).view(np.float32)
+    samples = []
+    for s in range(5):
+        a = np.zeros((1, 2, H, W, 2 * D), np.float32)
+        k = rng.integers(0, 5, (1, 2, H, W))
+        for idx in np.ndindex(k.shape):
+            pick = rng.choice(12, k[idx], replace=False)
+            cov = np.sort(rng.uniform(0.01, 0.3, k[idx]))[::-1]
+            a[idx][0:2 * k[idx]:2] = names[pick]
+            a[idx][1:2 * k[idx]:2] = cov
+        samples.append(a)
+    acc = pr.crypto_accumulator(1)
+    rows = 2 * H * W
+    for i, a in enumerate(samples):
+        dev = to_device(rt, a.reshape(rows, 2 * D), np.float32)
+        pr.k_acc(rt.queue, (256 * -(-rows // 256),), None, rows, int(i == 0), 0, data(dev), data(acc[0]), data(acc[1]))
+    got = pr.crypto_finish(acc, 1, len(samples))
+    want = merge_crypto(samples)
+    gid, wid = got[..., 0::2].view(np.uint32), want[..., 0::2].view(np.uint32)
+    gc, wc = got[..., 1::2], want[..., 1::2]
+    assert np.abs(gc - wc).max() < 1e-6
+    gaps = np.where((wc[..., 1:] > 0), np.abs(np.diff(wc, axis=-1)), 1.0)
+    clear = gaps.min(axis=-1) > 1e-6                  # no near-tie between ranks to reorder
+    assert clear.mean() > 0.9
+    assert (gid == wid)[clear].all()
+    assert ((gc > 0) == (wc > 0)).all()
+
+
 def test_triangle_skeletons_by_weight_majority():
     rng = np.random.default_rng(5)
     V, T = 30, 40

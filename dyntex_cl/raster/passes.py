@@ -69,6 +69,27 @@ class PassRaster:
                                      DT_PASS_LAYERS=0, DT_PASS_CRYPTO=0, DT_PASS_MOTION=0,
                                      DT_CRYPTO_CAP=CRYPTO_CAP, DT_CRYPTO_DEPTH=CRYPTO_DEPTH, **raster._defs)
         self._k = {}
+        defs = dict(DT_PASS_LAYERS=0, DT_PASS_CRYPTO=0, DT_PASS_MOTION=0, DT_CRYPTO_CAP=CRYPTO_CAP,
+                    DT_CRYPTO_DEPTH=CRYPTO_DEPTH, **raster._defs)
+        self.k_acc = self.rt.kernel("raster/passes.cl", "crypto_accumulate",
+                                    arg_dtypes=[np.int32, np.int32, np.int32, None, None, None], **defs)
+        self.k_finish = self.rt.kernel("raster/passes.cl", "crypto_finish",
+                                       arg_dtypes=[np.int32, np.float32, None, None, None], **defs)
+
+    def crypto_accumulator(self, nframes: int) -> tuple:
+        """Device (ID bits, coverage sum) lists of ``nframes`` frames for :meth:`render`'s ``crypto_acc``."""
+        rows = int(nframes) * 2 * self.raster.width * self.raster.height
+        return empty(self.rt, (rows, CRYPTO_CAP), np.uint32), empty(self.rt, (rows, CRYPTO_CAP), np.float32)
+
+    def crypto_finish(self, acc, nframes: int, samples: int) -> np.ndarray:
+        """The ranked pairs (nframes, 2, H, W, 2 CRYPTO_DEPTH) of the mean coverage over ``samples`` renders."""
+        r = self.raster
+        rows = int(nframes) * 2 * r.width * r.height
+        out = empty(self.rt, (rows, 2 * CRYPTO_DEPTH), np.float32)
+        if rows:
+            self.k_finish(r.queue, (_round_up(rows, 256),), None, rows, np.float32(1.0 / samples), data(acc[0]),
+                          data(acc[1]), data(out))
+        return out.get().reshape(nframes, 2, r.height, r.width, 2 * CRYPTO_DEPTH)
 
     def _kernel(self, want: frozenset):
         knl = self._k.get(want)
@@ -81,7 +102,7 @@ class PassRaster:
         return knl
 
     def render(self, vertices, nframes: int, want, encoding: str = "float", *, v_prev=None, v_next=None,
-               beauty: bool = True, layers_half: bool = False) -> dict:
+               beauty: bool = True, layers_half: bool = False, crypto_acc=None, first: bool = True) -> dict:
         """Beauty and passes ``want`` (of "layers", "cryptomatte", "motion") of ``nframes`` frames.
 
         ``vertices`` as :meth:`Rasterizer.render`; ``v_prev`` and ``v_next`` (the same shape: the
@@ -90,7 +111,8 @@ class PassRaster:
         (float16 with ``layers_half``: rounded to nearest on the device, half the bytes to copy),
         ``cryptomatte`` (F, 2, H, W, 2 CRYPTO_DEPTH) float32 ((ID, coverage) pairs, IDs' bits as
         float; set 0 layers, set 1 skeletons), ``motion`` (F, H, W, 4) float32 (forward x, y,
-        backward x, y in frame pixels, y down).
+        backward x, y in frame pixels, y down). With ``crypto_acc`` (:meth:`crypto_accumulator`)
+        the Cryptomatte ranks are added to it on the device (from empty when ``first``) instead.
         """
         r = self.raster
         want = frozenset(want)
@@ -103,7 +125,7 @@ class PassRaster:
             out["beauty"] = np.empty((nframes, H, W, 4), np.dtype(_dtype(check_encoding(encoding))))
         if "layers" in want:
             out["layers"] = np.zeros((nframes, L, H, W, 4), np.float16 if layers_half else np.float32)
-        if "cryptomatte" in want:
+        if "cryptomatte" in want and crypto_acc is None:
             out["cryptomatte"] = np.zeros((nframes, 2, H, W, 2 * CRYPTO_DEPTH), np.float32)
         if "motion" in want:
             out["motion"] = np.zeros((nframes, H, W, 4), np.float32)
@@ -128,6 +150,11 @@ class PassRaster:
             import pyopencl as cl
 
             for name, dev in bufs.items():
+                if name == "cryptomatte" and crypto_acc is not None:
+                    rows = nb * 2 * H * W
+                    self.k_acc(r.queue, (_round_up(rows, 256),), None, rows, int(first), f0 * 2 * H * W, data(dev),
+                               data(crypto_acc[0]), data(crypto_acc[1]))
+                    continue
                 host = out[name][f0:f0 + nb]
                 if name == "layers" and layers_half:
                     dev = r.encoder.encode(dev, dev.size // 4, "half", self._half_buffer(dev.size // 4))

@@ -216,3 +216,92 @@ __kernel void raster_passes(const dt_raster_params P, __global const int8 *tri_e
     motion[(size_t)f * frame_px + pix] = mv;
 #endif
 }
+
+/* Motion blur's Cryptomatte: the coverage of each ID summed over the samples of a shutter, per pixel
+ * and ID set. crypto_accumulate adds one sample's ranked pairs (count rows of 2 DT_CRYPTO_DEPTH:
+ * raster_passes's output) to a list of up to DT_CRYPTO_CAP (ID bits, coverage sum) per row, kept
+ * compact (the empty entries, coverage 0, last), rows from row0, from empty when first != 0; a full list drops its
+ * smallest sum for a larger one, as raster_passes does. crypto_finish writes the DT_CRYPTO_DEPTH
+ * largest sums (ties: the lower ID bits first) times scale (1 / samples) as ranked pairs. */
+DT_INLINE void dt_crypto_add_u(uint *ids, float *cov, int *n, const uint id, const float a)
+{
+    for (int i = 0; i < *n; ++i) {
+        if (ids[i] == id) {
+            cov[i] += a;
+            return;
+        }
+    }
+    if (*n < DT_CRYPTO_CAP) {
+        ids[*n] = id;
+        cov[*n] = a;
+        ++*n;
+        return;
+    }
+    int lo = 0;
+    for (int i = 1; i < *n; ++i)
+        lo = cov[i] < cov[lo] ? i : lo;
+    if (a > cov[lo]) {
+        ids[lo] = id;
+        cov[lo] = a;
+    }
+}
+
+__kernel void crypto_accumulate(const int count, const int first, const int row0, __global const float *sample,
+                                __global uint *acc_id, __global float *acc_cov)
+{
+    const int i = get_global_id(0);
+    if (i >= count)
+        return;
+    uint ids[DT_CRYPTO_CAP];
+    float cov[DT_CRYPTO_CAP];
+    int n = 0;
+    __global uint *ai = acc_id + (size_t)(row0 + i) * DT_CRYPTO_CAP;
+    __global float *ac = acc_cov + (size_t)(row0 + i) * DT_CRYPTO_CAP;
+    if (!first) {
+        for (int k = 0; k < DT_CRYPTO_CAP; ++k) {
+            if (ac[k] > 0.0f) {
+                ids[n] = ai[k];
+                cov[n] = ac[k];
+                ++n;
+            }
+        }
+    }
+    __global const float *s = sample + (size_t)i * (2 * DT_CRYPTO_DEPTH);
+    for (int r = 0; r < DT_CRYPTO_DEPTH; ++r) {
+        const float c = s[2 * r + 1];
+        if (c > 0.0f)
+            dt_crypto_add_u(ids, cov, &n, as_uint(s[2 * r]), c);
+    }
+    for (int k = 0; k < DT_CRYPTO_CAP; ++k) {
+        ai[k] = k < n ? ids[k] : 0u;
+        ac[k] = k < n ? cov[k] : 0.0f;
+    }
+}
+
+__kernel void crypto_finish(const int count, const float scale, __global const uint *acc_id,
+                            __global const float *acc_cov, __global float *out)
+{
+    const int i = get_global_id(0);
+    if (i >= count)
+        return;
+    uint ids[DT_CRYPTO_CAP];
+    float cov[DT_CRYPTO_CAP];
+    for (int k = 0; k < DT_CRYPTO_CAP; ++k) {
+        ids[k] = acc_id[(size_t)i * DT_CRYPTO_CAP + k];
+        cov[k] = acc_cov[(size_t)i * DT_CRYPTO_CAP + k];
+    }
+    __global float *o = out + (size_t)i * (2 * DT_CRYPTO_DEPTH);
+    for (int r = 0; r < DT_CRYPTO_DEPTH; ++r) {
+        int best = -1;
+        for (int k = 0; k < DT_CRYPTO_CAP; ++k) {
+            if (!(cov[k] > 0.0f))
+                continue;
+            if (best < 0 || cov[k] > cov[best] || (cov[k] == cov[best] && ids[k] < ids[best]))
+                best = k;
+        }
+        o[2 * r] = best < 0 ? 0.0f : as_float(ids[best]);
+        o[2 * r + 1] = best < 0 ? 0.0f : cov[best] * scale;
+        if (best >= 0)
+            cov[best] = -1.0f;
+    }
+}
