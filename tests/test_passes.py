@@ -555,3 +555,22 @@ def test_blender_cryptomatte_node_gives_our_mattes(pass_frames, tmp_path):
         ours = matte(names, px, cname, crypto[cname][1][name])
         assert ours.max() > 0.5
         assert np.abs(blender - ours).max() <= 1 / 255, (cname, name)
+
+
+def test_loop_file_is_motion_blurred_like_the_image_sequence(tmp_path):
+    """A lossless loop file (FFV1 .mkv, alpha kept) with --motion-blur holds the blurred PNG frames."""
+    from test_loopfiles import decode
+
+    scene = write_tiny_scene(tmp_path / "s", amplitude=6.0)
+    blur = ["--motion-blur", "0.75", "--motion-samples", "3", "--quiet"]
+    run_cli("render", scene, "-o", tmp_path / "loop.mkv", *blur, check=True)
+    run_cli("render", scene, "-o", tmp_path / "png" / "f.####.png", "--frames", "0-11", *blur, check=True)
+    run_cli("render", scene, "-o", tmp_path / "sharp" / "f.####.png", "--frames", "0-11", "--quiet", check=True)
+    movie = decode(tmp_path / "loop.mkv", alpha=True)
+    pngs = np.stack([oiio.ImageBuf(str(tmp_path / "png" / f"f.{i:04d}.png")).get_pixels(oiio.UINT8)
+                     for i in range(12)])
+    sharp = np.stack([oiio.ImageBuf(str(tmp_path / "sharp" / f"f.{i:04d}.png")).get_pixels(oiio.UINT8)
+                      for i in range(12)])
+    assert movie.shape == pngs.shape
+    assert np.array_equal(movie, pngs)
+    assert not np.array_equal(pngs, sharp)
