@@ -294,7 +294,7 @@ def cmd_demo(args) -> int:
 def cmd_render(args) -> int:
     from .commands import render_command
 
-    from .commands import check_output_options
+    from .output_options import check_output_options
 
     check_output_options(args)                  # exit 2 before any work (the demo included)
     scene_path = args.scene if args.scene is not None else _demo_scene_path(args.quiet)

@@ -120,7 +120,7 @@ def render_video(scene, args) -> int:
     refuse_folder("-o", out)
     refuse_inputs(scene, [("-o", out)])
     renderer = Renderer(Runtime.get(args.device), scene)
-    from .commands import check_output_options
+    from .output_options import check_output_options
 
     renderer.set_output(*check_output_options(args))      # --motion-blur (passes were refused: not EXR)
     check_output_path(str(out.with_suffix(".png")), create=True)   # every input checked: make the folder
