@@ -188,6 +188,13 @@ class PassRaster:
         if "layers" in want:
             fill_value(bufs["layers"], 0.0)        # the layers a pixel does not touch stay transparent
         dummy = bufs[next(iter(bufs))]
+        # one launch per pass: measured faster than one kernel doing all three (bench/bench_passes.py),
+        # whose per-pixel state no longer fits the registers
+        for one in sorted(want):
+            self._launch(frozenset([one]), nb, params, batch, vertices, v_prev, v_next, bufs, dummy)
+
+    def _launch(self, want, nb, params, batch, vertices, v_prev, v_next, bufs, dummy) -> None:
+        r = self.raster
         self._kernel(want)(
             r.queue, (_round_up(r.width, 16), r.height, nb), None, params,
             data(batch.tri_edge), data(batch.tri_c), data(batch.tri_map), data(batch.tri_bbox),
