@@ -46,7 +46,7 @@ def main(argv=None) -> None:
     p.add_argument("--skeletons", type=int, default=120)
     p.add_argument("--size", default="640x360")
     p.add_argument("--frame", type=int, default=20)
-    p.add_argument("--layer", default=None, help="layer pass shown (default: the scene's last layer)")
+    p.add_argument("--layer", default=None, help="layer pass shown (default: the bamboo's)")
     p.add_argument("-o", "--output", default=str(Path(__file__).with_name("passes.png")))
     args = p.parse_args(argv)
     import OpenImageIO as oiio
@@ -64,7 +64,7 @@ def main(argv=None) -> None:
         spec, px = buf.spec(), buf.get_pixels(oiio.FLOAT)
     names = list(spec.channelnames)
     order = json.loads(spec.getattribute("dyntex/layers"))
-    layer = args.layer or order[-1]
+    layer = args.layer or next((n for n in order if "bamboo" in n), order[-1])
     beauty = srgb8(px[..., :4])
     lay = px[..., [names.index(f"{layer}.{c}") for c in "RGBA"]]
     lay_rgb = srgb8(lay[..., :4] + (1 - lay[..., 3:4]) * np.concatenate([checker(h, w) ** 2.2, np.ones((h, w, 1))], -1))
@@ -82,7 +82,8 @@ def main(argv=None) -> None:
                 i, c = names.index(f"CryptoSkeleton{r:02d}.{ci}"), names.index(f"CryptoSkeleton{r:02d}.{cc}")
                 m += np.where(px[..., i] == want, px[..., c], 0.0)
         mattes[name] = m
-    skel = max(mattes, key=lambda k: mattes[k].sum())
+    pick = [k for k in mattes if "bamboo" in k] or list(mattes)       # a bamboo stalk, the largest in view
+    skel = max(pick, key=lambda k: mattes[k].sum())
     assert np.uint32(int(man[skel], 16)) == crypto_id(skel)
     matte = (np.clip(mattes[skel], 0, 1)[..., None] * 255).round().astype(np.uint8).repeat(3, -1)
     u, v = px[..., names.index("forward.u")], px[..., names.index("forward.v")]
