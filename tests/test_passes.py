@@ -156,6 +156,40 @@ def test_device_crypto_accumulation_matches_merge_crypto(rt, tmp_path):
     assert ((gc > 0) == (wc > 0)).all()
 
 
+def test_sort_bins_sorts_each_tile_bin_as_numpy(rt, tmp_path):
+    """sort_bins on freshly binned triangles (before the tile stage sorts them): each tile's bin is
+    np.sort of what the binner wrote."""
+    from dyntex_cl.device.arrays import data
+    from dyntex_cl.pipeline import Renderer
+    from dyntex_cl.scene.parse import load_scene
+
+    r = Renderer(rt, load_scene(write_tiny_scene(tmp_path / "s", amplitude=6.0)))
+    ra, pr = r.raster, r.pass_raster()
+    verts = r.vertices_at([0, 5])
+    batch = ra.new_batch(2)
+    ra.setup(batch, verts, 0, 2)
+    ra.bin(batch, 2)
+    # scramble every bin so the sort has work (the binner's runs are often in order already)
+    bins, counts = batch.bins.get(), batch.bin_count.get()
+    offsets = ra.binner.offsets
+    rng = np.random.default_rng(2)
+    for f in range(2):
+        for t in range(ra.tile_count):
+            seg = bins[f, offsets[t]:offsets[t] + counts[f, t]]
+            rng.shuffle(seg)
+    batch.bins.set(bins)
+    params = ra.params(0)
+    params["bin_total"] = batch.bins_total
+    pr.k_sort(rt.queue, (8 * -(-ra.tile_count // 8), 2), None, params, data(batch.bins),
+              data(ra.binner.offsets_dev), data(batch.bin_count))
+    got = batch.bins.get()
+    assert counts.sum() > 20
+    for f in range(2):
+        for t in range(ra.tile_count):
+            a, n = offsets[t], counts[f, t]
+            assert np.array_equal(got[f, a:a + n], np.sort(bins[f, a:a + n]))
+
+
 def test_triangle_skeletons_by_weight_majority():
     rng = np.random.default_rng(5)
     V, T = 30, 40
