@@ -488,6 +488,7 @@ def test_motion_blur_static_scene_equals_sharp_and_one_sample_is_sharp(tmp_path,
     assert not np.array_equal(blurred, sharp)      # it moves: the blur changes pixels
 
 
+@pytest.mark.slow
 def test_blurred_loop_is_seamless_and_chunks_give_the_same_bytes(tmp_path):
     scene = write_tiny_scene(tmp_path / "s", amplitude=6.0)            # 12 frames a loop
     a, b = tmp_path / "a", tmp_path / "b"
@@ -533,14 +534,27 @@ def test_blurred_passes_average_layers_and_coverage(tmp_path):
     (["--motion-blur", "0.5", "--motion-samples", "257"], "--motion-samples"),
     (["--motion-blur", "0.5", "--motion-samples", "2.5"], "--motion-samples"),
 ])
-def test_bad_pass_and_blur_options_exit_2_before_any_work(tmp_path, args, says):
+def test_bad_pass_and_blur_options_are_refused_naming_the_option(tmp_path, args, says):
+    from dyntex_cl.app.cli import build_parser
+    from dyntex_cl.app.output_options import check_output_options
+    from dyntex_cl.errors import InputError
+
     out = tmp_path / "out"
     args = [str(a).replace("OUT", str(out)) for a in args]
-    cmd = ["render", "-o", out / "f.####.exr", *args]            # no scene: the demo is not even made
-    env = {"DYNTEX_DEMO_DIR": str(tmp_path / "demo")}
-    proc = run_cli(*cmd, env=env)
+    parsed = build_parser().parse_args(["render", "-o", str(out / "f.####.exr"), *args])
+    with pytest.raises(InputError) as err:
+        check_output_options(parsed)
+    assert says in str(err.value)
+
+
+@pytest.mark.parametrize("args", [["--passes", "layers,depth"], ["--motion-blur", "2"],
+                                  ["--passes", "layers", "-o", "OUT/f.####.png"]])
+def test_bad_pass_and_blur_options_exit_2_before_any_work(tmp_path, args):
+    out = tmp_path / "out"
+    args = [str(a).replace("OUT", str(out)) for a in args]
+    proc = run_cli("render", "-o", out / "f.####.exr", *args)     # no scene: not even the demo is made
     assert proc.returncode == 2, proc.stderr
-    assert says in proc.stderr and "Traceback" not in proc.stderr
+    assert args[0] in proc.stderr and "Traceback" not in proc.stderr
     assert not out.exists()
 
 
@@ -591,6 +605,7 @@ def test_blender_cryptomatte_node_gives_our_mattes(pass_frames, tmp_path):
         assert np.abs(blender - ours).max() <= 1 / 255, (cname, name)
 
 
+@pytest.mark.slow
 def test_loop_file_is_motion_blurred_like_the_image_sequence(tmp_path):
     """A lossless loop file (FFV1 .mkv, alpha kept) with --motion-blur holds the blurred PNG frames."""
     from test_loopfiles import decode
