@@ -293,7 +293,6 @@ def cmd_demo(args) -> int:
 
 def cmd_render(args) -> int:
     from .commands import render_command
-
     from .output_options import check_output_options
 
     check_output_options(args)                  # exit 2 before any work (the demo included)

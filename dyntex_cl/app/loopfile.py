@@ -20,6 +20,7 @@ from ..io.video import (FORMATS, REPEATABLE, Ffmpeg, composite_on_black, repeat_
 from ..io.writer import (Interrupt, check_output_path, refuse_folder, refuse_inputs, remove_stale_temps,
                          temp_name)
 from ..pipeline import Renderer
+from .output_options import check_output_options
 from .progress import Progress
 
 MAX_LOOP_FILE_FRAMES = 2**31 - 1            # frames of one file: what containers' counters hold
@@ -120,8 +121,6 @@ def render_video(scene, args) -> int:
     refuse_folder("-o", out)
     refuse_inputs(scene, [("-o", out)])
     renderer = Renderer(Runtime.get(args.device), scene)
-    from .output_options import check_output_options
-
     renderer.set_output(*check_output_options(args))      # --motion-blur (passes were refused: not EXR)
     check_output_path(str(out.with_suffix(".png")), create=True)   # every input checked: make the folder
     one_name = out.with_name(f"{out.stem}.one-loop{out.suffix}")
