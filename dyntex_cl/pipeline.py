@@ -153,7 +153,8 @@ class Renderer:
         """Render absolute ``frames``; return one array per frame.
 
         ``encoding``: ``"float"`` / ``"half"`` (float32 / float16 premultiplied linear RGBA, for EXR) or
-        ``"srgb8"`` (uint8 straight sRGB RGBA, for 8-bit formats).
+        ``"srgb8"`` (uint8 straight sRGB RGBA, for 8-bit formats). After :meth:`set_output` with
+        passes, one ``io.exr_passes.PassFrame`` per frame; with a shutter, the motion-blurred frames.
         """
         frames = np.asarray(frames, dtype=np.int64)
         if self.passes or self.shutter > 0.0:         # passes and motion blur (set_output)
