@@ -449,7 +449,7 @@ def test_motion_vectors_warp_a_frame_onto_the_next(tmp_path, rt):
     plain = r.render(np.arange(F), "float")
     r.set_output(("motion",))
     frames = r.render(np.arange(F), "float")
-    worse = []
+    worse, seam = [], None
     for n in range(F):
         names, _, px = frames[n].planes()
         fu, fv = px[..., names.index("forward.u")], px[..., names.index("forward.v")]
@@ -467,8 +467,11 @@ def test_motion_vectors_warp_a_frame_onto_the_next(tmp_path, rt):
         err_zero = np.abs(img1[sel] - img0[sel]).mean()
         worse.append(err_warp / err_zero)
         assert shown[sel].all()
+        if n == F - 1:
+            seam = err_warp / err_zero                 # onto frame 0: the loop's next frame
     assert len(worse) >= F // 2
     assert np.median(worse) < 0.35, worse
+    assert seam < 0.5, seam
 
 
 def test_motion_blur_static_scene_equals_sharp_and_one_sample_is_sharp(tmp_path, rt):
