@@ -2,7 +2,7 @@
 
 Stage order (docs/DESIGN.md): ... skin -> **raster** -> output. :class:`PassRaster` runs the
 rasterizer's own stages for a batch (``Rasterizer.setup``, ``bin``, ``tile`` for the beauty), then
-``passes.cl`` on the same set-up and binned triangles, so the passes see the beauty's triangles in
+``passes.cl`` on the same set-up and binned triangles (sorted, split in 16 sub-bins a tile), so the passes see the beauty's triangles in
 its order. What the passes mean (and the file they go to) is ``io/exr_passes.py``'s.
 """
 
@@ -69,8 +69,11 @@ class PassRaster:
                                      DT_PASS_LAYERS=0, DT_PASS_CRYPTO=0, DT_PASS_MOTION=0,
                                      DT_CRYPTO_CAP=CRYPTO_CAP, DT_CRYPTO_DEPTH=CRYPTO_DEPTH, **raster._defs)
         self._k = {}
+        self._sub = None
         defs = dict(DT_PASS_LAYERS=0, DT_PASS_CRYPTO=0, DT_PASS_MOTION=0, DT_CRYPTO_CAP=CRYPTO_CAP,
                     DT_CRYPTO_DEPTH=CRYPTO_DEPTH, **raster._defs)
+        self.k_split = self.rt.kernel("raster/passes.cl", "split_bins", arg_dtypes=[PARAMS_DTYPE] + [None] * 6,
+                                      **defs)
         self.k_acc = self.rt.kernel("raster/passes.cl", "crypto_accumulate",
                                     arg_dtypes=[np.int32, np.int32, np.int32, None, None, None], **defs)
         self.k_finish = self.rt.kernel("raster/passes.cl", "crypto_finish",
@@ -121,14 +124,15 @@ class PassRaster:
             raise ValueError("the motion pass needs the vertices of the previous and next frames")
         H, W, L = r.height, r.width, self.layer_count
         out = {}
+        new = np.empty if r.tri_count > 0 else np.zeros          # every element downloaded, else none drawn
         if beauty:
             out["beauty"] = np.empty((nframes, H, W, 4), np.dtype(_dtype(check_encoding(encoding))))
         if "layers" in want:
-            out["layers"] = np.zeros((nframes, L, H, W, 4), np.float16 if layers_half else np.float32)
+            out["layers"] = new((nframes, L, H, W, 4), np.float16 if layers_half else np.float32)
         if "cryptomatte" in want and crypto_acc is None:
-            out["cryptomatte"] = np.zeros((nframes, 2, H, W, 2 * CRYPTO_DEPTH), np.float32)
+            out["cryptomatte"] = new((nframes, 2, H, W, 2 * CRYPTO_DEPTH), np.float32)
         if "motion" in want:
-            out["motion"] = np.zeros((nframes, H, W, 4), np.float32)
+            out["motion"] = new((nframes, H, W, 4), np.float32)
         step = max(1, min(r.batch_frames, nframes))
         if r._batch is None or r._batch.frames < step:
             r._batch = r.new_batch(step)
@@ -185,20 +189,32 @@ class PassRaster:
         params["bin_total"] = batch.bins_total
         self.k_sort(r.queue, (_round_up(r.tile_count, 8), nb), None, params, data(batch.bins),
                     data(r.binner.offsets_dev), data(batch.bin_count))
+        sub, sub_count = self._sub_bins(batch)
+        self.k_split(r.queue, (_round_up(r.tile_count * 16, 64), nb), None, params, data(batch.bins),
+                     data(r.binner.offsets_dev), data(batch.bin_count), data(batch.tri_bbox), data(sub),
+                     data(sub_count))
         if "layers" in want:
             fill_value(bufs["layers"], 0.0)        # the layers a pixel does not touch stay transparent
         dummy = bufs[next(iter(bufs))]
         # one launch per pass: measured faster than one kernel doing all three (bench/bench_passes.py),
         # whose per-pixel state no longer fits the registers
         for one in sorted(want):
-            self._launch(frozenset([one]), nb, params, batch, vertices, v_prev, v_next, bufs, dummy)
+            self._launch(frozenset([one]), nb, params, batch, vertices, v_prev, v_next, bufs, dummy, sub, sub_count)
 
-    def _launch(self, want, nb, params, batch, vertices, v_prev, v_next, bufs, dummy) -> None:
+    def _sub_bins(self, batch) -> tuple:
+        """Device room for split_bins' sub-bins of ``batch`` (16 a tile, each its tile's capacity)."""
+        key = (batch.frames, batch.bins_total)
+        if self._sub is None or self._sub[0] != key:
+            self._sub = (key, empty(self.rt, (batch.frames, 16 * batch.bins_total), np.int32),
+                         empty(self.rt, (batch.frames, 16 * self.raster.tile_count), np.int32))
+        return self._sub[1], self._sub[2]
+
+    def _launch(self, want, nb, params, batch, vertices, v_prev, v_next, bufs, dummy, sub, sub_count) -> None:
         r = self.raster
         self._kernel(want)(
             r.queue, (_round_up(r.width, 16), r.height, nb), None, params,
             data(batch.tri_edge), data(batch.tri_c), data(batch.tri_map), data(batch.tri_bbox),
-            data(batch.bins), data(r.binner.offsets_dev), data(batch.bin_count),
+            data(sub), data(r.binner.offsets_dev), data(sub_count),
             data(r.tex_dev), data(r.tex_info_dev), data(r.tex8_dev), data(r.lut8_dev),
             data(r.tex16_dev), data(r.lut16_dev), data(r.triangles_dev), data(r.rest_dev),
             data(vertices), data(v_prev if v_prev is not None else vertices),

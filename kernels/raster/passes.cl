@@ -6,7 +6,8 @@
  * sort_bins: one work item per tile and frame sorts its bin into drawing order (layer, then
  *   triangle), in place, as raster_tiles does (already sorted: a linear pass).
  *
- * raster_passes: one work item per pixel and frame walks its tile's sorted bin; for each triangle
+ * raster_passes: one work item per pixel and frame walks its part of its tile's sorted bin (split_bins,
+ *   below: the bins and counts it takes are split_bins' sub-bins); for each triangle
  *   covering the pixel centre (the exact fixed-point edge test of raster.h, the top-left rule
  *   included) it takes the same sample (dt_sample at u = M p + c) and
  *   - DT_PASS_LAYERS: composites it "over" the layer's own accumulator, which starts transparent:
@@ -56,6 +57,36 @@ __kernel void sort_bins(const dt_raster_params P, __global int *bins, __global c
         }
         bin[j + 1] = key;
     }
+}
+
+/* split_bins: one work item per 4x4th of a tile (DT_SUB x DT_SUB pixels, 16 a tile) and frame copies
+ * the triangles of its tile's sorted bin whose box meets it, in order, to sub[f][16 bin_offset[t] +
+ * s cap_t ..] (cap_t the tile's bin capacity) and their number to sub_count[f][16 t + s]: a pixel then
+ * walks the triangles near it only. */
+#define DT_SUB (DT_TILE_SIZE / 4)
+__kernel void split_bins(const dt_raster_params P, __global const int *bins, __global const int *bin_offset,
+                         __global const int *bin_count, __global const int4 *tri_bbox, __global int *sub,
+                         __global int *sub_count)
+{
+    const int k = get_global_id(0), f = get_global_id(1);
+    if (k >= P.tile_count * 16)
+        return;
+    const int tile = k >> 4, s = k & 15;
+    const int n = bin_count[(size_t)f * P.tile_count + tile];
+    const int cap = bin_offset[tile + 1] - bin_offset[tile];
+    __global const int *bin = bins + (size_t)f * P.bin_total + bin_offset[tile];
+    __global int *out = sub + (size_t)f * P.bin_total * 16 + (size_t)bin_offset[tile] * 16 + (size_t)s * cap;
+    const int x0 = (tile % P.tiles_x) * DT_TILE_SIZE + (s & 3) * DT_SUB, y0 = (tile / P.tiles_x) * DT_TILE_SIZE + (s >> 2) * DT_SUB;
+    const int x1 = x0 + DT_SUB - 1, y1 = y0 + DT_SUB - 1;
+    const size_t rec0 = (size_t)f * P.tri_count;
+    int m = 0;
+    for (int i = 0; i < n; ++i) {
+        const int t = bin[i];
+        const int4 box = tri_bbox[rec0 + t];
+        if (box.x <= x1 && box.z >= x0 && box.y <= y1 && box.w >= y0)
+            out[m++] = t;
+    }
+    sub_count[(size_t)f * P.tile_count * 16 + k] = m;
 }
 
 /* Add coverage a to ID id of a list of *n (id, cov) pairs. */
@@ -124,8 +155,10 @@ __kernel void raster_passes(const dt_raster_params P, __global const int8 *tri_e
     if (x >= width || y >= height)
         return;
     const int tile = (y >> DT_TILE_LOG2) * P.tiles_x + (x >> DT_TILE_LOG2);
-    const int n = bin_count[(size_t)f * P.tile_count + tile];
-    __global const int *bin = bins + (size_t)f * P.bin_total + bin_offset[tile];
+    const int sb = (((y & (DT_TILE_SIZE - 1)) / DT_SUB) << 2) + (x & (DT_TILE_SIZE - 1)) / DT_SUB;
+    const int n = bin_count[(size_t)f * P.tile_count * 16 + tile * 16 + sb];     /* split_bins' sub-bins */
+    __global const int *bin = bins + (size_t)f * P.bin_total * 16 + (size_t)bin_offset[tile] * 16
+                              + (size_t)sb * (bin_offset[tile + 1] - bin_offset[tile]);
     const size_t rec0 = (size_t)f * tri_count;
     const size_t pix = (size_t)y * width + x;
     const size_t frame_px = (size_t)width * height;
