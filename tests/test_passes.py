@@ -156,7 +156,7 @@ def test_device_crypto_accumulation_matches_merge_crypto(rt, tmp_path):
     assert ((gc > 0) == (wc > 0)).all()
 
 
-def test_sort_bins_sorts_each_tile_bin_as_numpy(rt, tmp_path):
+def test_sort_bins_and_split_bins_against_numpy(rt, tmp_path):
     """sort_bins on freshly binned triangles (before the tile stage sorts them): each tile's bin is
     np.sort of what the binner wrote."""
     from dyntex_cl.device.arrays import data
@@ -188,6 +188,26 @@ def test_sort_bins_sorts_each_tile_bin_as_numpy(rt, tmp_path):
         for t in range(ra.tile_count):
             a, n = offsets[t], counts[f, t]
             assert np.array_equal(got[f, a:a + n], np.sort(bins[f, a:a + n]))
+    # split_bins: each 4x4th of a tile gets the sorted bin's triangles whose box meets it, in order
+    sub, sub_count = pr._sub_bins(batch)
+    pr.k_split(rt.queue, (64 * -(-ra.tile_count * 16 // 64), 2), None, params, data(batch.bins),
+               data(ra.binner.offsets_dev), data(batch.bin_count), data(batch.tri_bbox), data(sub), data(sub_count))
+    sub, sub_count, box = sub.get(), sub_count.get(), batch.tri_bbox.get().reshape(2, -1, 4)
+    T, q = ra.tile_size, ra.tile_size // 4
+    split = 0
+    for f in range(2):
+        for t in range(ra.tile_count):
+            a, n, cap = offsets[t], counts[f, t], offsets[t + 1] - offsets[t]
+            tri = got[f, a:a + n]
+            for k in range(16):
+                x0 = (t % ra.tiles_x) * T + (k % 4) * q
+                y0 = (t // ra.tiles_x) * T + (k // 4) * q
+                b = box[f, tri]
+                meet = (b[:, 0] <= x0 + q - 1) & (b[:, 2] >= x0) & (b[:, 1] <= y0 + q - 1) & (b[:, 3] >= y0)
+                m = sub_count[f, 16 * t + k]
+                assert np.array_equal(sub[f, 16 * a + k * cap:16 * a + k * cap + m], tri[meet])
+                split += n - m
+    assert split > 0                                  # the sub-bins are shorter than the bins
 
 
 def test_triangle_skeletons_by_weight_majority():
