@@ -20,6 +20,7 @@ import numpy as np
 
 from .._version import __version__
 from ..pipeline import Renderer
+from .output_options import check_output_options
 from .progress import Progress
 from .rigcache import describe, finish_store, open_renderer, open_scene, prepared_rig, print_note
 from ..errors import DyntexError, InputError
@@ -185,6 +186,7 @@ def _render_here(job: RenderJob, args, progress, renderer, wrap, estimate, max_m
     rt = renderer.runtime
     if wrap is not None:
         renderer = wrap(renderer)
+    renderer.set_output(*check_output_options(args))
     created = _make_folders([p for _, p in job.todo])
     for note in renderer.motion.notes:
         progress.message(f"note: {note}")

@@ -19,6 +19,7 @@ from ..io.video import (FORMATS, REPEATABLE, Ffmpeg, composite_on_black, repeat_
                         verify_video)
 from ..io.writer import (Interrupt, check_output_path, refuse_folder, refuse_inputs, remove_stale_temps,
                          temp_name)
+from .output_options import check_output_options
 from .progress import Progress
 from .rigcache import describe, finish_store, open_renderer, print_note
 
@@ -129,6 +130,7 @@ def render_video(scene, args, *, prepared=None, cache=None, renderer=None, estim
     if renderer is None:
         renderer = open_renderer(scene, prepared, cache, estimate=estimate, max_memory=max_memory,
                                  background=True, kept=kept, keep=keep)
+    renderer.set_output(*check_output_options(args))      # --motion-blur (passes were refused: not EXR)
     check_output_path(str(out.with_suffix(".png")), create=True)   # every input checked: make the folder
     one_name = out.with_name(f"{out.stem}.one-loop{out.suffix}")
     remove_stale_temps(out)
