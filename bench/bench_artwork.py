@@ -59,7 +59,7 @@ def main():
     from scipy import ndimage
     from skimage.morphology import skeletonize
 
-    from dyntex_cl.app.overlay import draw_overlay
+    from dyntex_cl.commands.overlay import draw_overlay
     from dyntex_cl.scene.skeletonize import find_skeletons
     from dyntex_cl.scene.svgrig import read_svg_rig
 

@@ -30,7 +30,7 @@ def main():
     args = ap.parse_args()
 
     from dyntex_cl import Renderer, Runtime, load_scene, write_demo
-    from dyntex_cl.app.commands import render_command
+    from dyntex_cl.commands.render import render_command
 
     w, h = map(int, args.size.split("x"))
     tmp = Path(tempfile.mkdtemp(prefix="dyntex-bench-"))

@@ -7,7 +7,7 @@ User scenario: `dyntex demo DIR --skeletons N --size WxH` to make a benchmark or
 import statistics, time, tempfile
 from pathlib import Path
 import cv2
-from dyntex_cl.app.demo import write_demo
+from dyntex_cl.demo.painter import write_demo
 
 def med(fn, n):
     fn()                                   # warm-up

@@ -98,7 +98,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--busy-cores", type=int, default=0, help="processes kept spinning while it times [0]")
     args = ap.parse_args()
-    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.demo.painter import write_demo
 
     runtimes = usable_cpus()
     if not runtimes or runtimes[0][1].platform.name.strip() != POCL:

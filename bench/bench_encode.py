@@ -38,8 +38,8 @@ CASES = [
 
 def _job(scene_path, out_dir: Path, ext: str, options: list, frames: int):
     """The RenderJob and parsed arguments ``dyntex render`` would run for one case."""
-    from dyntex_cl.app.cli import build_parser
-    from dyntex_cl.app.commands import plan_render
+    from dyntex_cl.cli import build_parser
+    from dyntex_cl.commands.render import plan_render
     from dyntex_cl.scene.parse import load_scene
 
     args = build_parser().parse_args(["render", str(scene_path), "-o", str(out_dir / f"f.####.{ext}"),
@@ -79,8 +79,8 @@ def main():
 
     import OpenImageIO as oiio
 
-    from dyntex_cl.app.commands import render_command
-    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.commands.render import render_command
+    from dyntex_cl.demo.painter import write_demo
     from dyntex_cl.device.runtime import Runtime
     from dyntex_cl.pipeline import Renderer
     from dyntex_cl.scene.parse import load_scene

@@ -67,7 +67,7 @@ def main():
     ap.add_argument("--device", default=None)
     args = ap.parse_args()
 
-    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.demo.painter import write_demo
     from dyntex_cl.device.runtime import Runtime
     from dyntex_cl.io.video import FORMATS, LoopFormat, seam_steps
     from dyntex_cl.pipeline import Renderer

@@ -47,7 +47,7 @@ def load_baseline(rev: str):
 def ensure_demo(folder: Path, n: int, size, files: bool) -> Path:
     scene = folder / "scene.toml"
     if not scene.exists():
-        from dyntex_cl.app.demo import write_demo
+        from dyntex_cl.demo.painter import write_demo
 
         write_demo(folder, skeletons=n, size=size, skeleton_files=files)
     return scene

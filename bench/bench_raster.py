@@ -66,7 +66,7 @@ class Case:
     """One demo scene with every stage built and the poses on the device."""
 
     def __init__(self, rt, folder: Path, skeletons: int, size, frames: int):
-        from dyntex_cl.app.demo import write_demo
+        from dyntex_cl.demo.painter import write_demo
         from dyntex_cl.io.layered import load_background, read_layer
         from dyntex_cl.mesh.meshes import build_meshes
         from dyntex_cl.raster.atlas import build_atlas

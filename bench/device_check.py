@@ -85,7 +85,7 @@ def make_renderer(rt, scene, force_gpu_layout: bool):
 
 
 def demo_scene(folder: Path, skeletons: int, size):
-    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.demo.painter import write_demo
     from dyntex_cl.scene.parse import load_scene
 
     return load_scene(write_demo(folder, skeletons=skeletons, size=size, seed=1))
@@ -124,7 +124,7 @@ def time_raster(rt, scene_folder: Path, skeletons, size, frames, repeats, force_
 
 def time_batch(renderer, scene_path: Path, tmp: Path, frames: int, repeats: int, device: str) -> dict:
     """bench_batch.py's render-only and end-to-end rates, frames per second."""
-    from dyntex_cl.app.commands import render_command
+    from dyntex_cl.commands.render import render_command
 
     batch = renderer.batch_size()
     idx = np.arange(frames)

@@ -35,7 +35,7 @@ _LAZY = {
     "build_atlas": "dyntex_cl.raster.atlas",
     "Rasterizer": "dyntex_cl.raster.rasterizer",
     "read_layer": "dyntex_cl.io.layered",
-    "write_demo": "dyntex_cl.app.demo",
+    "write_demo": "dyntex_cl.demo.painter",
 }
 
 __all__ = ["__version__", "DyntexError", "InputError", "DeviceError", "Scene", "load_scene", "parse_scene",

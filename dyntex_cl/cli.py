@@ -1,4 +1,8 @@
-"""The ``dyntex`` command line (CONTRACT.md, "Commands"). It only wires stages together.
+"""The ``dyntex`` command line (CONTRACT.md, "Commands"): argparse and dispatch, nothing else.
+
+Each ``cmd_X`` hands its parsed arguments to the room that does the work, imported on first use
+(``commands/``, ``preview/``, ``export/``, ``farm/``, ``demo/``; docs/DESIGN.md, "The house"), so
+``dyntex render --server`` forwards a job before NumPy or OpenCL is loaded.
 
 Exit status: 0 done; 2 bad input (scene, paths, options) with a message naming
 the file, the key and what is wrong, and nothing written; 1 any other failure.
@@ -9,12 +13,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 import traceback
 from pathlib import Path
 
-from .._version import __version__
-from ..errors import DyntexError, InputError
+from ._version import __version__
+from .errors import DyntexError, InputError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -37,7 +40,7 @@ def memory_opt(sp):    # budgets checked before any work (dyntex_cl/budget.py)
                     "the device (default: half the physical memory; the device's memory)")
 
 
-def cache_opt(sp):     # prepared rigs kept, keyed by content (app/rigcache.py)
+def cache_opt(sp):     # prepared rigs kept, keyed by content (store/rigcache.py)
     sp.add_argument("--cache", metavar="DIR", help="prepared-rig store (default: DYNTEX_CACHE, else the "
                     "user cache folder); shared farm storage is fine")
     sp.add_argument("--no-cache", action="store_true", help="neither read nor write the prepared-rig store")
@@ -166,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("devices", help="list OpenCL platforms and devices and which one is used")
     device_opt(v)
-    from .preview import add_parser as preview_parser
+    from .preview.command import add_parser as preview_parser
 
     preview_parser(sub)
     return p
@@ -175,124 +178,37 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------
 
 def _demo_scene_path(quiet: bool) -> Path:
-    """The built-in demo (1280x720), generated once into the user's cache folder."""
-    from . import demo
+    from .demo.cache import demo_scene_path
 
-    import hashlib
-
-    root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dyntex-cl"
-    # Keyed by the painter's source too, so a changed demo is never served stale from the cache.
-    src = hashlib.sha256(Path(demo.__file__).read_bytes()).hexdigest()[:12]
-    folder = root / f"demo-{__version__}-{src}-1280x720-n{demo.DEMO_DEFAULT_SKELETONS}-s1"
-    scene = folder / "scene.toml"
-    if scene.is_file():
-        return scene
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = root / f".{folder.name}.partial-{os.getpid()}"
-    if not quiet:
-        print(f"writing the built-in demo scene to {folder}", flush=True)
-    try:
-        demo.write_demo(tmp, skeletons=demo.DEMO_DEFAULT_SKELETONS, size=(1280, 720), seed=1)
-    except BaseException:
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)   # a failed write leaves no half-made demo folder
-        raise
-    try:
-        os.replace(tmp, folder)
-    except OSError:
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)  # another process made it first
-    return scene
+    return demo_scene_path(quiet)
 
 
 def cmd_check(args) -> int:
-    from ..scene.parse import depth_order, load_scene
+    from .commands.check import check_command
 
-    scene = load_scene(args.scene)
-    F = scene.loop_frames
-    print(f"scene     {scene.path}")
-    print(f"frame     {scene.width}x{scene.height} px, {scene.fps:g} fps")
-    print(f"loop      {scene.period_s:g} s = {F} frames (0-{F - 1}); frame F shows frame 0")
-    bg = scene.background
-    print(f"background {bg if isinstance(bg, Path) else 'linear RGBA premultiplied ' + str(tuple(round(c, 4) for c in bg))}")
-    w = scene.wind
-    print(f"wind      speed {w.speed_px_s:g} px/s towards {w.direction_deg:g} deg, turbulence {w.turbulence:g}, "
-          f"gusts {w.gust_size_px:g} px, strength {w.strength:g}")
-    print(f"layers    {len(scene.layers)}")
-    for i, layer in enumerate(scene.layers):
-        sub = f"#{layer.subimage}" if layer.subimage is not None else ""
-        src = f" from {layer.skeleton_file.name}" if layer.skeleton_file is not None else ""
-        print(f"  [{i}] {layer.name}: {layer.image.name}{sub} {layer.width}x{layer.height} at "
-              f"({layer.offset[0]:g}, {layer.offset[1]:g}), {len(layer.skeletons)} skeletons{src}")
-    from ..io.layered import read_layer_texels
-    from ..raster.atlas import texel_report
-
-    reads = [read_layer_texels(layer.image, layer.subimage) for layer in scene.layers]
-    print(f"texels    {texel_report(reads)}")
-    sk = scene.skeletons
-    levels = depth_order(scene)
-    print(f"skeletons {len(sk)} ({sum(s.modes for s in sk)} modes; {len(levels)} level(s) of parents)")
-    if sk:
-        fr = [s.freq_hz for s in sk]
-        print(f"  frequency {min(fr):g}-{max(fr):g} Hz, amplitude {min(s.amplitude_px for s in sk):g}-"
-              f"{max(s.amplitude_px for s in sk):g} px, damping time {min(s.damping_time_s for s in sk):g}-"
-              f"{max(s.damping_time_s for s in sk):g} s")
-    from ..budget import budgets, check, estimate, gib
-    from ..dynamics.plan import check_plan
-    from ..io.layered import texture_boxes
-
-    check_plan(scene)                    # the periodic solution exists for every mode
-    est = estimate(scene, texels=texture_boxes(scene))
-    host_budget, _ = budgets(args.max_memory)
-    print(f"device memory (estimate) {est.device / 2**20:.0f} MiB")
-    print(f"budget    host {gib(host_budget)}; loop {est.loop_frames:,} frames x {est.substeps} substeps, "
-          f"{est.harmonics:,} wind harmonics, {est.texels:,} texels after cropping")
-    for line in est.lines():
-        print(line)
-    check(est, args.max_memory)
-    print("valid")
-    return 0
+    return check_command(args)
 
 
 def cmd_devices(args) -> int:
-    """Every device, usable or not (and why), the chosen one marked; exit 1 with the fix when none is."""
-    from ..device.runtime import describe_devices
+    from .commands.check import devices_command
 
-    text, problem = describe_devices(args.device)
-    print(text)
-    if problem is not None:
-        sys.stdout.flush()
-        raise problem
-    return 0
+    return devices_command(args)
 
 
 def cmd_demo(args) -> int:
-    from . import demo
+    from .demo.command import demo_command
 
-    n = args.skeletons if args.skeletons is not None else demo.DEMO_DEFAULT_SKELETONS
-    out = Path(args.dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        # a demo over an artist's scene would replace its images without asking
-        raise InputError(f"{out}: the folder is not empty; use --force to write the demo into it "
-                         "(files of the same names are replaced)")
-    t0 = time.perf_counter()
-    scene = demo.write_demo(out, skeletons=n, size=args.size, seed=args.seed)
-    print(f"wrote {scene} ({n} skeletons, {args.size[0]}x{args.size[1]}) in {time.perf_counter() - t0:.1f} s")
-    return 0
+    return demo_command(args)
 
 
 def cmd_render(args) -> int:
-    from .commands import render_command
+    from .commands.render import render_command
 
     scene_path = args.scene if args.scene is not None else _demo_scene_path(args.quiet)
     if args.overlay:
         # the same render, with the rig drawn over each frame on the host
-        from ..io.frames import VIDEO_FORMATS
-        from .overlay import OverlayRenderer
+        from .io.frames import VIDEO_FORMATS
+        from .commands.overlay import OverlayRenderer
 
         if args.dask:
             raise InputError("--overlay: renders on this machine only; drop --dask")
@@ -303,66 +219,48 @@ def cmd_render(args) -> int:
 
 
 def cmd_skeletonize(args) -> int:
-    from ..scene.parse import load_scene
-    from ..scene.skeletonize import svg_layers, write_scene
-    from ..scene.svgrig import write_svg_rig
+    from .commands.skeletonize import skeletonize_command
 
-    scene = load_scene(args.scene)
-    out = Path(args.output) if args.output else scene.path.with_name(f"{scene.path.stem}.rig.toml")
-    targets = [out] + ([Path(args.svg)] if args.svg else [])
-    from ..io.writer import refuse_folder, refuse_inputs
-
-    for path, option in zip(targets, ("-o", "--svg")):
-        refuse_folder(option, path)
-    # never over the scene, its images or its SVG rig, even with --force
-    refuse_inputs(scene, list(zip(("-o", "--svg"), targets)))
-    for path in targets:
-        if path.exists() and not args.force:
-            raise InputError(f"{path}: exists; pass --force to overwrite it")
-        if not path.parent.is_dir():
-            raise InputError(f"{path}: the folder {path.parent} does not exist")
-    write_scene(scene, out)
-    if args.svg:
-        write_svg_rig(args.svg, (scene.width, scene.height), svg_layers(scene))
-    per_layer = ", ".join(f"{layer.name} {len(layer.skeletons)}" for layer in scene.layers)
-    print(f"wrote {out}: {len(scene.skeletons)} skeletons ({per_layer})" + (f"; and {args.svg}" if args.svg else ""))
-    return 0
+    return skeletonize_command(args)
 
 
 def cmd_simulate(args) -> int:
-    from .commands import simulate_command
+    from .commands.render import simulate_command
 
     return simulate_command(args)
 
 
 def cmd_export(args) -> int:
-    from .gltf_export import export_command
+    from .export.gltf import export_command
 
     return export_command(args)
 
 
 def cmd_prepare(args) -> int:
-    from .commands import prepare_command
+    from .commands.render import prepare_command
 
     return prepare_command(args)
 
 
 def cmd_cache(args) -> int:
-    from .commands import cache_command
+    from .commands.render import cache_command
 
     return cache_command(args)
 
 
 def cmd_serve(args) -> int:
-    from . import server
+    from .farm import server
 
     if args.stop:
         return server.stop(args.socket)
     if not args.idle_timeout > 0:
         raise InputError(f"--idle-timeout: got {args.idle_timeout:g}; expected seconds > 0")
     server.check_socket_path(args.socket)
+    from .commands import render
+
     global IN_SERVER
     IN_SERVER = True                 # its jobs run here, never handed to a server again
+    render.RENDERER_CACHE = {}       # and keep their device stages (at most render.KEEP_RENDERERS rigs)
     if args.detach:
         return server.start_detached(args.socket, idle_timeout=args.idle_timeout, run=main)
     print(f"dyntex server on {args.socket} (pid {os.getpid()}); Ctrl-C or 'dyntex serve --socket "
@@ -371,7 +269,7 @@ def cmd_serve(args) -> int:
 
 
 def cmd_preview(args) -> int:
-    from .preview import preview_command
+    from .preview.command import preview_command
 
     return preview_command(args, demo_path=lambda: _demo_scene_path(True))
 
@@ -386,7 +284,7 @@ IN_SERVER = False       # set by dyntex serve, whose jobs must not be handed to 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["render"] and not IN_SERVER:
-        from .client import forward, server_path
+        from .farm.client import forward, server_path
 
         path = server_path(argv)
         if path is not None:
@@ -402,7 +300,7 @@ def main(argv=None) -> int:
         if getattr(args, "verbose", False):
             os.environ["DYNTEX_VERBOSE"] = "1"     # read by the device layer (and the processes it starts)
         if args.command in ("render", "demo"):
-            from ..io.images import date_time_attribute
+            from .io.images import date_time_attribute
 
             date_time_attribute()   # a malformed SOURCE_DATE_EPOCH: exit 2 before libraries trip on it
         status = COMMANDS[args.command](args) or 0

@@ -1,7 +1,7 @@
 """The pipeline: the stages in order, scene -> rig -> dynamics -> pose -> skin -> raster.
 
 :class:`Renderer` builds every stage of one scene on one device once, then turns absolute frame
-numbers into pixels. No argument parsing and no files written here: the commands in ``app/`` do that.
+numbers into pixels. No argument parsing and no files written here: the commands (``cli.py``, ``commands/`` and the rooms beside it) do that.
 
 Examples
 --------

@@ -197,7 +197,7 @@ def test_a_dask_worker_builds_again_when_a_file_the_scene_reads_changes(tmp_path
     """The worker keeps its renderer while the scene's inputs stay as they were; a layer image repainted
     beside an untouched scene file gives a new renderer and the new picture, not the cached rig's."""
     from conftest import paint_bar
-    from dyntex_cl.app import farm
+    from dyntex_cl.farm import dask as farm
     from dyntex_cl.io.writer import write_image
 
     scene = write_tiny_scene(tmp_path / "s")

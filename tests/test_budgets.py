@@ -10,7 +10,7 @@ from dyntex_cl import budget
 from dyntex_cl.errors import InputError
 from dyntex_cl.io.writer import write_image
 from dyntex_cl.io.layered import texture_boxes
-from dyntex_cl.app.commands import estimate_device_memory
+from dyntex_cl.commands.render import estimate_device_memory
 from dyntex_cl.scene.parse import load_scene
 
 from conftest import paint_bar, run_cli, write_tiny_scene

@@ -1,4 +1,4 @@
-"""The procedural demo scene (dyntex_cl.app.demo): what it writes must be a scene the method can animate.
+"""The procedural demo scene (dyntex_cl.demo.painter): what it writes must be a scene the method can animate.
 
 Pixel convention: pixel (i, j) covers [i, i+1) x [j, j+1), so a point lies on
 the pixel ``floor(point)``.
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from skimage.measure import label
 
-from dyntex_cl.app.demo import (DEMO_DEFAULT_SIZE, DEMO_DEFAULT_SKELETONS, FPS, MAX_SKELETONS, MIN_SKELETONS,
+from dyntex_cl.demo.painter import (DEMO_DEFAULT_SIZE, DEMO_DEFAULT_SKELETONS, FPS, MAX_SKELETONS, MIN_SKELETONS,
                             max_skeletons, write_demo)
 from dyntex_cl.errors import InputError
 from dyntex_cl.io.images import read_image

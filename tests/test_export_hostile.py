@@ -59,7 +59,7 @@ def test_re_exporting_replaces_the_gltf_set_as_a_set(tiny_scene, tmp_path):
 
 
 def _sets(tmp_path: Path):
-    from dyntex_cl.app.gltf_export import _replace_set
+    from dyntex_cl.export.gltf import _replace_set
 
     out = tmp_path / "loop.gltf"
     side = tmp_path / "loop.bin"

@@ -18,7 +18,7 @@ from conftest import run_cli
 @pytest.fixture(scope="module")
 def loop_scene(tmp_path_factory):
     """A small demo scene without a background (transparent), 1 s at 30 fps, and its lossless frames."""
-    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.demo.painter import write_demo
     from dyntex_cl.device.runtime import Runtime
     from dyntex_cl.pipeline import Renderer
     from dyntex_cl.scene.parse import load_scene
@@ -134,7 +134,7 @@ def test_duration_rounds_to_whole_loops(loop_scene, tmp_path):
 
 
 def test_duration_units():
-    from dyntex_cl.app.loopfile import parse_duration
+    from dyntex_cl.commands.loopfile import parse_duration
     from dyntex_cl.errors import InputError
 
     assert parse_duration("90") == 90 and parse_duration("90s") == 90

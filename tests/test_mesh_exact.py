@@ -155,7 +155,7 @@ def test_sprites_of_points_on_texel_grid_is_the_tree_answer():
 
 def test_build_meshes_two_passes_equal_one_layer_at_a_time(tmp_path):
     """build_meshes (k-d trees on a second thread, one bisection for all layers) = build_layer_mesh per layer."""
-    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.demo.painter import write_demo
     from dyntex_cl.io.layered import read_layer
     from dyntex_cl.scene.parse import load_scene
     from dyntex_cl.scene.rig import build_rig

@@ -8,7 +8,7 @@ import pytest
 
 from dyntex_cl.errors import DyntexError, InputError
 from dyntex_cl.io.images import encode_for_file, read_image
-from dyntex_cl.app.progress import Progress
+from dyntex_cl.commands.progress import Progress
 from dyntex_cl.io.writer import (FrameWriter, check_output_path, stale_temps, temp_name,
                               write_frame_file)
 

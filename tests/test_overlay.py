@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from dyntex_cl.io.images import read_image, srgb_to_linear
-from dyntex_cl.app.overlay import (DEPTH_RGB, MESH_ALPHA, MESH_RGB, ROOT_RGB, draw_overlay, mesh_edges,
+from dyntex_cl.commands.overlay import (DEPTH_RGB, MESH_ALPHA, MESH_RGB, ROOT_RGB, draw_overlay, mesh_edges,
                                skeleton_depths)
 
 from conftest import run_cli

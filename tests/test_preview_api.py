@@ -129,7 +129,7 @@ def test_malformed_requests_leave_the_server_up(served):
 def test_a_flood_of_connections_is_answered_busy_and_the_server_goes_on(served):
     import time
 
-    from dyntex_cl.app.preview_http import MAX_CONNECTIONS
+    from dyntex_cl.preview.http import MAX_CONNECTIONS
 
     def answer_within(status, seconds=30.0):
         """The first answer with ``status``, asked again until a deadline (no sleep that guesses how long
@@ -208,7 +208,7 @@ def test_save_refused_when_the_file_changed(served):
 
 
 def test_rewrite_keeps_the_file_but_changed_values():
-    from dyntex_cl.app.preview_toml import rewrite
+    from dyntex_cl.preview.tomledit import rewrite
 
     text = ('# top\n[scene]\nfps = 30   # rate\nperiod = 8.0\n\n[[layers]]\nname = "a"\n\n[[layers.skeletons]]\n'
             'points = [[1, 2], [3, 4]]\nfrequency = 1.0  # slow\n\n[[layers.skeletons]]\nname = "b"\n'

@@ -8,8 +8,8 @@ import threading
 import numpy as np
 import pytest
 
-from dyntex_cl.app import preview_frames
-from dyntex_cl.app.preview_frames import FrameCache
+from dyntex_cl.preview import frames as preview_frames
+from dyntex_cl.preview.frames import FrameCache
 
 
 class Engine:

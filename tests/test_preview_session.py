@@ -8,7 +8,7 @@ import math
 import pytest
 
 from conftest import write_tiny_scene
-from dyntex_cl.app.preview_session import PatchError, SceneSession, _copy_for
+from dyntex_cl.preview.session import PatchError, SceneSession, _copy_for
 
 
 @pytest.fixture(scope="module")

@@ -449,7 +449,7 @@ def test_unknown_compression_exit_2_listing_accepted(tiny_scene, tmp_path, opt, 
 
 def test_failed_skeletonize_and_report_leave_no_partials(tiny_scene, tmp_path, monkeypatch):
     from dyntex_cl.io import writer as output
-    from dyntex_cl.app.commands import _write_json_atomic
+    from dyntex_cl.commands.render import _write_json_atomic
     from dyntex_cl.scene.parse import load_scene
     from dyntex_cl.scene.skeletonize import write_scene
 

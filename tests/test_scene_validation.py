@@ -381,13 +381,13 @@ def test_images_are_not_opened_when_not_asked(folder):
 
 def _has_check_command() -> bool:
     try:
-        from dyntex_cl.app import cli
+        from dyntex_cl import cli
     except ImportError:
         return False
     return "check" in getattr(cli, "COMMANDS", {})
 
 
-needs_check = pytest.mark.skipif(not _has_check_command(), reason="dyntex_cl.app.cli has no 'check' command yet")
+needs_check = pytest.mark.skipif(not _has_check_command(), reason="dyntex_cl.cli has no 'check' command yet")
 
 
 @needs_check
@@ -490,7 +490,7 @@ def test_the_store_refuses_a_wind_the_parser_refuses(prepared_tiny, folder, fiel
     store once took, the parser never) is off the rules for both."""
     import dataclasses
 
-    from dyntex_cl.app.rigcache import check_loaded
+    from dyntex_cl.store.rigcache import check_loaded
     from dyntex_cl.io.prepared import CorruptEntry
 
     path, good = prepared_tiny

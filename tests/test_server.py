@@ -87,7 +87,7 @@ def test_stop_removes_the_socket_and_a_second_server_is_refused(tmp_path, server
 
 
 def test_the_command_line_imports_nothing_heavy_before_it_knows_it_needs_to():
-    code = ("import sys, dyntex_cl.app.cli, dyntex_cl.app.client; "
+    code = ("import sys, dyntex_cl.cli, dyntex_cl.farm.client; "
             "print(sorted(m for m in ('numpy', 'pyopencl', 'OpenImageIO') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=str(Path(__file__).parents[1])))

@@ -20,7 +20,7 @@ pytest.importorskip("pyopencl")
 def device_env() -> dict:
     """The device variables of this process (the suite pins its device): a job that sets them
     otherwise than the server goes back to its client, so jobs sent by hand carry them too."""
-    from dyntex_cl.app.client import DEVICE_ENV
+    from dyntex_cl.farm.client import DEVICE_ENV
 
     return {k: os.environ[k] for k in DEVICE_ENV if k in os.environ}
 
@@ -116,7 +116,7 @@ def test_a_silent_client_delays_nobody(tiny_scene, tmp_path, server):
 
 
 def test_a_silent_client_is_refused_after_the_first_line_limit(server):
-    from dyntex_cl.app.server import FIRST_LINE_S
+    from dyntex_cl.farm.server import FIRST_LINE_S
 
     with connect(server) as s:
         s.settimeout(FIRST_LINE_S + 30)
@@ -223,7 +223,7 @@ def test_many_idle_connections_do_not_stop_the_server(tiny_scene, tmp_path, serv
 def test_a_flood_of_silent_clients_sends_the_next_job_back_to_its_client(tiny_scene, tmp_path, server):
     """Past MAX_READING connections still sending their request line, a new one is told at once to
     render itself ("fallback"), which it does; once they are gone the server takes jobs again."""
-    from dyntex_cl.app.server import MAX_READING
+    from dyntex_cl.farm.server import MAX_READING
 
     silent = [connect(server) for _ in range(MAX_READING)]
     try:

@@ -86,7 +86,7 @@ def test_tiny_scene_from_a_skeleton_file_is_the_toml_scene(tmp_path):
 
 
 def test_demo_with_skeleton_files_is_the_demo_in_toml(tmp_path):
-    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.demo.painter import write_demo
 
     toml = write_demo(tmp_path / "t", skeletons=60, size=(320, 180), seed=5, skeleton_files=False)
     side = write_demo(tmp_path / "s", skeletons=60, size=(320, 180), seed=5, skeleton_files=True)
@@ -104,7 +104,7 @@ def test_demo_with_skeleton_files_is_the_demo_in_toml(tmp_path):
 
 
 def test_demo_writes_skeleton_files_past_the_threshold(tmp_path, monkeypatch):
-    from dyntex_cl.app import demo
+    from dyntex_cl.demo import painter as demo
 
     assert demo.SKELETON_FILE_ABOVE == 2000
     small = demo.write_demo(tmp_path / "a", skeletons=40, size=(320, 180))
@@ -429,7 +429,7 @@ def test_a_layered_files_layer_takes_a_skeleton_file_by_name(tmp_path):
 
 
 def test_the_run_reports_scene_hash_covers_the_skeleton_file(tmp_path):
-    from dyntex_cl.app.commands import scene_hash
+    from dyntex_cl.commands.render import scene_hash
 
     side = _side_scene(tmp_path)
     before = scene_hash(load_scene(side))

@@ -272,7 +272,7 @@ def test_foreign_names_in_the_store_are_left_alone_by_prune(world, tmp_path):
 
 
 def test_a_failed_removal_is_exit_1_with_the_path(tmp_path, monkeypatch, capsys):
-    from dyntex_cl.app import cli
+    from dyntex_cl import cli
     from dyntex_cl.io import prepared
 
     store = prepared.RigStore(tmp_path / "s")
@@ -311,7 +311,7 @@ def test_the_log_says_what_happened_to_the_rig(world, tmp_path, monkeypatch, cap
 
     import numpy as np
 
-    from dyntex_cl.app import cli
+    from dyntex_cl import cli
     from dyntex_cl.io import prepared
 
     scene, reference = world

@@ -19,7 +19,7 @@ from ..io.video import (FORMATS, REPEATABLE, Ffmpeg, composite_on_black, repeat_
 from ..io.writer import (Interrupt, check_output_path, refuse_folder, refuse_inputs, remove_stale_temps,
                          temp_name)
 from .progress import Progress
-from .rigcache import describe, finish_store, open_renderer, print_note
+from ..store.rigcache import describe, finish_store, open_renderer, print_note
 
 MAX_LOOP_FILE_FRAMES = 2**31 - 1            # frames of one file: what containers' counters hold
 _UNITS = {"": 1.0, "s": 1.0, "m": 60.0, "min": 60.0, "h": 3600.0}
@@ -110,8 +110,8 @@ def render_video(scene, args, *, prepared=None, cache=None, renderer=None, estim
                  kept: dict | None = None, keep: int = 2) -> int:
     """Render frames 0..F-1 of ``scene`` into the loop file ``args.output`` (repeated ``--loops`` times).
 
-    ``prepared`` and ``cache`` are what :func:`~dyntex_cl.app.rigcache.open_scene` gave: the renderer is
-    opened as a frame render's is (:func:`~dyntex_cl.app.rigcache.open_renderer`: the stored rig, or one
+    ``prepared`` and ``cache`` are what :func:`~dyntex_cl.store.rigcache.open_scene` gave: the renderer is
+    opened as a frame render's is (:func:`~dyntex_cl.store.rigcache.open_renderer`: the stored rig, or one
     built and stored), unless ``renderer`` is given (stages already built for the scene).
     """
     import imageio_ffmpeg

@@ -21,7 +21,7 @@ import numpy as np
 from .._version import __version__
 from ..pipeline import Renderer
 from .progress import Progress
-from .rigcache import describe, finish_store, open_renderer, open_scene, prepared_rig, print_note
+from ..store.rigcache import describe, finish_store, open_renderer, open_scene, prepared_rig, print_note
 from ..errors import DyntexError, InputError
 from ..raster.encode import encoding_for
 from ..io.frames import VIDEO_FORMATS, check_pattern, expand_pattern, parse_frames
@@ -95,7 +95,7 @@ def plan_render(scene: Scene, args) -> RenderJob:
     check_output_path(pattern)
     dask_address = getattr(args, "dask", None)
     if dask_address:
-        from .farm import check_dask_address
+        from ..farm.dask import check_dask_address
 
         check_dask_address(dask_address)
         if args.chunk < 1:
@@ -231,7 +231,7 @@ def _render_on_dask(job: RenderJob, args, progress, prepared, cache) -> RenderRe
     The prepared rig is made once, here, into the store the workers read (``--cache`` on shared
     storage); a worker with another device, or with no access to the store, prepares its own.
     """
-    from .farm import render_on_dask
+    from ..farm.dask import render_on_dask
 
     if cache is not None and cache.store is not None:
         prepared_rig(job.scene, prepared, cache)
@@ -385,7 +385,7 @@ def cache_command(args) -> int:
     """``dyntex cache prune`` / ``dyntex cache info``."""
     from ..budget import parse_size
     from ..io.prepared import RigStore
-    from .rigcache import cache_root, max_bytes
+    from ..store.rigcache import cache_root, max_bytes
 
     from ..device.runtime import binary_store_usage, prune_binaries
 

@@ -34,7 +34,7 @@ pixel wide.
 
 Examples
 --------
->>> from dyntex_cl.app.demo import write_demo
+>>> from dyntex_cl.demo.painter import write_demo
 >>> path = write_demo("/tmp/dyntex-demo")                      # doctest: +SKIP
 >>> from dyntex_cl.scene.parse import load_scene
 >>> len(load_scene(path).skeletons)                            # doctest: +SKIP

@@ -530,7 +530,7 @@ def export_command(args) -> int:
     from ..io.layered import read_layer
     from ..mesh.skin import Skinner
     from ..budget import check
-    from .rigcache import open_scene, prepared_rig, print_note
+    from ..store.rigcache import open_scene, prepared_rig, print_note
 
     t0 = time.perf_counter()
     out = Path(args.output)

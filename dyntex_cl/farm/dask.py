@@ -46,7 +46,7 @@ def _renderer_for(scene_path: str, device: str | None, cache_dir: str | None = N
 
     from ..io.writer import scene_inputs
     from ..scene.parse import scene_file_of
-    from .rigcache import open_renderer, open_scene
+    from ..store.rigcache import open_renderer, open_scene
 
     key = (scene_path, device, cache_dir)
     with _worker_lock:

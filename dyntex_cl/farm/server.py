@@ -5,7 +5,7 @@ the OpenCL platform, the kernels and the device upload of the prepared rig befor
 (0.4-0.5 s on the CPU machine of the README, against ~30 ms a frame). A session's tasks run on one
 node one after the other, so the OpenJD template starts one server per session (a step environment),
 and every task's ``dyntex render ... --server SOCKET`` hands its command line to it
-(:mod:`dyntex_cl.app.client`): the server runs exactly that render in its warm process, with the
+(:mod:`dyntex_cl.farm.client`): the server runs exactly that render in its warm process, with the
 task's working folder and environment, and relays its output and exit status. The files are those a
 local render writes, bit for bit; a task that finds no server renders itself.
 
@@ -15,7 +15,7 @@ silent, slow or malformed client delays no one. Renders run one job at a time, i
 render sets the process's folder, environment, output streams and signal handlers, and the device
 and its caches are not shared between threads); a client that goes away or is cancelled stops its
 job between frames, as a signal would, and any other line it sends is ignored. Device stages are kept per
-prepared rig (at most ``commands.KEEP_RENDERERS``), so a scene's second chunk starts at its first
+prepared rig (at most ``commands.render.KEEP_RENDERERS``), so a scene's second chunk starts at its first
 frame. The socket is a Unix socket made private to the user (0600 in a folder of its own choosing);
 the server leaves after ``--idle-timeout`` seconds without a job, on ``dyntex serve --stop`` and on SIGTERM.
 """
@@ -369,18 +369,17 @@ def serve(path: str, *, idle_timeout: float, run, ready=None) -> int:
     """Listen at ``path`` and run render jobs until stopped, idle for ``idle_timeout`` s, or SIGTERM.
 
     ``run(argv)`` runs one command line and returns its exit status: the ``dyntex`` command's own
-    ``main``, told (``cli.IN_SERVER``) not to hand the job to a server again. Connections are read
+    ``main``, told (``cli.IN_SERVER``) not to hand the job to a server again, which also turns on the
+    render command's kept device stages (``commands.render.RENDERER_CACHE``). Connections are read
     on their own threads; renders run one at a time, here, in the main thread.
     """
     from ..device.runtime import Runtime
     from ..io.writer import signal_received
-    from . import commands
 
     check_socket_path(path)
     Runtime.get()                                 # the platform and device, before the first job
     sock, ident = _bind(path)
     stopping, jobs, closing = [], queue.Queue(), threading.Event()
-    commands.RENDERER_CACHE = {}
     old_term = signal.signal(signal.SIGTERM, lambda s, f: stopping.append(s))
     sock.settimeout(1.0)
     acceptor = threading.Thread(target=_accept, args=(sock, jobs, closing), name="dyntex-serve-accept", daemon=True)

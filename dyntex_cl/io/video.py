@@ -33,7 +33,7 @@ A long file (``--duration``, ``--loops``) is the one loop encoded once and
 repeated into the container by ffmpeg's stream copy: every frame is a keyframe,
 so every repeat decodes exactly as the first.
 
-This module is the encoder only; ``app/loopfile.py`` drives a render into it.
+This module is the encoder only; ``commands/loopfile.py`` drives a render into it.
 """
 
 from __future__ import annotations

@@ -48,10 +48,10 @@ def start(scene_path, *, host: str = "127.0.0.1", port: int = 0, device=None, re
     """Load the scene, build the engine, bind the server; returns (server, app, url). Not yet serving."""
     from ..device.runtime import Runtime
     from ..scene.parse import load_scene
-    from .preview_engine import Engine
-    from .preview_frames import FrameCache
-    from .preview_http import Preview, make_server
-    from .preview_session import SceneSession
+    from .engine import Engine
+    from .frames import FrameCache
+    from .http import Preview, make_server
+    from .session import SceneSession
 
     if not 0 <= port <= 65535:
         raise InputError(f"--port: got {port}; expected 0 (a free port) to 65535")

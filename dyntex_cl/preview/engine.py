@@ -195,7 +195,7 @@ class Engine:
     def render_at(self, frames, revision: int) -> tuple:
         """(sRGB 8-bit straight RGBA frames, posed points (F, P, 2)) of absolute ``frames`` of edit
         ``revision``; :class:`StaleRevision` when the scene is another revision by now."""
-        from .preview_frames import StaleRevision
+        from .frames import StaleRevision
 
         with self.lock:
             if revision != self.revision:

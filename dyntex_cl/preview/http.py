@@ -19,8 +19,8 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from urllib.parse import parse_qs, urlsplit
 
-from .preview_frames import StaleRevision
-from .preview_session import PatchError
+from .frames import StaleRevision
+from .session import PatchError
 
 MAX_BODY = 1 << 20
 DRAIN_BODY = 16 << 20     # a refused body up to this size is read (and dropped) before the answer
@@ -33,8 +33,8 @@ PAGE = ("index.html", "text/html; charset=utf-8")
 
 
 def page_files() -> dict:
-    """File name -> bytes of the page (package data ``dyntex_cl/app/preview_page``)."""
-    root = resources.files("dyntex_cl.app").joinpath("preview_page")
+    """File name -> bytes of the page (package data ``dyntex_cl/preview/page``)."""
+    root = resources.files("dyntex_cl.preview").joinpath("page")
     return {name: root.joinpath(name).read_bytes() for name, _ in list(STATIC.values()) + [PAGE]}
 
 

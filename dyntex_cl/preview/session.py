@@ -358,7 +358,7 @@ class SceneSession:
         if hashlib.sha256(disk).hexdigest() != self.disk_sha:
             raise PatchError(f"{self.path}: the file changed on disk since the preview loaded or saved it; "
                              "nothing written (restart the preview to edit the new file)", "", 409)
-        from .preview_toml import rewrite
+        from .tomledit import rewrite
 
         text = rewrite(self.base_text, self.saved, self.doc)
         if tomllib.loads(text) != self.doc:          # the rewrite holds exactly the edited values

@@ -1,11 +1,11 @@
 """Writing scene files: the one TOML writer of the scene files dyntex-cl makes (tomli-w).
 
-``dyntex demo`` (:mod:`dyntex_cl.app.demo`), ``dyntex skeletonize``
+``dyntex demo`` (:mod:`dyntex_cl.demo.painter`), ``dyntex skeletonize``
 (:func:`dyntex_cl.scene.skeletonize.write_scene`) and the preview's validation of an edited document
-(:mod:`dyntex_cl.app.preview_session`) write their TOML here. tomli-w writes a document's values in
+(:mod:`dyntex_cl.preview.session`) write their TOML here. tomli-w writes a document's values in
 the shortest form that reads back to the same values, in the document's key order, and nothing else
 (the same text for the same document). The preview's Save is not a writer of new files: it edits the
-scene file in place with tomlkit (:mod:`dyntex_cl.app.preview_toml`), keeping its comments and layout.
+scene file in place with tomlkit (:mod:`dyntex_cl.preview.tomledit`), keeping its comments and layout.
 """
 
 from __future__ import annotations
