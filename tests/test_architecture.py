@@ -12,7 +12,10 @@ PACKAGE = Path(__file__).resolve().parent.parent / "dyntex_cl"
 MAX_FUNCTION_LINES = 100
 MAX_CLASS_LINES = 300
 # A stage may import the stages before it, never those after (docs/DESIGN.md). Shared utilities
-# (errors, color, geometry, _version) and io/ (files in and out) sit below every stage.
+# (errors, color, geometry, _version) and io/ (files in and out) sit below every stage. Above the
+# stages, the application's rooms (docs/DESIGN.md, "The house"): the store and the demo, which the
+# others build on; the farm, the export and the preview; the commands (which hand chunks to the farm);
+# and on top the command line, which only parses and dispatches.
 LAYERS = [
     {"_version", "errors", "color", "geometry"},
     {"device", "io"},
@@ -22,8 +25,12 @@ LAYERS = [
     {"mesh"},
     {"raster"},
     {"budget", "pipeline"},
-    {"app"},
+    {"store", "demo"},
+    {"farm", "export", "preview"},
+    {"commands"},
+    {"cli"},
 ]
+ROOMS = {"store", "demo", "farm", "export", "preview", "commands", "cli"}
 
 
 def modules() -> dict:
@@ -110,6 +117,129 @@ def test_stages_import_only_the_stages_before_them():
                 bad.append(f"{name} imports {dep}")
     assert not bad, "\n".join(sorted(bad))
 
+
+def test_rooms_of_one_layer_do_not_import_each_other():
+    """The farm, the export and the preview know nothing of each other (nor the store of the demo):
+    what two of them share belongs in a room or a stage below both."""
+    bad = []
+    for name, deps in graph().items():
+        for dep in deps:
+            a, b = package_of(name), package_of(dep)
+            if a != b and a in ROOMS and b in ROOMS and layer_of(name) == layer_of(dep):
+                bad.append(f"{name} imports {dep}")
+    assert not bad, "\n".join(sorted(bad))
+
+
+def package_of(module: str) -> str:
+    """The package a module belongs to: ``dyntex_cl.X...`` -> X (a top-level module is its own)."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def _imported_from(name: str, path: Path) -> dict:
+    """Local name -> the package it was imported from, for the names a module imports from dyntex_cl."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = {}
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                mod = ".".join(base[: len(base) - (node.level - 1)] + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            if mod.startswith("dyntex_cl"):
+                for alias in node.names:
+                    full = f"{mod}.{alias.name}"
+                    out[alias.asname or alias.name] = package_of(full if mod == "dyntex_cl" else mod)
+    return out
+
+
+def _owned(name: str, path: Path) -> set:
+    """The private names a module defines: functions, classes, module and class variables, attributes it
+    assigns (``self._x = ...``). A subclass of another package's class owns none of what it assigns or
+    overrides: those are the other package's names."""
+    foreign = {k for k, pkg in _imported_from(name, path).items() if pkg != package_of(name)}
+    owned = set()
+
+    def visit(node, in_foreign):
+        if isinstance(node, ast.ClassDef):
+            roots = []
+            for base in node.bases:
+                while isinstance(base, ast.Attribute):
+                    base = base.value
+                roots.append(getattr(base, "id", None))
+            in_foreign = in_foreign or any(r in foreign for r in roots)
+        if not in_foreign:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and _private(node.name):
+                owned.add(node.name)
+            elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store) and _private(node.id):
+                owned.add(node.id)
+            elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store) and _private(node.attr):
+                owned.add(node.attr)
+        for child in ast.iter_child_nodes(node):
+            visit(child, in_foreign)
+
+    visit(ast.parse(path.read_text()), False)
+    return owned
+
+
+def private_crossings() -> set:
+    """Every ``_name`` imported from another package of dyntex_cl, and every ``._name`` attribute a
+    module reaches that its own package does not define but another one does."""
+    mods = modules()
+    owned = {}
+    for name, path in mods.items():
+        owned.setdefault(package_of(name), set()).update(_owned(name, path))
+    found = set()
+    for name, path in mods.items():
+        pkg = package_of(name)
+        tree = ast.parse(path.read_text())
+        here = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = here.split(".")
+                    mod = ".".join(base[: len(base) - (node.level - 1)] + ([node.module] if node.module else []))
+                else:
+                    mod = node.module or ""
+                if mod.startswith("dyntex_cl") and package_of(mod) != pkg:
+                    found.update(f"{name} imports {mod}.{a.name}" for a in node.names if _private(a.name))
+            elif isinstance(node, ast.Attribute) and _private(node.attr) and node.attr not in owned[pkg]:
+                others = sorted(p for p, names in owned.items() if p != pkg and node.attr in names)
+                if others:
+                    found.add(f"{name} reaches .{node.attr} of {'/'.join(others)}")
+    return found
+
+
+# Issue 28's debts: private names of a stage that the application reaches today. Each one is a seam
+# to make public (or a forged one to remove); the list may only shrink. A new crossing fails
+# test_no_private_name_crosses_a_package_boundary; a paid debt left here fails the test after it.
+PRIVATE_CROSSING_DEBTS = {
+    # issue 28: the preview takes the atlas's drawing list (a layer's draws, for a texture-only update)
+    "dyntex_cl.preview.engine imports dyntex_cl.raster.atlas._drawing_list",
+    # issue 28: preview.engine._SameTextures subclasses Rasterizer and copies its kernels and compile
+    # definitions by name; wanted: a renderer updated in place, Rasterizer split along its two lifetimes
+    "dyntex_cl.preview.engine reaches ._build_kernels of raster",
+    "dyntex_cl.preview.engine reaches ._item_defs of raster",
+    "dyntex_cl.preview.engine reaches ._k_tile of raster",
+    "dyntex_cl.preview.engine reaches ._tile_defs of raster",
+    "dyntex_cl.preview.engine reaches ._upload of dynamics/raster",
+}
+
+
+def test_no_private_name_crosses_a_package_boundary():
+    new = private_crossings() - PRIVATE_CROSSING_DEBTS
+    assert not new, ("private names used across a package boundary (make the seam public instead):\n"
+                     + "\n".join(sorted(new)))
+
+
+def test_the_list_of_private_crossing_debts_only_names_open_ones():
+    paid = PRIVATE_CROSSING_DEBTS - private_crossings()
+    assert not paid, "paid debts, remove them from PRIVATE_CROSSING_DEBTS:\n" + "\n".join(sorted(paid))
 
 def test_units_are_small():
     big = []
