@@ -417,7 +417,7 @@ def test_frames_and_fps_options(tmp_path, tiny):
 def test_baked_window_joints_when_the_blend_is_not_enough(tmp_path, tiny):
     """With a tolerance tighter than linear blending meets, joint windows get baked joints, still exact."""
     scene, _, npz = tiny
-    code = ("import sys, dyntex_cl.export.gltf as g; from dyntex_cl.cli import main; g.TOLERANCE_PX = 0.002; "
+    code = ("import sys, dyntex_cl.export.fit as g; from dyntex_cl.cli import main; g.TOLERANCE_PX = 0.002; "
             f"sys.exit(main(['export', {str(scene)!r}, '-o', {str(tmp_path / 'b.glb')!r}]))")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
