@@ -9,5 +9,5 @@
 
 The job templates that drive the same farm from a render manager are in the repository's top-level
 ``farm/openjd/`` (``dyntex-render.yaml``: one ``dyntex serve`` per session as a step environment,
-each task a ``dyntex render ... --server``; CONTRACT.md, "Farms").
+each task a ``dyntex render ... --server``; README.md, "On a render farm").
 """

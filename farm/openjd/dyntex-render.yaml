@@ -9,6 +9,9 @@
 # environment) when it answers. Each task renders one contiguous chunk of frames with
 # --skip-existing, so a requeued or interrupted task resumes where it stopped; frames appear only when
 # complete. An empty CacheDir means each node's DYNTEX_CACHE, else its user cache folder.
+#
+# This is the farm's job template: the commands it runs are those of dyntex_cl/farm/ (dyntex serve,
+# the client behind dyntex render --server) and dyntex prepare (docs/DESIGN.md, "The house").
 specificationVersion: jobtemplate-2023-09
 extensions:
   - TASK_CHUNKING
