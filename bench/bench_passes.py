@@ -81,7 +81,7 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--shutter", type=float, default=0.5)
     args = p.parse_args(argv)
-    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.demo.painter import write_demo
     from dyntex_cl.device.runtime import Runtime
     from dyntex_cl.pipeline import Renderer
     from dyntex_cl.scene.parse import load_scene

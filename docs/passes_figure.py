@@ -50,7 +50,7 @@ def main(argv=None) -> None:
     p.add_argument("-o", "--output", default=str(Path(__file__).with_name("passes.png")))
     args = p.parse_args(argv)
     import OpenImageIO as oiio
-    from dyntex_cl.app.demo import write_demo
+    from dyntex_cl.demo.painter import write_demo
     from dyntex_cl.io.exr_passes import crypto_id
     from dyntex_cl.io.writer import write_image
 

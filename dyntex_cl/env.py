@@ -3,7 +3,7 @@
 :data:`VARIABLES` lists each with what it accepts, what it does and whether it changes frames; they are
 documented in docs/LIMITS.md ("Environment variables"). A value that does not parse is an
 :class:`~dyntex_cl.errors.InputError` (exit 2) naming the variable and what it accepts, raised by
-:func:`check_all` before a command starts (dyntex_cl/app/cli.py) and by :func:`get` wherever one is
+:func:`check_all` before a command starts (dyntex_cl/cli.py) and by :func:`get` wherever one is
 read. A variable that changes frames (``frames=True``) is part of the prepared-rig store's key
 (:func:`frame_settings`), so a rig made under one value is never served to a render under another.
 Test-only switches are marked ``test=True``.

@@ -202,12 +202,12 @@ def test_hostile_files_in_the_binary_store_are_built_again(tiny_scene, tmp_path)
 
 @pytest.mark.parametrize("kind", ["link-out", "fifo-scene", "link-inside", "file"])
 def test_a_hostile_demo_cache_is_written_again(kind, tmp_path, monkeypatch):
-    from dyntex_cl.app import cli, demo
+    from dyntex_cl.demo import cache, painter as demo
 
     real = demo.write_demo
     monkeypatch.setattr(demo, "write_demo", lambda d, **kw: real(d, skeletons=10, size=(128, 72), seed=1))
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    first = cli._demo_scene_path(True)                   # the folder's name, and what a good one holds
+    first = cache.demo_scene_path(True)                   # the folder's name, and what a good one holds
     folder = first.parent
     good = sorted(p.name for p in folder.iterdir())
     import shutil
@@ -226,7 +226,7 @@ def test_a_hostile_demo_cache_is_written_again(kind, tmp_path, monkeypatch):
         (folder / "scene.toml").symlink_to(outside / "scene.toml")
     else:
         folder.write_text("not a folder")
-    scene = cli._demo_scene_path(True)
+    scene = cache.demo_scene_path(True)
     assert scene == first and stat.S_ISDIR(os.lstat(folder).st_mode)
     assert sorted(p.name for p in folder.iterdir()) == good
     assert stat.S_ISREG(os.lstat(scene).st_mode) and "not the demo" not in scene.read_text()

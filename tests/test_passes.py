@@ -558,8 +558,8 @@ def test_blurred_passes_average_layers_and_coverage(tmp_path):
     (["--motion-blur", "0.5", "--motion-samples", "2.5"], "--motion-samples"),
 ])
 def test_bad_pass_and_blur_options_are_refused_naming_the_option(tmp_path, args, says):
-    from dyntex_cl.app.cli import build_parser
-    from dyntex_cl.app.output_options import check_output_options
+    from dyntex_cl.cli import build_parser
+    from dyntex_cl.commands.output_options import check_output_options
     from dyntex_cl.errors import InputError
 
     out = tmp_path / "out"

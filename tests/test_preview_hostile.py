@@ -86,7 +86,7 @@ def _slow_client(port, mode, stop, opened):
 
 
 def test_slow_and_silent_clients_do_not_keep_the_token_holder_out(served):
-    from dyntex_cl.app.preview_http import HEAD_S
+    from dyntex_cl.preview.http import HEAD_S
 
     p = served
     p.request("GET", "/api/frame/0.jpg?scale=0.5")          # the frame cached: its answer is a lookup
@@ -234,7 +234,7 @@ def test_an_empty_patch_changes_nothing(served):
 
 
 def test_thousands_of_skeletons_in_one_patch_are_refused_up_front(served):
-    from dyntex_cl.app.preview_session import MAX_TABLES
+    from dyntex_cl.preview.session import MAX_TABLES
 
     p = served
     before = p.json("GET", "/api/scene")[1]
@@ -250,7 +250,7 @@ def test_thousands_of_skeletons_in_one_patch_are_refused_up_front(served):
 
 
 def test_a_host_beyond_loopback_is_warned_of(tmp_path):
-    from dyntex_cl.app.preview import is_loopback
+    from dyntex_cl.preview.command import is_loopback
 
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost") and is_loopback("127.0.0.2")
     assert not is_loopback("0.0.0.0") and not is_loopback("::") and not is_loopback("192.168.1.5")

@@ -138,7 +138,7 @@ EDITS = [
 
 
 def _session(folder: Path, text: str):
-    from dyntex_cl.app.preview_session import SceneSession
+    from dyntex_cl.preview.session import SceneSession
 
     scene = write_tiny_scene(folder)
     scene.write_text(text)
@@ -318,7 +318,7 @@ def test_a_save_that_cannot_be_written_is_json_and_keeps_file_and_edits(small_fs
 
 def test_save_into_a_read_only_folder_keeps_file_and_edits(tmp_path):
     """Without root: a 0555 folder (root writes into one anyway: the read-only mount above covers it)."""
-    from dyntex_cl.app.preview_session import PatchError
+    from dyntex_cl.preview.session import PatchError
 
     if os.geteuid() == 0:
         pytest.skip("root writes into a 0555 folder; the read-only file system test covers root")

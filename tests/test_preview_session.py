@@ -8,7 +8,7 @@ import math
 import pytest
 
 from conftest import write_tiny_scene
-from dyntex_cl.app.preview_session import PatchError, SceneSession, _copy_for, check_body
+from dyntex_cl.preview.session import PatchError, SceneSession, _copy_for, check_body
 
 
 @pytest.fixture(scope="module")

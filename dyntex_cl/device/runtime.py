@@ -37,7 +37,7 @@ BINARY_LIMIT = 256 << 20          # a compiled program of the project is a few M
 class StaleVerdict(DeviceError):
     """A device chosen on a cached "usable" verdict failed to build, and a fresh probe agrees: the cache
     was wrong (forged or stale). The command runs again once, choosing among the devices as a fresh
-    probe does (dyntex_cl/app/cli.py); the message is what is left if that cannot be done."""
+    probe does (dyntex_cl/cli.py); the message is what is left if that cannot be done."""
 
 
 class Runtime:
