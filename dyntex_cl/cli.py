@@ -289,12 +289,12 @@ COMMANDS = {"preview": cmd_preview, "serve": cmd_serve, "render": cmd_render, "s
 def _run_command(args) -> int:
     """The command of ``args``; once more when the device it chose on a cached verdict failed to build
     (a forged or stale record: the device is probed again, so the second choice is a fresh probe's)."""
-    from ..device.runtime import Runtime, StaleVerdict
+    from .device.runtime import Runtime, StaleVerdict
 
     try:
         return COMMANDS[args.command](args) or 0
     except StaleVerdict as exc:
-        from ..io.cachefile import printable
+        from .io.cachefile import printable
 
         print(f"dyntex: note: {printable(exc)}", file=sys.stderr)
         Runtime.forget()
@@ -307,7 +307,7 @@ IN_SERVER = False       # set by dyntex serve, whose jobs must not be handed to 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        from ..env import check_all
+        from .env import check_all
 
         check_all()          # a malformed DYNTEX_* variable: exit 2 before anything is done
     except InputError as exc:
