@@ -763,12 +763,15 @@ def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels
     meshes, verts, layers = overlapping_layers(rng, textures, W, H)
     scene = make_scene(W, H, [(0, 0)] * len(textures), background=(0.1, 0.2, 0.3, 1.0))
     outs = {}
-    for algo, skip, cells, compress in (("spans", False, True, True), ("fragments", False, False, True),
-                                        ("fragments", False, True, True), ("fragments", False, True, False),
-                                        ("fragments", True, True, True)):
-        ra, outs[algo, skip, cells, compress] = frames_of(
+    for algo, skip, cells, compress, vcomp in (
+            ("spans", False, True, True, True), ("fragments", False, False, True, True),
+            ("fragments", False, True, True, True), ("fragments", False, True, False, True),
+            ("fragments", True, True, True, True), ("fragments", False, True, True, False),
+            ("fragments", True, True, True, False)):
+        ra, outs[algo, skip, cells, compress, vcomp] = frames_of(
             rt, scene, textures, meshes, verts, item_px=item_px, tile_algo=algo, skip=skip, cells=cells,
-            compress=compress, texture_precision="auto", coded=coded)
+            compress=compress, vcomp=vcomp, texture_precision="auto", coded=coded)
+        assert ra.vcomp == (algo == "fragments" and vcomp and texels == "8-bit")
         assert ra.tile_algo == algo and ra.skip == (algo == "fragments" and skip and texels != "16-bit")
         assert ra.cells == (algo == "fragments" and cells and texels != "16-bit")
         assert ra._tile_defs["DT_ONLY8"] == int(texels == "8-bit")
@@ -776,7 +779,7 @@ def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels
         assert (ra.atlas.layer_texels[0] == "srgb16") == (texels == "16-bit" and rt.has_fp64)
     if texels == "16-bit":            # and the same bits as float4 texels of the reader's floats
         _, outs["float4"] = frames_of(rt, scene, textures, meshes, verts, item_px=item_px, texture_precision="float")
-    base = outs["spans", False, True, True]
+    base = outs["spans", False, True, True, True]
     for key, out in outs.items():
         assert np.array_equal(out.view(np.uint32), base.view(np.uint32)), f"{key} differs from spans"
     ref = reference_raster(W, H, scene.background, layers)
@@ -872,6 +875,31 @@ def test_support_cells_are_conservative():
         if not mask[y0:y1, x0:x1].any():
             assert cells[t] == 0
     assert clear > 10000, "the windows should have clear cells"
+
+
+@pytest.mark.parametrize("vcomp", [True, False])
+def test_skipping_behind_an_opaque_front_layer_is_exact(rt, tmp_path, vcomp):
+    """Behind an opaque front layer the skipping tile stage really skips (its counting build finds the
+    hidden and the all-zero fragments it drops: fragment_counts) and its frames are those of the full
+    walk, bit for bit: "fragments" without skipping and "spans". Six deformed 8-bit layers with holes and
+    soft rims, the last one larger, opaque over most of the frame (only its rim lets anything show)."""
+    W, H = 70, 50
+    rng = np.random.default_rng(29)
+    textures = [png8_layer(tmp_path, rng, 30 + 2 * i, 40 - i, f"l{i}.png", hole=i % 2 == 1) for i in range(5)]
+    textures.append(png8_layer(tmp_path, rng, 46, 62, "front.png"))
+    meshes, verts, _ = overlapping_layers(rng, textures, W, H, nframes=2)
+    scene = make_scene(W, H, [(0, 0)] * len(textures), background=(0.3, 0.2, 0.1, 1.0))
+    _, spans = frames_of(rt, scene, textures, meshes, verts, tile_algo="spans")
+    _, full = frames_of(rt, scene, textures, meshes, verts, tile_algo="fragments", vcomp=vcomp)
+    ra = make_rasterizer(rt, scene, textures, meshes, tile_algo="fragments", skip=True, vcomp=vcomp)
+    assert ra.skip and ra.vcomp == vcomp
+    batch, skipped = run_stages(ra, upload(rt, verts), len(verts))
+    for out in (full, skipped):
+        assert np.array_equal(out.view(np.uint32), spans.view(np.uint32))
+    counts = ra.fragment_counts(batch, len(verts))
+    assert (counts["hidden"] > 0.2 * counts["fragments"]).all(), counts      # behind the front layer
+    assert (counts["zero"] > 0).all() and (counts["fragments"] > counts["hidden"] + counts["zero"]).all()
+    assert (counts["box_pixels"] >= counts["fragments"]).all() and (counts["triangles"] > 0).all()
 
 
 def test_skipping_only_where_it_is_exact(rt, tmp_path, monkeypatch):

@@ -131,13 +131,15 @@ class Rasterizer:
         :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). Off by default:
         on PoCL the pass that finds them costs what it saves (measured on the 1,000- and
         20,000-skeleton demos, docs/DESIGN.md), and its tables cost start-up time.
-    cells, compress : bool, optional
-        See :meth:`use_tile_algo`; on by default (``self.cells`` tells whether cells are used).
+    cells, compress, vcomp : bool, optional
+        See :meth:`use_tile_algo`; on by default (``self.cells`` and ``self.vcomp`` tell whether they are
+        used).
     """
 
     def __init__(self, runtime, scene_or_size, atlas, meshes, background=None, *,
                  batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None,
-                 tile_algo: str | None = None, skip: bool = False, cells: bool = True, compress: bool = True):
+                 tile_algo: str | None = None, skip: bool = False, cells: bool = True, compress: bool = True,
+                 vcomp: bool = True):
         self.rt = runtime
         self.queue = runtime.queue
         self.width, self.height = _frame_size(scene_or_size)
@@ -158,7 +160,7 @@ class Rasterizer:
         self.bg_colour, self._bg_image = _background(scene_or_size, background, self.width, self.height)
         self._upload(self._bg_image)
         self._build_kernels(item_px, self._bg_image is not None)
-        self.use_tile_algo(tile_algo, skip, cells, compress)
+        self.use_tile_algo(tile_algo, skip, cells, compress, vcomp)
         self.binner = Binner(runtime, self.width, self.height, self.tile_size, self.rest_vertices(),
                              self.triangles, self._defs)
         self.frame_bytes = (self.tri_count * _TRI_RECORD_BYTES + self.width * self.height * 16
@@ -207,7 +209,7 @@ class Rasterizer:
                                      **self._item_defs)
 
     def use_tile_algo(self, tile_algo: str | None = None, skip: bool = False, cells: bool = True,
-                      compress: bool = True) -> None:
+                      compress: bool = True, vcomp: bool = True) -> None:
         """Set how the tile stage walks its triangles (see the class; frames stay the same bit for bit).
 
         Sets ``tile_algo``, ``skip`` and ``cells`` (both True only where
@@ -215,7 +217,10 @@ class Rasterizer:
         reads; benchmarks switch with it to time each in one process. ``cells``: drop the samples of
         a triangle's empty window cells (:func:`.atlas.support_cells`). ``compress``: let the kernel
         use the CPU's compress-store instructions where the OpenCL compiler offers them (AVX-512 on
-        PoCL); False takes the portable lane-by-lane path (tests compare the two).
+        PoCL); False takes the portable lane-by-lane path (tests compare the two). ``vcomp``: with
+        "fragments" and only 8-bit layers, composite each chunk of fragments in two loops, the samples
+        in one the compiler can vectorise, then "over" in order (``tile.cl`` DT_VCOMP; the same
+        frames bit for bit; ``self.vcomp`` tells whether it is used).
         """
         self.tile_algo = _tile_algo(tile_algo, self.rt.is_cpu)
         frags = self.tile_algo == "fragments"
@@ -228,9 +233,10 @@ class Rasterizer:
         class8, classf = tap_classes(self.atlas) if self.skip else (np.zeros(0), np.zeros(0))
         self.class8_dev = to_device(self.rt, class8, np.uint8)
         self.classf_dev = to_device(self.rt, classf, np.uint8)
+        self.vcomp = bool(vcomp) and frags and self.only8
         self._tile_defs = dict(DT_TILE_ALGO=TILE_ALGOS[self.tile_algo], DT_SKIP=int(self.skip),
                                DT_CELLS=int(self.cells), DT_COMPRESS=int(bool(compress)),
-                               DT_ONLY8=int(self.only8), **self._item_defs)
+                               DT_ONLY8=int(self.only8), DT_VCOMP=int(self.vcomp), **self._item_defs)
         if self.tile_algo == "fragments":
             small = self.item_w * self.item_h < 64                   # the GPU layout: little private memory
             self._tile_defs.update(DT_FRAG_CAP=64 if small else FRAG_CAP, DT_SLOT_CAP=64 if small else SLOT_CAP)
@@ -298,6 +304,37 @@ class Rasterizer:
             data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
             data(self.tex16_dev), data(self.lut16_dev), data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame),
             data(self.class8_dev), data(self.classf_dev), data(self.tri_cells_dev))
+
+    def fragment_counts(self, batch: RasterBatch, frames: int) -> dict:
+        """What the tile stage meets in a set-up and binned batch, summed per frame (profiling).
+
+        A counting build of ``raster_tiles`` (``tile.cl`` DT_PROF 3, never the one that renders) run on
+        ``batch``: ``fragments`` pass 1 builds, ``zero`` of them with four all-zero taps, ``hidden``
+        ones with a later fragment of all-opaque taps on their pixel (the two kinds skipping drops),
+        ``triangles`` (triangle and tile pairs walked), ``chunks`` (pass-1 vectors) and ``box_pixels``
+        (pixels of the clipped boxes). Needs "fragments" with skipping (its tap classes) and a work
+        item per tile; overwrites ``batch.frame``. Returns {name: int64 array (frames,)}.
+        """
+        if not (self.skip and self.item_w == self.tile_size and self.item_h == self.tile_size):
+            raise ValueError("fragment_counts needs tile_algo 'fragments' with skip on and a work item per tile")
+        if self.width % self.tile_size == 1:     # a last tile one pixel wide has no second pixel
+            raise ValueError(f"fragment_counts: width {self.width} leaves a tile one pixel wide")
+        saved = self._k_tile
+        self._k_tile = {"float": self.rt.kernel("raster/tile.cl", "raster_tiles",
+                                                arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
+                                                DT_OUTPUT=OUTPUT_CODES["float"], **{**self._tile_defs, "DT_PROF": 3})}
+        try:
+            self.tile(batch, frames, "float")
+        finally:
+            self._k_tile = saved
+        out = self.download(batch.frame, frames, "float")
+        ts = self.tile_size
+        first = out[:, ::ts, ::ts].reshape(frames, -1, 4).astype(np.int64).sum(axis=1)
+        second = out[:, ::ts, 1::ts].reshape(frames, -1, 4).astype(np.int64).sum(axis=1)
+        names = ("fragments", "zero", "hidden", "triangles")
+        counts = {name: first[:, i] for i, name in enumerate(names)}
+        counts.update(chunks=second[:, 0], box_pixels=second[:, 1])
+        return counts
 
     def download(self, frame_dev, frames: int, encoding: str, out=None) -> np.ndarray:
         """Copy ``frames`` frames of encoded pixels from device array ``frame_dev`` into ``out`` (frames, H, W, 4)."""

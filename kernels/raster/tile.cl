@@ -56,7 +56,14 @@
  *
  *   DT_TILE_ALGO  DT_TILE_SPANS or DT_TILE_FRAGMENTS (above); DT_SKIP 0 or 1,
  *       DT_FRAG_CAP and DT_SLOT_CAP (fragments and triangles a flush holds)
- *       for DT_TILE_FRAGMENTS.
+ *       for DT_TILE_FRAGMENTS; DT_VCOMP 1 (only with DT_ONLY8): pass 2 as
+ *       dt_composite_v, the samples of a chunk of fragments in a loop the
+ *       compiler can vectorise, then "over" in order (the same frames bit for bit).
+ *   DT_PROF (bench/ab_tile.py, never the renderer): 1 builds the fragments
+ *       and classifies them but composites nothing, 2 only builds them (the
+ *       cost of pass 1), 3 also counts them per tile: pixel 0 of the tile gets
+ *       (fragments, all-zero ones, hidden ones, triangles), pixel 1 (pass-1
+ *       chunks, box pixels, 0, 0), in a float frame; 3 needs DT_SKIP's tables.
  *
  * Buffers: the setup records and textures of raster.h; tri_window float4 (T)
  * (u_x0, u_y0, u_x1, u_y1) per triangle, the rest positions in layer pixels
@@ -67,6 +74,9 @@
  * alpha 1), read only with DT_SKIP;
  * composite_bare writes float4 (H, W).
  */
+#ifndef DT_PROF
+#define DT_PROF 0              /* profiling builds only (bench/ab_tile.py; see the top of the file) */
+#endif
 #include "raster.h"
 
 #ifndef DT_RASTER_ITEM_W
@@ -88,6 +98,12 @@
 #define DT_TILE_FRAGMENTS 1
 #if !defined(DT_TILE_ALGO) || !defined(DT_SKIP)
 #error "DT_TILE_ALGO and DT_SKIP must be defined by the host (raster/rasterizer.py)"
+#endif
+#ifndef DT_VCOMP
+#define DT_VCOMP 0
+#endif
+#if DT_VCOMP && !DT_ONLY8
+#error "DT_VCOMP needs DT_ONLY8 (every layer 8-bit)"
 #endif
 #if DT_TILE_ALGO == DT_TILE_FRAGMENTS && (!defined(DT_FRAG_CAP) || !defined(DT_SLOT_CAP))
 #error "DT_FRAG_CAP and DT_SLOT_CAP must be defined by the host for DT_TILE_FRAGMENTS"
@@ -398,6 +414,54 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
     }
 }
 
+#if DT_VCOMP
+/* Pass 2 for 8-bit layers only (DT_ONLY8), in two loops per chunk of DT_VCHUNK fragments: the samples
+ * (four taps decoded by lut8 and the lerps of dt_bilerp, channel by channel: the same operations in
+ * the same order, so the same floats) into private arrays, in a loop without a dependence from one
+ * fragment to the next, which the compiler vectorises (gathers of the taps and of the table); then
+ * "over" fragment by fragment in order, as dt_composite. sw: the crop width of each slot. */
+#define DT_VCHUNK 64
+#define DT_DEC8(c, sh) lut[(((c) >> 24) << 8) + (((c) >> (sh)) & 255u)]
+#define DT_LERP8(sh, out)                                                                      \
+    {                                                                                          \
+        const float a00 = DT_DEC8(c00, sh), a10 = DT_DEC8(c10, sh);                            \
+        const float a01 = DT_DEC8(c01, sh), a11 = DT_DEC8(c11, sh);                            \
+        const float top = a00 + (a10 - a00) * wx, bottom = a01 + (a11 - a01) * wx;             \
+        out = top + (bottom - top) * wy;                                                       \
+    }
+DT_INLINE void dt_composite_v(const dt_tile_args *A, const int nc, const int gbase, const dt_frags *F,
+                              const int *sw, const int *start, float4 *acc)
+{
+    __global const uint *t8 = (__global const uint *)A->tex8;     /* uchar4 (x, y, z, w): x lowest */
+    __global const float *lut = A->lut8;
+    __global const float *alut = A->lut8 + DT_LUT8_ALPHA;
+    float sr[DT_VCHUNK], sg[DT_VCHUNK], sb[DT_VCHUNK], sa[DT_VCHUNK];
+    for (int j0 = 0; j0 < nc; j0 += DT_VCHUNK) {
+        const int m = DT_MIN(DT_VCHUNK, nc - j0);
+        for (int l = 0; l < m; ++l) {
+            const int j = j0 + l;
+            const int i00 = F->i00[j], w = sw[F->pix[j] >> 16];
+            const float wx = F->wx[j], wy = F->wy[j];
+            const uint c00 = t8[i00], c10 = t8[i00 + 1], c01 = t8[i00 + w], c11 = t8[i00 + w + 1];
+            DT_LERP8(0, sr[l])
+            DT_LERP8(8, sg[l])
+            DT_LERP8(16, sb[l])
+            const float a00 = alut[c00 >> 24], a10 = alut[c10 >> 24], a01 = alut[c01 >> 24], a11 = alut[c11 >> 24];
+            const float top = a00 + (a10 - a00) * wx, bottom = a01 + (a11 - a01) * wx;
+            sa[l] = top + (bottom - top) * wy;
+        }
+        for (int l = 0; l < m; ++l) {
+            const int i = F->pix[j0 + l] & 0xFFFF;
+#if DT_SKIP
+            if (gbase + j0 + l < start[i])
+                continue;
+#endif
+            acc[i] = dt_over((float4)(sr[l], sg[l], sb[l], sa[l]), acc[i]);   /* back to front */
+        }
+    }
+}
+#endif
+
 /* dt_sample's tap index i00 and weights wx, wy for the lanes' rest positions (ux, uy), vectors of
  * float type VF and int type VI (8 or 16 lanes), converted by CVT_I / CVT_F: its operations, in its
  * order, lane by lane. */
@@ -572,7 +636,16 @@ DT_INLINE void dt_tile_fragments(const dt_tile_args *A, float4 *acc)
         start[i] = 0;
     dt_frags F;
     int8 sinfo[DT_SLOT_CAP];                                 /* the layer of each slot */
+#if DT_VCOMP
+    int sw[DT_SLOT_CAP];                                     /* ... and its crop width */
+#endif
     int nf = 0, ns = 0, gbase = 0;
+#if DT_PROF == 3
+    int cnt[DT_ITEM_PIXELS], hid[DT_ITEM_PIXELS];           /* per pixel: non-zero fragments, hidden ones */
+    for (int i = 0; i < DT_ITEM_PIXELS; ++i)
+        cnt[i] = hid[i] = 0;
+    int st_frag = 0, st_zero = 0, st_tri = 0, st_chunk = 0, st_box = 0;
+#endif
     for (int k = 0; k <= A->n; ++k) {
         int t = 0, xa = 0, xb = -1, ya = 0, yb = -1;
         if (k < A->n) {
@@ -584,12 +657,30 @@ DT_INLINE void dt_tile_fragments(const dt_tile_args *A, float4 *acc)
                 continue;                                    /* binned by box, misses this block */
         }
         if (k == A->n || nf + (xb - xa + 1) * (yb - ya + 1) > DT_FRAG_CAP || ns == DT_SLOT_CAP) {
-#if DT_SKIP
+#if DT_SKIP && DT_PROF < 2
             const int nc = dt_classify(A, nf, gbase, &F, sinfo, start);
 #else
             const int nc = nf;
 #endif
+#if DT_PROF == 3
+            for (int j = 0; j < nf; ++j) {                   /* count them by tap class */
+                const int i00 = F.i00[j], r = F.pix[j];
+                const uchar bits = (sinfo[r >> 16].s5 ? A->class8 : A->classf)[i00 >> 2];
+                const int cls = (bits >> ((i00 & 3) * 2)) & 3;
+                if (cls == 2)
+                    hid[r & 0xFFFF] = cnt[r & 0xFFFF];       /* the pixel's non-zero ones so far are hidden */
+                cnt[r & 0xFFFF] += cls != 1;
+                st_zero += cls == 1;
+            }
+            st_frag += nf;
+#endif
+#if DT_PROF
+            acc[0].x += (float)nc;                           /* profiling: no compositing */
+#elif DT_VCOMP
+            dt_composite_v(A, nc, gbase, &F, sw, start, acc);
+#else
             dt_composite(A, nc, gbase, &F, sinfo, start, acc);
+#endif
             gbase += nc;
             nf = 0;
             ns = 0;
@@ -599,9 +690,24 @@ DT_INLINE void dt_tile_fragments(const dt_tile_args *A, float4 *acc)
         const int8 info = A->tex_info[A->tri_edge[A->rec0 + t].s6];
         const int nf0 = nf;
         dt_fragments_of(A, t, xa, xb, ya, yb, ns, info, &F, &nf);
-        if (nf > nf0)
+        if (nf > nf0) {
+#if DT_VCOMP
+            sw[ns] = info.s3;
+#endif
             sinfo[ns++] = info;
+        }
+#if DT_PROF == 3
+        st_tri += 1;                                         /* triangles, pass-1 chunks, box pixels walked */
+        st_chunk += ((yb - ya + 2) / 2) * ((xb - xa + DT_LANES) / DT_LANES);
+        st_box += (xb - xa + 1) * (yb - ya + 1);
+#endif
     }
+#if DT_PROF == 3
+    int st_hid = 0;
+    for (int i = 0; i < DT_ITEM_PIXELS; ++i) st_hid += hid[i];
+    acc[0] = (float4)((float)st_frag, (float)st_zero, (float)st_hid, (float)st_tri);
+    acc[1] = (float4)((float)st_chunk, (float)st_box, 0.0f, 0.0f);
+#endif
 }
 
 #endif /* DT_TILE_ALGO */
