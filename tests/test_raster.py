@@ -890,7 +890,7 @@ def test_skipping_behind_an_opaque_front_layer_is_exact(rt, tmp_path, vcomp):
     meshes, verts, _ = overlapping_layers(rng, textures, W, H, nframes=2)
     scene = make_scene(W, H, [(0, 0)] * len(textures), background=(0.3, 0.2, 0.1, 1.0))
     _, spans = frames_of(rt, scene, textures, meshes, verts, tile_algo="spans")
-    _, full = frames_of(rt, scene, textures, meshes, verts, tile_algo="fragments", vcomp=vcomp)
+    _, full = frames_of(rt, scene, textures, meshes, verts, tile_algo="fragments", skip=False, vcomp=vcomp)
     ra = make_rasterizer(rt, scene, textures, meshes, tile_algo="fragments", skip=True, vcomp=vcomp)
     assert ra.skip and ra.vcomp == vcomp
     batch, skipped = run_stages(ra, upload(rt, verts), len(verts))
@@ -900,6 +900,29 @@ def test_skipping_behind_an_opaque_front_layer_is_exact(rt, tmp_path, vcomp):
     assert (counts["hidden"] > 0.2 * counts["fragments"]).all(), counts      # behind the front layer
     assert (counts["zero"] > 0).all() and (counts["fragments"] > counts["hidden"] + counts["zero"]).all()
     assert (counts["box_pixels"] >= counts["fragments"]).all() and (counts["triangles"] > 0).all()
+
+
+def test_skip_and_vcomp_default_to_on_for_pocl_only(rt, tmp_path):
+    """skip and vcomp None (the defaults) mean auto_on: on PoCL, off elsewhere; the 8-bit demo-like
+    scene then gets them exactly where auto_on says (skipping being exact there)."""
+    from types import SimpleNamespace
+
+    from dyntex_cl.raster.rasterizer import auto_on
+
+    def fake(name):
+        return SimpleNamespace(platform=SimpleNamespace(name=name))
+
+    assert auto_on(fake("Portable Computing Language")) and not auto_on(fake("Intel(R) OpenCL"))
+    assert not auto_on(SimpleNamespace())
+    W, H = 30, 26
+    rng = np.random.default_rng(31)
+    textures = [png8_layer(tmp_path, rng, 24, 26, "a.png")]
+    meshes, _, _ = overlapping_layers(rng, textures, W, H, nframes=1)
+    ra = make_rasterizer(rt, make_scene(W, H, [(0, 0)], background=(0.1, 0.2, 0.3, 1.0)), textures, meshes,
+                         tile_algo="fragments")
+    assert ra.skip == ra.vcomp == auto_on(rt)
+    ra.use_tile_algo("fragments", skip=False, vcomp=False)
+    assert not ra.skip and not ra.vcomp
 
 
 def test_skipping_only_where_it_is_exact(rt, tmp_path, monkeypatch):

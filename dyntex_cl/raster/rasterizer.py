@@ -128,18 +128,19 @@ class Rasterizer:
         By default ``$DYNTEX_RASTER_TILE`` if set, else "fragments" on a CPU and "spans" on a GPU.
     skip : bool, optional
         Let "fragments" drop transparent and hidden samples; only honoured where
-        :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). Off by default:
-        on PoCL the pass that finds them costs what it saves (measured on the 1,000- and
-        20,000-skeleton demos, docs/DESIGN.md), and its tables cost start-up time.
+        :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). None (the
+        default): on PoCL, off elsewhere (:func:`auto_on`): on Intel's runtime the pass that finds
+        them costs what it saves, and its tables cost start-up time (~0.3-0.8 s at 20,000 skeletons);
+        on PoCL 3.1 it pays (docs/DESIGN.md).
     cells, compress, vcomp : bool, optional
-        See :meth:`use_tile_algo`; on by default (``self.cells`` and ``self.vcomp`` tell whether they are
-        used).
+        See :meth:`use_tile_algo`; ``cells`` and ``compress`` on by default, ``vcomp`` None: as
+        ``skip`` (``self.cells`` and ``self.vcomp`` tell whether they are used).
     """
 
     def __init__(self, runtime, scene_or_size, atlas, meshes, background=None, *,
                  batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None,
-                 tile_algo: str | None = None, skip: bool = False, cells: bool = True, compress: bool = True,
-                 vcomp: bool = True):
+                 tile_algo: str | None = None, skip: bool | None = None, cells: bool = True,
+                 compress: bool = True, vcomp: bool | None = None):
         self.rt = runtime
         self.queue = runtime.queue
         self.width, self.height = _frame_size(scene_or_size)
@@ -208,8 +209,8 @@ class Rasterizer:
                                      DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, DT_CELLS=0, DT_COMPRESS=0,
                                      **self._item_defs)
 
-    def use_tile_algo(self, tile_algo: str | None = None, skip: bool = False, cells: bool = True,
-                      compress: bool = True, vcomp: bool = True) -> None:
+    def use_tile_algo(self, tile_algo: str | None = None, skip: bool | None = None, cells: bool = True,
+                      compress: bool = True, vcomp: bool | None = None) -> None:
         """Set how the tile stage walks its triangles (see the class; frames stay the same bit for bit).
 
         Sets ``tile_algo``, ``skip`` and ``cells`` (both True only where
@@ -220,8 +221,12 @@ class Rasterizer:
         PoCL); False takes the portable lane-by-lane path (tests compare the two). ``vcomp``: with
         "fragments" and only 8-bit layers, composite each chunk of fragments in two loops, the samples
         in one the compiler can vectorise, then "over" in order (``tile.cl`` DT_VCOMP; the same
-        frames bit for bit; ``self.vcomp`` tells whether it is used).
+        frames bit for bit; ``self.vcomp`` tells whether it is used). ``skip`` or ``vcomp`` None:
+        :func:`auto_on` for this device (on PoCL, off elsewhere).
         """
+        auto = auto_on(self.rt)
+        skip = auto if skip is None else skip
+        vcomp = auto if vcomp is None else vcomp
         self.tile_algo = _tile_algo(tile_algo, self.rt.is_cpu)
         frags = self.tile_algo == "fragments"
         if frags and self._drop_exact is None:       # the atlas and background are fixed: check once
@@ -398,6 +403,20 @@ class Rasterizer:
         self.k_bare(self.queue, (_round_up(self.width, 16), self.height), None, self.params(),
                     data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
                     data(self.tex16_dev), data(self.lut16_dev), data(self.layer_offset_dev), data(self.bg_dev), data(frame))
+
+
+def auto_on(runtime) -> bool:
+    """Whether skipping and the vectorised composite are on by default on ``runtime``'s device: on PoCL.
+
+    Measured on the 20,000-skeleton demo (docs/DESIGN.md, ``bench/ab_tile.py``), CPU time of the tile
+    stage: on PoCL 3.1 the vectorised composite x1.22 and skipping with it x1.61 against neither; on
+    Intel's CPU runtime x1.00 and x1.07 (no vectorised gathers there); the frames are the same.
+    """
+    try:
+        name = runtime.platform.name
+    except AttributeError:
+        return False
+    return "Portable Computing Language" in str(name)
 
 
 def _tile_algo(requested, is_cpu: bool) -> str:

@@ -431,7 +431,9 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
  * the same order, so the same floats) into private arrays, in a loop without a dependence from one
  * fragment to the next, which the compiler vectorises (gathers of the taps and of the table); then
  * "over" fragment by fragment in order, as dt_composite. sw: the crop width of each slot. */
-#define DT_VCHUNK 64
+#ifndef DT_VCHUNK
+#define DT_VCHUNK 64                   /* fragments a chunk of dt_composite_v samples at once */
+#endif
 #define DT_DEC8(c, sh) lut[(((c) >> 24) << 8) + (((c) >> (sh)) & 255u)]
 #define DT_LERP8(sh, out)                                                                      \
     {                                                                                          \
