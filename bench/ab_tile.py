@@ -3,13 +3,18 @@
 User scenario: a kernel change to ``tile.cl`` timed against the kernel of today on the same device, in
 the same process, on the demo scenes (``dyntex demo``), so the noise of a shared machine is common to
 both. Each variant is a tile configuration of :meth:`Rasterizer.use_tile_algo` (``fragments``,
-``fragments-skip``, ``fragments-nocells``, ``spans``, ``fragments-f2b``: front to back with the
-per-tile occlusion of ``tile.cl`` DT_F2B) plus optional extra ``-D`` constants after a colon
+``fragments-skip``, ``fragments-nocells``, ``spans``) plus optional extra ``-D`` constants after a colon
 (``fragments-skip:DT_X=1``), and the pixel block of a work item after an ``@`` (``spans@1``: the GPU
-layout, a pixel per work item; default: the device's). Per variant: median ms per frame of ``raster_tiles`` writing 8-bit sRGB
-(encoding included, setup and binning excluded: they are shared), wall-clock and CPU time of the
-process (all threads: steadier than wall-clock time on a loaded machine), and the maximum 8-bit difference of
-its frames from the first variant's (0: bit for bit).
+layout, a pixel per work item; default: the device's). Per variant: median ms per frame of
+``raster_tiles`` writing 8-bit sRGB (encoding included, setup and binning excluded: they are shared),
+wall-clock and CPU time of the process (all threads: steadier than wall-clock time on a loaded
+machine), and the maximum 8-bit difference of its frames from the first variant's (0: bit for bit).
+A plain ``fragments`` takes the device's default for ``vcomp`` (``rasterizer.auto_on``);
+``:DT_VCOMP=0`` turns it off. The profiling builds of
+``tile.cl`` (``:DT_PROF=1``: no compositing; ``2``: pass 1 only) time the parts of the stage (their
+frames differ, of course); ``rasterizer.fragment_counts`` counts what the stage meets.
+
+Variants are separated by ``;`` when any of them has a comma (``--variants "fragments;spans@1"``).
 
     python bench/ab_tile.py DIR [DIR ...] [--variants fragments,fragments-skip] [--frames 8] [--repeats 5]
                            [--device 0:0]
@@ -33,11 +38,10 @@ def configure(ra, variant: str) -> None:
     if item_px != ra.item_w:
         ra._build_kernels(item_px, ra._bg_image is not None)
     name, *options = algo.split("-")
-    unknown = set(options) - {"skip", "nocells", "f2b"}
+    unknown = set(options) - {"skip", "nocells"}
     if unknown:
         raise SystemExit(f"--variants: unknown option(s) {sorted(unknown)} in {variant!r}")
-    kwargs = {"order": "f2b"} if "f2b" in options else {}
-    ra.use_tile_algo(name, skip="skip" in options, cells="nocells" not in options, **kwargs)
+    ra.use_tile_algo(name, skip="skip" in options, cells="nocells" not in options)
     for item in filter(None, extra.split(",")):
         key, _, value = item.partition("=")
         ra._tile_defs[key] = int(value or 1)

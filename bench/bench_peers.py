@@ -34,11 +34,12 @@ With ``--spans`` ours is also timed with the tile stage's older algorithm (``Ras
 ("spans")``, the same frames bit for bit) in the same run, a column "ours 8-bit, spans ms": the A/B of
 the fragment-list tile stage (tile.cl) against the walk it replaced.
 
-With ``--no-vcomp`` likewise without the vectorised composite of the "fragments" tile stage
-(``use_tile_algo(vcomp=False)``, tile.cl DT_VCOMP 0: today's pass 2, the same frames bit for bit).
+With ``--today`` likewise with the "fragments" tile stage as before issue 27 (``use_tile_algo(skip=False,
+vcomp=False)``: no skipping and no vectorised composite, which are on by default on PoCL only; the same
+frames bit for bit).
 
     python bench/bench_peers.py [--cases 1000:1280x720,20000:1920x1080] [--frames 16] [--repeats 3] [--spans]
-                                [--no-vcomp]
+                                [--today]
 
 Needs ``moderngl`` (``pip install -e .[bench]``) and Mesa's EGL + llvmpipe
 (``apt-get install libegl1 libgl1-mesa-dri``).
@@ -253,7 +254,7 @@ def time_ours(renderer, frames: np.ndarray, encoding: str, repeats: int):
 
 
 def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: int, spans: bool = False,
-             no_vcomp: bool = False):
+             today: bool = False):
     from dyntex_cl.io.layered import load_background, read_layer
     from dyntex_cl import Renderer, load_scene
 
@@ -282,13 +283,13 @@ def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: in
         row["ours8_spans"], frame_spans = time_ours(renderer, frames, "srgb8", repeats)
         renderer.raster.use_tile_algo(algo)
         assert np.array_equal(np.asarray(frame_spans), np.asarray(frame8)), "tile algorithms disagree"
-    if no_vcomp:
+    if today:
         ra = renderer.raster
-        algo, skip, cells = ra.tile_algo, ra.skip, ra.cells
-        ra.use_tile_algo(algo, skip=skip, cells=cells, vcomp=False)
-        row["ours8_novcomp"], frame_nv = time_ours(renderer, frames, "srgb8", repeats)
-        ra.use_tile_algo(algo, skip=skip, cells=cells)
-        assert np.array_equal(np.asarray(frame_nv), np.asarray(frame8)), "vcomp changes the frames"
+        algo, skip, vcomp = ra.tile_algo, ra.skip, ra.vcomp
+        ra.use_tile_algo(algo, skip=False, vcomp=False)
+        row["ours8_today"], frame_today = time_ours(renderer, frames, "srgb8", repeats)
+        ra.use_tile_algo(algo, skip=skip, vcomp=vcomp)
+        assert np.array_equal(np.asarray(frame_today), np.asarray(frame8)), "skip / vcomp change the frames"
     ours_codes = np.asarray(frame8)
     for precision in ("8", "8u", "half"):
         peer = Peer(ctx, scene, textures, background, cache, precision)
@@ -313,8 +314,8 @@ def main():
     ap.add_argument("--device", default=None, help="OpenCL device of ours, as dyntex's --device (default: "
                     "dyntex's choice; 'dyntex devices' lists them)")
     ap.add_argument("--spans", action="store_true", help="also time ours with the 'spans' tile algorithm")
-    ap.add_argument("--no-vcomp", action="store_true",
-                    help="also time ours without the vectorised composite (use_tile_algo(vcomp=False))")
+    ap.add_argument("--today", action="store_true",
+                    help="also time ours without skipping and the vectorised composite (issue 27's baseline)")
     args = ap.parse_args()
 
     import moderngl
@@ -335,7 +336,7 @@ def main():
             n, wh = spec.split(":")
             size = tuple(int(v) for v in wh.split("x"))
             rows.append(run_case(rt, ctx, tmp, int(n), size, args.frames, args.repeats, args.spans,
-                                 args.no_vcomp))
+                                 args.today))
             r = rows[-1]
             print(f"  {r['case']}: ours 8-bit {r['ours8'] * 1e3:.1f} ms, ours half {r['oursh'] * 1e3:.1f} ms, "
                   f"llvmpipe 8-bit {r['peer8'] * 1e3:.1f} ms, 8-bit UNORM {r['peer8u'] * 1e3:.1f} ms, half {r['peerhalf'] * 1e3:.1f} ms", flush=True)
@@ -347,11 +348,12 @@ def main():
             print(f"  {r['case']}: spans {r['ours8_spans'] * 1e3:.1f} ms, fragments {r['ours8'] * 1e3:.1f} ms "
                   f"(x{r['ours8_spans'] / r['ours8']:.2f})")
         print()
-    if args.no_vcomp:
-        print("\nours 8-bit without the vectorised composite (tile.cl DT_VCOMP 0), same run:")
+    if args.today:
+        print("\nours 8-bit without skipping and the vectorised composite (skip=False, vcomp=False), same run:")
         for r in rows:
-            print(f"  {r['case']}: without {r['ours8_novcomp'] * 1e3:.1f} ms, with {r['ours8'] * 1e3:.1f} ms "
-                  f"(x{r['ours8_novcomp'] / r['ours8']:.2f})")
+            print(f"  {r['case']}: without {r['ours8_today'] * 1e3:.1f} ms, default {r['ours8'] * 1e3:.1f} ms "
+                  f"(x{r['ours8_today'] / r['ours8']:.2f}); llvmpipe 8-bit UNORM / without "
+                  f"{r['peer8u'] / r['ours8_today']:.2f}x, / default {r['peer8u'] / r['ours8']:.2f}x")
     print(f"\nmarginal ms per frame, readback included in every column; ours: median of {args.repeats} runs of "
           f"{args.frames} frames; llvmpipe: median of {args.frames} frames; |d|: 8-bit codes vs ours 8-bit, frame 0")
     print("| case | ours on | triangles | ours 8-bit ms | ours half ms | llvmpipe 8-bit sRGB ms (/ ours 8-bit) "

@@ -883,6 +883,8 @@ def test_skipping_behind_an_opaque_front_layer_is_exact(rt, tmp_path, vcomp):
     hidden and the all-zero fragments it drops: fragment_counts) and its frames are those of the full
     walk, bit for bit: "fragments" without skipping and "spans". Six deformed 8-bit layers with holes and
     soft rims, the last one larger, opaque over most of the frame (only its rim lets anything show)."""
+    from dyntex_cl.raster.rasterizer import fragment_counts
+
     W, H = 70, 50
     rng = np.random.default_rng(29)
     textures = [png8_layer(tmp_path, rng, 30 + 2 * i, 40 - i, f"l{i}.png", hole=i % 2 == 1) for i in range(5)]
@@ -896,7 +898,7 @@ def test_skipping_behind_an_opaque_front_layer_is_exact(rt, tmp_path, vcomp):
     batch, skipped = run_stages(ra, upload(rt, verts), len(verts))
     for out in (full, skipped):
         assert np.array_equal(out.view(np.uint32), spans.view(np.uint32))
-    counts = ra.fragment_counts(batch, len(verts))
+    counts = fragment_counts(ra, batch, len(verts))
     assert (counts["hidden"] > 0.2 * counts["fragments"]).all(), counts      # behind the front layer
     assert (counts["zero"] > 0).all() and (counts["fragments"] > counts["hidden"] + counts["zero"]).all()
     assert (counts["box_pixels"] >= counts["fragments"]).all() and (counts["triangles"] > 0).all()

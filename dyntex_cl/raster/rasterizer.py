@@ -310,37 +310,6 @@ class Rasterizer:
             data(self.tex16_dev), data(self.lut16_dev), data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame),
             data(self.class8_dev), data(self.classf_dev), data(self.tri_cells_dev))
 
-    def fragment_counts(self, batch: RasterBatch, frames: int) -> dict:
-        """What the tile stage meets in a set-up and binned batch, summed per frame (profiling).
-
-        A counting build of ``raster_tiles`` (``tile.cl`` DT_PROF 3, never the one that renders) run on
-        ``batch``: ``fragments`` pass 1 builds, ``zero`` of them with four all-zero taps, ``hidden``
-        ones with a later fragment of all-opaque taps on their pixel (the two kinds skipping drops),
-        ``triangles`` (triangle and tile pairs walked), ``chunks`` (pass-1 vectors) and ``box_pixels``
-        (pixels of the clipped boxes). Needs "fragments" with skipping (its tap classes) and a work
-        item per tile; overwrites ``batch.frame``. Returns {name: int64 array (frames,)}.
-        """
-        if not (self.skip and self.item_w == self.tile_size and self.item_h == self.tile_size):
-            raise ValueError("fragment_counts needs tile_algo 'fragments' with skip on and a work item per tile")
-        if self.width % self.tile_size == 1:     # a last tile one pixel wide has no second pixel
-            raise ValueError(f"fragment_counts: width {self.width} leaves a tile one pixel wide")
-        saved = self._k_tile
-        self._k_tile = {"float": self.rt.kernel("raster/tile.cl", "raster_tiles",
-                                                arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
-                                                DT_OUTPUT=OUTPUT_CODES["float"], **{**self._tile_defs, "DT_PROF": 3})}
-        try:
-            self.tile(batch, frames, "float")
-        finally:
-            self._k_tile = saved
-        out = self.download(batch.frame, frames, "float")
-        ts = self.tile_size
-        first = out[:, ::ts, ::ts].reshape(frames, -1, 4).astype(np.int64).sum(axis=1)
-        second = out[:, ::ts, 1::ts].reshape(frames, -1, 4).astype(np.int64).sum(axis=1)
-        names = ("fragments", "zero", "hidden", "triangles")
-        counts = {name: first[:, i] for i, name in enumerate(names)}
-        counts.update(chunks=second[:, 0], box_pixels=second[:, 1])
-        return counts
-
     def download(self, frame_dev, frames: int, encoding: str, out=None) -> np.ndarray:
         """Copy ``frames`` frames of encoded pixels from device array ``frame_dev`` into ``out`` (frames, H, W, 4)."""
         import pyopencl as cl
@@ -403,6 +372,37 @@ class Rasterizer:
         self.k_bare(self.queue, (_round_up(self.width, 16), self.height), None, self.params(),
                     data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
                     data(self.tex16_dev), data(self.lut16_dev), data(self.layer_offset_dev), data(self.bg_dev), data(frame))
+
+
+def fragment_counts(ra: Rasterizer, batch: RasterBatch, frames: int) -> dict:
+    """What the tile stage of ``ra`` meets in a set-up and binned batch, summed per frame (profiling).
+
+    A counting build of ``raster_tiles`` (``tile.cl`` DT_PROF 3, never the one that renders) run on
+    ``batch``: ``fragments`` pass 1 builds, ``zero`` of them with four all-zero taps, ``hidden``
+    ones with a later fragment of all-opaque taps on their pixel (the two kinds skipping drops),
+    ``triangles`` (triangle and tile pairs walked), ``chunks`` (pass-1 vectors) and ``box_pixels``
+    (pixels of the clipped boxes). Needs "fragments" with skipping (its tap classes) and a work
+    item per tile; overwrites ``batch.frame``. Returns {name: int64 array (frames,)}.
+    """
+    if not (ra.skip and ra.item_w == ra.tile_size and ra.item_h == ra.tile_size):
+        raise ValueError("fragment_counts needs tile_algo 'fragments' with skip on and a work item per tile")
+    if ra.width % ra.tile_size == 1:               # a last tile one pixel wide has no second pixel
+        raise ValueError(f"fragment_counts: width {ra.width} leaves a tile one pixel wide")
+    saved = ra._k_tile
+    ra._k_tile = {"float": ra.rt.kernel("raster/tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
+                                        DT_OUTPUT=OUTPUT_CODES["float"], **{**ra._tile_defs, "DT_PROF": 3})}
+    try:
+        ra.tile(batch, frames, "float")
+    finally:
+        ra._k_tile = saved
+    out = ra.download(batch.frame, frames, "float")
+    ts = ra.tile_size
+    first = out[:, ::ts, ::ts].reshape(frames, -1, 4).astype(np.int64).sum(axis=1)
+    second = out[:, ::ts, 1::ts].reshape(frames, -1, 4).astype(np.int64).sum(axis=1)
+    names = ("fragments", "zero", "hidden", "triangles")
+    counts = {name: first[:, i] for i, name in enumerate(names)}
+    counts.update(chunks=second[:, 0], box_pixels=second[:, 1])
+    return counts
 
 
 def auto_on(runtime) -> bool:
