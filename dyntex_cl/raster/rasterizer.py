@@ -238,7 +238,8 @@ class Rasterizer:
         class8, classf = tap_classes(self.atlas) if self.skip else (np.zeros(0), np.zeros(0))
         self.class8_dev = to_device(self.rt, class8, np.uint8)
         self.classf_dev = to_device(self.rt, classf, np.uint8)
-        self.vcomp = bool(vcomp) and frags and self.only8
+        little = bool(getattr(self.rt.device, "endian_little", 1))         # DT_VCOMP reads taps as uints
+        self.vcomp = bool(vcomp) and frags and self.only8 and little
         self._tile_defs = dict(DT_TILE_ALGO=TILE_ALGOS[self.tile_algo], DT_SKIP=int(self.skip),
                                DT_CELLS=int(self.cells), DT_COMPRESS=int(bool(compress)),
                                DT_ONLY8=int(self.only8), DT_VCOMP=int(self.vcomp), **self._item_defs)

@@ -102,9 +102,8 @@
 #ifndef DT_VCOMP
 #define DT_VCOMP 0
 #endif
-
-#if DT_VCOMP && !DT_ONLY8
-#error "DT_VCOMP needs DT_ONLY8 (every layer 8-bit)"
+#if DT_VCOMP && (!DT_ONLY8 || !defined(__ENDIAN_LITTLE__))
+#error "DT_VCOMP needs DT_ONLY8 (every layer 8-bit) and a little-endian device"
 #endif
 #if DT_TILE_ALGO == DT_TILE_FRAGMENTS && (!defined(DT_FRAG_CAP) || !defined(DT_SLOT_CAP))
 #error "DT_FRAG_CAP and DT_SLOT_CAP must be defined by the host for DT_TILE_FRAGMENTS"
@@ -429,8 +428,10 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
 /* Pass 2 for 8-bit layers only (DT_ONLY8), in two loops per chunk of DT_VCHUNK fragments: the samples
  * (four taps decoded by lut8 and the lerps of dt_bilerp, channel by channel: the same operations in
  * the same order, so the same floats) into private arrays, in a loop without a dependence from one
- * fragment to the next, which the compiler vectorises (gathers of the taps and of the table); then
- * "over" fragment by fragment in order, as dt_composite. sw: the crop width of each slot. */
+ * fragment to the next, which PoCL's compiler vectorises (gathers of the taps and of the table: x1.22
+ * the tile stage's CPU time at 20,000 skeletons; Intel's runtime gains nothing, docs/DESIGN.md); then
+ * "over" fragment by fragment in order, as dt_composite (with DT_SKIP, the hidden ones are sampled but
+ * not composited). sw: the crop width of each slot. The taps are read as little-endian uints. */
 #ifndef DT_VCHUNK
 #define DT_VCHUNK 64                   /* fragments a chunk of dt_composite_v samples at once */
 #endif
