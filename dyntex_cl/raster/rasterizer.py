@@ -409,9 +409,10 @@ def fragment_counts(ra: Rasterizer, batch: RasterBatch, frames: int) -> dict:
 def auto_on(runtime) -> bool:
     """Whether skipping and the vectorised composite are on by default on ``runtime``'s device: on PoCL.
 
-    Measured on the 20,000-skeleton demo (docs/DESIGN.md, ``bench/ab_tile.py``), CPU time of the tile
-    stage: on PoCL 3.1 the vectorised composite x1.22 and skipping with it x1.61 against neither; on
-    Intel's CPU runtime x1.00 and x1.07 (no vectorised gathers there); the frames are the same.
+    Measured on the 20,000-skeleton demo (docs/DESIGN.md, ``bench/ab_tile.py``), tile stage against
+    neither, wall clock / CPU time: on PoCL 3.1 skipping x1.17 / x1.34, with the vectorised composite
+    x1.26 / x1.41; on Intel's CPU runtime x1.01 / x1.00 and the vectorised composite alone x0.97 /
+    x0.89; the frames are the same.
     """
     try:
         name = runtime.platform.name

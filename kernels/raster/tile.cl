@@ -428,8 +428,9 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
 /* Pass 2 for 8-bit layers only (DT_ONLY8), in two loops per chunk of DT_VCHUNK fragments: the samples
  * (four taps decoded by lut8 and the lerps of dt_bilerp, channel by channel: the same operations in
  * the same order, so the same floats) into private arrays, in a loop without a dependence from one
- * fragment to the next, which PoCL's compiler vectorises (gathers of the taps and of the table: x1.22
- * the tile stage's CPU time at 20,000 skeletons; Intel's runtime gains nothing, docs/DESIGN.md); then
+ * fragment to the next, which PoCL's compiler vectorises (gathers of the taps and of the table: with
+ * DT_SKIP x1.05 the tile stage's CPU time at 20,000 skeletons; Intel's runtime gains nothing,
+ * docs/DESIGN.md); then
  * "over" fragment by fragment in order, as dt_composite (with DT_SKIP, the hidden ones are sampled but
  * not composited). sw: the crop width of each slot. The taps are read as little-endian uints. */
 #ifndef DT_VCHUNK
