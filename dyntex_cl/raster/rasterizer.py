@@ -128,16 +128,19 @@ class Rasterizer:
         By default ``$DYNTEX_RASTER_TILE`` if set, else "fragments" on a CPU and "spans" on a GPU.
     skip : bool, optional
         Let "fragments" drop transparent and hidden samples; only honoured where
-        :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). Off by default:
-        on PoCL the pass that finds them costs what it saves (measured on the 1,000- and
-        20,000-skeleton demos, docs/DESIGN.md), and its tables cost start-up time.
-    cells, compress : bool, optional
-        See :meth:`use_tile_algo`; on by default (``self.cells`` tells whether cells are used).
+        :func:`.occlusion.skip_is_exact` holds for the scene (``self.skip`` tells). None (the
+        default): on PoCL, off elsewhere (:func:`auto_on`): on Intel's runtime the pass that finds
+        them costs what it saves, and its tables cost start-up time (~0.3-0.8 s at 20,000 skeletons);
+        on PoCL 3.1 it pays (docs/DESIGN.md).
+    cells, compress, vcomp : bool, optional
+        See :meth:`use_tile_algo`; ``cells`` and ``compress`` on by default, ``vcomp`` None: as
+        ``skip`` (``self.cells`` and ``self.vcomp`` tell whether they are used).
     """
 
     def __init__(self, runtime, scene_or_size, atlas, meshes, background=None, *,
                  batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None,
-                 tile_algo: str | None = None, skip: bool = False, cells: bool = True, compress: bool = True):
+                 tile_algo: str | None = None, skip: bool | None = None, cells: bool = True,
+                 compress: bool = True, vcomp: bool | None = None):
         self.rt = runtime
         self.queue = runtime.queue
         self.width, self.height = _frame_size(scene_or_size)
@@ -158,7 +161,7 @@ class Rasterizer:
         self.bg_colour, self._bg_image = _background(scene_or_size, background, self.width, self.height)
         self._upload(self._bg_image)
         self._build_kernels(item_px, self._bg_image is not None)
-        self.use_tile_algo(tile_algo, skip, cells, compress)
+        self.use_tile_algo(tile_algo, skip, cells, compress, vcomp)
         self.binner = Binner(runtime, self.width, self.height, self.tile_size, self.rest_vertices(),
                              self.triangles, self._defs)
         self.frame_bytes = (self.tri_count * _TRI_RECORD_BYTES + self.width * self.height * 16
@@ -206,8 +209,8 @@ class Rasterizer:
                                      DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, DT_CELLS=0, DT_COMPRESS=0,
                                      **self._item_defs)
 
-    def use_tile_algo(self, tile_algo: str | None = None, skip: bool = False, cells: bool = True,
-                      compress: bool = True) -> None:
+    def use_tile_algo(self, tile_algo: str | None = None, skip: bool | None = None, cells: bool = True,
+                      compress: bool = True, vcomp: bool | None = None) -> None:
         """Set how the tile stage walks its triangles (see the class; frames stay the same bit for bit).
 
         Sets ``tile_algo``, ``skip`` and ``cells`` (both True only where
@@ -215,8 +218,15 @@ class Rasterizer:
         reads; benchmarks switch with it to time each in one process. ``cells``: drop the samples of
         a triangle's empty window cells (:func:`.atlas.support_cells`). ``compress``: let the kernel
         use the CPU's compress-store instructions where the OpenCL compiler offers them (AVX-512 on
-        PoCL); False takes the portable lane-by-lane path (tests compare the two).
+        PoCL); False takes the portable lane-by-lane path (tests compare the two). ``vcomp``: with
+        "fragments" and only 8-bit layers, composite each chunk of fragments in two loops, the samples
+        in one the compiler can vectorise, then "over" in order (``tile.cl`` DT_VCOMP; the same
+        frames bit for bit; ``self.vcomp`` tells whether it is used). ``skip`` or ``vcomp`` None:
+        :func:`auto_on` for this device (on PoCL, off elsewhere).
         """
+        auto = auto_on(self.rt)
+        skip = auto if skip is None else skip
+        vcomp = auto if vcomp is None else vcomp
         self.tile_algo = _tile_algo(tile_algo, self.rt.is_cpu)
         frags = self.tile_algo == "fragments"
         if frags and self._drop_exact is None:       # the atlas and background are fixed: check once
@@ -228,9 +238,11 @@ class Rasterizer:
         class8, classf = tap_classes(self.atlas) if self.skip else (np.zeros(0), np.zeros(0))
         self.class8_dev = to_device(self.rt, class8, np.uint8)
         self.classf_dev = to_device(self.rt, classf, np.uint8)
+        little = bool(getattr(self.rt.device, "endian_little", 1))         # DT_VCOMP reads taps as uints
+        self.vcomp = bool(vcomp) and frags and self.only8 and little
         self._tile_defs = dict(DT_TILE_ALGO=TILE_ALGOS[self.tile_algo], DT_SKIP=int(self.skip),
                                DT_CELLS=int(self.cells), DT_COMPRESS=int(bool(compress)),
-                               DT_ONLY8=int(self.only8), **self._item_defs)
+                               DT_ONLY8=int(self.only8), DT_VCOMP=int(self.vcomp), **self._item_defs)
         if self.tile_algo == "fragments":
             small = self.item_w * self.item_h < 64                   # the GPU layout: little private memory
             self._tile_defs.update(DT_FRAG_CAP=64 if small else FRAG_CAP, DT_SLOT_CAP=64 if small else SLOT_CAP)
@@ -361,6 +373,52 @@ class Rasterizer:
         self.k_bare(self.queue, (_round_up(self.width, 16), self.height), None, self.params(),
                     data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
                     data(self.tex16_dev), data(self.lut16_dev), data(self.layer_offset_dev), data(self.bg_dev), data(frame))
+
+
+def fragment_counts(ra: Rasterizer, batch: RasterBatch, frames: int) -> dict:
+    """What the tile stage of ``ra`` meets in a set-up and binned batch, summed per frame (profiling).
+
+    A counting build of ``raster_tiles`` (``tile.cl`` DT_PROF 3, never the one that renders) run on
+    ``batch``: ``fragments`` pass 1 builds, ``zero`` of them with four all-zero taps, ``hidden``
+    ones with a later fragment of all-opaque taps on their pixel (the two kinds skipping drops),
+    ``triangles`` (triangle and tile pairs walked), ``chunks`` (pass-1 vectors) and ``box_pixels``
+    (pixels of the clipped boxes). Needs "fragments" with skipping (its tap classes) and a work
+    item per tile; overwrites ``batch.frame``. Returns {name: int64 array (frames,)}.
+    """
+    if not (ra.skip and ra.item_w == ra.tile_size and ra.item_h == ra.tile_size):
+        raise ValueError("fragment_counts needs tile_algo 'fragments' with skip on and a work item per tile")
+    if ra.width % ra.tile_size == 1:               # a last tile one pixel wide has no second pixel
+        raise ValueError(f"fragment_counts: width {ra.width} leaves a tile one pixel wide")
+    saved = ra._k_tile
+    ra._k_tile = {"float": ra.rt.kernel("raster/tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
+                                        DT_OUTPUT=OUTPUT_CODES["float"], **{**ra._tile_defs, "DT_PROF": 3})}
+    try:
+        ra.tile(batch, frames, "float")
+    finally:
+        ra._k_tile = saved
+    out = ra.download(batch.frame, frames, "float")
+    ts = ra.tile_size
+    first = out[:, ::ts, ::ts].reshape(frames, -1, 4).astype(np.int64).sum(axis=1)
+    second = out[:, ::ts, 1::ts].reshape(frames, -1, 4).astype(np.int64).sum(axis=1)
+    names = ("fragments", "zero", "hidden", "triangles")
+    counts = {name: first[:, i] for i, name in enumerate(names)}
+    counts.update(chunks=second[:, 0], box_pixels=second[:, 1])
+    return counts
+
+
+def auto_on(runtime) -> bool:
+    """Whether skipping and the vectorised composite are on by default on ``runtime``'s device: on PoCL.
+
+    Measured on the 20,000-skeleton demo (docs/DESIGN.md, ``bench/ab_tile.py``), tile stage against
+    neither, wall clock / CPU time: on PoCL 3.1 skipping x1.17 / x1.34, with the vectorised composite
+    x1.26 / x1.41; on Intel's CPU runtime x1.01 / x1.00 and the vectorised composite alone x0.97 /
+    x0.89; the frames are the same.
+    """
+    try:
+        name = runtime.platform.name
+    except AttributeError:
+        return False
+    return "Portable Computing Language" in str(name)
 
 
 def _tile_algo(requested, is_cpu: bool) -> str:

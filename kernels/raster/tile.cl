@@ -56,7 +56,14 @@
  *
  *   DT_TILE_ALGO  DT_TILE_SPANS or DT_TILE_FRAGMENTS (above); DT_SKIP 0 or 1,
  *       DT_FRAG_CAP and DT_SLOT_CAP (fragments and triangles a flush holds)
- *       for DT_TILE_FRAGMENTS.
+ *       for DT_TILE_FRAGMENTS; DT_VCOMP 1 (only with DT_ONLY8): pass 2 as
+ *       dt_composite_v, the samples of a chunk of fragments in a loop the
+ *       compiler can vectorise, then "over" in order (the same frames bit for bit).
+ *   DT_PROF (bench/ab_tile.py, never the renderer): 1 builds the fragments
+ *       and classifies them but composites nothing, 2 only builds them (the
+ *       cost of pass 1), 3 also counts them per tile: pixel 0 of the tile gets
+ *       (fragments, all-zero ones, hidden ones, triangles), pixel 1 (pass-1
+ *       chunks, box pixels, 0, 0), in a float frame; 3 needs DT_SKIP's tables.
  *
  * Buffers: the setup records and textures of raster.h; tri_window float4 (T)
  * (u_x0, u_y0, u_x1, u_y1) per triangle, the rest positions in layer pixels
@@ -67,6 +74,9 @@
  * alpha 1), read only with DT_SKIP;
  * composite_bare writes float4 (H, W).
  */
+#ifndef DT_PROF
+#define DT_PROF 0              /* profiling builds only (bench/ab_tile.py; see the top of the file) */
+#endif
 #include "raster.h"
 
 #ifndef DT_RASTER_ITEM_W
@@ -88,6 +98,12 @@
 #define DT_TILE_FRAGMENTS 1
 #if !defined(DT_TILE_ALGO) || !defined(DT_SKIP)
 #error "DT_TILE_ALGO and DT_SKIP must be defined by the host (raster/rasterizer.py)"
+#endif
+#ifndef DT_VCOMP
+#define DT_VCOMP 0
+#endif
+#if DT_VCOMP && (!DT_ONLY8 || !defined(__ENDIAN_LITTLE__))
+#error "DT_VCOMP needs DT_ONLY8 (every layer 8-bit) and a little-endian device"
 #endif
 #if DT_TILE_ALGO == DT_TILE_FRAGMENTS && (!defined(DT_FRAG_CAP) || !defined(DT_SLOT_CAP))
 #error "DT_FRAG_CAP and DT_SLOT_CAP must be defined by the host for DT_TILE_FRAGMENTS"
@@ -292,6 +308,13 @@ typedef float dt_fv16_u __attribute__((ext_vector_type(16), aligned(4)));
 #define DT_APPEND_F(v, mk, p) \
     (*(dt_fv16_u *)(p) = __builtin_ia32_compresssf512_mask((dt_fv16)(v), (dt_fv16)(0.0f), (ushort)(mk)))
 #define DT_POPCOUNT(mk) __builtin_popcount(mk)
+#define DT_APPEND4(vwx, vwy, vi, vp, mk, F, n)                                         \
+    {                                                                                  \
+        DT_APPEND_F((vwx), (mk), (F)->wx + (n));                                       \
+        DT_APPEND_F((vwy), (mk), (F)->wy + (n));                                       \
+        DT_APPEND_I((vi), (mk), (F)->i00 + (n));                                       \
+        DT_APPEND_I((vp), (mk), (F)->pix + (n));                                       \
+    }
 #else
 DT_INLINE uint dt_lane_mask(const int16 ok) {
     const int16 b = ok & (int16)(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768);
@@ -301,18 +324,21 @@ DT_INLINE uint dt_lane_mask(const int16 ok) {
     return (uint)(e.x | e.y);
 }
 #define DT_LANE_MASK(ok) dt_lane_mask(ok)
-#define DT_APPEND_LANES(T, v, mk, p)                                                   \
+/* The four arrays of a chunk in one loop: the list's end is stepped once for all of them (measured
+ * 1.07x the tile stage's CPU time on Intel's runtime against a loop per array). */
+#define DT_APPEND4(vwx, vwy, vi, vp, mk, F, n)                                         \
     {                                                                                  \
-        T dt_v_[DT_LANES2];                                                            \
-        vstore16((v), 0, dt_v_);                                                       \
-        int dt_k_ = 0;                                                                 \
+        float a_[DT_LANES2], b_[DT_LANES2];                                            \
+        int c_[DT_LANES2], d_[DT_LANES2];                                              \
+        vstore16((vwx), 0, a_); vstore16((vwy), 0, b_);                                \
+        vstore16((vi), 0, c_); vstore16((vp), 0, d_);                                  \
+        int k_ = (n);                                                                  \
         for (int l_ = 0; l_ < DT_LANES2; ++l_) {                                       \
-            (p)[dt_k_] = dt_v_[l_];                                                    \
-            dt_k_ += ((mk) >> l_) & 1;                                                 \
+            (F)->wx[k_] = a_[l_]; (F)->wy[k_] = b_[l_];                                \
+            (F)->i00[k_] = c_[l_]; (F)->pix[k_] = d_[l_];                              \
+            k_ += ((mk) >> l_) & 1;                                                    \
         }                                                                              \
     }
-#define DT_APPEND_I(v, mk, p) DT_APPEND_LANES(int, v, mk, p)
-#define DT_APPEND_F(v, mk, p) DT_APPEND_LANES(float, v, mk, p)
 #define DT_POPCOUNT(mk) popcount(mk)
 #endif
 
@@ -397,6 +423,59 @@ DT_INLINE void dt_composite(const dt_tile_args *A, const int nc, const int gbase
         acc[i] = dt_over(dt_bilerp(t00, t10, t01, t11, F->wx[j], F->wy[j]), acc[i]);   /* back to front */
     }
 }
+
+#if DT_VCOMP
+/* Pass 2 for 8-bit layers only (DT_ONLY8), in two loops per chunk of DT_VCHUNK fragments: the samples
+ * (four taps decoded by lut8 and the lerps of dt_bilerp, channel by channel: the same operations in
+ * the same order, so the same floats) into private arrays, in a loop without a dependence from one
+ * fragment to the next, which PoCL's compiler vectorises (gathers of the taps and of the table: with
+ * DT_SKIP x1.05 the tile stage's CPU time at 20,000 skeletons; Intel's runtime gains nothing,
+ * docs/DESIGN.md); then
+ * "over" fragment by fragment in order, as dt_composite (with DT_SKIP, the hidden ones are sampled but
+ * not composited). sw: the crop width of each slot. The taps are read as little-endian uints. */
+#ifndef DT_VCHUNK
+#define DT_VCHUNK 64                   /* fragments a chunk of dt_composite_v samples at once */
+#endif
+#define DT_DEC8(c, sh) lut[(((c) >> 24) << 8) + (((c) >> (sh)) & 255u)]
+#define DT_LERP8(sh, out)                                                                      \
+    {                                                                                          \
+        const float a00 = DT_DEC8(c00, sh), a10 = DT_DEC8(c10, sh);                            \
+        const float a01 = DT_DEC8(c01, sh), a11 = DT_DEC8(c11, sh);                            \
+        const float top = a00 + (a10 - a00) * wx, bottom = a01 + (a11 - a01) * wx;             \
+        out = top + (bottom - top) * wy;                                                       \
+    }
+DT_INLINE void dt_composite_v(const dt_tile_args *A, const int nc, const int gbase, const dt_frags *F,
+                              const int *sw, const int *start, float4 *acc)
+{
+    __global const uint *t8 = (__global const uint *)A->tex8;     /* uchar4 (x, y, z, w): x lowest */
+    __global const float *lut = A->lut8;
+    __global const float *alut = A->lut8 + DT_LUT8_ALPHA;
+    float sr[DT_VCHUNK], sg[DT_VCHUNK], sb[DT_VCHUNK], sa[DT_VCHUNK];
+    for (int j0 = 0; j0 < nc; j0 += DT_VCHUNK) {
+        const int m = DT_MIN(DT_VCHUNK, nc - j0);
+        for (int l = 0; l < m; ++l) {
+            const int j = j0 + l;
+            const int i00 = F->i00[j], w = sw[F->pix[j] >> 16];
+            const float wx = F->wx[j], wy = F->wy[j];
+            const uint c00 = t8[i00], c10 = t8[i00 + 1], c01 = t8[i00 + w], c11 = t8[i00 + w + 1];
+            DT_LERP8(0, sr[l])
+            DT_LERP8(8, sg[l])
+            DT_LERP8(16, sb[l])
+            const float a00 = alut[c00 >> 24], a10 = alut[c10 >> 24], a01 = alut[c01 >> 24], a11 = alut[c11 >> 24];
+            const float top = a00 + (a10 - a00) * wx, bottom = a01 + (a11 - a01) * wx;
+            sa[l] = top + (bottom - top) * wy;
+        }
+        for (int l = 0; l < m; ++l) {
+            const int i = F->pix[j0 + l] & 0xFFFF;
+#if DT_SKIP
+            if (gbase + j0 + l < start[i])
+                continue;
+#endif
+            acc[i] = dt_over((float4)(sr[l], sg[l], sb[l], sa[l]), acc[i]);   /* back to front */
+        }
+    }
+}
+#endif
 
 /* dt_sample's tap index i00 and weights wx, wy for the lanes' rest positions (ux, uy), vectors of
  * float type VF and int type VI (8 or 16 lanes), converted by CVT_I / CVT_F: its operations, in its
@@ -491,10 +570,7 @@ DT_INLINE void dt_fragments_of(const dt_tile_args *A, const int t, const int xa,
             dt_intw i00;
             DT_LANE_TAPS(dt_floatw, dt_intw, convert_int16, convert_float16, ux, uy, ox, oy, twf, thf, tw, th,
                          info.s0, wx, wy, i00)
-            DT_APPEND_F(wx, mk, F->wx + n);
-            DT_APPEND_F(wy, mk, F->wy + n);
-            DT_APPEND_I(i00, mk, F->i00 + n);
-            DT_APPEND_I(pix0 + (pixy + cx), mk, F->pix + n);
+            DT_APPEND4(wx, wy, i00, pix0 + (pixy + cx), mk, F, n)
             n += DT_POPCOUNT(mk);
         }
     }
@@ -572,7 +648,16 @@ DT_INLINE void dt_tile_fragments(const dt_tile_args *A, float4 *acc)
         start[i] = 0;
     dt_frags F;
     int8 sinfo[DT_SLOT_CAP];                                 /* the layer of each slot */
+#if DT_VCOMP
+    int sw[DT_SLOT_CAP];                                     /* ... and its crop width */
+#endif
     int nf = 0, ns = 0, gbase = 0;
+#if DT_PROF == 3
+    int cnt[DT_ITEM_PIXELS], hid[DT_ITEM_PIXELS];           /* per pixel: non-zero fragments, hidden ones */
+    for (int i = 0; i < DT_ITEM_PIXELS; ++i)
+        cnt[i] = hid[i] = 0;
+    int st_frag = 0, st_zero = 0, st_tri = 0, st_chunk = 0, st_box = 0;
+#endif
     for (int k = 0; k <= A->n; ++k) {
         int t = 0, xa = 0, xb = -1, ya = 0, yb = -1;
         if (k < A->n) {
@@ -584,12 +669,30 @@ DT_INLINE void dt_tile_fragments(const dt_tile_args *A, float4 *acc)
                 continue;                                    /* binned by box, misses this block */
         }
         if (k == A->n || nf + (xb - xa + 1) * (yb - ya + 1) > DT_FRAG_CAP || ns == DT_SLOT_CAP) {
-#if DT_SKIP
+#if DT_SKIP && DT_PROF < 2
             const int nc = dt_classify(A, nf, gbase, &F, sinfo, start);
 #else
             const int nc = nf;
 #endif
+#if DT_PROF == 3
+            for (int j = 0; j < nf; ++j) {                   /* count them by tap class */
+                const int i00 = F.i00[j], r = F.pix[j];
+                const uchar bits = (sinfo[r >> 16].s5 ? A->class8 : A->classf)[i00 >> 2];
+                const int cls = (bits >> ((i00 & 3) * 2)) & 3;
+                if (cls == 2)
+                    hid[r & 0xFFFF] = cnt[r & 0xFFFF];       /* the pixel's non-zero ones so far are hidden */
+                cnt[r & 0xFFFF] += cls != 1;
+                st_zero += cls == 1;
+            }
+            st_frag += nf;
+#endif
+#if DT_PROF
+            acc[0].x += (float)nc;                           /* profiling: no compositing */
+#elif DT_VCOMP
+            dt_composite_v(A, nc, gbase, &F, sw, start, acc);
+#else
             dt_composite(A, nc, gbase, &F, sinfo, start, acc);
+#endif
             gbase += nc;
             nf = 0;
             ns = 0;
@@ -599,9 +702,24 @@ DT_INLINE void dt_tile_fragments(const dt_tile_args *A, float4 *acc)
         const int8 info = A->tex_info[A->tri_edge[A->rec0 + t].s6];
         const int nf0 = nf;
         dt_fragments_of(A, t, xa, xb, ya, yb, ns, info, &F, &nf);
-        if (nf > nf0)
+        if (nf > nf0) {
+#if DT_VCOMP
+            sw[ns] = info.s3;
+#endif
             sinfo[ns++] = info;
+        }
+#if DT_PROF == 3
+        st_tri += 1;                                         /* triangles, pass-1 chunks, box pixels walked */
+        st_chunk += ((yb - ya + 2) / 2) * ((xb - xa + DT_LANES) / DT_LANES);
+        st_box += (xb - xa + 1) * (yb - ya + 1);
+#endif
     }
+#if DT_PROF == 3
+    int st_hid = 0;
+    for (int i = 0; i < DT_ITEM_PIXELS; ++i) st_hid += hid[i];
+    acc[0] = (float4)((float)st_frag, (float)st_zero, (float)st_hid, (float)st_tri);
+    acc[1] = (float4)((float)st_chunk, (float)st_box, 0.0f, 0.0f);
+#endif
 }
 
 #endif /* DT_TILE_ALGO */
