@@ -248,23 +248,32 @@ def time_ours(renderer, frames: np.ndarray, encoding: str, repeats: int):
     return statistics.median(runs), out
 
 
-def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: int, spans: bool = False):
+def peer_textures(scene, scene_path: Path, tmp: Path, nframes: int) -> tuple:
+    """What a :class:`Peer` of ``scene`` draws from: (layer textures, background, motion cache of
+    ``nframes`` frames with meshes from ``dyntex simulate --with-mesh``)."""
     from dyntex_cl.io.layered import load_background, read_layer
+
+    cache_path = tmp / f"motion-{os.getpid()}-{len(scene.layers)}-{scene.width}x{scene.height}.npz"
+    subprocess.run([sys.executable, "-m", "dyntex_cl", "simulate", str(scene_path), "-o", str(cache_path),
+                    "--with-mesh", "--frames", f"0-{nframes - 1}", "--quiet"], check=True)
+    textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]
+    bg = load_background(scene)
+    background = (np.broadcast_to(np.float32(scene.background), (scene.height, scene.width, 4)).copy()
+                  if bg is None else bg.astype(np.float32))
+    cache = dict(np.load(cache_path))
+    os.unlink(cache_path)
+    return textures, background, cache
+
+
+def run_case(rt, ctx, tmp: Path, skeletons: int, size, nframes: int, repeats: int, spans: bool = False):
     from dyntex_cl import Renderer, load_scene
 
     folder = tmp / f"demo-{skeletons}"
     py = [sys.executable, "-m", "dyntex_cl"]
     subprocess.run(py + ["demo", str(folder), "--skeletons", str(skeletons), "--size", f"{size[0]}x{size[1]}"],
                    check=True, stdout=subprocess.DEVNULL)
-    cache_path = tmp / f"motion-{skeletons}.npz"
-    subprocess.run(py + ["simulate", str(folder / "scene.toml"), "-o", str(cache_path), "--with-mesh",
-                         "--frames", f"0-{nframes - 1}", "--quiet"], check=True)
     scene = load_scene(folder / "scene.toml")
-    textures = [read_layer(layer.image, layer.subimage) for layer in scene.layers]
-    bg = load_background(scene)
-    background = (np.broadcast_to(np.float32(scene.background), (size[1], size[0], 4)).copy()
-                  if bg is None else bg.astype(np.float32))
-    cache = dict(np.load(cache_path))
+    textures, background, cache = peer_textures(scene, folder / "scene.toml", tmp, nframes)
 
     renderer = Renderer(rt, scene)
     frames = np.arange(nframes)

@@ -742,6 +742,95 @@ def encode_png_fast(pixels: np.ndarray) -> bytes:
     return data
 
 
+TIFF_ROWS_PER_STRIP = 32      # OpenImageIO's choice for uncompressed strips
+
+
+def tiff_fast_applies(pixels: np.ndarray, ext: str, unassociated: bool, options: dict | None = None) -> bool:
+    """True when a TIFF of ``pixels`` is written by :func:`encode_tiff_fast`: uncompressed
+    (``compression`` "none"), 8-bit RGB or straight-alpha RGBA, C-contiguous rows."""
+    if ext.lower() not in (".tif", ".tiff") or (options or {}).get("compression") != "none":
+        return False
+    if set(options) - {"compression"}:
+        return False
+    if pixels.ndim != 3 or pixels.dtype != np.uint8 or pixels.shape[-1] not in (3, 4):
+        return False
+    return unassociated or pixels.shape[-1] == 3
+
+
+def encode_tiff_fast(pixels: np.ndarray, unassociated: bool = True) -> list:
+    """An uncompressed baseline TIFF of 8-bit RGB / straight-alpha RGBA ``pixels`` (H, W, C) as two
+    buffers: the header (byte order, IFD, its arrays, an EXIF IFD saying sRGB) and the pixels
+    themselves, not copied (strips of ``TIFF_ROWS_PER_STRIP`` rows, one after the other).
+
+    The tags are those OpenImageIO writes for the same frame (sizes, 8 bits per sample, no
+    compression, RGB, contiguous planes, orientation 1, ExtraSamples 2 = unassociated alpha for
+    RGBA, SampleFormat uint, DateTime from :func:`date_time_attribute`, EXIF ColorSpace 1 = sRGB),
+    so it reads back through OpenImageIO as the same image with the same colour space
+    (tests/test_images.py); no clock and no library version in the bytes.
+    """
+    import struct
+
+    pixels = np.ascontiguousarray(pixels)
+    h, w, c = pixels.shape
+    rows = TIFF_ROWS_PER_STRIP
+    strips = -(-h // rows)
+    line = w * c
+    date = date_time_attribute().encode("ascii") + b"\0"
+    entries = [(256, 4, 1, w), (257, 4, 1, h), (258, 3, c, [8] * c), (259, 3, 1, 1), (262, 3, 1, 2),
+               (273, 4, strips, None), (274, 3, 1, 1), (277, 3, 1, c), (278, 4, 1, rows),
+               (279, 4, strips, [min(rows, h - s * rows) * line for s in range(strips)]), (284, 3, 1, 1),
+               (306, 2, len(date), date)]
+    if c == 4:
+        entries.append((338, 3, 1, 2 if unassociated else 1))
+    entries += [(339, 3, c, [1] * c), (34665, 13, 1, None)]
+    ifd_at = 8
+    ifd_len = 2 + 12 * len(entries) + 4
+    exif_len = 2 + 12 + 4
+    extra = bytearray()                      # out-of-line values, after the IFD and the EXIF IFD
+    extra_at = ifd_at + ifd_len + exif_len
+    size_of = {2: 1, 3: 2, 4: 4, 13: 4}
+    code = {3: "H", 4: "I", 13: "I"}
+
+    def packed(typ, cnt, value):
+        if typ == 2:
+            return bytes(value)
+        return struct.pack(f"<{cnt}{code[typ]}", *(value if isinstance(value, list) else [value]))
+
+    data_at = None
+    body = []
+    offsets_at = None
+    for tag, typ, cnt, value in entries:
+        if tag == 273:
+            offsets_at = len(body)
+        body.append([tag, typ, cnt, value])
+    # where the out-of-line arrays go, then where the pixels start (4-byte aligned)
+    layout = {}
+    pos = extra_at
+    for i, (tag, typ, cnt, value) in enumerate(body):
+        if size_of[typ] * cnt > 4:
+            layout[i] = pos
+            pos += (size_of[typ] * cnt + 1) & ~1
+    data_at = (pos + 3) & ~3
+    body[offsets_at][3] = [data_at + s * rows * line for s in range(strips)] if strips > 1 else data_at
+    for e in body:
+        if e[0] == 34665:
+            e[3] = ifd_at + ifd_len
+    head = bytearray(b"II*\0" + struct.pack("<I", ifd_at))
+    head += struct.pack("<H", len(body))
+    for i, (tag, typ, cnt, value) in enumerate(body):
+        raw = packed(typ, cnt, value)
+        if i in layout:
+            head += struct.pack("<HHII", tag, typ, cnt, layout[i])
+            extra += raw + b"\0" * (len(raw) & 1)
+        else:
+            head += struct.pack("<HHI", tag, typ, cnt) + raw.ljust(4, b"\0")
+    head += struct.pack("<I", 0)
+    head += struct.pack("<H", 1) + struct.pack("<HHI", 40961, 3, 1) + struct.pack("<HH", 1, 0) + struct.pack("<I", 0)
+    head += extra
+    head += b"\0" * (data_at - len(head))
+    return [bytes(head), memoryview(pixels).cast("B")]
+
+
 def encode_image(pixels: np.ndarray, ext: str, *, unassociated: bool, options: dict | None = None) -> bytes:
     """Encode ``pixels`` (H, W, C) as a file of format ``ext`` (".png", ...) and return its bytes.
 

@@ -4,11 +4,20 @@ A frame file appears only when it is complete and verified: each
 frame is encoded into memory (fpng for default PNG, its chunks and CRCs checked
 in memory; else OpenImageIO into a scratch file on /dev/shm, its header read
 back), then its bytes written under a hidden temporary name in the destination
-folder with every ``write`` checked, ``fsync``-ed, its size checked, and
+folder with every ``write`` checked, its size checked, ``fsync``-ed, and
 renamed with :func:`os.replace`, which is atomic on POSIX file systems. A
 ``kill -9`` can leave a hidden ``.NAME.partial-HOST-PID-TID.EXT`` behind but
 never an incomplete file under a final name; leftovers whose process is gone
 are removed when the frame is written again (a live writer's never are).
+
+Frames of a render (:class:`FrameWriter`) are not fsync-ed one by one: their bytes are written and
+checked under the temporary name on the encoding threads, then a :class:`Committer` thread makes
+each group of them durable at once (``syncfs``, then ``fdatasync`` per file for its error) and only
+then renames them; the output folders are fsync-ed when the render ends (docs/LIMITS.md: what a
+crash or a power loss leaves).
+
+Uncompressed 8-bit TIFF is laid out here (header plus the pixel rows as they are, no copy, no
+scratch file); the other formats are encoded as above.
 
 Encoding runs in a pool of threads while the device renders the next batch.
 OpenImageIO releases the GIL while it compresses (fpng holds it for its few
@@ -34,7 +43,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DyntexError, InputError
-from .images import PNG_LEVEL_OPTION, check_image_file, encode_image, png_fast_applies
+from .images import (PNG_LEVEL_OPTION, check_image_file, encode_image, encode_tiff_fast, png_fast_applies,
+                     tiff_fast_applies)
 
 SUPPORTED_FORMATS = {".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".tga", ".hdr", ".dpx", ".webp"}
 
@@ -102,16 +112,61 @@ def _describe(exc: OSError) -> str:
     return exc.strerror or str(exc)
 
 
-def write_bytes_atomic(final, data, *, check=None) -> Path:
-    """Write ``data`` (bytes-like, or a list of them written one after the other) to ``final``: a private
-    temporary, every byte checked, fsync, size check, rename.
+def _views(data) -> list:
+    return [memoryview(d).cast("B") for d in (data if isinstance(data, (list, tuple)) else [data])]
 
-    ``check(temp_path)``, when given, reads the temporary back (a header) and raises if it is
-    not what was meant. Any failure raises :class:`WriteError` naming ``final`` and the OS
-    error, and removes the temporary: a file under a final name is always whole.
-    """
+
+class Written:
+    """A frame's bytes written and checked under its temporary name, not yet durable nor renamed:
+    :meth:`commit` (fdatasync, close, rename) or :meth:`discard` it."""
+
+    __slots__ = ("final", "tmp", "fd")
+
+    def __init__(self, final: Path, tmp: Path, fd: int):
+        self.final, self.tmp, self.fd = final, tmp, fd
+
+    def sync(self) -> None:
+        """The data on stable storage (fdatasync: also the size; not the folder entry)."""
+        try:
+            os.fdatasync(self.fd)
+        except OSError as exc:
+            self.discard()
+            raise WriteError(f"cannot write {self.final}: {_describe(exc)}") from exc
+
+    def commit(self, *, sync: bool = True) -> Path:
+        """(fdatasync unless done,) close, rename to the final name; WriteError, and no file, on failure."""
+        if sync:
+            self.sync()
+        try:
+            fd, self.fd = self.fd, None
+            os.close(fd)       # close reports deferred errors (NFS): checked like a write
+            os.replace(self.tmp, self.final)
+        except OSError as exc:
+            self.discard()
+            raise WriteError(f"cannot write {self.final}: {_describe(exc)}") from exc
+        return self.final
+
+    def discard(self) -> None:
+        if self.fd is not None:
+            try:
+                os.close(self.fd)
+            except OSError:
+                pass
+            self.fd = None
+        try:
+            os.unlink(self.tmp)
+        except OSError:
+            pass
+
+
+def write_temp(final, data, *, check=None, head: bytes | None = None) -> Written:
+    """Write ``data`` (bytes-like, or a list of them) under ``final``'s private temporary name, every
+    ``write`` checked, then its size (``fstat``) and, with ``head``, its first bytes read back
+    (``pread``) and compared; ``check(temp_path)`` may read it back further. The data is not yet
+    synced: :meth:`Written.commit` makes it durable and renames it. WriteError (naming ``final``,
+    no temporary left) on any failure."""
     final = Path(final)
-    views = [memoryview(d).cast("B") for d in (data if isinstance(data, (list, tuple)) else [data])]
+    views = _views(data)
     total = sum(len(v) for v in views)
     remove_stale_temps(final)
     tmp = temp_name(final)
@@ -125,29 +180,40 @@ def write_bytes_atomic(final, data, *, check=None) -> Path:
                 if n <= 0:
                     raise OSError(errno.EIO, f"the system wrote {n} bytes")
                 done += n
-        os.fsync(fd)
         size = os.fstat(fd).st_size
         if size != total:
             raise OSError(errno.EIO, f"the file holds {size} of {total} bytes after writing")
-        fd, _fd = None, fd
-        os.close(_fd)   # close reports deferred errors (NFS): checked like a write
+        if head is not None:
+            back = _read_head(tmp, len(head))
+            if back != head:
+                raise OSError(errno.EIO, "the file's header reads back other than written")
         if check is not None:
             check(tmp)
-        os.replace(tmp, final)
     except BaseException as exc:
-        if fd is not None:
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+        Written(final, tmp, fd).discard()
         if isinstance(exc, OSError):
             raise WriteError(f"cannot write {final}: {_describe(exc)}") from exc
         raise
-    return final
+    return Written(final, tmp, fd)
+
+
+def _read_head(path, n: int) -> bytes:
+    rfd = os.open(path, os.O_RDONLY)
+    try:
+        return os.pread(rfd, n, 0)
+    finally:
+        os.close(rfd)
+
+
+def write_bytes_atomic(final, data, *, check=None) -> Path:
+    """Write ``data`` (bytes-like, or a list of them written one after the other) to ``final``: a private
+    temporary, every byte checked, size check, fsync, rename.
+
+    ``check(temp_path)``, when given, reads the temporary back (a header) and raises if it is
+    not what was meant. Any failure raises :class:`WriteError` naming ``final`` and the OS
+    error, and removes the temporary: a file under a final name is always whole.
+    """
+    return write_temp(final, data, check=check).commit()
 
 
 def write_image(path, pixels: np.ndarray, *, unassociated: bool, options: dict | None = None) -> str:
@@ -219,25 +285,52 @@ def format_options(ext: str, *, exr_compression: str = "zip", exr_half: bool = T
     return {}
 
 
-def write_frame_file(final: Path, pixels: np.ndarray, *, unassociated: bool, options: dict) -> str:
-    """Encode one frame in memory, write it under a private temporary name, verify it, rename it.
-
-    Returns the SHA-256 of the bytes written (the run report lists it; nothing is read back
-    to compute it). Raises :class:`WriteError` naming the file and the OS error.
-    """
+def encode_frame(final: Path, pixels: np.ndarray, *, unassociated: bool, options: dict) -> tuple:
+    """``pixels`` as the bytes of ``final``'s format: (list of buffers, header bytes to read back or
+    None). Uncompressed 8-bit TIFF is laid out here (:func:`~.images.encode_tiff_fast`: the pixels are
+    not copied); default PNG is fpng's, checked in memory; the rest OpenImageIO's, checked by it."""
     final = Path(final)
-    if not (final.suffix.lower() == ".png" and png_fast_applies(pixels, unassociated, options)):
+    ext = final.suffix.lower()
+    if tiff_fast_applies(pixels, ext, unassociated, options):
+        parts = encode_tiff_fast(pixels, unassociated)
+        return parts, parts[0]
+    if not (ext == ".png" and png_fast_applies(pixels, unassociated, options)):
         import OpenImageIO as oiio        # 25 ms to import: not for the default PNG (fpng)
 
         oiio.attribute("threads", 1)
-    if final.suffix.lower() in (".jpg", ".jpeg") and pixels.shape[-1] == 4:
+    if ext in (".jpg", ".jpeg") and pixels.shape[-1] == 4:
         pixels = pixels[..., :3]  # JPEG has no alpha channel
     try:
-        data = encode_image(pixels, final.suffix, unassociated=unassociated, options=options)
+        return [encode_image(pixels, final.suffix, unassociated=unassociated, options=options)], None
     except OSError as exc:
         raise WriteError(f"cannot write {final}: {_describe(exc)}") from exc
-    write_bytes_atomic(final, data)
-    return hashlib.sha256(data).hexdigest()
+
+
+def _digest(parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(p)                 # hashlib lets go of the GIL for large buffers
+    return h.hexdigest()
+
+
+def write_frame_file(final: Path, pixels: np.ndarray, *, unassociated: bool, options: dict,
+                     committer: "Committer | None" = None) -> str:
+    """Encode one frame, write it under a private temporary name, verify it, make it durable, rename it.
+
+    Returns the SHA-256 of the bytes written (the run report lists it; nothing is read back
+    to compute it). Raises :class:`WriteError` naming the file and the OS error. With a
+    ``committer`` the fdatasync and rename are its (grouped, on its thread: see :class:`Committer`);
+    the frame appears under its final name only after its data is on stable storage either way.
+    """
+    final = Path(final)
+    parts, head = encode_frame(final, pixels, unassociated=unassociated, options=options)
+    written = write_temp(final, parts, head=head)
+    digest = _digest(parts)
+    if committer is None:
+        written.commit()
+    else:
+        committer.put(written)
+    return digest
 
 
 def frame_file_ok(path, width: int | None = None, height: int | None = None) -> bool:
@@ -311,8 +404,113 @@ class Interrupt:
         return False
 
 
+def _syncfs():
+    """libc's ``syncfs(fd)`` (Linux), or None."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.syncfs
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int]
+    return fn
+
+
+class Committer:
+    """Make written frames durable and rename them, in groups, on a thread of its own.
+
+    A frame job writes and checks its bytes under the temporary name (:func:`write_temp`) and hands
+    them here; this thread takes every frame waiting, asks the file system to write them all back at
+    once (``syncfs`` on Linux, one journal commit for the group, where one ``fsync`` each costs a
+    commit each), then for each frame ``fdatasync`` (which reports that file's write-back error, and
+    costs little once the data is clean), close and rename. So a frame is under its final name only
+    once its data is on stable storage, without a serial fsync in any frame's path. :meth:`close`
+    waits for every frame handed over, then fsyncs each output folder once, so that when the command
+    returns the renames are durable too. Bounded: at most ``max_open`` frames (open files) wait.
+    """
+
+    def __init__(self, *, on_commit=None, max_open: int = 64, group: int = 32):
+        import queue
+
+        self.queue: "queue.Queue" = queue.Queue(maxsize=max_open)
+        self.group = group
+        self.on_commit = on_commit
+        self.failed: list = []
+        self.folders: set = set()
+        self.seconds = 0.0
+        self.groups = 0
+        self._syncfs = _syncfs()
+        self._thread = threading.Thread(target=self._run, name="dyntex-commit", daemon=True)
+        self._thread.start()
+
+    def put(self, written: Written) -> None:
+        self.queue.put(written)
+
+    def _take(self) -> list:
+        import queue
+
+        first = self.queue.get()
+        items = [first]
+        while first is not None and len(items) < self.group:
+            try:
+                items.append(self.queue.get_nowait())
+            except queue.Empty:
+                break
+            if items[-1] is None:
+                break
+        return items
+
+    def _run(self) -> None:
+        while True:
+            items = self._take()
+            stop = items[-1] is None
+            items = [w for w in items if w is not None]
+            if items:
+                t0 = time.perf_counter()
+                self._commit(items)
+                self.seconds += time.perf_counter() - t0
+                self.groups += 1
+            if stop:
+                return
+
+    def _commit(self, items: list) -> None:
+        if len(items) > 1 and self._syncfs is not None:
+            self._syncfs(items[0].fd)      # the per-file fdatasync below still checks each file
+        for w in items:
+            try:
+                w.commit()
+                self.folders.add(str(w.final.parent))
+            except WriteError as exc:
+                self.failed.append(exc)
+                continue
+            except BaseException as exc:     # noqa: BLE001 - reported by close(), never lost on this thread
+                w.discard()
+                self.failed.append(exc)
+                continue
+            if self.on_commit is not None:
+                self.on_commit(w.final)
+
+    def close(self) -> None:
+        """Wait for every frame handed over to be committed; fsync their folders."""
+        self.queue.put(None)
+        self._thread.join()
+        for folder in sorted(self.folders):
+            try:
+                fd = os.open(folder, os.O_RDONLY)
+            except OSError:
+                continue
+            try:
+                os.fsync(fd)
+            except OSError as exc:
+                self.failed.append(WriteError(f"cannot write the folder {folder}: {_describe(exc)}"))
+            finally:
+                os.close(fd)
+
+
 class FrameWriter:
-    """Encode and write frames on a pool of threads, a bounded number in flight."""
+    """Encode and write frames on a pool of threads, a bounded number in flight; a :class:`Committer`
+    makes them durable and renames them."""
 
     def __init__(self, *, workers: int | None = None, max_pending: int | None = None, progress):
         self.workers = workers or max(1, min(4, (os.cpu_count() or 2)))
@@ -325,18 +523,29 @@ class FrameWriter:
         self.failed: list = []
         self.encode_seconds = 0.0
         self._lock = threading.Lock()
+        self._digests: dict = {}        # path -> SHA-256, until the committer renames it
+        self._order: dict = {}          # path -> submission number
+        self._committed: list = []
+        self.committer = Committer(on_commit=self._committed_one)
+
+    def _committed_one(self, path: Path) -> None:
+        with self._lock:
+            self._committed.append(path)
+        self.progress.saved(path)
 
     def _job(self, path, pixels, unassociated, options):
         t0 = time.perf_counter()
-        digest = write_frame_file(path, pixels, unassociated=unassociated, options=options)
+        digest = write_frame_file(path, pixels, unassociated=unassociated, options=options,
+                                  committer=self.committer)
         with self._lock:
             self.encode_seconds += time.perf_counter() - t0
-        self.progress.saved(path)
+            self._digests[str(path)] = digest
         return path, digest
 
     def submit(self, path: Path, pixels: np.ndarray, *, unassociated: bool, options: dict) -> None:
         while len(self.pending) >= self.max_pending:
             self._reap(block=True)
+        self._order[str(path)] = len(self._order)
         fut: Future = self.pool.submit(self._job, Path(path), pixels, unassociated, options)
         self.pending.append(fut)
         self._reap(block=False)
@@ -345,14 +554,11 @@ class FrameWriter:
         exc = fut.exception()
         if exc is not None:
             self.failed.append(exc)
-        else:
-            path, digest = fut.result()
-            self.written.append(path)
-            self.hashes[str(path)] = digest
 
     def _raise_failed(self) -> None:
-        if self.failed:
-            raise DyntexError(f"writing a frame failed: {self.failed[0]}") from self.failed[0]
+        failed = self.failed + self.committer.failed
+        if failed:
+            raise DyntexError(f"writing a frame failed: {failed[0]}") from failed[0]
 
     def _reap(self, block: bool) -> None:
         if block and self.pending:
@@ -367,7 +573,7 @@ class FrameWriter:
         self._raise_failed()
 
     def close(self, *, cancel: bool = False) -> None:
-        """Wait for the frames in flight (they are whole frames: finish them).
+        """Wait for the frames in flight (they are whole frames: finish them), and for their commits.
 
         ``cancel`` (a signal, or a failure): frames queued but not started are dropped, so
         stopping waits for at most one encode per worker, never for a whole batch.
@@ -382,6 +588,10 @@ class FrameWriter:
             self.pending = []
         finally:
             self.pool.shutdown(wait=True, cancel_futures=cancel)
+            self.committer.close()
+            committed = sorted(self._committed, key=lambda p: self._order.get(str(p), 0))
+            self.written = committed
+            self.hashes = {str(p): self._digests[str(p)] for p in committed}
         self._raise_failed()
 
 
