@@ -35,9 +35,11 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 
-def cli_marginal(scene: Path, work: Path, ext: str, extra: list, device, counts=(60, 120)) -> tuple:
-    """Seconds per frame of the CLI writing ``ext`` frames: (t[120] - t[60]) / 60, and t[120]."""
+def cli_marginal(scene: Path, work: Path, ext: str, extra: list, device, counts=(60, 120), checkout=None) -> tuple:
+    """Seconds per frame of the CLI writing ``ext`` frames: (t[120] - t[60]) / 60, and t[120]; the CLI of
+    ``checkout`` (a folder holding dyntex_cl) if given, else this one."""
     times = {}
+    env = dict(os.environ, PYTHONPATH=str(checkout or HERE.parent))
     for n in counts:
         out = work / f"out-{ext}"
         shutil.rmtree(out, ignore_errors=True)
@@ -46,7 +48,7 @@ def cli_marginal(scene: Path, work: Path, ext: str, extra: list, device, counts=
         if device:
             cmd += ["--device", device]
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True)
+        subprocess.run(cmd, check=True, env=env, cwd=str(checkout or HERE.parent))
         times[n] = time.perf_counter() - t0
         assert len(list(out.iterdir())) == n
     a, b = counts
@@ -93,6 +95,8 @@ def main():
     ap.add_argument("--device", default=None, help="OpenCL device (dyntex's --device)")
     ap.add_argument("--no-peer", action="store_true", help="leave out the llvmpipe + OIIO column")
     ap.add_argument("--formats", default="tif,exr", help="CLI columns: tif, exr")
+    ap.add_argument("--against", type=Path, help="another checkout (e.g. `git worktree add /tmp/base main`): its "
+                    "CLI's TIFF and EXR times too, runs alternating with ours")
     args = ap.parse_args()
 
     from dyntex_cl import Renderer, Runtime, load_scene
@@ -126,7 +130,8 @@ def main():
 
                 peer = Peer(ctx, scene, *peer_textures(scene, scene_path, work, 120), "8u")
                 peer.draw(0)
-            cols = {k: [] for k in ("render", *formats, "peer")}
+            before = [f"{f} before" for f in formats] if args.against else []
+            cols = {k: [] for k in ("render", *formats, *before, "peer")}
             for r in range(args.repeats):
                 cols["render"].append(render_marginal(renderer))
                 if "tif" in formats:
@@ -134,6 +139,10 @@ def main():
                                                     args.device)[0])
                 if "exr" in formats:
                     cols["exr"].append(cli_marginal(scene_path, work, "exr", [], args.device)[0])
+                for f in (formats if args.against else ()):
+                    extra = ["--tiff-compression", "none"] if f == "tif" else []
+                    cols[f"{f} before"].append(cli_marginal(scene_path, work, f, extra, args.device,
+                                                            checkout=args.against.resolve())[0])
                 if peer is not None:
                     cols["peer"].append(peer_marginal(peer, work))
                 print(f"  {n} {wh} run {r + 1}: " + ", ".join(f"{k} {1e3 * v[-1]:.1f} ms" for k, v in cols.items()
@@ -145,13 +154,14 @@ def main():
         shutil.rmtree(work, ignore_errors=True)
     print(f"\nmarginal ms per frame ((120 frames - 60 frames) / 60), medians of {args.repeats}; ours on "
           f"{rt.short_implementation}")
-    head = ["render only"] + [f"CLI {f} (/ render)" for f in formats] + (["llvmpipe + OIIO TIFF (/ CLI tif)"]
-                                                                         if ctx is not None else [])
+    before = [f"{f} before" for f in formats] if args.against else []
+    head = (["render only"] + [f"CLI {f} (/ render)" for f in formats] + [f"{b} (/ render)" for b in before]
+            + (["llvmpipe + OIIO TIFF (/ CLI tif)"] if ctx is not None else []))
     print("| case | " + " | ".join(head) + " |")
     print("| --- |" + " ---: |" * len(head))
     for case, m in rows:
         cells = [f"{1e3 * m['render']:.1f}"]
-        cells += [f"{1e3 * m[f]:.1f} ({m[f] / m['render']:.2f}x)" for f in formats]
+        cells += [f"{1e3 * m[f]:.1f} ({m[f] / m['render']:.2f}x)" for f in formats + before]
         if "peer" in m:
             ref = m.get("tif")
             cells.append(f"{1e3 * m['peer']:.1f}" + (f" ({m['peer'] / ref:.2f}x)" if ref else ""))

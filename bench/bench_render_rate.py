@@ -31,16 +31,10 @@ def rate(scene: str, frames: int = 16, repeats: int = 3) -> float:
     from dyntex_cl.pipeline import Renderer
     from dyntex_cl.scene.parse import load_scene
 
+    from dyntex_cl.app.bench_timing import time_render
+
     renderer = Renderer(Runtime.get(None), load_scene(scene))
-    batch = renderer.batch_size()
-    runs = []
-    for r in range(repeats + 1):                      # run 0: kernel builds
-        t0 = time.perf_counter()
-        for i in range(0, frames, batch):
-            renderer.render(np.arange(i, min(i + batch, frames)), "srgb8")
-        if r:
-            runs.append((time.perf_counter() - t0) / frames)
-    return statistics.median(runs)
+    return statistics.median(time_render(renderer, frames, repeats, "srgb8"))
 
 
 def in_process(checkout: Path, scene: str) -> float:

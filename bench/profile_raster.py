@@ -37,12 +37,7 @@ from pathlib import Path
 import numpy as np
 
 
-def _timed(fn, queue) -> float:
-    queue.finish()
-    t0 = time.perf_counter()
-    fn()
-    queue.finish()
-    return time.perf_counter() - t0
+from dyntex_cl.app.bench_timing import _timed  # noqa: E402  (shared with dyntex bench)
 
 
 def use(ra, algo: str) -> None:

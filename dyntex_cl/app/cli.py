@@ -169,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .preview import add_parser as preview_parser
 
     preview_parser(sub)
+    from .bench import add_parser as bench_parser
+
+    bench_parser(sub)
     return p
 
 
@@ -370,6 +373,12 @@ def cmd_serve(args) -> int:
     return server.serve(args.socket, idle_timeout=args.idle_timeout, run=main)
 
 
+def cmd_bench(args) -> int:
+    from .bench import bench_command
+
+    return bench_command(args)
+
+
 def cmd_preview(args) -> int:
     from .preview import preview_command
 
@@ -377,7 +386,8 @@ def cmd_preview(args) -> int:
 
 
 COMMANDS = {"preview": cmd_preview, "serve": cmd_serve, "render": cmd_render, "simulate": cmd_simulate, "export": cmd_export, "demo": cmd_demo, "check": cmd_check,
-            "devices": cmd_devices, "skeletonize": cmd_skeletonize, "prepare": cmd_prepare, "cache": cmd_cache}
+            "devices": cmd_devices, "skeletonize": cmd_skeletonize, "prepare": cmd_prepare, "cache": cmd_cache,
+            "bench": cmd_bench}
 
 
 IN_SERVER = False       # set by dyntex serve, whose jobs must not be handed to a server again
