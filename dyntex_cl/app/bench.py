@@ -31,7 +31,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 from ..errors import DeviceError, InputError
 from .bench_timing import STAGES, demo_scene, median_spread, time_render
@@ -129,6 +128,8 @@ def _runtimes(args) -> list:
 
 def machine(runtimes) -> dict:
     """The machine: CPU model, cores, OS, Python and library versions, and each device's identity."""
+    import numpy as np
+
     import pyopencl as cl
 
     cpu = platform.processor() or platform.machine()
@@ -162,6 +163,8 @@ def device_info(rt) -> dict:
 
 def fragments_per_frame(renderer, frame: int = 0) -> float:
     """The summed areas (pixels) of frame ``frame``'s triangles: the fragments its tiles composite."""
+    import numpy as np
+
     points = renderer.poser.points_dev(renderer.motion, np.array([frame], np.int64))
     verts = renderer.skinner.vertices(points)[0].astype(np.float64)
     total, start = 0.0, 0
@@ -178,6 +181,8 @@ def fragments_per_frame(renderer, frame: int = 0) -> float:
 def stage_runs(renderer, frames: int, repeats: int) -> dict:
     """Seconds per frame of each stage alone (every stage waited for), ``repeats`` runs after a warm-up:
     {stage: [seconds per frame, ...]} for :data:`.bench_timing.STAGES`."""
+    import numpy as np
+
     from .bench_timing import _timed
 
     ra, q = renderer.raster, renderer.runtime.queue
@@ -242,6 +247,8 @@ def write_runs(frames: list, repeats: int, work: Path) -> list:
 def disk_runs(renderer, frames: int, repeats: int, work: Path) -> list:
     """Seconds per frame of rendering ``frames`` frames and writing them as uncompressed TIFF, overlapped
     as ``dyntex render`` overlaps them (its writer, the renderer's batches)."""
+    import numpy as np
+
     from ..io.writer import FrameWriter
 
     class _Quiet:
@@ -279,6 +286,8 @@ def _stat(runs: list, pixels: int, fragments: float, peak: float | None) -> dict
 
 def run_case(rt, case, args, peak: float, work: Path, say) -> dict:
     """Every measurement of one case on one device: a record of the JSON (docs/BENCHMARKS.md)."""
+    import numpy as np
+
     from ..pipeline import Renderer
     from ..scene.parse import load_scene
 

@@ -11,7 +11,6 @@ import statistics
 import time
 from pathlib import Path
 
-import numpy as np
 
 #: the stages a frame's time is split into (``stage_times``), in pipeline order
 STAGES = ("dynamics", "pose_skin", "setup", "binning", "tiles", "encoding", "readback")
@@ -59,6 +58,8 @@ def median_spread(values) -> tuple:
 
 def render_frames(renderer, frames, encoding: str = "srgb8", batch: int | None = None) -> None:
     """``renderer.render`` of ``frames`` in its own batches (or ``batch``)."""
+    import numpy as np
+
     frames = np.asarray(frames, np.int64)
     batch = batch or renderer.batch_size()
     for i in range(0, len(frames), batch):
@@ -67,6 +68,8 @@ def render_frames(renderer, frames, encoding: str = "srgb8", batch: int | None =
 
 def time_render(renderer, frames: int, repeats: int, encoding: str = "srgb8", start: int = 0) -> list:
     """Seconds per frame of ``repeats`` timed runs of ``frames`` frames, after one warm-up run."""
+    import numpy as np
+
     runs = []
     for r in range(repeats + 1):                    # run 0 is the warm-up (kernel builds)
         t0 = time.perf_counter()
