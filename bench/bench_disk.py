@@ -38,21 +38,36 @@ sys.path.insert(0, str(HERE))
 def cli_marginal(scene: Path, work: Path, ext: str, extra: list, device, counts=(60, 120), checkout=None) -> tuple:
     """Seconds per frame of the CLI writing ``ext`` frames: (t[120] - t[60]) / 60, and t[120]; the CLI of
     ``checkout`` (a folder holding dyntex_cl) if given, else this one."""
-    times = {}
+    times, cpu = {}, {}
     env = dict(os.environ, PYTHONPATH=str(checkout or HERE.parent))
     for n in counts:
         out = work / f"out-{ext}"
         shutil.rmtree(out, ignore_errors=True)
-        cmd = [sys.executable, "-m", "dyntex_cl", "render", str(scene), "-o", str(out / f"f.####.{ext}"),
+        cmd = [sys.executable, "-P", "-m", "dyntex_cl", "render", str(scene), "-o", str(out / f"f.####.{ext}"),
                "--frames", f"0-{n - 1}", "--quiet", "--cache", str(work / "cache"), *extra]
         if device:
             cmd += ["--device", device]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _child_cpu()
         subprocess.run(cmd, check=True, env=env, cwd=str(checkout or HERE.parent))
         times[n] = time.perf_counter() - t0
+        cpu[n] = _child_cpu() - c0
         assert len(list(out.iterdir())) == n
     a, b = counts
-    return (times[b] - times[a]) / (b - a), times[b]
+    return (times[b] - times[a]) / (b - a), (cpu[b] - cpu[a]) / (b - a)
+
+
+def _child_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _self_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def render_marginal(renderer, counts=(60, 120)) -> float:
@@ -132,24 +147,28 @@ def main():
                 peer.draw(0)
             before = [f"{f} before" for f in formats] if args.against else []
             cols = {k: [] for k in ("render", *formats, *before, "peer")}
+            cpus = {}
             for r in range(args.repeats):
                 cols["render"].append(render_marginal(renderer))
-                if "tif" in formats:
-                    cols["tif"].append(cli_marginal(scene_path, work, "tif", ["--tiff-compression", "none"],
-                                                    args.device)[0])
-                if "exr" in formats:
-                    cols["exr"].append(cli_marginal(scene_path, work, "exr", [], args.device)[0])
-                for f in (formats if args.against else ()):
+                for f in formats:
                     extra = ["--tiff-compression", "none"] if f == "tif" else []
-                    cols[f"{f} before"].append(cli_marginal(scene_path, work, f, extra, args.device,
-                                                            checkout=args.against.resolve())[0])
+                    wall, cpu = cli_marginal(scene_path, work, f, extra, args.device)
+                    cols[f].append(wall)
+                    cpus.setdefault(f, []).append(cpu)
+                    if args.against:
+                        wall, cpu = cli_marginal(scene_path, work, f, extra, args.device,
+                                                 checkout=args.against.resolve())
+                        cols[f"{f} before"].append(wall)
+                        cpus.setdefault(f"{f} before", []).append(cpu)
                 if peer is not None:
                     cols["peer"].append(peer_marginal(peer, work))
                 print(f"  {n} {wh} run {r + 1}: " + ", ".join(f"{k} {1e3 * v[-1]:.1f} ms" for k, v in cols.items()
-                                                             if v), flush=True)
+                                                             if v) + "; CPU " + ", ".join(
+                    f"{k} {1e3 * v[-1]:.1f} ms" for k, v in cpus.items()), flush=True)
             if peer is not None:
                 peer.release()
-            rows.append((f"{int(n):,} skeletons, {wh}", {k: statistics.median(v) for k, v in cols.items() if v}))
+            rows.append((f"{int(n):,} skeletons, {wh}", {k: statistics.median(v) for k, v in cols.items() if v},
+                         {k: statistics.median(v) for k, v in cpus.items()}))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(f"\nmarginal ms per frame ((120 frames - 60 frames) / 60), medians of {args.repeats}; ours on "
@@ -159,15 +178,19 @@ def main():
             + (["llvmpipe + OIIO TIFF (/ CLI tif)"] if ctx is not None else []))
     print("| case | " + " | ".join(head) + " |")
     print("| --- |" + " ---: |" * len(head))
-    for case, m in rows:
+    for case, m, _ in rows:
         cells = [f"{1e3 * m['render']:.1f}"]
         cells += [f"{1e3 * m[f]:.1f} ({m[f] / m['render']:.2f}x)" for f in formats + before]
         if "peer" in m:
             ref = m.get("tif")
             cells.append(f"{1e3 * m['peer']:.1f}" + (f" ({m['peer'] / ref:.2f}x)" if ref else ""))
         print(f"| {case} | " + " | ".join(cells) + " |")
+    print("\nCPU seconds of the CLI process per marginal frame (user + sys, all its threads), medians:")
+    for case, _, c in rows:
+        print(f"  {case}: " + ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in c.items()))
     return 0
 
 
 if __name__ == "__main__":
     sys.exit(main())
+

@@ -35,6 +35,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 TEMPLATE = ROOT / "farm" / "openjd" / "dyntex-render.yaml"
+FARM_TARGET = 1.1                                  # issue 27: 10 tasks x 24 within 1.1x of one process
 TARGETS = {"1k": (0.6, 2.0), "20k": (2.5, 9.0)}     # warm, cold (half of the issue's 4.0 s and ~18 s)
 
 
@@ -158,8 +159,9 @@ def main():
             print(f"| {case} | {s:.2f} | <= {target:.1f} | {s / target:.2f} | {text} |")
         tasks = -(-n // args.chunk)
         print(f"| one process, frames {args.frames} | {one_s:.1f} | | | from an empty cache |")
-        print(f"| openjd run, Prepare + {tasks} tasks of {args.chunk} | {ojd_s:.1f} | <= {1.25 * one_s:.1f} | "
-              f"{ojd_s / (1.25 * one_s):.2f} | x{ojd_s / one_s:.2f} of one process; files "
+        print(f"| openjd run, Prepare + {tasks} tasks of {args.chunk} | {ojd_s:.1f} | <= {FARM_TARGET * one_s:.1f} | "
+              f"{ojd_s / (FARM_TARGET * one_s):.2f} | x{ojd_s / one_s:.2f} of one process (runs: "
+              f"{', '.join(f'x{o / s:.2f}' for o, s in zip(ojd, one))}); files "
               f"{'byte-identical' if same else 'DIFFER'} |")
     finally:
         shutil.rmtree(work, ignore_errors=True)
