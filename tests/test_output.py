@@ -1,5 +1,6 @@
 """Safe frame writes: temporary name then rename; encoder pool; output checks."""
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -10,7 +11,7 @@ from dyntex_cl.errors import DyntexError, InputError
 from dyntex_cl.io.images import encode_for_file, read_image
 from dyntex_cl.app.progress import Progress
 from dyntex_cl.io.writer import (FrameWriter, check_output_path, stale_temps, temp_name,
-                              write_frame_file)
+                              write_frame_file, format_options)
 
 
 def _frame(h=6, w=5):
@@ -169,3 +170,109 @@ def test_fast_png_bytes_are_checked_before_writing(tmp_path, monkeypatch):
     with pytest.raises(DyntexError, match="not whole"):
         write_frame_file(tmp_path / "f.png", px, unassociated=True, options={})
     assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------
+# issue 27: uncompressed TIFF laid out without OpenImageIO; durability in groups
+
+
+def _read_unassociated(path):
+    import OpenImageIO as oiio
+
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    inp = oiio.ImageInput.open(str(path), config)
+    spec = inp.spec()
+    px = inp.read_image(oiio.UINT8)
+    inp.close()
+    return px, spec
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 4), (33, 70, 4), (64, 9, 3), (65, 17, 4)])
+def test_fast_tiff_reads_back_as_openimageio_writes_it(tmp_path, shape):
+    from dyntex_cl.io.images import encode_image, tiff_fast_applies
+
+    px = np.random.default_rng(3).integers(0, 256, shape, dtype=np.uint8)
+    options = format_options(".tif", tiff_compression="none")
+    assert tiff_fast_applies(px, ".tif", True, options)
+    digest = write_frame_file(tmp_path / "f.tif", px, unassociated=True, options=options)
+    assert digest == hashlib.sha256((tmp_path / "f.tif").read_bytes()).hexdigest()
+    (tmp_path / "o.tif").write_bytes(encode_image(px, ".tif", unassociated=True, options=options))
+    ours, spec = _read_unassociated(tmp_path / "f.tif")
+    theirs, ref = _read_unassociated(tmp_path / "o.tif")
+    assert np.array_equal(ours.reshape(shape), px) and np.array_equal(ours, theirs)
+    assert {a.name: a.value for a in spec.extra_attribs} == {a.name: a.value for a in ref.extra_attribs}
+    assert np.array_equal(read_image(tmp_path / "f.tif"), read_image(tmp_path / "o.tif"))
+
+
+def test_fast_tiff_only_where_it_applies():
+    from dyntex_cl.io.images import tiff_fast_applies
+
+    px = np.zeros((4, 4, 4), np.uint8)
+    assert not tiff_fast_applies(px, ".tif", True, {"compression": "lzw"})
+    assert not tiff_fast_applies(px.astype(np.uint16), ".tif", True, {"compression": "none"})
+    assert not tiff_fast_applies(px, ".tif", False, {"compression": "none"})       # associated RGBA
+    assert not tiff_fast_applies(px, ".png", True, {"compression": "none"})
+
+
+def test_a_header_that_reads_back_wrong_is_never_renamed(tmp_path, monkeypatch):
+    from dyntex_cl.io import writer
+
+    monkeypatch.setattr(writer, "_read_head", lambda path, n: b"\0" * n)
+    with pytest.raises(writer.WriteError, match="f.tif"):
+        write_frame_file(tmp_path / "f.tif", np.zeros((4, 4, 4), np.uint8), unassociated=True,
+                         options={"compression": "none"})
+    assert list(tmp_path.iterdir()) == []
+
+
+class _Saved:
+    def __init__(self):
+        self.paths = []
+
+    def saved(self, path):
+        self.paths.append(path)
+
+
+def test_frames_are_renamed_only_after_their_data_is_synced(tmp_path, monkeypatch):
+    """The committer's order: fdatasync of a frame's data, then its rename; a failed sync leaves no frame."""
+    from dyntex_cl.io import writer
+
+    events = []
+    real_sync, real_replace = os.fdatasync, os.replace
+
+    def sync(fd):
+        events.append("sync")
+        return real_sync(fd)
+
+    def replace(a, b):
+        events.append("rename")
+        return real_replace(a, b)
+
+    monkeypatch.setattr(writer.os, "fdatasync", sync)
+    monkeypatch.setattr(writer.os, "replace", replace)
+    saved = _Saved()
+    fw = writer.FrameWriter(workers=2, progress=saved)
+    px = np.full((8, 8, 4), 200, np.uint8)
+    for i in range(6):
+        fw.submit(tmp_path / f"f.{i}.tif", px, unassociated=True, options={"compression": "none"})
+    fw.close()
+    assert [p.name for p in fw.written] == [f"f.{i}.tif" for i in range(6)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"f.{i}.tif" for i in range(6)]
+    assert len(saved.paths) == 6 and set(fw.hashes) == {str(tmp_path / f"f.{i}.tif") for i in range(6)}
+    assert events.count("sync") == 6 and events.count("rename") == 6
+    renames_seen = syncs_seen = 0       # every rename comes after as many syncs as renames so far
+    for e in events:
+        syncs_seen += e == "sync"
+        renames_seen += e == "rename"
+        assert renames_seen <= syncs_seen
+
+    def failing(fd):
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(writer.os, "fdatasync", failing)
+    fw = writer.FrameWriter(workers=1, progress=_Saved())
+    fw.submit(tmp_path / "bad.tif", px, unassociated=True, options={"compression": "none"})
+    with pytest.raises(writer.DyntexError, match="bad.tif"):
+        fw.close()
+    assert not (tmp_path / "bad.tif").exists()
+    assert not [p for p in tmp_path.iterdir() if "partial" in p.name]
