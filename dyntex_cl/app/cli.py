@@ -391,6 +391,7 @@ COMMANDS = {"preview": cmd_preview, "serve": cmd_serve, "render": cmd_render, "s
 
 
 IN_SERVER = False       # set by dyntex serve, whose jobs must not be handed to a server again
+_PARSER: list = []
 
 
 def main(argv=None) -> int:
@@ -403,7 +404,9 @@ def main(argv=None) -> int:
             status = forward(path, argv)            # None: no server took it, render here
             if status is not None:
                 return status
-    parser = build_parser()
+    parser = _PARSER[0] if IN_SERVER and _PARSER else build_parser()
+    if IN_SERVER:
+        _PARSER[:] = [parser]           # a server's jobs share one parser (argparse keeps no state)
     try:
         args = parser.parse_args(argv)
         if not args.command:

@@ -139,6 +139,13 @@ def _warm(ctx: CacheContext) -> PreparedRig | None:
     if key != _key(ctx, inputs):
         ctx.note = f"the prepared-rig store's index names {key[:12]}, not the key of the scene's inputs; rebuilding it"
         return None
+    if LOADED is not None and key in LOADED:
+        # A server's later job of the same rig: the key is the digest of every input's content, so the
+        # rig this process decoded and checked for it is this one (no decode of the entry again).
+        prepared, entry_bytes = LOADED.pop(key)
+        LOADED[key] = (prepared, entry_bytes)
+        ctx.hit, ctx.key, ctx.stored, ctx.entry_bytes = True, key, True, entry_bytes
+        return prepared
     try:
         loaded = ctx.store.load(key, inputs)
         if loaded is None:
@@ -151,7 +158,16 @@ def _warm(ctx: CacheContext) -> PreparedRig | None:
         return None
     ctx.hit, ctx.key, ctx.stored = True, key, True
     ctx.entry_bytes = RigStore.size_of(ctx.store.entry_dir(ctx.key))
+    if LOADED is not None:
+        LOADED[key] = (prepared, ctx.entry_bytes)
+        while len(LOADED) > KEEP_LOADED:
+            LOADED.pop(next(iter(LOADED)))
     return prepared
+
+
+#: ``dyntex serve`` sets a dict here: prepared rigs decoded from the store, by key, across its jobs
+LOADED: dict | None = None
+KEEP_LOADED = 2
 
 
 def _in(values, lo, hi) -> bool:

@@ -374,13 +374,14 @@ def serve(path: str, *, idle_timeout: float, run, ready=None) -> int:
     """
     from ..device.runtime import Runtime
     from ..io.writer import signal_received
-    from . import commands
+    from . import commands, rigcache
 
     check_socket_path(path)
     Runtime.get()                                 # the platform and device, before the first job
     sock, ident = _bind(path)
     stopping, jobs, closing = [], queue.Queue(), threading.Event()
     commands.RENDERER_CACHE = {}
+    rigcache.LOADED = {}                          # a task's prepared rig decoded once per server, not per job
     old_term = signal.signal(signal.SIGTERM, lambda s, f: stopping.append(s))
     sock.settimeout(1.0)
     acceptor = threading.Thread(target=_accept, args=(sock, jobs, closing), name="dyntex-serve-accept", daemon=True)
