@@ -179,7 +179,7 @@ def fragments_per_frame(renderer, frame: int = 0) -> float:
 
 
 def stage_runs(renderer, frames: int, repeats: int) -> dict:
-    """Seconds per frame of each stage alone (every stage waited for), ``repeats`` runs after a warm-up:
+    """Seconds per frame of each stage alone (every stage waited for), ``repeats`` runs (kernels warm):
     {stage: [seconds per frame, ...]} for :data:`.bench_timing.STAGES`."""
     import numpy as np
 
@@ -191,7 +191,7 @@ def stage_runs(renderer, frames: int, repeats: int) -> dict:
     b = ra.new_batch(batch)
     out8 = np.empty((batch, ra.height, ra.width, 4), np.uint8)
     runs = {s: [] for s in STAGES}
-    for r in range(repeats + 1):
+    for r in range(1, repeats + 1):          # no warm-up run of its own: the whole frames' warmed the kernels
         sums = dict.fromkeys(STAGES, 0.0)
         for f0 in starts:
             fr = np.arange(f0, f0 + batch, dtype=np.int64)
@@ -257,7 +257,7 @@ def disk_runs(renderer, frames: int, repeats: int, work: Path) -> list:
 
     batch = renderer.batch_size()
     runs = []
-    for r in range(repeats + 1):
+    for r in range(1, repeats + 1):          # the kernels are warm (the whole frames' warm-up)
         folder = work / f"disk-{r}"
         folder.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
@@ -288,15 +288,19 @@ def run_case(rt, case, args, peak: float, work: Path, say) -> dict:
     """Every measurement of one case on one device: a record of the JSON (docs/BENCHMARKS.md)."""
     import numpy as np
 
+    from types import SimpleNamespace
+
     from ..pipeline import Renderer
-    from ..scene.parse import load_scene
+    from .rigcache import open_scene, prepared_rig
 
     name, skeletons, w, h = case
     say(f"{name}: the demo scene ({skeletons:,} skeletons, {w}x{h})")
     scene_path = demo_scene(skeletons, w, h, root=args.cache)
-    say(f"{name}: preparing on {rt.short_implementation}")
+    say(f"{name}: preparing on {rt.short_implementation} (from the prepared-rig store when it holds the rig)")
     t0 = time.perf_counter()
-    renderer = Renderer(rt, load_scene(scene_path))
+    spec = f"{rt.platform_index}:{rt.device_index}"
+    scene, prepared, ctx = open_scene(scene_path, SimpleNamespace(cache=args.cache, no_cache=False, device=spec))
+    renderer = Renderer(rt, prepared_rig(scene, prepared, ctx))
     prepare_s = time.perf_counter() - t0
     frags = fragments_per_frame(renderer)
     pixels = w * h
@@ -316,7 +320,7 @@ def run_case(rt, case, args, peak: float, work: Path, say) -> dict:
     record = {"case": name, "skeletons": skeletons, "width": w, "height": h, "device": device_info(rt)["spec"],
               "device_name": rt.description, "implementation": rt.short_implementation, "frames": args.frames,
               "repeats": args.repeats, "batch": batch, "triangles": int(renderer.raster.tri_count),
-              "fragments_per_frame": frags, "prepare_s": prepare_s, "overall": overall,
+              "fragments_per_frame": frags, "prepare_s": prepare_s, "prepared_from_store": bool(ctx.hit), "overall": overall,
               "to_disk": _stat(disk, pixels, frags, peak), "stages": {}}
     for s, runs in stages.items():
         med, spread = median_spread(runs)
