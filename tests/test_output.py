@@ -276,3 +276,14 @@ def test_frames_are_renamed_only_after_their_data_is_synced(tmp_path, monkeypatc
         fw.close()
     assert not (tmp_path / "bad.tif").exists()
     assert not [p for p in tmp_path.iterdir() if "partial" in p.name]
+
+
+def test_fast_tiff_carries_source_date_epoch(tmp_path, monkeypatch):
+    import OpenImageIO as oiio
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1600000000")
+    write_frame_file(tmp_path / "f.tif", np.zeros((3, 5, 4), np.uint8), unassociated=True,
+                     options={"compression": "none"})
+    inp = oiio.ImageInput.open(str(tmp_path / "f.tif"))
+    assert inp.spec().get_string_attribute("DateTime") == "2020:09:13 12:26:40"
+    inp.close()
