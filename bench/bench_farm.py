@@ -42,6 +42,10 @@ TARGETS = {"1k": (0.6, 2.0), "20k": (2.5, 9.0)}     # warm, cold (half of the is
 def _dyntex(command: str | None) -> list:
     """The command that starts dyntex as a farm would: the console script, else ``python -m``."""
     found = command or shutil.which("dyntex")
+    if found and not command and f"{os.sep}shims{os.sep}" in found:
+        # a pyenv shim runs bash and pyenv before Python: 0.3-0.7 s a process here, paid by every task
+        real = subprocess.run(["pyenv", "which", "dyntex"], capture_output=True, text=True).stdout.strip()
+        found = real or found
     return [found] if found else [sys.executable, "-m", "dyntex_cl"]
 
 

@@ -39,7 +39,7 @@ parameterDefinitions:
   - name: DyntexCommand
     type: STRING
     default: dyntex
-    description: The dyntex executable (a full path if it is not on PATH).
+    description: The dyntex executable (a full path if it is not on PATH; the real script, not a pyenv shim, which costs every task a shell and pyenv).
 steps:
   - name: Prepare
     script:
