@@ -5,7 +5,6 @@ cache), medians and spreads, render and per-stage timings, and a description of 
 from __future__ import annotations
 
 import os
-import platform
 import shutil
 import statistics
 import time
