@@ -146,6 +146,10 @@ def main():
                 peer = Peer(ctx, scene, *peer_textures(scene, scene_path, work, 120), "8u")
                 peer.draw(0)
             before = [f"{f} before" for f in formats] if args.against else []
+            for f in formats:          # warm-up: each CLI's prepared rig stored, kernels built, before any timing
+                cli_marginal(scene_path, work, f, [], args.device, counts=(1, 2))
+                if args.against:
+                    cli_marginal(scene_path, work, f, [], args.device, counts=(1, 2), checkout=args.against.resolve())
             cols = {k: [] for k in ("render", *formats, *before, "peer")}
             cpus = {}
             for r in range(args.repeats):
