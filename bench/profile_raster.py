@@ -31,18 +31,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 from pathlib import Path
 
 import numpy as np
 
 
-def _timed(fn, queue) -> float:
-    queue.finish()
-    t0 = time.perf_counter()
-    fn()
-    queue.finish()
-    return time.perf_counter() - t0
+from dyntex_cl.bench.timing import _timed  # noqa: E402  (shared with dyntex bench)
 
 
 def use(ra, algo: str) -> None:

@@ -178,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .preview.command import add_parser as preview_parser
 
     preview_parser(sub)
+    from .bench.command import add_parser as bench_parser
+
+    bench_parser(sub)
     return p
 
 
@@ -269,11 +272,20 @@ def cmd_serve(args) -> int:
     global IN_SERVER
     IN_SERVER = True                 # its jobs run here, never handed to a server again
     render.RENDERER_CACHE = {}       # and keep their device stages (at most render.KEEP_RENDERERS rigs)
+    from .store import rigcache
+
+    rigcache.LOADED = {}             # a task's prepared rig decoded once per server, not per job
     if args.detach:
         return server.start_detached(args.socket, idle_timeout=args.idle_timeout, run=main)
     print(f"dyntex server on {args.socket} (pid {os.getpid()}); Ctrl-C or 'dyntex serve --socket "
           f"{args.socket} --stop' to stop", flush=True)
     return server.serve(args.socket, idle_timeout=args.idle_timeout, run=main)
+
+
+def cmd_bench(args) -> int:
+    from .bench.command import bench_command
+
+    return bench_command(args)
 
 
 def cmd_preview(args) -> int:
@@ -283,7 +295,8 @@ def cmd_preview(args) -> int:
 
 
 COMMANDS = {"preview": cmd_preview, "serve": cmd_serve, "render": cmd_render, "simulate": cmd_simulate, "export": cmd_export, "demo": cmd_demo, "check": cmd_check,
-            "devices": cmd_devices, "skeletonize": cmd_skeletonize, "prepare": cmd_prepare, "cache": cmd_cache}
+            "devices": cmd_devices, "skeletonize": cmd_skeletonize, "prepare": cmd_prepare, "cache": cmd_cache,
+            "bench": cmd_bench}
 
 
 def _run_command(args) -> int:
@@ -302,6 +315,7 @@ def _run_command(args) -> int:
 
 
 IN_SERVER = False       # set by dyntex serve, whose jobs must not be handed to a server again
+_PARSER: list = []
 
 
 def main(argv=None) -> int:
@@ -321,7 +335,9 @@ def main(argv=None) -> int:
             status = forward(path, argv)            # None: no server took it, render here
             if status is not None:
                 return status
-    parser = build_parser()
+    parser = _PARSER[0] if IN_SERVER and _PARSER else build_parser()
+    if IN_SERVER:
+        _PARSER[:] = [parser]           # a server's jobs share one parser (argparse keeps no state)
     try:
         args = parser.parse_args(argv)
         if not args.command:

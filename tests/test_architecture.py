@@ -26,11 +26,11 @@ LAYERS = [
     {"raster"},
     {"budget", "pipeline"},
     {"store", "demo"},
-    {"farm", "export", "preview"},
+    {"farm", "export", "preview", "bench"},
     {"commands"},
     {"cli"},
 ]
-ROOMS = {"store", "demo", "farm", "export", "preview", "commands", "cli"}
+ROOMS = {"store", "demo", "farm", "export", "preview", "bench", "commands", "cli"}
 
 
 def modules() -> dict:
