@@ -233,6 +233,42 @@ def test_a_hostile_demo_cache_is_written_again(kind, tmp_path, monkeypatch):
     assert (outside / "scene.toml").read_text() == "# not the demo\n"          # nothing outside touched
 
 
+def test_every_cache_lives_under_the_one_cache_folder(tmp_path, monkeypatch):
+    """One cache-folder rule (issue 28): the prepared-rig store, the compiled programs (and the device
+    verdicts beside them) and the built-in demo all sit under ``io.cachefile.cache_home()``, which follows
+    XDG_CACHE_HOME; the overrides still win."""
+    import argparse
+
+    import platformdirs
+
+    from dyntex_cl.demo import cache, painter as demo
+    from dyntex_cl.device import choice, sources
+    from dyntex_cl.io.cachefile import cache_home
+    from dyntex_cl.store import rigcache
+
+    for name in ("DYNTEX_CACHE", "DYNTEX_KERNEL_CACHE", "PYOPENCL_NO_CACHE"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    home = cache_home()
+    assert home == tmp_path / "xdg" / "dyntex-cl" == Path(platformdirs.user_cache_dir("dyntex-cl"))
+    args = argparse.Namespace(cache=None, no_cache=False)
+    assert rigcache.cache_root(args) == home
+    assert sources.binary_store() == home / "kernels"
+    assert choice._verdict_path("k") == home / "kernels" / "probes" / "k.json"
+    real = demo.write_demo
+    monkeypatch.setattr(demo, "write_demo", lambda d, **kw: real(d, skeletons=10, size=(128, 72), seed=1))
+    scene = cache.demo_scene_path(True)
+    assert scene.parent.parent == home and scene.parent.name.startswith("demo-") and scene.is_file()
+    # the overrides, each for its own cache only
+    monkeypatch.setenv("DYNTEX_CACHE", str(tmp_path / "rigs"))
+    monkeypatch.setenv("DYNTEX_KERNEL_CACHE", str(tmp_path / "bins"))
+    assert rigcache.cache_root(args) == tmp_path / "rigs"
+    assert rigcache.cache_root(argparse.Namespace(cache=str(tmp_path / "flag"), no_cache=False)) == tmp_path / "flag"
+    assert rigcache.cache_root(argparse.Namespace(cache=None, no_cache=True)) is None
+    assert sources.binary_store() == tmp_path / "bins"
+    assert cache.demo_scene_path(True) == scene
+
+
 # ---------------------------------------------------------------- the DYNTEX_* variables
 
 BAD_VALUES = [

@@ -50,10 +50,10 @@ def demo_scene_path(quiet: bool) -> Path:
 
     import hashlib
 
-    from ..io.cachefile import note_once
+    from ..io.cachefile import cache_home, note_once
     from ..io.prepared import remove_tree
 
-    root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dyntex-cl"
+    root = cache_home()
     # Keyed by the painter's source too, so a changed demo is never served stale from the cache.
     src = hashlib.sha256(Path(demo.__file__).read_bytes()).hexdigest()[:12]
     folder = root / f"demo-{__version__}-{src}-1280x720-n{demo.DEMO_DEFAULT_SKELETONS}-s1"
@@ -65,7 +65,7 @@ def demo_scene_path(quiet: bool) -> Path:
         note_once(("demo", str(folder)), f"ignoring the cached demo {folder} ({problem}); writing it again")
         if remove_tree(folder):
             raise DyntexError(f"the cached demo {folder} is not one dyntex wrote ({problem}) and cannot be "
-                              "removed; remove it, or set XDG_CACHE_HOME to another folder")
+                              "removed; remove it, or point the user cache folder elsewhere (XDG_CACHE_HOME on Linux)")
     root.mkdir(parents=True, exist_ok=True)
     tmp = root / f".{folder.name}.partial-{os.getpid()}"
     if not quiet:

@@ -66,9 +66,9 @@ def binary_store() -> Path | None:
     chosen = env_raw("DYNTEX_KERNEL_CACHE")
     if chosen is not None:
         return Path(chosen) if chosen else None
-    import platformdirs
+    from ..io.cachefile import cache_home
 
-    return Path(platformdirs.user_cache_dir("dyntex-cl")) / "kernels"
+    return cache_home() / "kernels"
 
 
 def binary_store_usage() -> tuple:

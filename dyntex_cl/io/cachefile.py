@@ -21,6 +21,17 @@ from pathlib import Path
 READ_CHUNK = 8 << 20
 
 
+def cache_home() -> Path:
+    """The one folder every cache of dyntex-cl lives under unless told otherwise (issue 28): the user cache
+    folder of ``platformdirs.user_cache_dir("dyntex-cl")`` (``$XDG_CACHE_HOME/dyntex-cl``, else
+    ``~/.cache/dyntex-cl`` on Linux). The prepared-rig store is this folder (``--cache``, ``DYNTEX_CACHE``
+    override it), the compiled programs its ``kernels/`` (``DYNTEX_KERNEL_CACHE``) with the device
+    verdicts in ``kernels/probes/``, the built-in demo its ``demo-*/``."""
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("dyntex-cl"))
+
+
 def file_kind(mode: int) -> str:
     """What a file of ``st_mode`` ``mode`` is, in words ("a symbolic link", "a FIFO"...)."""
     for test, what in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),

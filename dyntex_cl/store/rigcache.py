@@ -27,7 +27,7 @@ from .._version import __version__
 from ..errors import DyntexError, InputError
 from ..io.prepared import (FORMAT, CorruptEntry, ForeignRecord, RigStore, check_types, file_sha256, flatten,
                            unflatten)
-from ..io.cachefile import printable, read_regular
+from ..io.cachefile import cache_home, printable, read_regular
 from ..io.writer import scene_inputs
 from ..pipeline import PreparedRig, prepare
 from ..device.runtime import kernel_sources_digest, selected_device_identity
@@ -62,9 +62,7 @@ def cache_root(args) -> Path | None:
     chosen = getattr(args, "cache", None) or env_raw("DYNTEX_CACHE")
     if chosen:
         return Path(chosen)
-    import platformdirs
-
-    return Path(platformdirs.user_cache_dir("dyntex-cl"))
+    return cache_home()
 
 
 def max_bytes() -> int:
