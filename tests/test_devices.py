@@ -71,6 +71,11 @@ def test_the_probe_passes_the_defines_a_real_render_passes(tiny_scene, monkeypat
     r = Renderer(Runtime(), load_scene(tiny_scene))
     r.render(np.array([0, 1]), "srgb8")
     r.render(np.array([0]), "half")
+    r.set_output(("layers", "cryptomatte", "motion"))          # the passes' builds (raster/passes.py)
+    r.render(np.array([0]), "float")
+    from dyntex_cl.device.peak import run as peak_run          # and the calibration kernel of 'dyntex bench'
+
+    peak_run(Runtime.get(), np.zeros((16, 16, 4), np.uint8), shape=(16, 16), depth=1)
     probe_names: dict = {}
     for name, defines in PROBE_BUILDS:
         probe_names.setdefault(name, set()).add(frozenset(defines))

@@ -59,7 +59,15 @@ PROBE_BUILDS = (
     ("raster/resolve.cl", _RASTER),
     ("raster/tile.cl", dict(_TILE, DT_OUTPUT=0, DT_TILE_ALGO=0, DT_CELLS=0, DT_COMPRESS=0)),
     ("raster/tile.cl", dict(_TILE, DT_OUTPUT=1, DT_TILE_ALGO=1, DT_CELLS=1, DT_COMPRESS=1, DT_ONLY8=0,
-                            DT_FRAG_CAP=64, DT_SLOT_CAP=64)),
+                            DT_VCOMP=0, DT_FRAG_CAP=64, DT_SLOT_CAP=64)),
+    # the skipping, vectorised composite that is the default on PoCL (Rasterizer.use_tile_algo)
+    ("raster/tile.cl", dict(_TILE, DT_OUTPUT=1, DT_TILE_ALGO=1, DT_CELLS=1, DT_COMPRESS=1, DT_ONLY8=1,
+                            DT_VCOMP=1, DT_SKIP=1, DT_FRAG_CAP=64, DT_SLOT_CAP=64)),
+    # the passes beside the beauty (raster/passes.py), every pass on
+    ("raster/passes.cl", dict(_RASTER, DT_PASS_LAYERS=1, DT_PASS_CRYPTO=1, DT_PASS_MOTION=1, DT_CRYPTO_CAP=16,
+                              DT_CRYPTO_DEPTH=8)),
+    # the calibration kernel of 'dyntex bench' (device/peak.py)
+    ("device/peak.cl", {}),
 )
 
 
