@@ -36,7 +36,7 @@ def configure(ra, variant: str) -> None:
     algo, _, item_px = algo.partition("@")
     item_px = int(item_px) if item_px else ra.tile_size if ra.rt.is_cpu else 1
     if item_px != ra.item_w:
-        ra._build_kernels(item_px, ra._bg_image is not None)
+        ra.use_item_px(item_px)
     name, *options = algo.split("-")
     unknown = set(options) - {"skip", "nocells"}
     if unknown:

@@ -124,6 +124,30 @@ class Renderer:
         self.shutter, self.motion_samples = 0.0, 1
         self._pass_raster = None
 
+    def update(self, prepared: PreparedRig, *, geometry: bool = True, textures: bool = True) -> None:
+        """Make ``prepared`` (an edit of this renderer's scene, on the same device) the rendered rig, in place.
+
+        The dynamics, pose and skinning stages are always made again (new parameters re-plan the
+        motion). ``geometry``: the meshes and the drawing list differ, so the rasterizer is made for
+        them; ``textures``: the layers' textures, the background or the output size differ too, so it
+        is made afresh. Otherwise the rasterizer's textures, background and kernels stay on the
+        device (:meth:`Rasterizer.with_geometry`), or the whole rasterizer when neither is asked.
+        Every new part is made before any is swapped in: a failure leaves the renderer as it was.
+        The frames are those of ``Renderer(runtime, prepared)``.
+        """
+        rt, meshes = self.runtime, list(prepared.meshes)
+        parts = {"motion": Motion(rt, prepared.rig, prepared.plan), "poser": Poser(rt, prepared.rig, prepared.plan.r_max),
+                 "skinner": Skinner(rt, prepared.rig, meshes)}
+        if textures:
+            parts["raster"] = Rasterizer(rt, prepared.scene, prepared.atlas, meshes, prepared.background)
+        elif geometry:
+            parts["raster"] = self.raster.with_geometry(prepared.atlas, meshes)
+        for name, value in parts.items():
+            setattr(self, name, value)
+        self.prepared, self.scene, self.rig, self.meshes, self.plan = (prepared, prepared.scene, prepared.rig,
+                                                                      meshes, prepared.plan)
+        self._pass_raster = None
+
     def set_output(self, passes=(), shutter: float = 0.0, samples: int = 1) -> None:
         """Ask :meth:`render` for ``passes`` (of ``io.exr_passes.PASSES``: it then returns one
         ``io.exr_passes.PassFrame`` per frame) and for true motion blur: the box-filtered average of

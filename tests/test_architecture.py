@@ -218,17 +218,7 @@ def private_crossings() -> set:
 # Issue 28's debts: private names of a stage that the application reaches today. Each one is a seam
 # to make public (or a forged one to remove); the list may only shrink. A new crossing fails
 # test_no_private_name_crosses_a_package_boundary; a paid debt left here fails the test after it.
-PRIVATE_CROSSING_DEBTS = {
-    # issue 28: the preview takes the atlas's drawing list (a layer's draws, for a texture-only update)
-    "dyntex_cl.preview.engine imports dyntex_cl.raster.atlas._drawing_list",
-    # issue 28: preview.engine._SameTextures subclasses Rasterizer and copies its kernels and compile
-    # definitions by name; wanted: a renderer updated in place, Rasterizer split along its two lifetimes
-    "dyntex_cl.preview.engine reaches ._build_kernels of raster",
-    "dyntex_cl.preview.engine reaches ._item_defs of raster",
-    "dyntex_cl.preview.engine reaches ._k_tile of raster",
-    "dyntex_cl.preview.engine reaches ._tile_defs of raster",
-    "dyntex_cl.preview.engine reaches ._upload of dynamics/raster",
-}
+PRIVATE_CROSSING_DEBTS: set = set()
 
 
 def test_no_private_name_crosses_a_package_boundary():

@@ -787,6 +787,42 @@ def test_tile_algorithms_give_bit_identical_frames(rt, tmp_path, item_px, texels
     assert err < 2e-4, f"max error {err:.3g} against reference_raster"
 
 
+def test_a_rasterizer_for_new_geometry_keeps_the_textures_and_gives_fresh_frames(rt, tmp_path):
+    """``with_geometry`` (the preview's re-meshed layers): a rasterizer of new meshes and drawing list over
+    the old one's textures, background and kernels (the same device objects, nothing uploaded or built
+    again) renders the frames, bit for bit, of a rasterizer built afresh for the new geometry; textures
+    of another size or work item are refused."""
+    W, H = 31, 27
+    rng = np.random.default_rng(5)
+    textures = [png8_layer(tmp_path, rng, 20 + 2 * i, 24 - i, f"g{i}.png", hole=i == 1) for i in range(3)]
+    textures[2] = blob_texture(rng, 22, 20)                # a float layer beside the 8-bit ones
+    scene = make_scene(W, H, [(0, 0)] * len(textures), background=(0.1, 0.2, 0.3, 1.0))
+    meshes, _, _ = overlapping_layers(rng, textures, W, H)
+    old = make_rasterizer(rt, scene, textures, meshes)
+    old.render(upload(rt, np.zeros((1, old.vertex_count, 2))), 1, "srgb8")   # builds a tile kernel
+    new_meshes, per_frame = [], [[], []]
+    for li, tex in enumerate(textures):                     # coarser grids: other triangles, other bins
+        h, w = tex.shape[:2]
+        rest, tris = grid_mesh(0, 0, -(-w // 5), -(-h // 5), 5)
+        new_meshes.append(plain_mesh(li, rest, tris))
+        for f in range(2):
+            per_frame[f].append(rest + (W - w) / 2 + (rng.uniform(-1.5, 1.5, rest.shape) if f else 0.0))
+    verts = upload(rt, np.stack([np.concatenate(v) for v in per_frame]))
+    fresh = make_rasterizer(rt, scene, textures, new_meshes)
+    reused = old.with_geometry(fresh.atlas, new_meshes)
+    assert reused.textures is old.textures and reused.tex_dev is old.tex_dev and reused.k_setup is old.k_setup
+    assert reused.tile_kernel("srgb8") is old.tile_kernel("srgb8")
+    assert reused.tri_count == fresh.tri_count != old.tri_count
+    for encoding in ("float", "srgb8"):
+        a, b = fresh.render(verts, 2, encoding), reused.render(verts, 2, encoding)
+        assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), encoding
+    with pytest.raises(ValueError, match="textures are for 31x27"):
+        Rasterizer(rt, (W + 1, H), fresh.atlas, new_meshes, textures=old.textures)
+    other_px = 1 if old.item_w != 1 else 2
+    with pytest.raises(ValueError, match="work items"):
+        Rasterizer(rt, scene, fresh.atlas, new_meshes, textures=old.textures, item_px=other_px)
+
+
 def test_window_cells_drop_only_zero_samples(rt, tmp_path):
     """support_cells clears the cells of a window whose samples are all zero (here: layers with a hole
     and soft rims, so some cells are clear), and the fragments dropped there change no pixel, with the

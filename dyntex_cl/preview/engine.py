@@ -3,8 +3,9 @@
 A :class:`~dyntex_cl.pipeline.Renderer` holds the stages of the scene. An edit replaces only what it
 touches: new wind or skeleton parameters re-plan the dynamics (rig, plan, motion, poser, skinner);
 moved points (or a new parent) rebuild the meshes of the layers holding them, then their part of the
-drawing list, and the rasterizer's geometry; the layer textures are read once, and their packed form
-and the background stay on the device. Every part is
+drawing list (:func:`~dyntex_cl.raster.atlas.drawing_list` per layer), and the rasterizer's geometry;
+the layer textures are read once, and their packed form and the background stay on the device
+(:meth:`~dyntex_cl.pipeline.Renderer.update`, :class:`~dyntex_cl.raster.rasterizer.RasterTextures`). Every part is
 what :func:`~dyntex_cl.pipeline.prepare` makes of the edited scene, so the frames are those
 ``dyntex render`` gives for the saved scene.
 """
@@ -17,17 +18,13 @@ import time
 
 import numpy as np
 
-from ..dynamics.motion import Motion
 from ..dynamics.plan import plan_motion
 from ..io.images import encode_image
 from ..io.layered import load_background, read_layer_texels
 from ..io.writer import format_options
 from ..mesh.meshes import build_layer_mesh, build_meshes, skeleton_geometry
-from ..mesh.skin import Skinner
 from ..pipeline import PreparedRig, Renderer
-from ..pose.pose import Poser
-from ..raster.atlas import _drawing_list, build_atlas
-from ..raster.rasterizer import Rasterizer
+from ..raster.atlas import build_atlas, drawing_list
 from ..scene.rig import build_rig
 
 MAX_MOTION_FRAMES = 8192     # frames of the tip-sway plot (the loop's first ones when longer)
@@ -61,45 +58,6 @@ def _joined(drawing, meshes) -> tuple:
     return triangles, window, cells
 
 
-_KEPT = ("tex_dev", "tex8_dev", "lut8_dev", "tex16_dev", "lut16_dev", "tex_info_dev", "bg_dev", "only8")
-
-
-_KERNELS = ("item_w", "item_h", "items_per_tile", "_defs", "encoder", "k_setup", "_item_defs", "k_bare")
-
-
-class _SameTextures(Rasterizer):
-    """A rasterizer for new meshes over the same atlas textures and background as ``kept``: it uploads
-    the new geometry and takes ``kept``'s texture and background buffers, which stay on the device,
-    and its kernels (the same defines: the textures' kinds and the background's decide them)."""
-
-    def __init__(self, kept: Rasterizer, *args, **kwargs):
-        self._kept = kept
-        super().__init__(*args, **kwargs)
-        if self._tile_defs == kept._tile_defs:
-            self._k_tile = kept._k_tile          # the tile kernels built so far
-
-    def _build_kernels(self, item_px, bg_is_image: bool):
-        kept = self._kept
-        px = item_px if item_px is not None else (self.tile_size if self.rt.is_cpu else 1)
-        if px == kept.item_w and bg_is_image == bool(kept._item_defs["DT_BG_IMAGE"]) and \
-                (self.atlas.precision, len(self.atlas.texels16) > 0) == (kept.atlas.precision, len(kept.atlas.texels16) > 0):
-            for name in _KERNELS:
-                setattr(self, name, getattr(kept, name))
-        else:
-            super()._build_kernels(item_px, bg_is_image)
-
-    def _upload(self, bg_image):
-        full, kept = self.atlas, self._kept
-        self.atlas = dataclasses.replace(full, texels=full.texels[:0], texels8=full.texels8[:0],
-                                         texels16=full.texels16[:0])
-        try:
-            super()._upload(None)
-        finally:
-            self.atlas = full
-        for name in _KEPT:
-            setattr(self, name, getattr(kept, name))
-
-
 class Engine:
     """The preview's renderer; every method may be called from any thread (one lock).
 
@@ -114,6 +72,7 @@ class Engine:
         self.lock = threading.RLock()
         self.counts = {"full": 0, "plan": 0, "meshes": 0, "layers_meshed": 0}
         self.revision = 0
+        self.renderer: Renderer | None = None
         self._full(scene)
 
     def _full(self, scene) -> None:
@@ -126,13 +85,16 @@ class Engine:
         atlas = build_atlas(scene, self.textures, list(meshes), memory_bytes=rt.memory_bytes(), coded=self.coded,
                             fp64=rt.has_fp64)
         self.background = load_background(scene)
-        self.drawing = [_drawing_list([m], [t]) for m, t in zip(meshes, self.textures)]
+        self.drawing = [drawing_list([m], [t]) for m, t in zip(meshes, self.textures)]
         if not all(np.array_equal(a, b) for a, b in zip(_joined(self.drawing, meshes),
                                                          (atlas.triangles, atlas.tri_window, atlas.tri_cells))):
             self.drawing = None                # every edit of points redraws the whole list then
         prepared = PreparedRig(scene=scene, rig=rig, meshes=meshes, atlas=atlas, background=self.background,
                                plan=plan_motion(rt, scene, rig))
-        self.renderer = Renderer(rt, prepared)
+        if self.renderer is None:
+            self.renderer = Renderer(rt, prepared)
+        else:
+            self.renderer.update(prepared)        # new textures: every stage made again, in place
         self.counts["full"] += 1
 
     def update(self, scene, revision: int, rig=None) -> dict:
@@ -167,10 +129,10 @@ class Engine:
             if changed:
                 if drawing is not None:
                     for li in changed:
-                        drawing[li] = _drawing_list([meshes[li]], [self.textures[li]])
+                        drawing[li] = drawing_list([meshes[li]], [self.textures[li]])
                     triangles, window, cells = _joined(drawing, meshes)
                 else:
-                    triangles, window, cells = _drawing_list(meshes, self.textures)
+                    triangles, window, cells = drawing_list(meshes, self.textures)
                 atlas = dataclasses.replace(atlas, triangles=triangles, tri_window=window, tri_cells=cells)
                 self.counts["meshes"] += 1
                 self.counts["layers_meshed"] += len(changed)
@@ -178,15 +140,8 @@ class Engine:
             self.counts["plan"] += 1
             prepared = PreparedRig(scene=scene, rig=rig, meshes=tuple(meshes), atlas=atlas,
                                    background=self.background, plan=plan)
-            r = self.renderer
             # every new part made before any is swapped in: a failure leaves the renderer as it was
-            parts = {"motion": Motion(rt, rig, plan), "poser": Poser(rt, rig, plan.r_max),
-                     "skinner": Skinner(rt, rig, list(meshes))}
-            if changed:
-                parts["raster"] = _SameTextures(r.raster, rt, scene, atlas, list(meshes), self.background)
-            for name, value in parts.items():
-                setattr(r, name, value)
-            r.prepared, r.scene, r.rig, r.meshes, r.plan = prepared, scene, rig, list(meshes), plan
+            self.renderer.update(prepared, geometry=bool(changed), textures=False)
             self.drawing, self.revision = drawing, revision
             return {"rebuilt": "plan" + (f", meshes of layers {changed}" if changed else ""), "wait_s": waited}
 

@@ -574,8 +574,13 @@ def _pack_layers(textures, precision: str, float_budget: int, eight_bit=None, fp
     return tex_info, texels, texels8, lut8, precision, [k or precision for k in kinds], texels16, lut16
 
 
-def _drawing_list(meshes, textures):
-    """Every layer's triangles that can draw something, in drawing order, with their sample windows."""
+def drawing_list(meshes, textures):
+    """Every layer's triangles that can draw something, in drawing order, with their sample windows.
+
+    ``meshes`` and ``textures``: per layer, its mesh and its texels or codes (what
+    :func:`build_atlas` takes). Returns ``(triangles, tri_window, tri_cells)`` as the atlas holds
+    them; a caller that re-meshes some layers (the preview) may call it per layer and join the lists.
+    """
     offsets = np.concatenate([[0], np.cumsum([len(m.rest) for m in meshes], dtype=np.int64)])
 
     def layer(i):
@@ -658,7 +663,7 @@ def build_atlas(scene, textures, meshes, *, precision: str = "auto", memory_byte
     coded = coded if coded is not None else eight_bit
     tex_info, texels, texels8, lut8, precision, kinds, texels16, lut16 = _pack_layers(
         textures, precision, budget, coded, fp64)
-    triangles, tri_window, tri_cells = _drawing_list(meshes, textures)
+    triangles, tri_window, tri_cells = drawing_list(meshes, textures)
     return TextureAtlas(
         layer_offset=np.array([layer.offset for layer in scene.layers], np.float64).reshape(-1, 2),
         tex_info=tex_info, texels=texels, texels8=texels8, lut8=lut8, triangles=triangles,

@@ -29,6 +29,10 @@ constants as one ``dt_raster_params`` struct (:mod:`.params`). Frames are batche
 NDRange dimension of every stage, as many per launch as ``batch_bytes`` allows
 (:meth:`Rasterizer.batch_frames_for`, which the pipeline asks too).
 
+A rasterizer has two lifetimes: its :class:`RasterTextures` (the textures and background on the
+device and the kernels they decide: per scene) and the rest (drawing list, bins, launches: per
+geometry). :meth:`Rasterizer.with_geometry` makes one for new meshes over the same textures.
+
 Examples
 --------
 >>> atlas = build_atlas(scene, textures, meshes, memory_bytes=rt.memory_bytes())   # doctest: +SKIP
@@ -40,6 +44,8 @@ Examples
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,6 +107,97 @@ def _background(scene_or_size, background, width, height):
     return np.zeros(4, np.float32), arr
 
 
+class RasterTextures:
+    """The per-scene half of a :class:`Rasterizer`: what lives as long as the scene's textures.
+
+    The atlas's texels and decode tables and the background on the device, and the kernels whose
+    compile definitions they decide (the texels' kinds, a background image, the work item's size):
+    ``encoder``, ``k_setup``, ``k_bare`` and the tile kernels built so far (:meth:`tile_kernel`).
+    A rasterizer builds one; a rasterizer for new geometry of the same scene takes it
+    (``Rasterizer(..., textures=old.textures)`` or :meth:`Rasterizer.with_geometry`), so nothing of
+    it is uploaded or compiled again.
+
+    Parameters
+    ----------
+    runtime : dyntex_cl.device.runtime.Runtime
+    atlas : raster.atlas.TextureAtlas
+        Its textures are read (without 16-bit layers on a device without double precision).
+    bg_colour : ndarray (4,) float32
+    bg_image : ndarray (H, W, 4) float32 or None
+    size : (width, height)
+    item_px : int or None
+        See :class:`Rasterizer`.
+    """
+
+    def __init__(self, runtime, atlas, bg_colour, bg_image, size, item_px=None):
+        self.rt, self.atlas, self.size = runtime, atlas, (int(size[0]), int(size[1]))
+        self.bg_colour, self.bg_image = bg_colour, bg_image
+        self.tile_size = 1 << runtime.tunables.tile_log2
+        rt = runtime
+        # Every texel 8-bit: the tile stage's taps need no branch on the texel kind (raster.h DT_ONLY8).
+        self.only8 = len(atlas.texels8) > 0 and len(atlas.texels) == 0 and len(atlas.texels16) == 0
+        self.tex_dev = to_device(rt, atlas.texels)
+        self.tex8_dev = to_device(rt, atlas.texels8, np.uint8)
+        self.lut8_dev = to_device(rt, atlas.lut8, np.float32)
+        self.tex16_dev = to_device(rt, atlas.texels16, np.uint16)
+        self.lut16_dev = to_device(rt, atlas.lut16 if len(atlas.texels16) else np.zeros(1), np.float64
+                                   if len(atlas.texels16) else np.float32)
+        self.tex_info_dev = to_device(rt, atlas.tex_info, np.int32)
+        self.bg_dev = to_device(rt, bg_image if bg_image is not None else np.zeros((0, 4)), np.float32)
+        self._build_kernels(item_px)
+
+    def _build_kernels(self, item_px):
+        if item_px is None:
+            item_px = self.tile_size if self.rt.is_cpu else 1
+        if item_px < 1 or self.tile_size % item_px:
+            raise ValueError(f"item_px {item_px} must divide the tile side {self.tile_size}")
+        self.item_w = self.item_h = int(item_px)
+        self.items_per_tile = (self.tile_size // self.item_w) * (self.tile_size // self.item_h)
+        #: the compile definitions the textures' kinds decide (every raster kernel's)
+        self.defines = raster_defines(DT_TEX_FLOAT=int(self.atlas.precision == "float"),
+                                      DT_TEX16=int(len(self.atlas.texels16) > 0))
+        self.encoder = Encoder(self.rt, **self.defines)
+        self.k_setup = self.rt.kernel("raster/setup.cl", "setup_triangles",
+                                      arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **self.defines)
+        #: with the work item's size and the background's kind: the tile stage's
+        self.item_defines = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
+                                 DT_BG_IMAGE=int(self.bg_image is not None), **self.defines)
+        self.k_bare = self.rt.kernel("raster/tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 9,
+                                     DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, DT_CELLS=0,
+                                     DT_COMPRESS=0, **self.item_defines)
+        self._tile_kernels = {}
+
+    def with_item_px(self, item_px: int | None) -> "RasterTextures":
+        """These textures (the same device buffers) with kernels for work items ``item_px`` square;
+        itself when they are its own."""
+        px = item_px if item_px is not None else (self.tile_size if self.rt.is_cpu else 1)
+        if px == self.item_w:
+            return self
+        other = copy.copy(self)
+        other._build_kernels(px)
+        return other
+
+    def check_serves(self, runtime, atlas, size, item_px=None) -> None:
+        """ValueError unless these textures serve a rasterizer of ``atlas`` at ``size`` on ``runtime``."""
+        px = item_px if item_px is not None else (self.tile_size if self.rt.is_cpu else 1)
+        if runtime is not self.rt or tuple(size) != self.size or px != self.item_w:
+            raise ValueError(f"these textures are for {self.size[0]}x{self.size[1]} with {self.item_w}-pixel "
+                             f"work items on {self.rt.description}; asked for {size[0]}x{size[1]} with {px}")
+        if atlas.layer_count != self.atlas.layer_count or len(atlas.tex_info) != len(self.atlas.tex_info):
+            raise ValueError(f"these textures hold {self.atlas.layer_count} layers; the atlas has "
+                             f"{atlas.layer_count}")
+
+    def tile_kernel(self, encoding: str, tile_defines: dict):
+        """``raster_tiles`` for ``encoding`` and the tile stage's ``tile_defines`` (built once, kept)."""
+        key = (encoding, tuple(sorted(tile_defines.items())))
+        knl = self._tile_kernels.get(key)
+        if knl is None:
+            knl = self.rt.kernel("raster/tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
+                                 DT_OUTPUT=OUTPUT_CODES[encoding], **tile_defines)
+            self._tile_kernels[key] = knl
+        return knl
+
+
 class Rasterizer:
     """Renders deformed layer meshes of one scene into frames on the device.
 
@@ -135,20 +232,36 @@ class Rasterizer:
     cells, compress, vcomp : bool, optional
         See :meth:`use_tile_algo`; ``cells`` and ``compress`` on by default, ``vcomp`` None: as
         ``skip`` (``self.cells`` and ``self.vcomp`` tell whether they are used).
+    textures : RasterTextures, optional
+        The per-scene half of another rasterizer of this scene (its ``textures``), whose device
+        buffers and kernels this one takes: ``atlas`` then gives only the drawing list and the layer
+        offsets (its texels are those of ``textures``), ``background`` is ignored and ``item_px``
+        must be the same (:meth:`with_geometry`). None: built here from ``atlas`` and ``background``.
     """
 
     def __init__(self, runtime, scene_or_size, atlas, meshes, background=None, *,
                  batch_bytes: int = DEFAULT_BATCH_BYTES, item_px: int | None = None,
                  tile_algo: str | None = None, skip: bool | None = None, cells: bool = True,
-                 compress: bool = True, vcomp: bool | None = None):
+                 compress: bool = True, vcomp: bool | None = None, textures: RasterTextures | None = None):
         self.rt = runtime
         self.queue = runtime.queue
         self.width, self.height = _frame_size(scene_or_size)
         if len(meshes) != atlas.layer_count:
             raise ValueError(f"need one mesh per layer: {atlas.layer_count} layers, {len(meshes)} meshes")
-        # A device without double precision cannot decode 16-bit texels exactly: they become floats.
-        self.atlas = atlas if runtime.has_fp64 else atlas.without_srgb16()
         self.tile_size = 1 << runtime.tunables.tile_log2
+        if textures is None:
+            # A device without double precision cannot decode 16-bit texels exactly: they become floats.
+            textures = RasterTextures(runtime, atlas if runtime.has_fp64 else atlas.without_srgb16(),
+                                      *_background(scene_or_size, background, self.width, self.height),
+                                      (self.width, self.height), item_px)
+            atlas = textures.atlas
+        else:
+            textures.check_serves(runtime, atlas, (self.width, self.height), item_px)
+            # the new drawing list and layer offsets over the textures already on the device
+            atlas = dataclasses.replace(textures.atlas, triangles=atlas.triangles, tri_window=atlas.tri_window,
+                                        tri_cells=atlas.tri_cells, layer_offset=atlas.layer_offset)
+        self.textures = textures
+        self.atlas = atlas
         self.tiles_x = -(-self.width // self.tile_size)
         self.tiles_y = -(-self.height // self.tile_size)
         self.tile_count = self.tiles_x * self.tiles_y
@@ -156,11 +269,10 @@ class Rasterizer:
         self.vertex_count = int(self.vertex_offsets[-1])
         self.rest = np.ascontiguousarray(
             np.concatenate([m.rest for m in meshes]) if meshes else np.zeros((0, 2)), np.float32).reshape(-1, 2)
-        self.triangles = atlas.triangles
+        self.triangles = self.atlas.triangles
         self.tri_count = len(self.triangles)
-        self.bg_colour, self._bg_image = _background(scene_or_size, background, self.width, self.height)
-        self._upload(self._bg_image)
-        self._build_kernels(item_px, self._bg_image is not None)
+        self.bg_colour, self._bg_image = textures.bg_colour, textures.bg_image
+        self._upload_geometry()
         self.use_tile_algo(tile_algo, skip, cells, compress, vcomp)
         self.binner = Binner(runtime, self.width, self.height, self.tile_size, self.rest_vertices(),
                              self.triangles, self._defs)
@@ -169,45 +281,36 @@ class Rasterizer:
         self.batch_frames = self.batch_frames_for(batch_bytes)
         self._batch: RasterBatch | None = None
 
-    def _upload(self, bg_image):
-        """The atlas, the geometry and the background on the device."""
-        rt, atlas = self.rt, self.atlas
+    def with_geometry(self, atlas, meshes, **kwargs) -> "Rasterizer":
+        """A rasterizer for new meshes and drawing list (``atlas``'s triangles, windows, cells and layer
+        offsets) over this one's textures, background and kernels, which stay on the device
+        (:class:`RasterTextures`); ``kwargs`` as the constructor's (the tile stage's choice; the
+        default ones, not this rasterizer's). The frames are those of a rasterizer built afresh."""
+        return Rasterizer(self.rt, (self.width, self.height), atlas, meshes, textures=self.textures, **kwargs)
+
+    def _upload_geometry(self):
+        """The drawing list, the rest positions and the layer offsets on the device; the textures'
+        buffers and kernels are the :class:`RasterTextures`' (named here as the stages read them)."""
+        rt, atlas, tx = self.rt, self.atlas, self.textures
         self.triangles_dev = to_device(rt, self.triangles, np.int32)
         self.tri_window_dev = to_device(rt, atlas.tri_window, np.float32)
         cells = np.asarray(atlas.tri_cells, np.uint32).reshape(-1, 4)
         self._has_cells = len(cells) == len(atlas.triangles) and len(cells) > 0
         self._drop_exact = None                  # occlusion.skip_is_exact, on first use_tile_algo
-        # Every texel 8-bit: the tile stage's taps need no branch on the texel kind (raster.h DT_ONLY8).
-        self.only8 = len(atlas.texels8) > 0 and len(atlas.texels) == 0 and len(atlas.texels16) == 0
         self.tri_cells_dev = to_device(rt, cells if self._has_cells else np.zeros((1, 4)), np.uint32)
         self.rest_dev = to_device(rt, self.rest, np.float32)
-        self.tex_dev = to_device(rt, atlas.texels)
-        self.tex8_dev = to_device(rt, atlas.texels8, np.uint8)
-        self.lut8_dev = to_device(rt, atlas.lut8, np.float32)
-        self.tex16_dev = to_device(rt, atlas.texels16, np.uint16)
-        self.lut16_dev = to_device(rt, atlas.lut16 if len(atlas.texels16) else np.zeros(1), np.float64
-                                   if len(atlas.texels16) else np.float32)
-        self.tex_info_dev = to_device(rt, atlas.tex_info, np.int32)
         self.layer_offset_dev = to_device(rt, atlas.layer_offset, np.float32)
-        self.bg_dev = to_device(rt, bg_image if bg_image is not None else np.zeros((0, 4)), np.float32)
+        for name in ("only8", "tex_dev", "tex8_dev", "lut8_dev", "tex16_dev", "lut16_dev", "tex_info_dev", "bg_dev",
+                     "item_w", "item_h", "items_per_tile", "encoder", "k_setup", "k_bare"):
+            setattr(self, name, getattr(tx, name))
+        self._defs, self._item_defs = tx.defines, tx.item_defines
 
-    def _build_kernels(self, item_px, bg_is_image: bool):
-        if item_px is None:
-            item_px = self.tile_size if self.rt.is_cpu else 1
-        if item_px < 1 or self.tile_size % item_px:
-            raise ValueError(f"item_px {item_px} must divide the tile side {self.tile_size}")
-        self.item_w = self.item_h = int(item_px)
-        self.items_per_tile = (self.tile_size // self.item_w) * (self.tile_size // self.item_h)
-        self._defs = raster_defines(DT_TEX_FLOAT=int(self.atlas.precision == "float"),
-                                    DT_TEX16=int(len(self.atlas.texels16) > 0))
-        self.encoder = Encoder(self.rt, **self._defs)
-        self.k_setup = self.rt.kernel("raster/setup.cl", "setup_triangles",
-                                      arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **self._defs)
-        self._item_defs = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
-                               DT_BG_IMAGE=int(bg_is_image), **self._defs)
-        self.k_bare = self.rt.kernel("raster/tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 9,
-                                     DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, DT_CELLS=0, DT_COMPRESS=0,
-                                     **self._item_defs)
+    def use_item_px(self, item_px: int | None) -> None:
+        """Make the tile stage's work items ``item_px`` pixels square (see the class; the same frames),
+        with kernels of their own (:meth:`RasterTextures.with_item_px`: the textures stay shared);
+        call :meth:`use_tile_algo` after it. Benchmarks switch with it to time each in one process."""
+        self.textures = self.textures.with_item_px(item_px)
+        self._upload_geometry()
 
     def use_tile_algo(self, tile_algo: str | None = None, skip: bool | None = None, cells: bool = True,
                       compress: bool = True, vcomp: bool | None = None) -> None:
@@ -293,8 +396,7 @@ class Rasterizer:
         """``raster_tiles`` specialised for ``encoding`` (built once, kept)."""
         knl = self._k_tile.get(encoding)
         if knl is None:
-            knl = self.rt.kernel("raster/tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
-                                 DT_OUTPUT=OUTPUT_CODES[encoding], **self._tile_defs)
+            knl = self.textures.tile_kernel(encoding, self._tile_defs)
             self._k_tile[encoding] = knl
         return knl
 
