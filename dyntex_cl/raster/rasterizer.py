@@ -291,7 +291,7 @@ class Rasterizer:
     def _upload_geometry(self):
         """The drawing list, the rest positions and the layer offsets on the device; the textures'
         buffers and kernels are the :class:`RasterTextures`' (named here as the stages read them)."""
-        rt, atlas, tx = self.rt, self.atlas, self.textures
+        rt, atlas = self.rt, self.atlas
         self.triangles_dev = to_device(rt, self.triangles, np.int32)
         self.tri_window_dev = to_device(rt, atlas.tri_window, np.float32)
         cells = np.asarray(atlas.tri_cells, np.uint32).reshape(-1, 4)
@@ -300,6 +300,10 @@ class Rasterizer:
         self.tri_cells_dev = to_device(rt, cells if self._has_cells else np.zeros((1, 4)), np.uint32)
         self.rest_dev = to_device(rt, self.rest, np.float32)
         self.layer_offset_dev = to_device(rt, atlas.layer_offset, np.float32)
+        self._take_textures()
+
+    def _take_textures(self):
+        tx = self.textures
         for name in ("only8", "tex_dev", "tex8_dev", "lut8_dev", "tex16_dev", "lut16_dev", "tex_info_dev", "bg_dev",
                      "item_w", "item_h", "items_per_tile", "encoder", "k_setup", "k_bare"):
             setattr(self, name, getattr(tx, name))
@@ -310,7 +314,7 @@ class Rasterizer:
         with kernels of their own (:meth:`RasterTextures.with_item_px`: the textures stay shared);
         call :meth:`use_tile_algo` after it. Benchmarks switch with it to time each in one process."""
         self.textures = self.textures.with_item_px(item_px)
-        self._upload_geometry()
+        self._take_textures()
 
     def use_tile_algo(self, tile_algo: str | None = None, skip: bool | None = None, cells: bool = True,
                       compress: bool = True, vcomp: bool | None = None) -> None:
