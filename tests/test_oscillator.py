@@ -124,11 +124,13 @@ class Bank:
         b = self.bufs
         params = pack(INTEGRATE_PARAMS, s_pad=self.s_pad, table_len=self.table_len, turb=self.turb,
                       turb_v=self.turb_v, flags=flags, s_total=self.S, n_slots=self.n_slots, tab_off=0)
-        bufs = [b["coef"], b["par"], b["shift"], self.ro(np.asarray(drive, np.float32)), b["tab"],
-                self.ro(jobs), self.ro(np.asarray(state_in, np.float32)), state_out, ckpt_dev, base_dev, moments,
-                self.ro(rec_off), self.ro(rec_list), modal, b["skel"], acc, b["slot"]]     # alive until enqueued
+        bufs = dict(coef=b["coef"], par=b["par"], shift=b["shift"], drive=self.ro(np.asarray(drive, np.float32)),
+                    wind_tab=b["tab"], jobs=self.ro(jobs), state_in=self.ro(np.asarray(state_in, np.float32)),
+                    state_out=state_out, ckpt=ckpt_dev, base=base_dev, moments=moments, rec_off=self.ro(rec_off),
+                    rec_list=self.ro(rec_list), modal=modal, skel_index=b["skel"], acc=acc,
+                    acc_slot=b["slot"])                                         # alive until enqueued
         local = (1, 1) if self.rt.is_cpu else None
-        self.knl(self.rt.queue, (self.s_pad // self.vec, nj), local, params, *bufs)
+        self.knl(self.rt.queue, (self.s_pad // self.vec, nj), local, p=params, **bufs)
         out = {}
         for name, buf, shape in (("state", state_out, (2, self.R, self.s_pad)),
                                  ("ckpt", ckpt_dev, (max(n_ckpt, 1), 2, self.R, self.s_pad) if n_ckpt else None),
@@ -402,8 +404,9 @@ def test_base_excitation_kernel(rt):
     base_out = cl.Buffer(rt.ctx, mf.READ_WRITE | mf.COPY_HOST_PTR,
                          hostbuf=np.full(nb * knodes * s_pad, np.nan, np.float32))
     params = pack(BASE_PARAMS, s_pad=s_pad, n_child=n_child, n_slots=n_slots, s_pad_prev=s_pad_prev, write_frame=1)
-    bufs = [ro(acc), ro(frame_prev), ro(geo), ro(link), frame_out, base_out]      # kept alive until enqueued
-    knl(rt.queue, (s_pad, knodes, nb), None, params, *bufs)
+    bufs = dict(acc=ro(acc), frame_prev=ro(frame_prev), geo=ro(geo), link=ro(link), frame_out=frame_out,
+                base_out=base_out)                                              # kept alive until enqueued
+    knl(rt.queue, (s_pad, knodes, nb), None, p=params, **bufs)
     fo = np.empty((nb, knodes, 3, s_pad), np.float32)
     bo = np.empty((nb, knodes, s_pad), np.float32)
     cl.enqueue_copy(rt.queue, fo, frame_out)

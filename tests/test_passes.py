@@ -122,7 +122,6 @@ def test_device_crypto_accumulation_matches_merge_crypto(rt, tmp_path):
     merge_crypto (itself checked against a dictionary above) on random ranked samples of a frame."""
     from dyntex_cl.pipeline import Renderer
     from dyntex_cl.scene.parse import load_scene
-    from dyntex_cl.device.arrays import data
 
     r = Renderer(rt, load_scene(write_tiny_scene(tmp_path / "s", width=20, height=12)))
     pr = r.pass_raster()
@@ -143,7 +142,8 @@ def test_device_crypto_accumulation_matches_merge_crypto(rt, tmp_path):
     rows = 2 * H * W
     for i, a in enumerate(samples):
         dev = to_device(rt, a.reshape(rows, 2 * D), np.float32)
-        pr.k_acc(rt.queue, (256 * -(-rows // 256),), None, rows, int(i == 0), 0, data(dev), data(acc[0]), data(acc[1]))
+        pr.k_acc(rt.queue, (256 * -(-rows // 256),), None, count=rows, first=int(i == 0), row0=0, sample=dev,
+                 acc_id=acc[0], acc_cov=acc[1])
     got = pr.crypto_finish(acc, 1, len(samples))
     want = merge_crypto(samples)
     gid, wid = got[..., 0::2].view(np.uint32), want[..., 0::2].view(np.uint32)
@@ -159,7 +159,6 @@ def test_device_crypto_accumulation_matches_merge_crypto(rt, tmp_path):
 def test_sort_bins_and_split_bins_against_numpy(rt, tmp_path):
     """sort_bins on freshly binned triangles (before the tile stage sorts them): each tile's bin is
     np.sort of what the binner wrote."""
-    from dyntex_cl.device.arrays import data
     from dyntex_cl.pipeline import Renderer
     from dyntex_cl.scene.parse import load_scene
 
@@ -180,8 +179,8 @@ def test_sort_bins_and_split_bins_against_numpy(rt, tmp_path):
     batch.bins.set(bins)
     params = ra.params(0)
     params["bin_total"] = batch.bins_total
-    pr.k_sort(rt.queue, (8 * -(-ra.tile_count // 8), 2), None, params, data(batch.bins),
-              data(ra.binner.offsets_dev), data(batch.bin_count))
+    pr.k_sort(rt.queue, (8 * -(-ra.tile_count // 8), 2), None, P=params, bins=batch.bins,
+              bin_offset=ra.binner.offsets_dev, bin_count=batch.bin_count)
     got = batch.bins.get()
     assert counts.sum() > 20
     for f in range(2):
@@ -190,8 +189,9 @@ def test_sort_bins_and_split_bins_against_numpy(rt, tmp_path):
             assert np.array_equal(got[f, a:a + n], np.sort(bins[f, a:a + n]))
     # split_bins: each 4x4th of a tile gets the sorted bin's triangles whose box meets it, in order
     sub, sub_count = pr._sub_bins(batch)
-    pr.k_split(rt.queue, (64 * -(-ra.tile_count * 16 // 64), 2), None, params, data(batch.bins),
-               data(ra.binner.offsets_dev), data(batch.bin_count), data(batch.tri_bbox), data(sub), data(sub_count))
+    pr.k_split(rt.queue, (64 * -(-ra.tile_count * 16 // 64), 2), None, P=params, bins=batch.bins,
+               bin_offset=ra.binner.offsets_dev, bin_count=batch.bin_count, tri_bbox=batch.tri_bbox, sub=sub,
+               sub_count=sub_count)
     sub, sub_count, box = sub.get(), sub_count.get(), batch.tri_bbox.get().reshape(2, -1, 4)
     T, q = ra.tile_size, ra.tile_size // 4
     split = 0

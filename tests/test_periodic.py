@@ -36,10 +36,11 @@ def run_periodic(rt, name, n, y_end, coef, n_shifts=None):
         return cl.Buffer(rt.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a, np.float32))
 
     out = cl.Buffer(rt.ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.full(2 * n, np.nan, np.float32))
-    knl = periodic_kernel(rt, name)
+    method = name.removeprefix("periodic_")
+    knl = periodic_kernel(rt, method)
     params = pack(PERIODIC_PARAMS, n=n, n_shifts=n_shifts if n_shifts is not None else 0)
-    bufs = [ro(coef), ro(y_end), out]                 # kept alive until enqueued
-    knl(rt.queue, (n,), None, params, *bufs)
+    bufs = {"minv" if method == "closed" else "phi_t": ro(coef), "y_end": ro(y_end), "y0": out}  # alive until enqueued
+    knl(rt.queue, (n,), None, p=params, **bufs)
     host = np.empty(2 * n, np.float32)
     cl.enqueue_copy(rt.queue, host, out)
     return host.reshape(2, n)

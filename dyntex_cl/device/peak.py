@@ -13,6 +13,11 @@ import time
 
 import numpy as np
 
+from .kernels import U8, KernelArgs
+
+PEAK_FRAGMENTS = KernelArgs("device/peak.cl", "peak_fragments", tex=U8, side=np.int32, depth=np.int32,
+                            step_x=np.float32, step_y=np.float32, out=U8)
+
 PEAK_SIDE = 256            # texture side: 256 x 256 RGBA8, 256 KiB
 PEAK_SHAPE = (1024, 512)   # work items (pixels) per launch
 PEAK_DEPTH = 16            # fragments per pixel per launch
@@ -33,14 +38,14 @@ def run(runtime, tex: np.ndarray, shape=PEAK_SHAPE, depth: int = PEAK_DEPTH, loc
     import pyopencl as cl
 
     side = tex.shape[0]
-    knl = runtime.kernel("device/peak.cl", "peak_fragments",
-                         arg_dtypes=[None, np.int32, np.int32, np.float32, np.float32, None])
+    knl = runtime.kernel(PEAK_FRAGMENTS)
     mf = cl.mem_flags
     t_buf = cl.Buffer(runtime.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(tex))
     o_buf = cl.Buffer(runtime.ctx, mf.WRITE_ONLY, shape[0] * shape[1] * 4)
     runtime.queue.finish()
     t0 = time.perf_counter()
-    knl(runtime.queue, tuple(shape), local, t_buf, side, depth, STEP[0], STEP[1], o_buf)
+    knl(runtime.queue, tuple(shape), local, tex=t_buf, side=side, depth=depth, step_x=STEP[0], step_y=STEP[1],
+        out=o_buf)
     runtime.queue.finish()
     seconds = time.perf_counter() - t0
     out = np.empty((shape[1], shape[0], 4), np.uint8)

@@ -10,7 +10,8 @@ once and kept. Compiler output (a non-empty build log) is kept from the user: it
 Examples
 --------
 >>> rt = Runtime.get()                                   # doctest: +SKIP
->>> knl = rt.kernel("dynamics/oscillator.cl", "integrate")   # doctest: +SKIP
+>>> knl = rt.kernel(RESOLVE_HALF)                        # doctest: +SKIP
+>>> knl(rt.queue, (n,), None, count=n, src=frame_dev, dst=out_dev)   # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -215,23 +216,24 @@ class Runtime:
             write_record(path, binary)
         self._unstored.clear()
 
-    def kernel(self, filename: str, name: str, *, arg_dtypes=None, **extra_defines):
-        """The kernel ``name`` of ``filename``, fetched once per program and kept.
-
-        ``arg_dtypes`` declares the argument types once (``set_scalar_arg_dtypes``: a NumPy dtype for a
-        scalar or a launch-constant struct, ``None`` for a buffer), so that launches pass plain Python
-        numbers and a wrong count of arguments fails at the call.
+    def kernel(self, decl, **extra_defines):
+        """The kernel that ``decl`` (a :class:`.kernels.KernelArgs`) declares, built with ``extra_defines``:
+        a :class:`.kernels.Launcher`, called with the arguments by keyword. Fetched once per program and kept.
         """
         import pyopencl as cl
 
-        prg = self.program(filename, **extra_defines)
-        key = (id(prg), name)
+        from .kernels import Launcher
+
+        prg = self.program(decl.filename, **extra_defines)
+        key = (id(prg), decl.name)
         knl = self._kernels.get(key)
         if knl is None:
-            knl = cl.Kernel(prg, name)
-            if arg_dtypes is not None:
-                knl.set_scalar_arg_dtypes(list(arg_dtypes))
-            self._kernels[key] = knl
+            kernel = cl.Kernel(prg, decl.name)
+            if kernel.num_args != len(decl.args):
+                raise DeviceError(f"{decl.filename}:{decl.name} takes {kernel.num_args} arguments; "
+                                  f"{len(decl.args)} are declared")
+            kernel.set_scalar_arg_dtypes(decl.scalar_dtypes())
+            knl = self._kernels[key] = Launcher(kernel, decl)
         return knl
 
     def local_size(self, dims: int):

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..device.arrays import data, empty, to_device
+from ..device.arrays import empty, to_device
+from ..device.kernels import F32, I32, KernelArgs
 from . import mechanics
 from .wind import WINDOW_HOST_BYTES_PER_NODE
 
@@ -94,22 +95,31 @@ def pack(dtype: np.dtype, **fields) -> np.ndarray:
     return out
 
 
+INTEGRATE = KernelArgs(
+    "dynamics/oscillator.cl", "integrate", p=INTEGRATE_PARAMS, coef=F32, par=F32, shift=I32, drive=F32,
+    wind_tab=F32, jobs=I32, state_in=F32, state_out=F32, ckpt=F32, base=F32, moments=F32, rec_off=I32,
+    rec_list=I32, modal=F32, skel_index=I32, acc=F32, acc_slot=I32)
+BASE_EXCITATION = KernelArgs(
+    "dynamics/oscillator.cl", "base_excitation", p=BASE_PARAMS, acc=F32, frame_prev=F32, geo=F32, link=I32,
+    frame_out=F32, base_out=F32)
+PERIODIC = {method: KernelArgs("dynamics/periodic.cl", f"periodic_{method}", p=PERIODIC_PARAMS,
+                               **{"minv" if method == "closed" else "phi_t": F32}, y_end=F32, y0=F32)
+            for method in ("closed", "truncated")}
+
+
 def integrate_kernel(runtime, **defines):
-    """The ``integrate`` kernel of ``oscillator.cl`` with its argument types declared."""
-    return runtime.kernel("dynamics/oscillator.cl", "integrate", arg_dtypes=[INTEGRATE_PARAMS] + [None] * 17,
-                          **defines)
+    """The ``integrate`` kernel of ``oscillator.cl`` (:data:`INTEGRATE`)."""
+    return runtime.kernel(INTEGRATE, **defines)
 
 
 def base_kernel(runtime, **defines):
-    """The ``base_excitation`` kernel of ``oscillator.cl`` with its argument types declared."""
-    return runtime.kernel("dynamics/oscillator.cl", "base_excitation", arg_dtypes=[BASE_PARAMS] + [None] * 6,
-                          **defines)
+    """The ``base_excitation`` kernel of ``oscillator.cl`` (:data:`BASE_EXCITATION`)."""
+    return runtime.kernel(BASE_EXCITATION, **defines)
 
 
-def periodic_kernel(runtime, name: str):
-    """``periodic_closed`` or ``periodic_truncated`` of ``periodic.cl`` with its argument types declared."""
-    return runtime.kernel("dynamics/periodic.cl", name, arg_dtypes=[PERIODIC_PARAMS] + [None] * 3,
-                          **shared_defines())
+def periodic_kernel(runtime, method: str):
+    """``periodic_closed`` or ``periodic_truncated`` of ``periodic.cl`` (``method`` "closed" or "truncated")."""
+    return runtime.kernel(PERIODIC[method], **shared_defines())
 
 
 def periodic_inverse(P32, steps: int, kept, describe):
@@ -293,7 +303,7 @@ class Bank:
         return knl
 
     def _buf(self, arr):
-        return data(arr if arr is not None else self._none)
+        return arr if arr is not None else self._none
 
     def set_final(self, depth: int, drive_dev, ckpt_dev) -> None:
         """Make the planned final drive and checkpoints of level ``depth`` the ones :meth:`stream` replays."""
@@ -313,11 +323,12 @@ class Bank:
                       tab_off=tab_off)
         b = self._buf
         self._integrate_kernel(has_base, record_accel)(
-            self.rt.queue, (lv.s_pad // self.vec, len(jobs)), self.rt.local_size(2), params,
-            data(dev["coef"]), data(dev["par"]), data(dev["shift"]), data(drive), data(wind_tab),
-            data(to_device(self.rt, jobs)), b(state_in), b(state_out), b(ckpt), b(base), b(moments),
-            data(to_device(self.rt, rec_off, np.int32)), data(to_device(self.rt, rec_list, np.int32)), b(modal),
-            data(dev["skel_index"]), b(acc), data(dev["acc_slot"]))
+            self.rt.queue, (lv.s_pad // self.vec, len(jobs)), self.rt.local_size(2), p=params,
+            coef=dev["coef"], par=dev["par"], shift=dev["shift"], drive=drive, wind_tab=wind_tab,
+            jobs=to_device(self.rt, jobs), state_in=b(state_in), state_out=b(state_out), ckpt=b(ckpt),
+            base=b(base), moments=b(moments), rec_off=to_device(self.rt, rec_off, np.int32),
+            rec_list=to_device(self.rt, rec_list, np.int32), modal=b(modal), skel_index=dev["skel_index"],
+            acc=b(acc), acc_slot=dev["acc_slot"])
 
     def _wind_for(self, jobs):
         """``(offset, buffer)`` of the wind rows the ``jobs`` read: the whole table, or a window of a
@@ -339,8 +350,9 @@ class Bank:
         x0 = empty(self.rt, (2, self.r_max, lv.s_pad), np.float32)
         params = pack(PERIODIC_PARAMS, n=n, n_shifts=n_shifts)
         matrix = lv.minv if method == "closed" else lv.phi_t
-        periodic_kernel(self.rt, f"periodic_{method}")(self.rt.queue, (n,), self.rt.local_size(1), params,
-                                                       data(to_device(self.rt, matrix)), data(y_end), data(x0))
+        matrix_arg = "minv" if method == "closed" else "phi_t"
+        periodic_kernel(self.rt, method)(self.rt.queue, (n,), self.rt.local_size(1), p=params,
+                                         **{matrix_arg: to_device(self.rt, matrix)}, y_end=y_end, y0=x0)
         return x0
 
     def block_frames(self, b: int) -> int:
@@ -409,8 +421,8 @@ class Bank:
             new_frame = empty(self.rt, (nb, self.knodes, 3, child.s_pad), np.float32) if write_frame else None
             params = pack(BASE_PARAMS, s_pad=child.s_pad, n_child=child.count, n_slots=max(lv.n_slots, 1),
                           s_pad_prev=lv.s_pad, write_frame=int(write_frame))
-            self._base_knl(self.rt.queue, (child.s_pad, self.knodes, nb), self.rt.local_size(3), params, data(acc),
-                           self._buf(frame), data(child_dev["geo"]), data(child_dev["link"]), self._buf(new_frame),
-                           data(new_base))
+            self._base_knl(self.rt.queue, (child.s_pad, self.knodes, nb), self.rt.local_size(3), p=params,
+                           acc=acc, frame_prev=self._buf(frame), geo=child_dev["geo"], link=child_dev["link"],
+                           frame_out=self._buf(new_frame), base_out=new_base)
             base, frame = new_base, new_frame
         return base if feed else None

@@ -14,8 +14,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..device.arrays import check_shape, data, empty, to_device
+from ..device.arrays import check_shape, empty, to_device
+from ..device.kernels import F32, I32, KernelArgs
 from .meshes import skeleton_geometry
+
+SKIN_VERTICES = KernelArgs(
+    "mesh/skin.cl", "skin_vertices", rest_points=F32, points=F32, point_count=np.int32, offsets=I32, seg_len=F32,
+    half_window=F32, root_fade=F32, vertex_rest=F32, bind_skel=I32, bind_seg=I32, bind_along=F32,
+    bind_normal=F32, bind_weight=F32, vertex_count=np.int32, out=F32)
 
 
 class Skinner:
@@ -46,19 +52,17 @@ class Skinner:
             return to_device(runtime, np.concatenate(parts) if parts else np.zeros((0, 2)), dtype)
 
         self.vertex_rest = np.ascontiguousarray(rest, np.float32).reshape(-1, 2)
-        self._bindings = [      # in the kernel's argument order, after the points
-            to_device(runtime, geom.offsets, np.int32),
-            to_device(runtime, geom.seg_len, np.float32),
-            to_device(runtime, geom.half_window, np.float32),
-            to_device(runtime, geom.root_fade_px, np.float32),
-            to_device(runtime, self.vertex_rest),
-            cat("skeleton", np.int32), cat("segment", np.int32),
-            cat("along_px", np.float32), cat("normal_px", np.float32), cat("weight", np.float32),
-        ]
+        self._bindings = dict(  # the kernel's arguments that stay from frame to frame
+            offsets=to_device(runtime, geom.offsets, np.int32),
+            seg_len=to_device(runtime, geom.seg_len, np.float32),
+            half_window=to_device(runtime, geom.half_window, np.float32),
+            root_fade=to_device(runtime, geom.root_fade_px, np.float32),
+            vertex_rest=to_device(runtime, self.vertex_rest),
+            bind_skel=cat("skeleton", np.int32), bind_seg=cat("segment", np.int32),
+            bind_along=cat("along_px", np.float32), bind_normal=cat("normal_px", np.float32),
+            bind_weight=cat("weight", np.float32))
         self._rest_points = to_device(runtime, geom.points, np.float32)
-        i32 = np.int32
-        self.knl = runtime.kernel("mesh/skin.cl", "skin_vertices",
-                                  arg_dtypes=[None, None, i32] + [None] * 10 + [i32, None])
+        self.knl = runtime.kernel(SKIN_VERTICES)
 
     def vertices_dev(self, points, out=None):
         """Deformed vertices of the frames of ``points``, left on the device.
@@ -85,8 +89,8 @@ class Skinner:
         check_shape("out", out, (nframes, self.vertex_count, 2), np.float32)
         if self.vertex_count and nframes:
             gsize = (-(-self.vertex_count // 64) * 64, nframes)
-            self.knl(self.rt.queue, gsize, None, data(self._rest_points), data(points), self.point_count,
-                     *[data(b) for b in self._bindings], self.vertex_count, data(out))
+            self.knl(self.rt.queue, gsize, None, rest_points=self._rest_points, points=points,
+                     point_count=self.point_count, **self._bindings, vertex_count=self.vertex_count, out=out)
         return out
 
     def vertices(self, points) -> np.ndarray:

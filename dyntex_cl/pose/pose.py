@@ -15,8 +15,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..device.arrays import data, empty, to_device
+from ..device.arrays import empty, to_device
+from ..device.kernels import F32, I32, KernelArgs
 from ..dynamics.mechanics import segment_slopes
+
+POSE_LEVEL = KernelArgs(
+    "pose/pose.cl", "pose_level", s_total=np.int32, n_points=np.int32, frame_row=I32, modal=F32, rest=F32,
+    offsets=I32, slope_coef=F32, level_skels=I32, parent=I32, attach_point=I32, attach_t=F32, points=F32,
+    seg_rot=F32)
 
 
 class Poser:
@@ -34,9 +40,7 @@ class Poser:
         self.rt = runtime
         self.rig = rig
         self.r_max = int(r_max)
-        i32 = np.int32
-        self.knl = runtime.kernel("pose/pose.cl", "pose_level", R_MAX=self.r_max,
-                                  arg_dtypes=[i32, i32] + [None] * 11)
+        self.knl = runtime.kernel(POSE_LEVEL, R_MAX=self.r_max)
         self.point_count = rig.point_count
         self.rest_np = np.ascontiguousarray(rig.rest_points, np.float32)
         self.slope_np = segment_slopes(rig, self.r_max).astype(np.float32)
@@ -103,8 +107,8 @@ class Poser:
         rows = to_device(self.rt, frame_row)
         for lv in self.level_devs:
             # one launch per level: a child reads its parent's finished points
-            self.knl(self.rt.queue, (lv.size, n), self.rt.local_size(2), S, P, data(rows), data(modal),
-                     data(self.rest_dev), data(self.offsets_dev), data(self.slope_dev), data(lv),
-                     data(self.parent_dev), data(self.attach_point_dev), data(self.attach_t_dev),
-                     data(points), data(seg_rot))
+            self.knl(self.rt.queue, (lv.size, n), self.rt.local_size(2), s_total=S, n_points=P, frame_row=rows,
+                     modal=modal, rest=self.rest_dev, offsets=self.offsets_dev, slope_coef=self.slope_dev,
+                     level_skels=lv, parent=self.parent_dev, attach_point=self.attach_point_dev,
+                     attach_t=self.attach_t_dev, points=points, seg_rot=seg_rot)
         return points, seg_rot

@@ -15,8 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..device.arrays import data, empty, fill_value, to_device
+from ..device.arrays import empty, fill_value, to_device
+from ..device.kernels import I32, I64, KernelArgs
 from .params import PARAMS_DTYPE, SUBPIXEL
+
+BIN_TRIANGLES = KernelArgs("raster/bin.cl", "bin_triangles", P=PARAMS_DTYPE, tri_edge=I32, tri_c=I64, tri_bbox=I32,
+                           bin_offset=I32, bin_count=I32, bins=I32, overflow=I32)
 
 BIN_SLACK = 16                   # extra bin room per tile on top of twice the rest count
 
@@ -88,8 +92,7 @@ class Binner:
     def __init__(self, runtime, width, height, tile_size, rest_vertices, triangles, defines):
         self.rt = runtime
         self.tile_count = -(-width // tile_size) * -(-height // tile_size)
-        self.kernel = runtime.kernel("raster/bin.cl", "bin_triangles",
-                                     arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **defines)
+        self.kernel = runtime.kernel(BIN_TRIANGLES, **defines)
         self.retries = 0
         self.set_capacity(2 * tile_counts(rest_vertices, triangles, width, height, tile_size) + BIN_SLACK)
 
@@ -126,9 +129,9 @@ class Binner:
                 return
             fill_value(batch.overflow, 0)
             params["bin_total"] = self.total
-            self.kernel(self.rt.queue, (_round_up(tri_count, 64), frames), None, params, data(batch.tri_edge),
-                        data(batch.tri_c), data(batch.tri_bbox),
-                        data(self.offsets_dev), data(batch.bin_count), data(batch.bins), data(batch.overflow))
+            self.kernel(self.rt.queue, (_round_up(tri_count, 64), frames), None, P=params, tri_edge=batch.tri_edge,
+                        tri_c=batch.tri_c, tri_bbox=batch.tri_bbox, bin_offset=self.offsets_dev,
+                        bin_count=batch.bin_count, bins=batch.bins, overflow=batch.overflow)
             if not batch.overflow.get()[0]:
                 return
             # The counts kept growing past the capacity: they are exactly the room needed.

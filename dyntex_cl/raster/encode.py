@@ -18,9 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from ..color import code_tables
-from ..device.arrays import data, empty, to_device
+from ..device.arrays import empty, to_device
+from ..device.kernels import F16, F32, U8, KernelArgs
 from ..io.images import FLOAT_FORMATS
 from .params import CODE_SHIFT, raster_defines
+
+RESOLVE_SRGB8 = KernelArgs("raster/resolve.cl", "resolve_srgb8", count=np.int32, src=F32, dst=U8, code_lut=U8,
+                           code_thr=F32)
+RESOLVE_HALF = KernelArgs("raster/resolve.cl", "resolve_half", count=np.int32, src=F32, dst=F16)
 
 ENCODINGS = ("float", "half", "srgb8")
 DTYPES = {"float": np.float32, "srgb8": np.uint8, "half": np.float16}
@@ -64,9 +69,8 @@ class Encoder:
         self.code_lut = to_device(runtime, lut)             # uchar (2 x DT_CODE_BUCKETS)
         self.code_thr = to_device(runtime, thr)             # float (2 x 257)
         defs = raster_defines(**defines)
-        self.k_srgb8 = runtime.kernel("raster/resolve.cl", "resolve_srgb8",
-                                      arg_dtypes=[np.int32, None, None, None, None], **defs)
-        self.k_half = runtime.kernel("raster/resolve.cl", "resolve_half", arg_dtypes=[np.int32, None, None], **defs)
+        self.k_srgb8 = runtime.kernel(RESOLVE_SRGB8, **defs)
+        self.k_half = runtime.kernel(RESOLVE_HALF, **defs)
 
     def encode(self, src, count: int, encoding: str, dst=None):
         """Encode ``count`` float4 premultiplied linear pixels of device array ``src``.
@@ -80,10 +84,10 @@ class Encoder:
             dst = empty(self.rt, (count, 4), DTYPES[encoding])
         gsize = (_round_up(count, 256),)
         if encoding == "srgb8":
-            self.k_srgb8(self.rt.queue, gsize, None, count, data(src), data(dst), data(self.code_lut),
-                         data(self.code_thr))
+            self.k_srgb8(self.rt.queue, gsize, None, count=count, src=src, dst=dst, code_lut=self.code_lut,
+                         code_thr=self.code_thr)
         else:
-            self.k_half(self.rt.queue, gsize, None, count, data(src), data(dst))
+            self.k_half(self.rt.queue, gsize, None, count=count, src=src, dst=dst)
         return dst
 
 

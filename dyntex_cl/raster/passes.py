@@ -10,10 +10,24 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..device.arrays import data, empty, fill_value, to_device
+from ..device.arrays import empty, fill_value, to_device
+from ..device.kernels import F32, I32, I64, U8, U16, U32, Buf, KernelArgs
 from ..io.exr_passes import crypto_id
 from .encode import check_encoding
 from .params import PARAMS_DTYPE
+
+SORT_BINS = KernelArgs("raster/passes.cl", "sort_bins", P=PARAMS_DTYPE, bins=I32, bin_offset=I32, bin_count=I32)
+SPLIT_BINS = KernelArgs("raster/passes.cl", "split_bins", P=PARAMS_DTYPE, bins=I32, bin_offset=I32, bin_count=I32,
+                        tri_bbox=I32, sub=I32, sub_count=I32)
+RASTER_PASSES = KernelArgs(
+    "raster/passes.cl", "raster_passes", P=PARAMS_DTYPE, tri_edge=I32, tri_c=I64, tri_map=F32, tri_bbox=I32,
+    bins=I32, bin_offset=I32, bin_count=I32, tex=Buf(), tex_info=I32, tex8=U8, lut8=F32, tex16=U16, lut16=Buf(),
+    triangles=I32, rest=F32, v_now=F32, v_prev=F32, v_next=F32, tri_skel=I32, layer_hash=U32, skel_hash=U32,
+    layers=F32, crypto=F32, motion=F32)
+CRYPTO_ACCUMULATE = KernelArgs("raster/passes.cl", "crypto_accumulate", count=np.int32, first=np.int32,
+                               row0=np.int32, sample=F32, acc_id=U32, acc_cov=F32)
+CRYPTO_FINISH = KernelArgs("raster/passes.cl", "crypto_finish", count=np.int32, scale=np.float32, acc_id=U32,
+                           acc_cov=F32, out=F32)
 
 CRYPTO_CAP = 16          # distinct IDs one pixel tracks (a full list drops the smallest coverage)
 CRYPTO_DEPTH = 8         # ranks written per Cryptomatte layer: 4 channel sets
@@ -65,19 +79,15 @@ class PassRaster:
         self.tri_skel_dev = to_device(self.rt, self.tri_skel if len(self.tri_skel) else np.zeros(1), np.int32)
         self.layer_hash_dev = to_device(self.rt, self.layer_hash if len(self.layer_hash) else np.zeros(1), np.uint32)
         self.skel_hash_dev = to_device(self.rt, self.skel_hash if len(self.skel_hash) else np.zeros(1), np.uint32)
-        self.k_sort = self.rt.kernel("raster/passes.cl", "sort_bins", arg_dtypes=[PARAMS_DTYPE] + [None] * 3,
-                                     DT_PASS_LAYERS=0, DT_PASS_CRYPTO=0, DT_PASS_MOTION=0,
+        self.k_sort = self.rt.kernel(SORT_BINS, DT_PASS_LAYERS=0, DT_PASS_CRYPTO=0, DT_PASS_MOTION=0,
                                      DT_CRYPTO_CAP=CRYPTO_CAP, DT_CRYPTO_DEPTH=CRYPTO_DEPTH, **raster._defs)
         self._k = {}
         self._sub = None
         defs = dict(DT_PASS_LAYERS=0, DT_PASS_CRYPTO=0, DT_PASS_MOTION=0, DT_CRYPTO_CAP=CRYPTO_CAP,
                     DT_CRYPTO_DEPTH=CRYPTO_DEPTH, **raster._defs)
-        self.k_split = self.rt.kernel("raster/passes.cl", "split_bins", arg_dtypes=[PARAMS_DTYPE] + [None] * 6,
-                                      **defs)
-        self.k_acc = self.rt.kernel("raster/passes.cl", "crypto_accumulate",
-                                    arg_dtypes=[np.int32, np.int32, np.int32, None, None, None], **defs)
-        self.k_finish = self.rt.kernel("raster/passes.cl", "crypto_finish",
-                                       arg_dtypes=[np.int32, np.float32, None, None, None], **defs)
+        self.k_split = self.rt.kernel(SPLIT_BINS, **defs)
+        self.k_acc = self.rt.kernel(CRYPTO_ACCUMULATE, **defs)
+        self.k_finish = self.rt.kernel(CRYPTO_FINISH, **defs)
 
     def crypto_accumulator(self, nframes: int) -> tuple:
         """Device (ID bits, coverage sum) lists of ``nframes`` frames for :meth:`render`'s ``crypto_acc``."""
@@ -90,15 +100,14 @@ class PassRaster:
         rows = int(nframes) * 2 * r.width * r.height
         out = empty(self.rt, (rows, 2 * CRYPTO_DEPTH), np.float32)
         if rows:
-            self.k_finish(r.queue, (_round_up(rows, 256),), None, rows, np.float32(1.0 / samples), data(acc[0]),
-                          data(acc[1]), data(out))
+            self.k_finish(r.queue, (_round_up(rows, 256),), None, count=rows, scale=np.float32(1.0 / samples),
+                          acc_id=acc[0], acc_cov=acc[1], out=out)
         return out.get().reshape(nframes, 2, r.height, r.width, 2 * CRYPTO_DEPTH)
 
     def _kernel(self, want: frozenset):
         knl = self._k.get(want)
         if knl is None:
-            knl = self.rt.kernel("raster/passes.cl", "raster_passes", arg_dtypes=[PARAMS_DTYPE] + [None] * 24,
-                                 DT_PASS_LAYERS=int("layers" in want), DT_PASS_CRYPTO=int("cryptomatte" in want),
+            knl = self.rt.kernel(RASTER_PASSES, DT_PASS_LAYERS=int("layers" in want), DT_PASS_CRYPTO=int("cryptomatte" in want),
                                  DT_PASS_MOTION=int("motion" in want), DT_CRYPTO_CAP=CRYPTO_CAP,
                                  DT_CRYPTO_DEPTH=CRYPTO_DEPTH, **self.raster._defs)
             self._k[want] = knl
@@ -156,8 +165,8 @@ class PassRaster:
             for name, dev in bufs.items():
                 if name == "cryptomatte" and crypto_acc is not None:
                     rows = nb * 2 * H * W
-                    self.k_acc(r.queue, (_round_up(rows, 256),), None, rows, int(first), f0 * 2 * H * W, data(dev),
-                               data(crypto_acc[0]), data(crypto_acc[1]))
+                    self.k_acc(r.queue, (_round_up(rows, 256),), None, count=rows, first=int(first),
+                               row0=f0 * 2 * H * W, sample=dev, acc_id=crypto_acc[0], acc_cov=crypto_acc[1])
                     continue
                 host = out[name][f0:f0 + nb]
                 if name == "layers" and layers_half:
@@ -187,12 +196,12 @@ class PassRaster:
         r = self.raster
         params = r.params(f0)
         params["bin_total"] = batch.bins_total
-        self.k_sort(r.queue, (_round_up(r.tile_count, 8), nb), None, params, data(batch.bins),
-                    data(r.binner.offsets_dev), data(batch.bin_count))
+        self.k_sort(r.queue, (_round_up(r.tile_count, 8), nb), None, P=params, bins=batch.bins,
+                    bin_offset=r.binner.offsets_dev, bin_count=batch.bin_count)
         sub, sub_count = self._sub_bins(batch)
-        self.k_split(r.queue, (_round_up(r.tile_count * 16, 64), nb), None, params, data(batch.bins),
-                     data(r.binner.offsets_dev), data(batch.bin_count), data(batch.tri_bbox), data(sub),
-                     data(sub_count))
+        self.k_split(r.queue, (_round_up(r.tile_count * 16, 64), nb), None, P=params, bins=batch.bins,
+                     bin_offset=r.binner.offsets_dev, bin_count=batch.bin_count, tri_bbox=batch.tri_bbox, sub=sub,
+                     sub_count=sub_count)
         if "layers" in want:
             fill_value(bufs["layers"], 0.0)        # the layers a pixel does not touch stay transparent
         dummy = bufs[next(iter(bufs))]
@@ -212,15 +221,15 @@ class PassRaster:
     def _launch(self, want, nb, params, batch, vertices, v_prev, v_next, bufs, dummy, sub, sub_count) -> None:
         r = self.raster
         self._kernel(want)(
-            r.queue, (_round_up(r.width, 16), r.height, nb), None, params,
-            data(batch.tri_edge), data(batch.tri_c), data(batch.tri_map), data(batch.tri_bbox),
-            data(sub), data(r.binner.offsets_dev), data(sub_count),
-            data(r.tex_dev), data(r.tex_info_dev), data(r.tex8_dev), data(r.lut8_dev),
-            data(r.tex16_dev), data(r.lut16_dev), data(r.triangles_dev), data(r.rest_dev),
-            data(vertices), data(v_prev if v_prev is not None else vertices),
-            data(v_next if v_next is not None else vertices), data(self.tri_skel_dev),
-            data(self.layer_hash_dev), data(self.skel_hash_dev),
-            data(bufs.get("layers", dummy)), data(bufs.get("cryptomatte", dummy)), data(bufs.get("motion", dummy)))
+            r.queue, (_round_up(r.width, 16), r.height, nb), None, P=params,
+            tri_edge=batch.tri_edge, tri_c=batch.tri_c, tri_map=batch.tri_map, tri_bbox=batch.tri_bbox,
+            bins=sub, bin_offset=r.binner.offsets_dev, bin_count=sub_count,
+            tex=r.tex_dev, tex_info=r.tex_info_dev, tex8=r.tex8_dev, lut8=r.lut8_dev,
+            tex16=r.tex16_dev, lut16=r.lut16_dev, triangles=r.triangles_dev, rest=r.rest_dev,
+            v_now=vertices, v_prev=v_prev if v_prev is not None else vertices,
+            v_next=v_next if v_next is not None else vertices, tri_skel=self.tri_skel_dev,
+            layer_hash=self.layer_hash_dev, skel_hash=self.skel_hash_dev,
+            layers=bufs.get("layers", dummy), crypto=bufs.get("cryptomatte", dummy), motion=bufs.get("motion", dummy))
 
 
 def merge_crypto(samples) -> np.ndarray:

@@ -51,11 +51,22 @@ from pathlib import Path
 
 import numpy as np
 
-from ..device.arrays import data, empty, to_device
+from ..device.arrays import empty, to_device
+from ..device.kernels import F32, I32, I64, U8, U16, U32, Buf, KernelArgs
 from .binner import Binner
 from .encode import DTYPES, Encoder, check_encoding
 from .occlusion import skip_is_exact, tap_classes
 from .params import OUTPUT_CODES, PARAMS_DTYPE, new_params, raster_defines
+
+SETUP_TRIANGLES = KernelArgs("raster/setup.cl", "setup_triangles", P=PARAMS_DTYPE, vertices=F32, triangles=I32,
+                             rest=F32, tri_edge=I32, tri_c=I64, tri_map=F32, tri_bbox=I32)
+RASTER_TILES = KernelArgs(
+    "raster/tile.cl", "raster_tiles", P=PARAMS_DTYPE, tri_edge=I32, tri_c=I64, tri_map=F32, tri_bbox=I32,
+    tri_window=F32, bins=I32, bin_offset=I32, bin_count=I32, tex=Buf(), tex_info=I32, tex8=U8, lut8=F32, tex16=U16,
+    lut16=Buf(), bg_image=F32, code_lut=U8, code_thr=F32, frames=Buf(), class8=U8, classf=U8, tri_cells=U32)
+COMPOSITE_BARE = KernelArgs(
+    "raster/tile.cl", "composite_bare", P=PARAMS_DTYPE, tex=Buf(), tex_info=I32, tex8=U8, lut8=F32, tex16=U16,
+    lut16=Buf(), layer_offset=F32, bg_image=F32, frame=F32)
 
 DEFAULT_BATCH_BYTES = 256 * 2**20
 TILE_ALGOS = {"spans": 0, "fragments": 1}    # tile.cl DT_TILE_ALGO
@@ -157,13 +168,11 @@ class RasterTextures:
         self.defines = raster_defines(DT_TEX_FLOAT=int(self.atlas.precision == "float"),
                                       DT_TEX16=int(len(self.atlas.texels16) > 0))
         self.encoder = Encoder(self.rt, **self.defines)
-        self.k_setup = self.rt.kernel("raster/setup.cl", "setup_triangles",
-                                      arg_dtypes=[PARAMS_DTYPE] + [None] * 7, **self.defines)
+        self.k_setup = self.rt.kernel(SETUP_TRIANGLES, **self.defines)
         #: with the work item's size and the background's kind: the tile stage's
         self.item_defines = dict(DT_RASTER_ITEM_W=self.item_w, DT_RASTER_ITEM_H=self.item_h,
                                  DT_BG_IMAGE=int(self.bg_image is not None), **self.defines)
-        self.k_bare = self.rt.kernel("raster/tile.cl", "composite_bare", arg_dtypes=[PARAMS_DTYPE] + [None] * 9,
-                                     DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, DT_CELLS=0,
+        self.k_bare = self.rt.kernel(COMPOSITE_BARE, DT_OUTPUT=OUTPUT_CODES["float"], DT_TILE_ALGO=0, DT_SKIP=0, DT_CELLS=0,
                                      DT_COMPRESS=0, **self.item_defines)
         self._tile_kernels = {}
 
@@ -192,8 +201,7 @@ class RasterTextures:
         key = (encoding, tuple(sorted(tile_defines.items())))
         knl = self._tile_kernels.get(key)
         if knl is None:
-            knl = self.rt.kernel("raster/tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
-                                 DT_OUTPUT=OUTPUT_CODES[encoding], **tile_defines)
+            knl = self.rt.kernel(RASTER_TILES, DT_OUTPUT=OUTPUT_CODES[encoding], **tile_defines)
             self._tile_kernels[key] = knl
         return knl
 
@@ -388,9 +396,9 @@ class Rasterizer:
         """Triangle setup of ``frames`` frames of ``vertices`` (F, V, 2) from frame ``frame0``."""
         if self.tri_count == 0:
             return
-        self.k_setup(self.queue, (_round_up(self.tri_count, 64), frames), None, self.params(frame0),
-                     data(vertices), data(self.triangles_dev), data(self.rest_dev),
-                     data(batch.tri_edge), data(batch.tri_c), data(batch.tri_map), data(batch.tri_bbox))
+        self.k_setup(self.queue, (_round_up(self.tri_count, 64), frames), None, P=self.params(frame0),
+                     vertices=vertices, triangles=self.triangles_dev, rest=self.rest_dev, tri_edge=batch.tri_edge,
+                     tri_c=batch.tri_c, tri_map=batch.tri_map, tri_bbox=batch.tri_bbox)
 
     def bin(self, batch: RasterBatch, frames: int):
         """Bin the set-up triangles into tiles (:meth:`.Binner.bin`: an overflow is retried, never dropped)."""
@@ -410,12 +418,13 @@ class Rasterizer:
         params = self.params()
         params["bin_total"] = batch.bins_total
         enc = self.encoder
-        knl(self.queue, (self.tile_count * self.items_per_tile, frames), (self.items_per_tile, 1), params,
-            data(batch.tri_edge), data(batch.tri_c), data(batch.tri_map), data(batch.tri_bbox),
-            data(self.tri_window_dev), data(batch.bins), data(self.binner.offsets_dev), data(batch.bin_count),
-            data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
-            data(self.tex16_dev), data(self.lut16_dev), data(self.bg_dev), data(enc.code_lut), data(enc.code_thr), data(batch.frame),
-            data(self.class8_dev), data(self.classf_dev), data(self.tri_cells_dev))
+        knl(self.queue, (self.tile_count * self.items_per_tile, frames), (self.items_per_tile, 1), P=params,
+            tri_edge=batch.tri_edge, tri_c=batch.tri_c, tri_map=batch.tri_map, tri_bbox=batch.tri_bbox,
+            tri_window=self.tri_window_dev, bins=batch.bins, bin_offset=self.binner.offsets_dev,
+            bin_count=batch.bin_count, tex=self.tex_dev, tex_info=self.tex_info_dev, tex8=self.tex8_dev,
+            lut8=self.lut8_dev, tex16=self.tex16_dev, lut16=self.lut16_dev, bg_image=self.bg_dev,
+            code_lut=enc.code_lut, code_thr=enc.code_thr, frames=batch.frame, class8=self.class8_dev,
+            classf=self.classf_dev, tri_cells=self.tri_cells_dev)
 
     def download(self, frame_dev, frames: int, encoding: str, out=None) -> np.ndarray:
         """Copy ``frames`` frames of encoded pixels from device array ``frame_dev`` into ``out`` (frames, H, W, 4)."""
@@ -476,9 +485,10 @@ class Rasterizer:
 
     def bare(self, frame):
         """Enqueue ``composite_bare`` into device array ``frame`` (H, W, 4) float32."""
-        self.k_bare(self.queue, (_round_up(self.width, 16), self.height), None, self.params(),
-                    data(self.tex_dev), data(self.tex_info_dev), data(self.tex8_dev), data(self.lut8_dev),
-                    data(self.tex16_dev), data(self.lut16_dev), data(self.layer_offset_dev), data(self.bg_dev), data(frame))
+        self.k_bare(self.queue, (_round_up(self.width, 16), self.height), None, P=self.params(),
+                    tex=self.tex_dev, tex_info=self.tex_info_dev, tex8=self.tex8_dev, lut8=self.lut8_dev,
+                    tex16=self.tex16_dev, lut16=self.lut16_dev, layer_offset=self.layer_offset_dev,
+                    bg_image=self.bg_dev, frame=frame)
 
 
 def fragment_counts(ra: Rasterizer, batch: RasterBatch, frames: int) -> dict:
@@ -496,8 +506,7 @@ def fragment_counts(ra: Rasterizer, batch: RasterBatch, frames: int) -> dict:
     if ra.width % ra.tile_size == 1:               # a last tile one pixel wide has no second pixel
         raise ValueError(f"fragment_counts: width {ra.width} leaves a tile one pixel wide")
     saved = ra._k_tile
-    ra._k_tile = {"float": ra.rt.kernel("raster/tile.cl", "raster_tiles", arg_dtypes=[PARAMS_DTYPE] + [None] * 21,
-                                        DT_OUTPUT=OUTPUT_CODES["float"], **{**ra._tile_defs, "DT_PROF": 3})}
+    ra._k_tile = {"float": ra.rt.kernel(RASTER_TILES, DT_OUTPUT=OUTPUT_CODES["float"], **{**ra._tile_defs, "DT_PROF": 3})}
     try:
         ra.tile(batch, frames, "float")
     finally:
