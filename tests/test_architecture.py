@@ -282,3 +282,78 @@ def test_no_path_outside_the_repository_is_cited():
     bad = [str(p) for p in list(PACKAGE.rglob("*.py")) + list(KERNELS.rglob("*.cl")) + list(KERNELS.rglob("*.h"))
            if "shared/docs" in p.read_text() or "STYLE.md" in p.read_text()]
     assert not bad, bad
+
+
+# One declaration per kernel of its arguments (issue 28): every kernel's signature in kernels/ against its
+# KernelArgs (device/kernels.py) in the module that launches it, so that the two cannot drift.
+_CL_SCALARS = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": "i4", "uint": "u4",
+               "long": "i8", "ulong": "u8", "half": "f2", "float": "f4", "double": "f8"}
+
+
+def cl_signatures() -> dict:
+    """(file, kernel) -> [(name, is_buffer, element type or None for a -D macro / struct name)] of every
+    ``__kernel`` in kernels/, parsed from the source (comments dropped)."""
+    import re
+
+    out = {}
+    for path in sorted(KERNELS.rglob("*.cl")):
+        text = re.sub(r"//[^\n]*|/\*.*?\*/", " ", path.read_text(), flags=re.S)
+        for m in re.finditer(r"__kernel\s+(?:__attribute__\s*\(\(.*?\)\)\s*)*void\s+(\w+)\s*\((.*?)\)", text, re.S):
+            params = []
+            for part in m.group(2).split(","):
+                words = part.replace("*", " * ").split()
+                buffer = "*" in words
+                words = [w for w in words if w not in ("__global", "global", "const", "restrict", "*")]
+                *types, name = words
+                assert len(types) == 1, f"{path.name}:{m.group(1)}: cannot read parameter {part.strip()!r}"
+                params.append((name, buffer, types[0]))
+            out[(path.relative_to(KERNELS).as_posix(), m.group(1))] = params
+    return out
+
+
+def declared_kernel_args() -> dict:
+    import importlib
+
+    for name in modules():
+        path = PACKAGE.parent / (name.replace(".", "/") + ".py")
+        if not path.is_file():
+            path = path.with_suffix("") / "__init__.py"
+        if "KernelArgs(" in path.read_text():
+            importlib.import_module(name)
+    from dyntex_cl.device.kernels import DECLARED
+
+    return dict(DECLARED)
+
+
+def test_every_kernel_declares_its_arguments_as_its_source_names_them():
+    import re
+
+    import numpy as np
+
+    from dyntex_cl.device.kernels import Buf
+
+    sigs, decls = cl_signatures(), declared_kernel_args()
+    assert len(sigs) >= 18                                     # the parser finds them all
+    assert sorted(sigs) == sorted(decls), "kernels without a KernelArgs, or KernelArgs of no kernel"
+    bad = []
+    for key, params in sigs.items():
+        decl = decls[key]
+        where = f"{key[0]}:{key[1]}"
+        if [p[0] for p in params] != list(decl.names):
+            bad.append(f"{where}: the kernel takes {[p[0] for p in params]}, declared {list(decl.names)}")
+            continue
+        for (name, buffer, ctype), (_, kind) in zip(params, decl.args):
+            base = re.sub(r"\d+$", "", ctype)                     # float2 -> float: the element's scalar
+            scalar = _CL_SCALARS.get(base)
+            if buffer != isinstance(kind, Buf):
+                bad.append(f"{where}: {name} is {'a buffer' if buffer else 'a scalar'} in the kernel")
+            elif buffer:
+                want = np.dtype(scalar) if scalar else None        # a -D macro type: unchecked
+                if kind.dtype != want:
+                    bad.append(f"{where}: {name} is {ctype} *, declared {kind}")
+            elif scalar is not None:
+                if kind != np.dtype(scalar):
+                    bad.append(f"{where}: {name} is {ctype}, declared {kind}")
+            elif kind.names is None:
+                bad.append(f"{where}: {name} is the struct {ctype}, declared {kind}")
+    assert not bad, "\n".join(bad)
