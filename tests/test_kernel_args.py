@@ -59,7 +59,7 @@ def test_two_buffers_swapped_are_refused(rt, knl):
 
 def test_a_buffer_for_a_scalar_or_a_number_for_a_buffer_is_refused(rt, knl):
     host, src, dst = _pixels(rt)
-    with pytest.raises(TypeError, match="count is a int32 scalar; got a buffer"):
+    with pytest.raises(TypeError, match=r"count is a scalar \(int32\); got a buffer"):
         knl(rt.queue, (64,), None, count=src, src=src, dst=dst)
     with pytest.raises(TypeError, match="dst is a buffer; got ndarray"):
         knl(rt.queue, (64,), None, count=len(host), src=src, dst=np.empty((len(host), 4), np.float16))

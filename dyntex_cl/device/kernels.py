@@ -117,7 +117,7 @@ def _argument(decl: KernelArgs, name: str, kind, value):
             return value
         raise TypeError(f"kernel {decl.name} ({decl.filename}): {name} is a buffer; got {type(value).__name__}")
     if isinstance(value, (cl_array.Array, cl.MemoryObjectHolder)):
-        raise TypeError(f"kernel {decl.name} ({decl.filename}): {name} is a {kind} scalar; got a buffer")
+        raise TypeError(f"kernel {decl.name} ({decl.filename}): {name} is a scalar ({kind}); got a buffer")
     return value
 
 
