@@ -143,7 +143,10 @@ def test_every_other_method_is_a_json_405_with_allow(served):
     # the standard library's own refusals are JSON too
     with socket.create_connection(("127.0.0.1", p.port), timeout=5) as s:
         s.sendall(b"GET / HTTP/9.9\r\n\r\n")
-        head, _, body = s.recv(4096).partition(b"\r\n\r\n")
+        answer = b""
+        while chunk := s.recv(4096):                  # the head and the body may come in separate segments;
+            answer += chunk                           # the server closes the connection after a refusal
+        head, _, body = answer.partition(b"\r\n\r\n")
         assert head.startswith(b"HTTP/1.") and b"application/json" in head and json.loads(body)["error"]
 
 

@@ -19,11 +19,13 @@ def bench_cache(root=None) -> Path:
     """Where the benchmark's demo scenes are kept: ``root``, else ``DYNTEX_CACHE``, else the user
     cache folder, each with ``bench/`` below it."""
     if root is None:
-        root = os.environ.get("DYNTEX_CACHE")
-    if not root:
-        import platformdirs
+        from ..env import raw
 
-        root = platformdirs.user_cache_dir("dyntex-cl")
+        root = raw("DYNTEX_CACHE")                   # every DYNTEX_* variable is read through env.py
+    if not root:
+        from ..io.cachefile import cache_home        # the one cache-folder rule
+
+        root = cache_home()
     return Path(root) / "bench"
 
 
