@@ -166,11 +166,7 @@ def crypto_metadata(name: str, names) -> dict:
 def encode_with_spec(pixels, names, formats, metadata: dict, options: dict | None) -> bytes:
     """Encode float32 ``pixels`` (H, W, C) as one EXR part of channels ``names`` stored as ``formats``
     (float16 / float32 each), with string ``metadata``; the header is read back before the bytes are used."""
-    import errno
-    import os
-    import tempfile
-
-    from .images import _oiio, _scratch_dir, check_image_file, date_time_attribute
+    from .images import _oiio, date_time_attribute, encode_with_oiio
 
     oiio = _oiio()
     h, w, c = pixels.shape
@@ -184,26 +180,8 @@ def encode_with_spec(pixels, names, formats, metadata: dict, options: dict | Non
         spec.attribute(k, v)
     for k, v in metadata.items():
         spec.attribute(k, str(v))
-    fd, scratch = tempfile.mkstemp(prefix=f"dyntex-passes-{os.getpid()}-", suffix=".exr",
-                                   dir=_scratch_dir(int(pixels.nbytes * 1.05) + (1 << 20)))
-    os.close(fd)
-    try:
-        oiio.geterror()
-        out = oiio.ImageOutput.create(scratch)
-        ok = out is not None and out.open(scratch, spec)
-        ok = ok and out.write_image(np.ascontiguousarray(pixels, np.float32)) and not out.has_error
-        closed = out.close() if out is not None else False
-        err = (out.geterror() if out is not None else "") or oiio.geterror()
-        if not (ok and closed) or err:
-            raise OSError(errno.EIO, f"OpenImageIO could not encode the passes: {err or 'unknown error'}")
-        check_image_file(scratch, w, h)
-        with open(scratch, "rb") as f:
-            return f.read()
-    finally:
-        try:
-            os.unlink(scratch)
-        except OSError:
-            pass
+    return encode_with_oiio(oiio, spec, np.ascontiguousarray(pixels, np.float32), ".exr", what="the passes",
+                            prefix="dyntex-passes")
 
 
 def pass_frame(beauty, *, layers=None, crypto=None, motion=None, layer_names=(), skeleton_names=()) -> PassFrame:

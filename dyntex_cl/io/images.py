@@ -844,9 +844,6 @@ def encode_image(pixels: np.ndarray, ext: str, *, unassociated: bool, options: d
     file, with OpenImageIO's error state checked after open, write and close (they can
     return True while an error is set), and the header read back before the bytes are used.
     """
-    import errno
-    import tempfile
-
     ext = ext.lower()
     if ext == ".png":
         if png_fast_applies(pixels, unassociated, options):
@@ -856,13 +853,24 @@ def encode_image(pixels: np.ndarray, ext: str, *, unassociated: bool, options: d
     pixels = np.ascontiguousarray(pixels)
     h, w, c = pixels.shape
     spec = _image_spec(oiio, pixels, unassociated, options)
+    return encode_with_oiio(oiio, spec, pixels, ext)
+
+
+def encode_with_oiio(oiio, spec, pixels: np.ndarray, ext: str, *, what: str = "it", prefix: str = "dyntex-encode") -> bytes:
+    """``pixels`` as a file of ``spec`` through OpenImageIO: written to a private scratch file (its
+    writers take a path), checked (every call's status, the error state, the header read back) and
+    returned as bytes; the scratch file is removed either way. ``what`` names the image in the error."""
+    import errno
+    import tempfile
+
+    h, w = pixels.shape[:2]
     # An upper bound on any of our formats' size (stored, uncompressed, plus headers).
     need = int(pixels.nbytes * 1.05) + (1 << 20)
     folder = _scratch_dir(need)
     with _scratch_lock:
         _scratch_seq[0] += 1
         seq = _scratch_seq[0]
-    fd, scratch = tempfile.mkstemp(prefix=f"dyntex-encode-{os.getpid()}-{seq}-", suffix=ext, dir=folder)
+    fd, scratch = tempfile.mkstemp(prefix=f"{prefix}-{os.getpid()}-{seq}-", suffix=ext, dir=folder)
     os.close(fd)
     try:
         oiio.geterror()           # clear this thread's stale message, so what follows is ours
@@ -874,7 +882,7 @@ def encode_image(pixels: np.ndarray, ext: str, *, unassociated: bool, options: d
         closed = out.close()
         err = out.geterror() or oiio.geterror()
         if not (ok and closed) or err:
-            raise OSError(errno.EIO, f"OpenImageIO could not encode it: {err or 'unknown error'}")
+            raise OSError(errno.EIO, f"OpenImageIO could not encode {what}: {err or 'unknown error'}")
         check_image_file(scratch, w, h)
         with open(scratch, "rb") as f:
             return f.read()
